@@ -1,0 +1,98 @@
+# cdpr-bridge robot configuration: the product's default geometry (DESIGN §5).
+# Ropes crossed in y in both layers; the second rope of each crossed pair moved 300 mm inward in x
+# on frame and platform so that crossed ropes pass each other. Units are in every key or comment.
+name: skatebot
+
+geometry:
+  # A_i, mm, fixed frame (origin at the centre of the floor anchor plane A5..A8)
+  frame_anchors:
+    - [-744.0,  327.0, 3034.0]
+    - [ 744.0,  327.0, 3034.0]
+    - [ 444.0, -327.0, 3034.0]
+    - [-444.0, -327.0, 3034.0]
+    - [-1501.0,  751.0, 0.0]
+    - [ 1501.0,  751.0, 0.0]
+    - [ 1201.0, -751.0, 0.0]
+    - [-1201.0, -751.0, 0.0]
+  # a_i, mm, platform frame (origin at the centre of the platform's lower face)
+  platform_points:
+    - [-504.0, -252.0, 334.0]
+    - [ 504.0, -252.0, 334.0]
+    - [ 204.0,  252.0, 334.0]
+    - [-204.0,  252.0, 334.0]
+    - [-504.0, -252.0, 0.0]
+    - [ 504.0, -252.0, 0.0]
+    - [ 204.0,  252.0, 0.0]
+    - [-204.0,  252.0, 0.0]
+  platform:
+    size_mm: [1008.0, 504.0, 334.0]   # box a x b x h
+    mass_kg: 8.0
+    com_mm: [0.0, 0.0, 167.0]         # platform frame
+
+workspace:                            # the box the pre-flight and workspace analysis use
+  x_mm: [-300.0, 300.0]
+  y_mm: [-400.0, 400.0]
+  z_mm: [1200.0, 1800.0]
+  angle_rad: 0.25                     # |alpha|, |beta|, |gamma| <= this
+
+tension:
+  min_n: 20.0
+  max_n: 2000.0
+
+loads:                                # wrench sets; every gated set must hold, all vertices together
+  athlete:
+    mass_kg: 80.0
+    com_above_top_mm: 1000.0          # athlete's centre of mass above the platform's top face
+  push:
+    force_n: 500.0
+    at: top_face
+    directions: [+x, -x, +y, -y]
+    gate: false                       # reported only, not a pre-flight gate
+
+clearance_mm: 10.0                    # rope-rope closest approach allowed
+
+ropes:
+  l0_mm: [2200.0, 2200.0, 2200.0, 2200.0, 2900.0, 2900.0, 2900.0, 2900.0]  # free length at s = 0
+  max_speed_mm_s: 800.0
+
+carriages:                            # rope i runs over carriages (nodes) 2i-1 and 2i; K = -2 each
+  defaults:
+    travel_mm: [0.0, 400.0]
+    lead_mm: 10.0                     # ball-screw lead, mm per revolution
+    counts_per_rev: 131072            # encoder counts per revolution
+    max_speed_mm_s: 250.0
+    max_accel_mm_s2: 5000.0
+    lag_s: 0.02                       # first-order lag tau of the drive's position loop
+  overrides: {}                       # per node, e.g. {3: {travel_mm: [0, 350]}}
+  rope_of_node: {1: 1, 2: 1, 3: 2, 4: 2, 5: 3, 6: 3, 7: 4, 8: 4,
+                 9: 5, 10: 5, 11: 6, 12: 6, 13: 7, 14: 7, 15: 8, 16: 8}
+
+bus:
+  interface: virtual                  # python-can interface: virtual, socketcan, ...
+  channel: cdpr
+  bitrate: 1000000                    # bit/s
+  sync_period_ms: 10
+  master_node_id: 127                 # node id of the master's heartbeat producer
+  master_heartbeat_ms: 100
+  missing_tpdo_limit: 3               # missing TPDOs in a row that make a fault
+
+drives:
+  expect_identity:
+    vendor_id: 0x00000CDA
+    product_code: 0x00402016
+  heartbeat_ms: 100                   # producer on each drive; master's consumer timeout 2.5 x this
+  timeouts_ms:
+    sdo: 100
+    boot: 3000
+    enable: 1000
+    homing: 30000
+  homing:
+    method: 35                        # 35: current position is home
+    offset_mm: 0.0
+  following_error_window_counts: 13107  # ~1 mm of carriage
+  following_error_timeout_ms: 20
+  quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
+
+fk:
+  residual_converged_mm: 0.01         # FK reports converged only below this rms residual
+  residual_alarm_mm: 0.25             # supervisor fault threshold (set from in-motion residuals)
