@@ -1,0 +1,598 @@
+"""Load and validate one robot YAML (DESIGN §4) once, and hand each layer its part.
+
+Every problem raises `ConfigError` with one line: `FILE: key.path[i]: problem (line N)`.
+List indices in key paths are 0-based (`frame_anchors[3]` is the 4th anchor).
+"""
+from __future__ import annotations
+
+import difflib
+import hashlib
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from bridge.errors import ConfigError
+
+N_ROPES = 8
+NODE_ID_RANGE = (1, 127)          # CANopen node ids
+_CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+
+
+# --------------------------------------------------------------------------- typed views
+
+@dataclass(frozen=True)
+class Carriage:
+    """One ball-screw carriage (one CiA 402 drive): its rope, travel and scaling, overrides applied."""
+
+    node: int
+    rope: int                       # 1..8
+    travel_mm: tuple[float, float]  # (lo, hi)
+    lead_mm: float                  # mm per screw revolution
+    counts_per_rev: int
+    counts_per_mm: float            # counts_per_rev / lead_mm
+    max_speed_mm_s: float
+    max_accel_mm_s2: float
+    lag_s: float                    # first-order lag tau of the drive's position loop
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated robot configuration: each section a plain dict, plus typed per-node views."""
+
+    path: Path
+    name: str
+    sha256: str
+    geometry: dict[str, Any]
+    workspace: dict[str, Any]
+    tension: dict[str, Any]
+    loads: dict[str, Any]
+    clearance_mm: float
+    ropes: dict[str, Any]
+    carriages: dict[str, Any]
+    bus: dict[str, Any]
+    drives: dict[str, Any]
+    fk: dict[str, Any]
+    carriage_list: tuple[Carriage, ...] = field(default=())
+
+    @property
+    def nodes(self) -> list[int]:
+        """Sorted drive node ids (the column order of the structure matrix K)."""
+        return [c.node for c in self.carriage_list]
+
+    def carriage(self, node: int) -> Carriage:
+        """The carriage driven by `node`; KeyError naming the known nodes otherwise."""
+        for c in self.carriage_list:
+            if c.node == node:
+                return c
+        raise KeyError(f"{self.path}: node {node} is not a carriage (nodes: {self.nodes})")
+
+    def nodes_of_rope(self, rope: int) -> tuple[int, int]:
+        """The two nodes (ascending) whose carriages set rope `rope` (1..8)."""
+        pair = tuple(c.node for c in self.carriage_list if c.rope == rope)
+        if len(pair) != 2:
+            raise KeyError(f"{self.path}: rope {rope} is not a rope (ropes 1..{N_ROPES})")
+        return pair  # type: ignore[return-value]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The validated YAML sections as one plain dict (defaults filled in)."""
+        keys = ("name", "geometry", "workspace", "tension", "loads", "clearance_mm", "ropes",
+                "carriages", "bus", "drives", "fk")
+        return {k: getattr(self, k) for k in keys}
+
+
+# --------------------------------------------------------------------------- paths
+
+def default_config_path() -> Path:
+    """The repository's `config/skatebot.yaml`, found relative to this package (any CWD)."""
+    return _CONFIG_DIR / "skatebot.yaml"
+
+
+def resolve_config_path(user_path: str | Path | None) -> Path:
+    """Resolve a user-given `--config` value: None → default; a path (CWD, then the repo); a bare
+    name like `paper` → `config/paper.yaml`. Raises ConfigError if no file is found."""
+    if user_path is None or str(user_path) == "":
+        path = default_config_path()
+        if not path.is_file():
+            raise ConfigError(f"{path}: default config file not found")
+        return path
+    given = Path(str(user_path)).expanduser()
+    candidates = [given]
+    if not given.is_absolute():
+        candidates.append(_CONFIG_DIR.parent / given)
+        if given.suffix == "" and len(given.parts) == 1:
+            candidates.append(_CONFIG_DIR / f"{given}.yaml")
+    for cand in candidates:
+        if cand.is_file():
+            return cand
+    if given.is_dir():
+        raise ConfigError(f"{given}: is a directory, expected a robot YAML file")
+    shipped = sorted(p.stem for p in _CONFIG_DIR.glob("*.yaml"))
+    raise ConfigError(f"{given}: config file not found (shipped configs: {', '.join(shipped)})")
+
+
+# --------------------------------------------------------------------------- YAML reading
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate mapping keys (pyyaml silently keeps the last one)."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    loader.flatten_mapping(node)
+    out: dict = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"unhashable key {key!r}", key_node.start_mark) from None
+        if key in out:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark)
+        out[key] = loader.construct_object(value_node, deep=deep)
+    return out
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+class _DuplicateKey(Exception):
+    """A mapping key given twice (found with its key path while mapping lines)."""
+
+    def __init__(self, path: str, line: int) -> None:
+        super().__init__(path, line)
+        self.path, self.line = path, line
+
+
+def _line_map(node: yaml.Node | None, prefix: str = "", out: dict[str, int] | None = None) -> dict[str, int]:
+    """Key path → 1-based line number, from the composed YAML node tree."""
+    out = {} if out is None else out
+    if node is None:
+        return out
+    out.setdefault(prefix, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        seen: set[str] = set()
+        for k, v in node.value:
+            key = k.value
+            path = f"{prefix}.{key}" if prefix else str(key)
+            if isinstance(k, yaml.ScalarNode):
+                if key in seen:
+                    raise _DuplicateKey(path, k.start_mark.line + 1)
+                seen.add(key)
+            out[path] = k.start_mark.line + 1
+            _line_map(v, path, out)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            path = f"{prefix}[{i}]"
+            out[path] = v.start_mark.line + 1
+            _line_map(v, path, out)
+    return out
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+class _V:
+    """Validation context: the file name for messages and the key-path → line map."""
+
+    def __init__(self, file: str, lines: dict[str, int]) -> None:
+        self.file = file
+        self.lines = lines
+
+    def fail(self, path: str, problem: str) -> ConfigError:
+        line = self.lines.get(path)
+        if line is None:  # the nearest enclosing key that has a line
+            p = path
+            while p and line is None:
+                cut = max(p.rfind("."), p.rfind("["))
+                p = p[:cut] if cut > 0 else ""
+                line = self.lines.get(p)
+        where = f" (line {line})" if line is not None else ""
+        return ConfigError(f"{self.file}: {path or '<top>'}: {problem}{where}")
+
+    # -- containers
+    def mapping(self, value: Any, path: str, allowed: Mapping[str, bool], *, name_keys: bool = True) -> dict:
+        """A dict whose keys are all in `allowed` (key → required); unknown keys get a did-you-mean."""
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a mapping, got {_kind(value)}")
+        for key in value:
+            if key not in allowed:
+                sub = _join(path, key)
+                close = difflib.get_close_matches(str(key), [str(a) for a in allowed], n=1, cutoff=0.6)
+                hint = f"; did you mean '{close[0]}'?" if close else f" (allowed: {', '.join(allowed)})"
+                raise self.fail(sub, f"unknown key '{key}'{hint}")
+        for key, required in allowed.items():
+            if required and key not in value:
+                raise self.fail(_join(path, key), "missing required key")
+        return value
+
+    def seq(self, value: Any, path: str, length: int | None = None, what: str = "items") -> list:
+        if not isinstance(value, (list, tuple)):
+            raise self.fail(path, f"expected a list, got {_kind(value)}")
+        if length is not None and len(value) != length:
+            raise self.fail(path, f"expected {length} {what}, got {len(value)}")
+        return list(value)
+
+    # -- scalars
+    def number(self, value: Any, path: str, *, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False, hi_open: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            hint = ""
+            if isinstance(value, str) and _looks_numeric(value):
+                hint = " (YAML 1.1 reads exponents without a dot as text: write e.g. 1.0e+6)"
+            raise self.fail(path, f"expected a number, got {_kind(value)}{hint}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(path, f"must be finite, got {value}")
+        _check_range(self, path, x, lo, hi, lo_open, hi_open)
+        return x
+
+    def integer(self, value: Any, path: str, *, lo: int | None = None, hi: int | None = None) -> int:
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            hint = ""
+            if isinstance(value, str) and _looks_numeric(value):
+                hint = " (write it as a plain number, e.g. 1000000)"
+            raise self.fail(path, f"expected an integer, got {_kind(value)}{hint}")
+        _check_range(self, path, value, lo, hi, False, False)
+        return int(value)
+
+    def boolean(self, value: Any, path: str) -> bool:
+        if not isinstance(value, bool):
+            raise self.fail(path, f"expected true or false, got {_kind(value)}")
+        return value
+
+    def string(self, value: Any, path: str, choices: tuple[str, ...] | None = None) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise self.fail(path, f"expected a non-empty string, got {_kind(value)}")
+        if choices is not None and value not in choices:
+            close = difflib.get_close_matches(value, choices, n=1, cutoff=0.5)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise self.fail(path, f"'{value}' is not one of {', '.join(choices)}{hint}")
+        return value
+
+    # -- composites
+    def vector(self, value: Any, path: str, n: int, **num: Any) -> list[float]:
+        if not isinstance(value, (list, tuple)):
+            raise self.fail(path, f"expected {n} numbers, got {_kind(value)}")
+        if len(value) != n:
+            raise self.fail(path, f"expected {n} numbers, got {len(value)}")
+        return [self.number(v, f"{path}[{i}]", **num) for i, v in enumerate(value)]
+
+    def interval(self, value: Any, path: str, **num: Any) -> list[float]:
+        lo, hi = self.vector(value, path, 2, **num)
+        if not lo < hi:
+            raise self.fail(path, f"expected [lo, hi] with lo < hi, got [{_fmt(lo)}, {_fmt(hi)}]")
+        return [lo, hi]
+
+
+def _check_range(v: _V, path: str, x: float, lo: float | None, hi: float | None,
+                 lo_open: bool, hi_open: bool) -> None:
+    if lo is not None and (x < lo or (lo_open and x == lo)):
+        raise v.fail(path, f"must be {'>' if lo_open else '>='} {_fmt(lo)}, got {_fmt(x)}")
+    if hi is not None and (x > hi or (hi_open and x == hi)):
+        raise v.fail(path, f"must be {'<' if hi_open else '<='} {_fmt(hi)}, got {_fmt(x)}")
+
+
+def _join(path: str, key: Any) -> str:
+    return f"{path}.{key}" if path else str(key)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return "nothing (null)"
+    if isinstance(value, bool):
+        return f"boolean {value}"
+    if isinstance(value, str):
+        return f"string '{value[:40]}'"
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, (list, tuple)):
+        return f"a list of {len(value)}"
+    return f"{type(value).__name__} {value!r}"
+
+
+def _looks_numeric(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------- sections
+
+_CARRIAGE_KEYS = ("travel_mm", "lead_mm", "counts_per_rev", "max_speed_mm_s", "max_accel_mm_s2", "lag_s")
+_DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
+_LOAD_POINTS = ("top_face", "com")
+
+
+def _carriage_field(v: _V, key: str, value: Any, path: str) -> Any:
+    if key == "travel_mm":
+        return v.interval(value, path)
+    if key == "counts_per_rev":
+        return v.integer(value, path, lo=1, hi=2**31 - 1)
+    if key == "lag_s":
+        return v.number(value, path, lo=0.0, hi=10.0)
+    return v.number(value, path, lo=0.0, lo_open=True)
+
+
+def _geometry(v: _V, g: Any) -> dict:
+    p = "geometry"
+    v.mapping(g, p, {"frame_anchors": True, "platform_points": True, "platform": True})
+    out: dict[str, Any] = {}
+    for key in ("frame_anchors", "platform_points"):
+        rows = v.seq(g[key], f"{p}.{key}", N_ROPES, "points (one per rope)")
+        out[key] = [v.vector(r, f"{p}.{key}[{i}]", 3) for i, r in enumerate(rows)]
+        for i in range(N_ROPES):
+            for j in range(i):
+                if out[key][i] == out[key][j]:
+                    raise v.fail(f"{p}.{key}[{i}]", f"same point as {key}[{j}]")
+    pl = v.mapping(g["platform"], f"{p}.platform", {"size_mm": True, "mass_kg": True, "com_mm": True})
+    out["platform"] = {
+        "size_mm": v.vector(pl["size_mm"], f"{p}.platform.size_mm", 3, lo=0.0, lo_open=True),
+        "mass_kg": v.number(pl["mass_kg"], f"{p}.platform.mass_kg", lo=0.0),
+        "com_mm": v.vector(pl["com_mm"], f"{p}.platform.com_mm", 3),
+    }
+    return out
+
+
+def _workspace(v: _V, w: Any) -> dict:
+    p = "workspace"
+    v.mapping(w, p, {"x_mm": True, "y_mm": True, "z_mm": True, "angle_rad": True})
+    out: dict[str, Any] = {k: v.interval(w[k], f"{p}.{k}") for k in ("x_mm", "y_mm", "z_mm")}
+    out["angle_rad"] = v.number(w["angle_rad"], f"{p}.angle_rad", lo=0.0, hi=math.pi / 2, hi_open=True)
+    return out
+
+
+def _tension(v: _V, t: Any) -> dict:
+    p = "tension"
+    v.mapping(t, p, {"min_n": True, "max_n": True})
+    lo = v.number(t["min_n"], f"{p}.min_n", lo=0.0, lo_open=True)
+    hi = v.number(t["max_n"], f"{p}.max_n", lo=0.0, lo_open=True)
+    if not lo < hi:
+        raise v.fail(f"{p}.min_n", f"must be < max_n ({_fmt(hi)}), got {_fmt(lo)}")
+    return {"min_n": lo, "max_n": hi}
+
+
+def _loads(v: _V, loads: Any) -> dict:
+    """Wrench sets: a mass load {mass_kg, com_above_top_mm} or a push {force_n, at, directions}."""
+    p = "loads"
+    if loads is None:
+        return {}
+    if not isinstance(loads, dict):
+        raise v.fail(p, f"expected a mapping of load sets, got {_kind(loads)}")
+    out: dict[str, Any] = {}
+    allowed = {"mass_kg": False, "com_above_top_mm": False, "force_n": False, "at": False,
+               "directions": False, "gate": False}
+    for name, load in loads.items():
+        lp = f"{p}.{name}"
+        if not isinstance(name, str):
+            raise v.fail(lp, f"load set names must be text, got {_kind(name)}")
+        v.mapping(load, lp, allowed)
+        gate = v.boolean(load.get("gate", True), f"{lp}.gate")
+        if "mass_kg" in load and "force_n" in load:
+            raise v.fail(lp, "give either mass_kg (a weight) or force_n (a push), not both")
+        if "mass_kg" in load:
+            for k in ("at", "directions"):
+                if k in load:
+                    raise v.fail(f"{lp}.{k}", "only for a push (force_n) load")
+            out[name] = {"mass_kg": v.number(load["mass_kg"], f"{lp}.mass_kg", lo=0.0),
+                         "com_above_top_mm": v.number(load.get("com_above_top_mm", 0.0),
+                                                      f"{lp}.com_above_top_mm"),
+                         "gate": gate}
+        elif "force_n" in load:
+            if "com_above_top_mm" in load:
+                raise v.fail(f"{lp}.com_above_top_mm", "only for a mass (mass_kg) load")
+            if "directions" not in load:
+                raise v.fail(f"{lp}.directions", "missing required key (a push needs directions)")
+            dirs = v.seq(load["directions"], f"{lp}.directions")
+            if not dirs:
+                raise v.fail(f"{lp}.directions", "expected at least one direction")
+            dirs = [v.string(d, f"{lp}.directions[{i}]", _DIRECTIONS) for i, d in enumerate(dirs)]
+            out[name] = {"force_n": v.number(load["force_n"], f"{lp}.force_n", lo=0.0),
+                         "at": v.string(load.get("at", "top_face"), f"{lp}.at", _LOAD_POINTS),
+                         "directions": dirs, "gate": gate}
+        else:
+            raise v.fail(lp, "a load needs mass_kg (a weight) or force_n (a push)")
+    return out
+
+
+def _ropes(v: _V, r: Any) -> dict:
+    p = "ropes"
+    v.mapping(r, p, {"l0_mm": True, "max_speed_mm_s": True})
+    return {"l0_mm": v.vector(r["l0_mm"], f"{p}.l0_mm", N_ROPES, lo=0.0, lo_open=True),
+            "max_speed_mm_s": v.number(r["max_speed_mm_s"], f"{p}.max_speed_mm_s", lo=0.0, lo_open=True)}
+
+
+def _node_key(v: _V, key: Any, path: str) -> int:
+    if isinstance(key, str) and key.strip().isdigit():
+        key = int(key)
+    if isinstance(key, bool) or not isinstance(key, int):
+        raise v.fail(path, f"node ids must be integers, got {_kind(key)}")
+    return v.integer(key, path, lo=NODE_ID_RANGE[0], hi=NODE_ID_RANGE[1])
+
+
+def _carriages(v: _V, c: Any) -> dict:
+    p = "carriages"
+    v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True})
+    d = v.mapping(c["defaults"], f"{p}.defaults", {k: True for k in _CARRIAGE_KEYS})
+    defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in _CARRIAGE_KEYS}
+
+    ron = c["rope_of_node"]
+    if not isinstance(ron, dict):
+        raise v.fail(f"{p}.rope_of_node", f"expected a mapping node → rope, got {_kind(ron)}")
+    rope_of_node: dict[int, int] = {}
+    for key, rope in ron.items():
+        node = _node_key(v, key, f"{p}.rope_of_node.{key}")
+        if node in rope_of_node:
+            raise v.fail(f"{p}.rope_of_node.{key}", f"duplicate node id {node}")
+        rope_of_node[node] = v.integer(rope, f"{p}.rope_of_node.{key}", lo=1, hi=N_ROPES)
+    for rope in range(1, N_ROPES + 1):
+        nodes = sorted(n for n, r in rope_of_node.items() if r == rope)
+        if len(nodes) != 2:
+            got = f"nodes {nodes}" if nodes else "no node"
+            raise v.fail(f"{p}.rope_of_node",
+                         f"rope {rope} needs exactly 2 nodes (carriages), got {got}")
+    rope_of_node = dict(sorted(rope_of_node.items()))
+
+    overrides_in = c.get("overrides") or {}
+    if not isinstance(overrides_in, dict):
+        raise v.fail(f"{p}.overrides", f"expected a mapping node → settings, got {_kind(overrides_in)}")
+    overrides: dict[int, dict] = {}
+    for key, ov in overrides_in.items():
+        op = f"{p}.overrides.{key}"
+        node = _node_key(v, key, op)
+        if node not in rope_of_node:
+            raise v.fail(op, f"node {node} is not in carriages.rope_of_node")
+        if node in overrides:
+            raise v.fail(op, f"duplicate node id {node}")
+        v.mapping(ov, op, {k: False for k in _CARRIAGE_KEYS})
+        overrides[node] = {k: _carriage_field(v, k, ov[k], f"{op}.{k}") for k in ov}
+    return {"defaults": defaults, "overrides": dict(sorted(overrides.items())), "rope_of_node": rope_of_node}
+
+
+def _bus(v: _V, b: Any) -> dict:
+    p = "bus"
+    v.mapping(b, p, {"interface": True, "channel": True, "bitrate": True, "sync_period_ms": True,
+                     "master_node_id": False, "master_heartbeat_ms": True, "missing_tpdo_limit": False})
+    channel = b["channel"]
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        channel = str(channel)
+    return {
+        "interface": v.string(b["interface"], f"{p}.interface"),
+        "channel": v.string(channel, f"{p}.channel"),
+        "bitrate": v.integer(b["bitrate"], f"{p}.bitrate", lo=10_000, hi=1_000_000),
+        "sync_period_ms": v.number(b["sync_period_ms"], f"{p}.sync_period_ms", lo=0.0, lo_open=True,
+                                   hi=1000.0),
+        "master_node_id": v.integer(b.get("master_node_id", 127), f"{p}.master_node_id",
+                                    lo=NODE_ID_RANGE[0], hi=NODE_ID_RANGE[1]),
+        "master_heartbeat_ms": v.integer(b["master_heartbeat_ms"], f"{p}.master_heartbeat_ms", lo=1, hi=65535),
+        "missing_tpdo_limit": v.integer(b.get("missing_tpdo_limit", 3), f"{p}.missing_tpdo_limit", lo=1),
+    }
+
+
+def _drives(v: _V, d: Any) -> dict:
+    p = "drives"
+    v.mapping(d, p, {"expect_identity": True, "heartbeat_ms": True, "timeouts_ms": True, "homing": True,
+                     "following_error_window_counts": True, "following_error_timeout_ms": False,
+                     "quick_stop_option": False})
+    u32 = {"lo": 0, "hi": 0xFFFFFFFF}
+    ident_keys = ("vendor_id", "product_code", "revision_number", "serial_number")
+    ei = v.mapping(d["expect_identity"], f"{p}.expect_identity",
+                   {"vendor_id": True, "product_code": True, "revision_number": False, "serial_number": False})
+    identity = {k: v.integer(ei[k], f"{p}.expect_identity.{k}", **u32) for k in ident_keys if k in ei}
+    tk = ("sdo", "boot", "enable", "homing")
+    to = v.mapping(d["timeouts_ms"], f"{p}.timeouts_ms", {k: True for k in tk})
+    timeouts = {k: v.number(to[k], f"{p}.timeouts_ms.{k}", lo=0.0, lo_open=True) for k in tk}
+    h = v.mapping(d["homing"], f"{p}.homing", {"method": True, "offset_mm": False})
+    homing = {"method": v.integer(h["method"], f"{p}.homing.method", lo=-128, hi=127),
+              "offset_mm": v.number(h.get("offset_mm", 0.0), f"{p}.homing.offset_mm")}
+    return {
+        "expect_identity": identity,
+        "heartbeat_ms": v.integer(d["heartbeat_ms"], f"{p}.heartbeat_ms", lo=1, hi=65535),
+        "timeouts_ms": timeouts,
+        "homing": homing,
+        "following_error_window_counts": v.integer(d["following_error_window_counts"],
+                                                   f"{p}.following_error_window_counts", lo=1, **{"hi": u32["hi"]}),
+        "following_error_timeout_ms": v.integer(d.get("following_error_timeout_ms", 20),
+                                                f"{p}.following_error_timeout_ms", lo=0, hi=65535),
+        "quick_stop_option": v.integer(d.get("quick_stop_option", 6), f"{p}.quick_stop_option", lo=0, hi=8),
+    }
+
+
+def _fk(v: _V, f: Any) -> dict:
+    p = "fk"
+    f = {} if f is None else f
+    v.mapping(f, p, {"residual_converged_mm": False, "residual_alarm_mm": False})
+    return {"residual_converged_mm": v.number(f.get("residual_converged_mm", 0.01),
+                                              f"{p}.residual_converged_mm", lo=0.0, lo_open=True),
+            "residual_alarm_mm": v.number(f.get("residual_alarm_mm", 0.25),
+                                          f"{p}.residual_alarm_mm", lo=0.0, lo_open=True)}
+
+
+_TOP: dict[str, bool] = {"name": False, "geometry": True, "workspace": True, "tension": True, "loads": True,
+                         "clearance_mm": True, "ropes": True, "carriages": True, "bus": True,
+                         "drives": True, "fk": False}
+
+
+def _carriage_views(c: dict) -> tuple[Carriage, ...]:
+    out = []
+    for node, rope in c["rope_of_node"].items():
+        s = {**c["defaults"], **c["overrides"].get(node, {})}
+        out.append(Carriage(node=node, rope=rope, travel_mm=(s["travel_mm"][0], s["travel_mm"][1]),
+                            lead_mm=s["lead_mm"], counts_per_rev=s["counts_per_rev"],
+                            counts_per_mm=s["counts_per_rev"] / s["lead_mm"],
+                            max_speed_mm_s=s["max_speed_mm_s"], max_accel_mm_s2=s["max_accel_mm_s2"],
+                            lag_s=s["lag_s"]))
+    return tuple(out)
+
+
+def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = None) -> Config:
+    """Validate YAML text (as `load_config` does for a file); `file` names it in messages."""
+    raw = text.encode() if isinstance(text, str) else text
+    try:
+        src = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{file}: not UTF-8 text (byte {exc.start})") from None
+    try:
+        lines = _line_map(yaml.compose(src, Loader=yaml.SafeLoader))
+        doc = yaml.load(src, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+    except _DuplicateKey as dup:
+        raise ConfigError(f"{file}: {dup.path}: duplicate key, given twice (line {dup.line})") from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = " ".join(str(x) for x in (exc.context, exc.problem) if x)
+        raise ConfigError(f"{file}: invalid YAML: {where}{problem}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{file}: invalid YAML: {str(exc).splitlines()[0]}") from None
+    v = _V(file, lines)
+    if doc is None:
+        raise v.fail("", "file is empty, expected a robot configuration")
+    v.mapping(doc, "", _TOP)
+    stem = path.stem if path is not None else "config"
+    carriages = _carriages(v, doc["carriages"])
+    bus = _bus(v, doc["bus"])
+    if bus["master_node_id"] in carriages["rope_of_node"]:
+        raise v.fail("bus.master_node_id", f"node {bus['master_node_id']} is also a drive in carriages.rope_of_node")
+    return Config(
+        path=path if path is not None else Path(file),
+        name=v.string(doc.get("name", stem), "name"),
+        sha256=hashlib.sha256(raw).hexdigest(),
+        geometry=_geometry(v, doc["geometry"]),
+        workspace=_workspace(v, doc["workspace"]),
+        tension=_tension(v, doc["tension"]),
+        loads=_loads(v, doc["loads"]),
+        clearance_mm=v.number(doc["clearance_mm"], "clearance_mm", lo=0.0),
+        ropes=_ropes(v, doc["ropes"]),
+        carriages=carriages,
+        bus=bus,
+        drives=_drives(v, doc["drives"]),
+        fk=_fk(v, doc.get("fk")),
+        carriage_list=_carriage_views(carriages),
+    )
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate one robot YAML (None → the default); ConfigError on any problem."""
+    p = resolve_config_path(path)
+    file = str(path) if path is not None else str(p)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{file}: config file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{file}: is a directory, expected a robot YAML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read: {exc.strerror}") from None
+    return parse_config(raw, file=file, path=p)
+
