@@ -463,7 +463,8 @@ def _carriages(v: _V, c: Any) -> dict:
 def _bus(v: _V, b: Any) -> dict:
     p = "bus"
     v.mapping(b, p, {"interface": True, "channel": True, "bitrate": True, "sync_period_ms": True,
-                     "master_node_id": False, "master_heartbeat_ms": True, "missing_tpdo_limit": False})
+                     "master_node_id": False, "master_heartbeat_ms": True, "missing_tpdo_limit": False,
+                     "tpdo_deadline_ms": False})
     channel = b["channel"]
     if isinstance(channel, int) and not isinstance(channel, bool):
         channel = str(channel)
@@ -477,6 +478,8 @@ def _bus(v: _V, b: Any) -> dict:
                                     lo=NODE_ID_RANGE[0], hi=NODE_ID_RANGE[1]),
         "master_heartbeat_ms": v.integer(b["master_heartbeat_ms"], f"{p}.master_heartbeat_ms", lo=1, hi=65535),
         "missing_tpdo_limit": v.integer(b.get("missing_tpdo_limit", 3), f"{p}.missing_tpdo_limit", lo=1),
+        **({"tpdo_deadline_ms": v.number(b["tpdo_deadline_ms"], f"{p}.tpdo_deadline_ms", lo=0.0, lo_open=True,
+                                         hi=1000.0)} if "tpdo_deadline_ms" in b else {}),
     }
 
 
@@ -484,7 +487,7 @@ def _drives(v: _V, d: Any) -> dict:
     p = "drives"
     v.mapping(d, p, {"expect_identity": True, "heartbeat_ms": True, "timeouts_ms": True, "homing": True,
                      "following_error_window_counts": True, "following_error_timeout_ms": False,
-                     "quick_stop_option": False})
+                     "quick_stop_option": False, "sdo_retries": False, "master_consumer_ms": False})
     u32 = {"lo": 0, "hi": 0xFFFFFFFF}
     ident_keys = ("vendor_id", "product_code", "revision_number", "serial_number")
     ei = v.mapping(d["expect_identity"], f"{p}.expect_identity",
@@ -493,9 +496,13 @@ def _drives(v: _V, d: Any) -> dict:
     tk = ("sdo", "boot", "enable", "homing")
     to = v.mapping(d["timeouts_ms"], f"{p}.timeouts_ms", {k: True for k in tk})
     timeouts = {k: v.number(to[k], f"{p}.timeouts_ms.{k}", lo=0.0, lo_open=True) for k in tk}
-    h = v.mapping(d["homing"], f"{p}.homing", {"method": True, "offset_mm": False})
+    h = v.mapping(d["homing"], f"{p}.homing", {"method": True, "offset_mm": False, "speeds_counts_s": False})
     homing = {"method": v.integer(h["method"], f"{p}.homing.method", lo=-128, hi=127),
               "offset_mm": v.number(h.get("offset_mm", 0.0), f"{p}.homing.offset_mm")}
+    if "speeds_counts_s" in h:
+        sp = v.seq(h["speeds_counts_s"], f"{p}.homing.speeds_counts_s", 2, "numbers")
+        homing["speeds_counts_s"] = [v.integer(x, f"{p}.homing.speeds_counts_s[{i}]", lo=1, **{"hi": u32["hi"]})
+                                     for i, x in enumerate(sp)]
     return {
         "expect_identity": identity,
         "heartbeat_ms": v.integer(d["heartbeat_ms"], f"{p}.heartbeat_ms", lo=1, hi=65535),
@@ -506,6 +513,9 @@ def _drives(v: _V, d: Any) -> dict:
         "following_error_timeout_ms": v.integer(d.get("following_error_timeout_ms", 20),
                                                 f"{p}.following_error_timeout_ms", lo=0, hi=65535),
         "quick_stop_option": v.integer(d.get("quick_stop_option", 6), f"{p}.quick_stop_option", lo=0, hi=8),
+        **({"sdo_retries": v.integer(d["sdo_retries"], f"{p}.sdo_retries", lo=0, hi=10)} if "sdo_retries" in d else {}),
+        **({"master_consumer_ms": v.integer(d["master_consumer_ms"], f"{p}.master_consumer_ms", lo=1, hi=65535)}
+           if "master_consumer_ms" in d else {}),
     }
 
 

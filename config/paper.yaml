@@ -90,7 +90,11 @@ drives:
   homing:
     method: 35                        # 35: current position is home
     offset_mm: 0.0
-  following_error_window_counts: 13107  # ~1 mm of carriage
+  # following error = demand - actual; with the first-order lag lag_s it runs at lag_s * v
+  # (0.02 s * 250 mm/s = 5 mm) in normal motion, so the window is 8 mm (104858 counts). A drive
+  # with velocity feed-forward follows closer: tighten it there. The supervisor also checks
+  # actual against its own lag model, much tighter than this window.
+  following_error_window_counts: 104858
   following_error_timeout_ms: 20
   quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
 

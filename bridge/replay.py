@@ -1,0 +1,511 @@
+"""Replay a CAN log into the same Rerun recording a live run makes (DESIGN §9, §10).
+
+Frames are decoded in file order (NMT, SYNC, PDOs by the current PDO mapping — DESIGN §7
+defaults, updated by SDO remap writes seen in the log — EMCY, heartbeat, SDO). Each SYNC closes a
+cycle: carriage counts → mm (`bridge.allocation`) → rope lengths l = l0 + K·s → pose by batched,
+warm-started FK. Undecodable frames are skipped and counted by reason.
+"""
+from __future__ import annotations
+
+import struct
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bridge.allocation import allocator_for
+from bridge.canlog import CanRecord, LogStats, read_log
+from bridge.config import Config
+from bridge.telemetry import CycleColumns, Event, SceneGeometry, SinkSpec, TelemetryWriter, statusword_state
+from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO2_MAP, frame_bits
+from drivers.protocol import (EMCY_BASE, HEARTBEAT_BASE, RPDO_BASES, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID,
+                              TPDO_BASES, abort_text, emcy_text)
+from kinematics.forward import forward_kinematics_batch, forward_kinematics_cold
+from kinematics.geometry import Geometry
+
+OBJ_CONTROLWORD, OBJ_STATUSWORD, OBJ_POSITION = 0x6040, 0x6041, 0x6064
+OBJ_TARGET, OBJ_FOLLOWING_ERROR, OBJ_TORQUE = 0x607A, 0x60F4, 0x6077
+SIGNED_OBJECTS = frozenset({OBJ_POSITION, OBJ_TARGET, OBJ_FOLLOWING_ERROR, OBJ_TORQUE, 0x6062, 0x606C,
+                            0x6071, 0x60FF, 0x607C})
+NMT_STATES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
+NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81: "reset node",
+                0x82: "reset communication"}
+_FMT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I", (32, True): "i",
+        (64, False): "Q", (64, True): "q"}
+# frame kinds in the dispatch table
+_K_SYNC, _K_NMT, _K_EMCY, _K_PDO, _K_SDO_RX, _K_SDO_TX, _K_HB, _K_OTHER = range(8)
+# what a mapped PDO field writes
+_F_NONE, _F_SW, _F_POS, _F_CW, _F_TGT, _F_FERR, _F_TORQUE = range(7)
+_FIELD_OF = {OBJ_STATUSWORD: _F_SW, OBJ_POSITION: _F_POS, OBJ_CONTROLWORD: _F_CW, OBJ_TARGET: _F_TGT,
+             OBJ_FOLLOWING_ERROR: _F_FERR, OBJ_TORQUE: _F_TORQUE}
+
+
+@dataclass
+class DriveStats:
+    """Per-drive statistics over the replayed window (`cdpr replay --summary`)."""
+
+    node: int
+    tpdo1: int = 0
+    tpdo2: int = 0
+    rpdo: int = 0
+    missing_tpdo1: int = 0
+    emcy: int = 0
+    heartbeats: int = 0
+    nmt_state: str = "-"
+    state: str = "-"
+    transitions: int = 0
+    pos_min_mm: float = float("nan")
+    pos_max_mm: float = float("nan")
+    max_abs_following_error_mm: float = float("nan")
+
+
+@dataclass
+class ReplayResult:
+    """What a replay found and wrote."""
+
+    log: LogStats
+    frames: int = 0
+    decoded: int = 0
+    undecodable: Counter[str] = field(default_factory=Counter)
+    cycles: int = 0
+    cycles_written: int = 0
+    events: int = 0
+    fk_not_converged: int = 0
+    fk_max_residual_mm: float = float("nan")
+    drives: dict[int, DriveStats] = field(default_factory=dict)
+    rrd: Path | None = None
+    elapsed_s: float = 0.0
+    log_duration_s: float = 0.0
+
+    @property
+    def skipped(self) -> int:
+        """Undecodable frames plus bad lines the log reader skipped."""
+        return sum(self.undecodable.values()) + self.log.bad_lines
+
+    def report(self) -> str:
+        """One paragraph for stderr: decoded, skipped by reason, speed."""
+        parts = [f"replayed {self.frames} frames ({self.decoded} decoded), {self.cycles} SYNC cycles, "
+                 f"{self.cycles_written} written, {self.events} events"]
+        if self.undecodable:
+            parts.append("undecodable frames skipped: " + ", ".join(f"{r} {n}" for r, n in sorted(self.undecodable.items())))
+        parts.append(self.log.summary())
+        if self.fk_not_converged:
+            parts.append(f"FK did not converge on {self.fk_not_converged} cycles")
+        if self.elapsed_s > 0 and self.log_duration_s > 0:
+            parts.append(f"{self.log_duration_s:.1f} s of log in {self.elapsed_s:.2f} s "
+                         f"({self.log_duration_s / self.elapsed_s:.0f}x real time)")
+        return "\n".join(parts)
+
+
+class _Layout:
+    """The PDO mapping per (node, PDO), default DESIGN §7, updated by SDO writes to 0x1400–0x1A03."""
+
+    def __init__(self, nodes: list[int]) -> None:
+        self.maps: dict[tuple[int, str, int], tuple[tuple[int, int, int], ...]] = {}
+        self.cob: dict[tuple[int, str, int], int] = {}
+        self.pending: dict[tuple[int, str, int], dict[int, int]] = {}
+        for node in nodes:
+            self.maps[(node, "rpdo", 1)] = RPDO1_MAP
+            self.maps[(node, "tpdo", 1)] = TPDO1_MAP
+            self.maps[(node, "tpdo", 2)] = TPDO2_MAP
+            for k in range(4):
+                self.cob[(node, "rpdo", k + 1)] = RPDO_BASES[k] + node
+                self.cob[(node, "tpdo", k + 1)] = TPDO_BASES[k] + node
+
+    def sdo_write(self, node: int, index: int, sub: int, value: int) -> bool:
+        """Apply one expedited SDO download; True if it changed a mapping or COB-ID."""
+        if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
+            key = (node, "rpdo" if index < 0x1A00 else "tpdo", (index & 0x3) + 1)
+            entries = self.pending.setdefault(key, {})
+            if sub == 0:
+                if value == 0:
+                    entries.clear()
+                    self.maps[key] = ()
+                    return True
+                self.maps[key] = tuple(((entries.get(i, 0) >> 16) & 0xFFFF, (entries.get(i, 0) >> 8) & 0xFF,
+                                        entries.get(i, 0) & 0xFF) for i in range(1, value + 1))
+                return True
+            entries[sub] = value
+            return False
+        if (0x1400 <= index <= 0x1403 or 0x1800 <= index <= 0x1803) and sub == 1:
+            key = (node, "rpdo" if index < 0x1800 else "tpdo", (index & 0x3) + 1)
+            if value & 0x80000000:
+                self.cob.pop(key, None)
+            else:
+                self.cob[key] = value & 0x7FF
+            return True
+        return False
+
+
+class LogReplayer:
+    """Decodes one CAN log against a robot config into per-cycle columns, events and statistics."""
+
+    def __init__(self, cfg: Config, *, first_cycle: int = 1) -> None:
+        self.cfg = cfg
+        self.nodes = list(cfg.nodes)
+        self.col = {n: j for j, n in enumerate(self.nodes)}
+        self.alloc = allocator_for(cfg)
+        self.first_cycle = first_cycle
+        self.layout = _Layout(self.nodes)
+        self.bitrate = float(cfg.bus.get("bitrate") or 1_000_000)
+        self._build_table()
+
+    def _build_table(self) -> None:
+        """cob_id → (kind, node, decoder): every id this bus uses, by the current PDO layout."""
+        table: dict[int, tuple[int, int, object]] = {SYNC_COB_ID: (_K_SYNC, 0, None), 0: (_K_NMT, 0, None)}
+        for node in range(1, 128):
+            table[EMCY_BASE + node] = (_K_EMCY, node, None)
+            table[HEARTBEAT_BASE + node] = (_K_HB, node, None)
+            table[SDO_RX_BASE + node] = (_K_SDO_RX, node, None)
+            table[SDO_TX_BASE + node] = (_K_SDO_TX, node, None)
+        for (node, _, _), cob in self.layout.cob.items():
+            table.setdefault(cob, (_K_OTHER, node, None))
+        for key, cob in self.layout.cob.items():
+            mapping = self.layout.maps.get(key)
+            if not mapping:
+                continue
+            node = key[0]
+            fmt = "<" + "".join(_FMT.get((bits, idx in SIGNED_OBJECTS), "") for idx, _, bits in mapping)
+            if len(fmt) != len(mapping) + 1:
+                continue   # a mapping with odd sizes: left undecodable, counted
+            fields = tuple(_FIELD_OF.get(idx, _F_NONE) for idx, _, _ in mapping)
+            label = "rpdo" if key[1] == "rpdo" else ("tpdo1" if key[2] == 1 else "tpdo2")
+            table[cob] = (_K_PDO, node, (struct.Struct(fmt), fields, self.col.get(node), label))
+        table[0x100] = (_K_OTHER, 0, None)   # TIME
+        table[0x7E4] = (_K_OTHER, 0, None)   # LSS
+        table[0x7E5] = (_K_OTHER, 0, None)
+        self.table = table
+
+    def run(self, records: Iterable[CanRecord], *, t_from: float | None = None, t_to: float | None = None,
+            progress: Callable[[int, int, float], None] | None = None) -> tuple[CycleColumns, list[Event], ReplayResult]:
+        """Decode every record; return the columns of cycles inside [t_from, t_to] (s from the first frame)."""
+        n = len(self.nodes)
+        sw = [0] * n
+        pos = [0] * n
+        cw = [0] * n
+        tgt = [0] * n
+        ferr = [0] * n
+        got_pos = [False] * n
+        ferr_seen = False
+        have_pos = [False] * n
+        cyc_t: list[float] = []
+        cyc_pos: list[list[int]] = []
+        cyc_tgt: list[list[int]] = []
+        cyc_sw: list[list[int]] = []
+        cyc_ferr: list[list[int] | None] = []
+        cyc_bits: list[int] = []
+        missing = [0] * n
+        stats = {node: DriveStats(node) for node in self.nodes}
+        pdo_counts: list[Counter[str]] = [Counter() for _ in self.nodes]
+        undecodable: Counter[str] = Counter()
+        events: list[Event] = []
+        hb_state: dict[int, int] = {}
+        last_state: list[str] = [""] * n
+        res = ReplayResult(log=LogStats(path="", format=""))
+        t0: float | None = None
+        in_cycle = False
+        bits = 0
+        frames = decoded = 0
+        cycle_no = self.first_cycle - 1
+        table = self.table
+        t = 0.0
+        lo = -np.inf if t_from is None else t_from
+        hi = np.inf if t_to is None else t_to
+        cyc_in_window = False
+        for rec in records:
+            frames += 1
+            if progress is not None and frames & 0x3FFF == 0:
+                progress(frames, len(cyc_t), t)
+            t = rec.timestamp - (t0 if t0 is not None else rec.timestamp)
+            if t0 is None:
+                t0 = rec.timestamp
+                t = 0.0
+            if rec.is_extended:
+                undecodable["extended (29-bit) id"] += 1
+                continue
+            if rec.is_rtr:
+                undecodable["remote frame"] += 1
+                continue
+            entry = table.get(rec.arbitration_id)
+            if entry is None:
+                undecodable["unknown COB-ID"] += 1
+                continue
+            kind, node, dec = entry
+            data = rec.data
+            if kind == _K_PDO:
+                codec, fields, j, label = dec  # type: ignore[misc]
+                if len(data) != codec.size:
+                    undecodable["PDO with wrong length"] += 1
+                    continue
+                if j is None:
+                    undecodable["PDO of a node not in the config"] += 1
+                    continue
+                bits += 47 + 8 * len(data)
+                decoded += 1
+                for f, v in zip(fields, codec.unpack(data)):
+                    if f == _F_POS:
+                        pos[j] = v
+                        got_pos[j] = True
+                        have_pos[j] = True
+                    elif f == _F_SW:
+                        if v != sw[j] or not last_state[j]:
+                            name = statusword_state(v)
+                            if name != last_state[j]:
+                                if last_state[j]:
+                                    events.append(Event(t, cycle_no, node, "402",
+                                                        f"{last_state[j]} → {name} (statusword 0x{v:04X})"))
+                                    if lo <= t <= hi:
+                                        stats[node].transitions += 1
+                                    if name in ("fault", "fault reaction active"):
+                                        events.append(Event(t, cycle_no, node, "FAULT", f"drive entered {name}"))
+                                last_state[j] = name
+                        sw[j] = v
+                    elif f == _F_TGT:
+                        tgt[j] = v
+                    elif f == _F_CW:
+                        cw[j] = v
+                    elif f == _F_FERR:
+                        ferr[j] = v
+                        ferr_seen = True
+                if lo <= t <= hi:
+                    pdo_counts[j][label] += 1
+                continue
+            if kind == _K_SYNC:
+                if len(data) > 1:
+                    undecodable["SYNC with wrong length"] += 1
+                    continue
+                decoded += 1
+                if in_cycle:
+                    self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
+                                missing if cyc_in_window else None, have_pos)
+                cyc_in_window = lo <= t <= hi
+                cycle_no += 1
+                in_cycle = True
+                cyc_t.append(t)
+                cyc_tgt.append(tgt.copy())
+                bits = frame_bits(len(data))
+                ferr_seen = False
+                for k in range(n):
+                    got_pos[k] = False
+                continue
+            bits += 47 + 8 * len(data)
+            if kind == _K_HB:
+                if len(data) != 1 or (data[0] & 0x7F) not in NMT_STATES:
+                    undecodable["heartbeat with wrong length or state"] += 1
+                    continue
+                decoded += 1
+                state = data[0] & 0x7F
+                if node in stats and lo <= t <= hi:
+                    stats[node].heartbeats += 1
+                    stats[node].nmt_state = NMT_STATES[state]
+                if hb_state.get(node) != state:
+                    prev = hb_state.get(node)
+                    text = (f"heartbeat: {NMT_STATES[state]}" if prev is None
+                            else f"NMT state {NMT_STATES[prev]} → {NMT_STATES[state]}")
+                    events.append(Event(t, cycle_no, node, "NMT", text))
+                    hb_state[node] = state
+            elif kind == _K_EMCY:
+                if len(data) < 3:
+                    undecodable["EMCY shorter than 3 bytes"] += 1
+                    continue
+                decoded += 1
+                code = data[0] | data[1] << 8
+                if node in stats and lo <= t <= hi:
+                    stats[node].emcy += 1
+                if code == 0:
+                    events.append(Event(t, cycle_no, node, "EMCY reset", "error reset / no error"))
+                else:
+                    events.append(Event(t, cycle_no, node, "EMCY",
+                                        f"0x{code:04X} {emcy_text(code)} (error register 0x{data[2]:02X})"))
+            elif kind == _K_NMT:
+                if len(data) != 2 or data[0] not in NMT_COMMANDS:
+                    undecodable["NMT with wrong length or command"] += 1
+                    continue
+                decoded += 1
+                target = "all nodes" if data[1] == 0 else f"node {data[1]}"
+                events.append(Event(t, cycle_no, None, "NMT", f"{NMT_COMMANDS[data[0]]} {target}"))
+            elif kind in (_K_SDO_RX, _K_SDO_TX):
+                if len(data) != 8:
+                    undecodable["SDO with wrong length"] += 1
+                    continue
+                decoded += 1
+                if self._sdo(kind, node, data, t, cycle_no, events):
+                    table = self.table   # a remap changed how PDOs decode from here on
+            else:
+                decoded += 1
+        if in_cycle:
+            self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
+                        missing if cyc_in_window else None, have_pos)
+        res.frames, res.decoded, res.undecodable, res.cycles = frames, decoded, undecodable, len(cyc_t)
+        res.log_duration_s = t
+        cols = self._columns(cyc_t, cyc_pos, cyc_tgt, cyc_sw, cyc_ferr, cyc_bits, t_from, t_to, stats)
+        for j, node in enumerate(self.nodes):
+            stats[node].missing_tpdo1 = missing[j]
+            stats[node].tpdo1 = pdo_counts[j]["tpdo1"]
+            stats[node].tpdo2 = pdo_counts[j]["tpdo2"]
+            stats[node].rpdo = pdo_counts[j]["rpdo"]
+            stats[node].state = last_state[j] or "-"
+        res.drives = stats
+        events = [e for e in events if lo <= e.time_s <= hi]
+        res.events = len(events)
+        res.cycles_written = len(cols)
+        return cols, events, res
+
+    def _close(self, cyc_pos: list[list[int]], cyc_sw: list[list[int]], cyc_ferr: list[list[int] | None],
+               cyc_bits: list[int], pos: list[int], sw: list[int], ferr: list[int], ferr_seen: bool, bits: int,
+               got_pos: list[bool], missing: list[int] | None, have_pos: list[bool]) -> None:
+        """End a cycle: snapshot what the drives reported since its SYNC (last value if missing)."""
+        cyc_pos.append(pos.copy())
+        cyc_sw.append(sw.copy())
+        cyc_ferr.append(ferr.copy() if ferr_seen else None)
+        cyc_bits.append(bits)
+        if missing is None:
+            return
+        for k, ok in enumerate(got_pos):
+            if not ok and have_pos[k]:
+                missing[k] += 1
+
+    def _sdo(self, kind: int, node: int, data: bytes, t: float, cycle: int, events: list[Event]) -> bool:
+        """Expedited writes become events (and may remap PDOs: returns True); aborts become warnings."""
+        cs = data[0] >> 5
+        index = data[1] | data[2] << 8
+        sub = data[3]
+        if kind == _K_SDO_RX and cs == 1 and data[0] & 0x02:   # expedited download request
+            size = 4 - ((data[0] >> 2) & 0x3) if data[0] & 0x01 else 4
+            value = int.from_bytes(data[4:4 + size], "little")
+            events.append(Event(t, cycle, node, "SDO", f"write 0x{index:04X}:{sub} = {value} (0x{value:X})"))
+            if self.layout.sdo_write(node, index, sub, value):
+                self._build_table()
+                return True
+        elif cs == 4:
+            code = int.from_bytes(data[4:8], "little")
+            who = "master" if kind == _K_SDO_RX else "drive"
+            events.append(Event(t, cycle, node, "WARN",
+                                f"SDO abort by {who} on 0x{index:04X}:{sub}: 0x{code:08X} {abort_text(code)}"))
+        return False
+
+    def _columns(self, cyc_t: list[float], cyc_pos: list[list[int]], cyc_tgt: list[list[int]], cyc_sw: list[list[int]],
+                 cyc_ferr: list[list[int] | None], cyc_bits: list[int], t_from: float | None, t_to: float | None,
+                 stats: dict[int, DriveStats]) -> CycleColumns:
+        """Counts → mm → lengths → FK, for the cycles inside the window."""
+        t = np.asarray(cyc_t, dtype=np.float64)
+        keep = np.ones(t.shape, dtype=bool)
+        if t_from is not None:
+            keep &= t >= t_from
+        if t_to is not None:
+            keep &= t <= t_to
+        idx = np.flatnonzero(keep)
+        n_d = len(self.nodes)
+        m = idx.size
+        cycle = (self.first_cycle + idx).astype(np.int64)
+        pos_counts = np.asarray(cyc_pos, dtype=np.int64).reshape(-1, n_d)[idx]
+        tgt_counts = np.asarray(cyc_tgt, dtype=np.int64).reshape(-1, n_d)[idx]
+        s = self.alloc.counts_to_mm(pos_counts) if m else np.empty((0, n_d))
+        s_t = self.alloc.counts_to_mm(tgt_counts) if m else np.empty((0, n_d))
+        lengths = self.alloc.lengths_from_carriages(s) if m else np.empty((0, 8))
+        lengths_t = self.alloc.lengths_from_carriages(s_t) if m else np.empty((0, 8))
+        pose, resid, ok = self._fk(lengths)
+        pose_t, _, _ = self._fk(lengths_t)
+        if m:
+            self.fk_not_converged = int((~ok).sum())
+            self.fk_max_residual = float(np.nanmax(resid)) if np.isfinite(resid).any() else float("nan")
+        sw = np.asarray(cyc_sw, dtype=np.int64).reshape(-1, n_d)[idx]
+        states = np.empty(sw.shape, dtype=object)
+        for v in np.unique(sw):
+            states[sw == v] = statusword_state(int(v))
+        fe = np.full((m, n_d), np.nan)
+        have_fe = False
+        cpm = self.alloc.counts_per_mm
+        for r, k in enumerate(idx):
+            row = cyc_ferr[k]
+            if row is not None:
+                fe[r] = np.asarray(row, dtype=float) / cpm
+                have_fe = True
+        cycle_time = np.full(m, np.nan)
+        if m:
+            prev = np.concatenate([[np.nan], t[:-1]])[idx]
+            cycle_time = t[idx] - prev
+            period = np.where(np.isfinite(cycle_time), cycle_time, np.nan)
+            load = np.asarray(cyc_bits, dtype=float)[idx] / (self.bitrate * period)
+        else:
+            load = np.empty(0)
+        for j, node in enumerate(self.nodes):
+            st = stats[node]
+            if m:
+                st.pos_min_mm, st.pos_max_mm = float(s[:, j].min()), float(s[:, j].max())
+                col = fe[:, j]
+                if np.isfinite(col).any():
+                    st.max_abs_following_error_mm = float(np.nanmax(np.abs(col)))
+        return CycleColumns(cycle=cycle, time_s=t[idx], pose=pose, pose_target=pose_t, lengths=lengths,
+                            lengths_target=lengths_t, positions_mm=s, targets_mm=s_t,
+                            following_error_mm=fe if have_fe else None, drive_states=states,
+                            bus_load=load, cycle_time_s=cycle_time, fk_residual_mm=resid)
+
+    def _fk(self, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched FK, first good row cold-started, every later row warm; rows with impossible
+        lengths (≤ 0 or not finite, e.g. from a corrupt frame) get NaN and count as not converged."""
+        n = lengths.shape[0]
+        pose = np.full((n, 6), np.nan)
+        resid = np.full(n, np.nan)
+        ok = np.zeros(n, dtype=bool)
+        good = np.flatnonzero(np.all(np.isfinite(lengths) & (lengths > 0), axis=1))
+        if good.size == 0:
+            return pose, resid, ok
+        geom = Geometry.from_dict(self.cfg.geometry)
+        first = forward_kinematics_cold(geom, lengths[good[0]], workspace=self.cfg.workspace)
+        batch = forward_kinematics_batch(geom, lengths[good], first.pose,
+                                         residual_tol_mm=float(self.cfg.fk.get("residual_converged_mm", 0.01)))
+        pose[good], resid[good], ok[good] = batch.pose, batch.residual_mm, batch.converged
+        return pose, resid, ok
+
+    fk_not_converged = 0
+    fk_max_residual = float("nan")
+
+
+def _progress_printer(stream: object) -> Callable[[int, int, float], None]:
+    """A one-line progress display on a terminal (\\r-updated)."""
+    def show(frames: int, cycles: int, t: float) -> None:
+        print(f"\rreplay: {frames:,} frames, {cycles:,} cycles, {t:8.2f} s of log", end="", file=stream, flush=True)  # type: ignore[arg-type]
+    return show
+
+
+def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, t_from: float | None = None,
+               t_to: float | None = None, progress: bool | None = None, write: bool = True,
+               meta: dict[str, object] | None = None) -> ReplayResult:
+    """Replay a CAN log: decode, rebuild poses, write through `TelemetryWriter` (unless write=False)."""
+    start = time.perf_counter()
+    records, log_stats = read_log(path)
+    show = progress if progress is not None else sys.stderr.isatty()
+    replayer = LogReplayer(cfg)
+    cols, events, res = replayer.run(records, t_from=t_from, t_to=t_to,
+                                     progress=_progress_printer(sys.stderr) if show else None)
+    if show:
+        print("", file=sys.stderr)
+    res.log = log_stats
+    res.fk_not_converged = replayer.fk_not_converged
+    res.fk_max_residual_mm = replayer.fk_max_residual
+    if write and sinks is not None and sinks.enabled and res.decoded:
+        info = {"source_log": str(path), "config_hash": cfg.sha256, "config": str(cfg.path), "replayed": True}
+        info.update(meta or {})
+        writer = TelemetryWriter(SceneGeometry.from_config(cfg), sinks, node_ids=cfg.nodes, meta=info,
+                                 tension_range_n=(float(cfg.tension["min_n"]), float(cfg.tension["max_n"])))
+        try:
+            writer.write_columns(cols, events)
+        finally:
+            res.rrd = writer.close().rrd
+    res.elapsed_s = time.perf_counter() - start
+    return res
+
+
+def iter_summary(res: ReplayResult) -> Iterator[str]:
+    """Lines of the per-drive statistics table for `--summary`."""
+    yield (f"{'node':>4} {'TPDO1':>7} {'missing':>7} {'TPDO2':>6} {'RPDO':>7} {'EMCY':>5} {'HB':>5} "
+           f"{'NMT':>15} {'402 state':>22} {'trans':>5} {'pos min mm':>11} {'pos max mm':>11} {'|ferr| max mm':>13}")
+    for node, d in sorted(res.drives.items()):
+        yield (f"{node:>4} {d.tpdo1:>7} {d.missing_tpdo1:>7} {d.tpdo2:>6} {d.rpdo:>7} {d.emcy:>5} {d.heartbeats:>5} "
+               f"{d.nmt_state:>15} {d.state:>22} {d.transitions:>5} {d.pos_min_mm:>11.3f} {d.pos_max_mm:>11.3f} "
+               f"{d.max_abs_following_error_mm:>13.4f}")

@@ -1,0 +1,188 @@
+"""Send `CycleColumns` and `Event`s to a RecordingStream as columns (`send_columns`), many cycles a call.
+
+One `ColumnSender` per recording; it remembers what must carry across batches (last drawn scene
+bucket, last 402 state per drive) so that live batching and one-shot replay send the same rows.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from .records import CycleColumns, Event, SceneGeometry
+from .scene import decimate, error_colours, quaternions_xyzw, rope_strips, tension_colours
+
+POSE_NAMES = ["x (mm)", "y (mm)", "z (mm)", "α (rad)", "β (rad)", "γ (rad)"]
+CYCLE = "cycle"
+TIME = "time"
+
+
+def _index(cycle: np.ndarray, time_s: np.ndarray) -> list[rr.TimeColumn]:
+    """The two timelines for a set of rows: `cycle` (sequence) and `time` (duration, s)."""
+    return [rr.TimeColumn(CYCLE, sequence=cycle), rr.TimeColumn(TIME, duration=time_s)]
+
+
+class ColumnSender:
+    """Turns columns of cycles into Rerun entities (DESIGN §9) on one RecordingStream."""
+
+    def __init__(self, stream: rr.RecordingStream, geometry: SceneGeometry, node_ids: Sequence[int], *,
+                 scene_hz: float = 30.0, tension_range_n: tuple[float, float] = (20.0, 2000.0),
+                 length_error_full_scale_mm: float = 1.0, yield_gil: bool = False) -> None:
+        self.stream = stream
+        # On the live telemetry thread, give the GIL back after every send so that the cycle
+        # thread, waking for its deadline, waits ~0.1 ms instead of a full switch interval (5 ms).
+        self._pause = (lambda: time.sleep(0)) if yield_gil else (lambda: None)
+        self.geometry = geometry
+        self.node_ids = [int(n) for n in node_ids]
+        self.scene_hz = float(scene_hz)
+        self.tension_range_n = tension_range_n
+        self.length_error_full_scale_mm = float(length_error_full_scale_mm)
+        self._last_bucket: int | None = None
+        self._last_states: list[str] = [""] * len(self.node_ids)
+        self._lock = threading.Lock()
+        self.rows_sent = 0
+        self.scenes_sent = 0
+        self.events_sent = 0
+
+    # -- static parts ---------------------------------------------------------------------------
+    def send_static(self) -> None:
+        """World axes, anchors, platform box and its ghost, platform points, series names."""
+        g = self.geometry
+        log = self.stream.log
+        n = g.n_ropes
+        log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        log("world/anchors", rr.Points3D(g.frame_anchors, radii=15.0, colors=[230, 230, 230],
+                                         labels=[f"A{i}" for i in range(1, n + 1)]), static=True)
+        half = g.box_size_mm / 2.0
+        centre = [0.0, 0.0, half[2]]
+        log("world/platform", rr.Boxes3D(half_sizes=[half], centers=[centre], colors=[[90, 140, 220, 255]],
+                                         fill_mode="solid"), static=True)
+        log("world/platform/points", rr.Points3D(g.platform_points, radii=10.0, colors=[255, 200, 0],
+                                                 labels=[f"a{i}" for i in range(1, n + 1)]), static=True)
+        log("world/platform_target", rr.Boxes3D(half_sizes=[half], centers=[centre],
+                                                colors=[[200, 200, 200, 90]], fill_mode="majorwireframe"),
+            static=True)
+        for path in ("platform/pose", "platform/pose_target"):
+            log(path, rr.SeriesLines(names=POSE_NAMES), static=True)
+
+    def send_meta(self, meta: Mapping[str, Any]) -> None:
+        """Static `meta`: config hash, program version, drive identities (any JSON-able values)."""
+        flat = {k: (v if isinstance(v, (str, int, float, bool)) else json.dumps(v, sort_keys=True, default=str))
+                for k, v in meta.items()}
+        lines = ["# cdpr-bridge recording", ""] + [f"- **{k}**: `{v}`" for k, v in flat.items()]
+        with self._lock:
+            self.stream.log("meta", rr.AnyValues(**flat), rr.TextDocument("\n".join(lines), media_type="text/markdown"),
+                            static=True)
+
+    # -- per-cycle columns ----------------------------------------------------------------------
+    def _scalars(self, path: str, idx: list[rr.TimeColumn], values: np.ndarray) -> None:
+        self.stream.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+        self._pause()
+
+    def _masked(self, path: str, cols: CycleColumns, values: np.ndarray, mask: np.ndarray) -> None:
+        """Send only the rows where `mask` holds (a quantity measured on some cycles only)."""
+        if mask.all():
+            self._scalars(path, _index(cols.cycle, cols.time_s), values)
+        elif mask.any():
+            self._scalars(path, _index(cols.cycle[mask], cols.time_s[mask]), values[mask])
+
+    def send(self, cols: CycleColumns) -> None:
+        """Send every entity for these rows; the 3D scene only on rows `decimate` keeps."""
+        n = len(cols)
+        if n == 0:
+            return
+        cols.validate(self.geometry.n_ropes, len(self.node_ids))
+        with self._lock:
+            idx = _index(cols.cycle, cols.time_s)
+            self._scalars("platform/pose", idx, cols.pose)
+            self._scalars("platform/pose_target", idx, cols.pose_target)
+            if cols.fk_residual_mm is not None:
+                self._masked("platform/fk_residual", cols, cols.fk_residual_mm, np.isfinite(cols.fk_residual_mm))
+            for i in range(cols.n_ropes):
+                base = f"cables/{i + 1}"
+                self._scalars(f"{base}/length", idx, cols.lengths[:, i])
+                self._scalars(f"{base}/target", idx, cols.lengths_target[:, i])
+                if cols.tensions is not None:
+                    t = cols.tensions[:, i]
+                    self._masked(f"{base}/tension", cols, t, np.isfinite(t))
+            for j, node in enumerate(self.node_ids):
+                base = f"drives/{node}"
+                self._scalars(f"{base}/position", idx, cols.positions_mm[:, j])
+                self._scalars(f"{base}/target", idx, cols.targets_mm[:, j])
+                if cols.following_error_mm is not None:
+                    fe = cols.following_error_mm[:, j]
+                    self._masked(f"{base}/following_error", cols, fe, np.isfinite(fe))
+            if cols.drive_states is not None:
+                self._send_states(cols)
+            if cols.bus_load is not None:
+                self._masked("bus/load", cols, cols.bus_load, np.isfinite(cols.bus_load))
+            if cols.cycle_time_s is not None:
+                self._masked("bus/cycle_time", cols, cols.cycle_time_s, np.isfinite(cols.cycle_time_s))
+            self._send_scene(cols)
+            self.rows_sent += n
+
+    def _send_states(self, cols: CycleColumns) -> None:
+        """`drives/{node}/state` as StateChange, only on rows where the state changed."""
+        states = cols.drive_states
+        assert states is not None
+        for j, node in enumerate(self.node_ids):
+            col = states[:, j]
+            rows: list[int] = []
+            last = self._last_states[j]
+            for k, st in enumerate(col):
+                if st and st != last:
+                    rows.append(k)
+                    last = st
+            self._last_states[j] = last
+            if rows:
+                r = np.asarray(rows)
+                self.stream.send_columns(f"drives/{node}/state", indexes=_index(cols.cycle[r], cols.time_s[r]),
+                                         columns=rr.StateChange.columns(state=[str(s) for s in col[r]]))
+                self._pause()
+
+    def _send_scene(self, cols: CycleColumns) -> None:
+        """Platform and target transforms and coloured rope strips, decimated to `scene_hz`."""
+        keep, self._last_bucket = decimate(cols.time_s, self.scene_hz, self._last_bucket)
+        m = keep.size
+        if m == 0:
+            return
+        idx = _index(cols.cycle[keep], cols.time_s[keep])
+        pose = cols.pose[keep]
+        target = cols.pose_target[keep]
+        for path, q in (("world/platform", pose), ("world/platform_target", target)):
+            self.stream.send_columns(path, indexes=idx,
+                                     columns=rr.Transform3D.columns(translation=q[:, 0:3],
+                                                                    quaternion=quaternions_xyzw(q[:, 3:6])))
+            self._pause()
+        g = self.geometry
+        strips = rope_strips(pose, g.frame_anchors, g.platform_points)
+        colours = error_colours(cols.lengths[keep] - cols.lengths_target[keep], self.length_error_full_scale_mm)
+        if cols.tensions is not None:
+            tens = cols.tensions[keep]
+            have = np.isfinite(tens).all(axis=1)
+            if have.any():
+                colours[have] = tension_colours(tens[have], *self.tension_range_n)
+        n_r = g.n_ropes
+        self.stream.send_columns(
+            "world/cables", indexes=idx,
+            columns=rr.LineStrips3D.columns(strips=strips.reshape(m * n_r, 2, 3), colors=colours.reshape(m * n_r, 4),
+                                            radii=np.full(m * n_r, 6.0, dtype=np.float32)).partition([n_r] * m))
+        self._pause()
+        self.scenes_sent += m
+
+    def send_events(self, events: Sequence[Event]) -> None:
+        """The `events` TextLog rows, one per event, on both timelines."""
+        if not events:
+            return
+        with self._lock:
+            cyc = np.fromiter((e.cycle for e in events), dtype=np.int64, count=len(events))
+            ts = np.fromiter((e.time_s for e in events), dtype=np.float64, count=len(events))
+            self.stream.send_columns("events", indexes=_index(cyc, ts),
+                                     columns=rr.TextLog.columns(text=[e.line() for e in events],
+                                                                level=[e.level for e in events]))
+            self.events_sent += len(events)

@@ -1,0 +1,196 @@
+"""`TelemetryWriter`: the one writer live runs and replay share, so both give the same recording.
+
+Live: `log_cycle` only appends to a bounded deque (never blocks, counts drops when full); a
+background thread drains it every `flush_period_s` and sends columns of many cycles at once.
+Replay: `write_batch` / `write_columns` send synchronously, columnar, on the caller's thread.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
+
+from .blueprint import build_blueprint
+from .columns import ColumnSender
+from .records import CycleColumns, CycleSample, Event, SceneGeometry
+from .sinks import OpenRecording, SinkSpec
+
+APPLICATION_ID = "cdpr-bridge"
+
+
+@dataclass(frozen=True)
+class TelemetryStats:
+    """What the writer did: cycles sent, dropped on a full queue, rejected as malformed."""
+
+    cycles_queued: int
+    cycles_sent: int
+    cycles_dropped: int
+    cycles_rejected: int
+    scenes_sent: int
+    events_sent: int
+    first_error: str | None
+    rrd: Path | None
+
+
+class TelemetryWriter:
+    """Writes CycleSamples and Events as Rerun entities (DESIGN §9) to the sinks of a SinkSpec.
+
+    Use as a context manager or call `close()`; geometry is given once (plain arrays).
+    """
+
+    def __init__(self, geometry: SceneGeometry, sinks: SinkSpec | None = None, *,
+                 node_ids: Sequence[int] = tuple(range(1, 17)), meta: Mapping[str, Any] | None = None,
+                 scene_hz: float = 30.0, flush_period_s: float = 0.1, queue_size: int = 10_000,
+                 tension_range_n: tuple[float, float] = (20.0, 2000.0),
+                 length_error_full_scale_mm: float = 1.0, application_id: str = APPLICATION_ID,
+                 recording_id: str | None = None) -> None:
+        if queue_size < 1:
+            raise ValueError(f"TelemetryWriter: queue_size: expected >= 1, got {queue_size}")
+        if flush_period_s <= 0:
+            raise ValueError(f"TelemetryWriter: flush_period_s: expected > 0, got {flush_period_s}")
+        self.geometry = geometry
+        self.node_ids = tuple(int(n) for n in node_ids)
+        self.sinks = sinks or SinkSpec()
+        self._rec = OpenRecording(self.sinks, application_id=application_id, recording_id=recording_id,
+                                  blueprint=build_blueprint(self.node_ids, geometry.n_ropes))
+        self.sender = ColumnSender(self._rec.stream, geometry, self.node_ids, scene_hz=scene_hz,
+                                   tension_range_n=tension_range_n,
+                                   length_error_full_scale_mm=length_error_full_scale_mm, yield_gil=True)
+        self.sender.send_static()
+        if meta:
+            self.sender.send_meta(meta)
+        self.flush_period_s = float(flush_period_s)
+        self.queue_size = int(queue_size)
+        self._cycles: deque[CycleSample] = deque()
+        self._events: deque[Event] = deque()
+        self._queued = 0
+        self._dropped = 0
+        self._rejected = 0
+        self._first_error: str | None = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._drain_lock = threading.Lock()
+        self._rrd: Path | None = None
+        self._start()  # now, so the first log_cycle does not pay for a thread start
+
+    @property
+    def stream(self) -> rr.RecordingStream:
+        """The underlying RecordingStream (for extra, caller-specific entities)."""
+        return self._rec.stream
+
+    # -- live path ------------------------------------------------------------------------------
+    def log_cycle(self, sample: CycleSample) -> None:
+        """Enqueue one cycle; O(1), never blocks; counts a drop if the queue is full."""
+        if len(self._cycles) >= self.queue_size or self._closed:
+            self._dropped += 1
+            return
+        self._cycles.append(sample)
+        self._queued += 1
+
+    def log_event(self, event: Event) -> None:
+        """Enqueue one event for the `events` TextLog (never dropped: events are rare)."""
+        self._events.append(event)
+
+    def set_meta(self, meta: Mapping[str, Any]) -> None:
+        """(Re)write the static `meta` entity, e.g. once drive identities are known."""
+        self.sender.send_meta(meta)
+
+    def _start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(self.flush_period_s)
+            self._wake.clear()
+            self._drain()
+        self._drain()
+
+    def _drain(self) -> None:
+        """Send what is queued: events first, then all queued cycles as one set of columns."""
+        with self._drain_lock:
+            self._drain_locked()
+
+    def _drain_locked(self) -> None:
+        events: list[Event] = []
+        while self._events:
+            events.append(self._events.popleft())
+        batch: list[CycleSample] = []
+        while self._cycles:
+            batch.append(self._cycles.popleft())
+        if events:
+            self.sender.send_events(events)
+        if batch:
+            self._send_samples(batch)
+
+    def _send_samples(self, batch: list[CycleSample]) -> None:
+        """Send samples; a malformed one is rejected and counted, never kills the thread."""
+        try:
+            cols = CycleColumns.from_samples(batch, self.geometry.n_ropes, len(self.node_ids))
+        except ValueError:
+            good: list[CycleSample] = []
+            for s in batch:
+                try:
+                    CycleColumns.from_samples([s], self.geometry.n_ropes, len(self.node_ids))
+                    good.append(s)
+                except ValueError as exc:
+                    self._rejected += 1
+                    if self._first_error is None:
+                        self._first_error = str(exc)
+            if not good:
+                return
+            cols = CycleColumns.from_samples(good, self.geometry.n_ropes, len(self.node_ids))
+        self.sender.send(cols)
+
+    # -- replay path ----------------------------------------------------------------------------
+    def write_batch(self, samples: Sequence[CycleSample], events: Iterable[Event] = ()) -> None:
+        """Send many samples now, on this thread (replay); a malformed sample raises ValueError."""
+        self.sender.send_events(list(events))
+        self.sender.send(CycleColumns.from_samples(samples, self.geometry.n_ropes, len(self.node_ids)))
+
+    def write_columns(self, cols: CycleColumns, events: Iterable[Event] = ()) -> None:
+        """Send already-stacked columns now (the fastest path, used by replay)."""
+        self.sender.send_events(list(events))
+        self.sender.send(cols)
+
+    # -- end ------------------------------------------------------------------------------------
+    def flush(self, timeout_s: float = 5.0) -> None:
+        """Wait until everything queued so far has been sent (tests, before reading back)."""
+        deadline = time.monotonic() + timeout_s
+        while (self._cycles or self._events) and time.monotonic() < deadline:
+            self._wake.set()
+            time.sleep(0.005)
+        with self._drain_lock:  # a drain that already popped its batch finishes sending it
+            pass
+
+    def stats(self) -> TelemetryStats:
+        """Counters so far (the supervisor reports drops; replay reports rejects)."""
+        return TelemetryStats(cycles_queued=self._queued, cycles_sent=self.sender.rows_sent,
+                              cycles_dropped=self._dropped, cycles_rejected=self._rejected,
+                              scenes_sent=self.sender.scenes_sent, events_sent=self.sender.events_sent,
+                              first_error=self._first_error, rrd=self._rrd)
+
+    def close(self) -> TelemetryStats:
+        """Send what is left, stop the thread, finalise the sinks (rename FILE.part → FILE)."""
+        if not self._closed:
+            self._closed = True
+            self._stop.set()
+            self._wake.set()
+            if self._thread is not None:
+                self._thread.join()
+            self._rrd = self._rec.close()
+        return self.stats()
+
+    def __enter__(self) -> TelemetryWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
