@@ -1,0 +1,264 @@
+"""The cyclic exchange: per SYNC, RPDO1 ×n, SYNC, then TPDOs collected until all are in or a deadline passes.
+
+It owns the bus while it runs (the only reader): frames that are not our TPDOs (EMCY, heartbeat,
+SDO, someone else's SYNC/RPDO) go to the master's dispatcher in this same thread, without a copy.
+Targets are validated (integer counts within each node's software limits) and never clamped.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import can
+import numpy as np
+
+from drivers.cia402 import State, decode_statusword
+from drivers.events import Event, EventKind, EventStream
+from drivers.errors import TargetError
+from drivers.pdo import RPDO1, TPDO1, TPDO2
+from drivers.protocol import RPDO_BASES, SYNC_COB_ID, TPDO_BASES
+
+_FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+
+
+@dataclass(slots=True)
+class CycleResult:
+    """What one SYNC cycle brought back, one entry per node in `nodes` order."""
+
+    cycle: int
+    time_s: float
+    statuswords: np.ndarray       # uint16
+    positions: np.ndarray         # int32, counts (last received if missing)
+    following_errors: np.ndarray  # int32, counts (latest TPDO2)
+    torques: np.ndarray           # int16, per mille of rated torque (latest TPDO2)
+    missing_mask: np.ndarray      # bool: TPDO1 not in by the deadline
+    states: list[State]
+    events: list[Event] = field(default_factory=list)
+    rx_s: float = 0.0             # real time from SYNC sent to the last TPDO1 (or the deadline)
+
+    @property
+    def all_in(self) -> bool:
+        """True when every TPDO1 arrived in time."""
+        return not self.missing_mask.any()
+
+
+@dataclass
+class TpdoCounters:
+    """Per-node TPDO statistics of the exchange (index = slot in `nodes`)."""
+
+    missing: list[int]
+    late: list[int]
+    in_a_row: list[int]
+    duplicates: list[int]
+    malformed: int = 0
+
+
+class CyclicExchange:
+    """One bus, n drives: `exchange(controlwords, targets, now)` does one SYNC cycle and returns a CycleResult."""
+
+    def __init__(self, bus: can.BusABC, nodes: Sequence[int], soft_limits: dict[int, tuple[int, int]],
+                 dispatch: Callable[[can.Message, float], None], events: EventStream, *,
+                 deadline_s: float = 0.008, missing_limit: int = 3,
+                 on_cycle_end: Callable[[float], None] | None = None) -> None:
+        self.bus = bus
+        self.nodes = tuple(nodes)
+        n = len(self.nodes)
+        self.n = n
+        self._dispatch = dispatch
+        self._events = events
+        self.deadline_s = deadline_s
+        self.missing_limit = missing_limit
+        self._on_cycle_end = on_cycle_end
+        self.lo = np.array([soft_limits[x][0] for x in self.nodes], dtype=np.int64)
+        self.hi = np.array([soft_limits[x][1] for x in self.nodes], dtype=np.int64)
+        self._rpdo_msgs = [can.Message(arbitration_id=RPDO_BASES[0] + x, data=bytes(6), is_extended_id=False)
+                           for x in self.nodes]
+        self._sync_msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._tp1 = {TPDO_BASES[0] + x: i for i, x in enumerate(self.nodes)}
+        self._tp2 = {TPDO_BASES[1] + x: i for i, x in enumerate(self.nodes)}
+        self.statuswords = [0] * n
+        self.positions = [0] * n
+        self.following_errors = [0] * n
+        self.torques = [0] * n
+        self.states = [State.UNKNOWN] * n
+        self.counters = TpdoCounters([0] * n, [0] * n, [0] * n, [0] * n)
+        self.cycle = 0
+        self.send_failures = 0
+        self.last_controlwords = [0] * n
+        self._cycle_events: list[Event] | None = None
+        self._unsub = events.subscribe(self._collect)
+
+    def _collect(self, ev: Event) -> None:
+        if self._cycle_events is not None:
+            self._cycle_events.append(ev)
+
+    def close(self) -> None:
+        """Stop collecting events (the exchange is finished with)."""
+        self._unsub()
+
+    def seed(self, statuswords: Sequence[int], positions: Sequence[int]) -> None:
+        """Start values (e.g. read by SDO before the first cycle), so 'hold position' is known at once."""
+        self.statuswords = [int(v) for v in statuswords]
+        self.positions = [int(v) for v in positions]
+        self.states = [decode_statusword(v) for v in self.statuswords]
+
+    # -- validation ---------------------------------------------------------------------------
+    def validate(self, controlwords: Sequence[int] | np.ndarray,
+                 targets: Sequence[int] | np.ndarray) -> tuple[list[int], list[int]]:
+        """Controlwords (u16) and targets (integer counts within software limits) as lists; TargetError if not."""
+        cw = np.asarray(controlwords)
+        tg = np.asarray(targets)
+        if cw.shape != (self.n,) or tg.shape != (self.n,):
+            raise TargetError(f"exchange: need {self.n} controlwords and targets, got shapes {cw.shape} and {tg.shape}")
+        if tg.dtype.kind not in "iu":
+            raise TargetError(f"exchange: targets must be integer counts, got dtype {tg.dtype}")
+        if cw.dtype.kind not in "iu":
+            raise TargetError(f"exchange: controlwords must be integers, got dtype {cw.dtype}")
+        bad = (tg < self.lo) | (tg > self.hi)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise TargetError(f"node {self.nodes[i]}: target {int(tg[i])} counts outside software limits "
+                              f"[{int(self.lo[i])}, {int(self.hi[i])}]")
+        badc = (cw < 0) | (cw > 0xFFFF)
+        if badc.any():
+            i = int(np.argmax(badc))
+            raise TargetError(f"node {self.nodes[i]}: controlword {int(cw[i])} is not a u16")
+        return cw.tolist(), tg.tolist()
+
+    # -- the cycle ---------------------------------------------------------------------------
+    def _send(self, msg: can.Message, now: float) -> bool:
+        try:
+            self.bus.send(msg)
+            return True
+        except can.CanError as e:
+            self.send_failures += 1
+            self._events.publish(Event(now, None, EventKind.CAN_SEND_FAILED,
+                                       f"send of 0x{msg.arbitration_id:03X} failed: {type(e).__name__}: {e}",
+                                       {"cob_id": msg.arbitration_id, "error": type(e).__name__}))
+            return False
+
+    def exchange(self, controlwords: Sequence[int] | np.ndarray, targets: Sequence[int] | np.ndarray,
+                 now: float) -> CycleResult:
+        """One SYNC cycle at clock time `now`: validate, send RPDO1s + SYNC, collect TPDOs until the deadline."""
+        cws, tgs = self.validate(controlwords, targets)
+        events: list[Event] = []
+        self._cycle_events = events
+        try:
+            return self._exchange(cws, tgs, now, events)
+        finally:
+            self._cycle_events = None
+
+    def _exchange(self, cws: list[int], tgs: list[int], now: float, events: list[Event]) -> CycleResult:
+        bus = self.bus
+        recv = bus.recv
+        dispatch = self._dispatch
+        tp1 = self._tp1
+        tp2 = self._tp2
+        sw = self.statuswords
+        pos = self.positions
+        c = self.counters
+        unpack1 = TPDO1.unpack_from
+        unpack2 = TPDO2.unpack_from
+        # frames that came in since the last cycle: late TPDO1s, TPDO2s, everything else
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                break
+            aid = msg.arbitration_id
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                dispatch(msg, now)
+            elif aid in tp1:
+                c.late[tp1[aid]] += 1
+            elif aid in tp2:
+                self._tpdo2(tp2[aid], msg.data)
+            else:
+                dispatch(msg, now)
+        pack = RPDO1.pack_into
+        failed = False
+        for m, cw, tg in zip(self._rpdo_msgs, cws, tgs):
+            pack(m.data, 0, cw, tg)
+            try:
+                bus.send(m)
+            except can.CanError as e:
+                failed = True
+                self.send_failures += 1
+                err = e
+                bad_id = m.arbitration_id
+        if failed:
+            self._events.publish(Event(now, None, EventKind.CAN_SEND_FAILED,
+                                       f"RPDO send 0x{bad_id:03X} failed: {type(err).__name__}: {err}",
+                                       {"cob_id": bad_id, "error": type(err).__name__}))
+        self.last_controlwords = cws
+        self._send(self._sync_msg, now)
+        t0 = time.perf_counter()
+        deadline = t0 + self.deadline_s
+        got = [False] * self.n
+        remaining = self.n
+        while remaining:
+            t = deadline - time.perf_counter()
+            if t <= 0:
+                break
+            msg = recv(t)
+            if msg is None:
+                break
+            aid = msg.arbitration_id
+            i = tp1.get(aid)
+            if i is not None and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
+                if len(msg.data) < 6:
+                    c.malformed += 1
+                elif got[i]:
+                    c.duplicates[i] += 1
+                else:
+                    got[i] = True
+                    remaining -= 1
+                    sw[i], pos[i] = unpack1(msg.data)
+                continue
+            if aid in tp2 and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
+                self._tpdo2(tp2[aid], msg.data)
+                continue
+            dispatch(msg, now)
+        rx_s = time.perf_counter() - t0
+        # bookkeeping: missing TPDOs and CiA 402 state changes
+        limit = self.missing_limit
+        missing = np.zeros(self.n, dtype=bool)
+        for i in range(self.n):
+            if got[i]:
+                c.in_a_row[i] = 0
+                s = decode_statusword(sw[i])
+                if s is not self.states[i]:
+                    self._state_changed(i, s, now)
+            else:
+                missing[i] = True
+                c.missing[i] += 1
+                c.in_a_row[i] += 1
+                if c.in_a_row[i] == limit:
+                    self._events.publish(Event(now, self.nodes[i], EventKind.TPDO_MISSING,
+                                               f"{limit} TPDO1 in a row missing (deadline {self.deadline_s * 1000:.1f} ms)",
+                                               {"in_a_row": limit}))
+        if self._on_cycle_end is not None:
+            self._on_cycle_end(now)
+        self.cycle += 1
+        return CycleResult(
+            cycle=self.cycle, time_s=now,
+            statuswords=np.array(sw, dtype=np.uint16), positions=np.array(pos, dtype=np.int32),
+            following_errors=np.array(self.following_errors, dtype=np.int32),
+            torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
+            states=list(self.states), events=events, rx_s=rx_s)
+
+    def _tpdo2(self, i: int, data: bytearray) -> None:
+        if len(data) < 6:
+            self.counters.malformed += 1
+            return
+        self.following_errors[i], self.torques[i] = TPDO2.unpack_from(data)
+
+    def _state_changed(self, i: int, s: State, now: float) -> None:
+        prev = self.states[i]
+        self.states[i] = s
+        node = self.nodes[i]
+        self._events.publish(Event(now, node, EventKind.STATE_402, f"{prev.value} -> {s.value}",
+                                   {"from": prev.name, "to": s.name, "statusword": self.statuswords[i]}))
+        if s in _FAULT_STATES and prev not in _FAULT_STATES:
+            self._events.publish(Event(now, node, EventKind.DRIVE_FAULT,
+                                       f"statusword 0x{self.statuswords[i]:04X}: {s.value}",
+                                       {"statusword": self.statuswords[i]}))

@@ -1,0 +1,339 @@
+"""Many simulated drives in one process on ONE python-can bus: a receive thread (or manual
+stepping for tests) dispatching frames by COB-ID, an injectable clock, scheduled faults."""
+from __future__ import annotations
+
+import errno
+import select
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+
+import can
+
+from drivers import protocol as p
+from drivers.sim.faults import FaultSpec, apply_fault, clear_fault
+from drivers.sim.slave import EventFn, SimDrive, SimDriveParams
+
+Clock = Callable[[], float]
+
+
+class SteppedClock:
+    """A clock that moves only when told: `clock()` reads it, `advance(dt)` moves it."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self.t = float(start)
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> float:
+        """Move time forward by dt seconds (dt >= 0); returns the new time."""
+        if dt < 0:
+            raise ValueError(f"clock cannot go back (dt = {dt})")
+        self.t += dt
+        return self.t
+
+
+class BusIO:
+    """Frame I/O on any python-can bus (one Message per frame)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.send_errors = 0
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        """Send one standard frame; a send failure is counted, not raised (the drive goes on)."""
+        try:
+            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        except can.CanError:
+            self.send_errors += 1
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Send frames in order."""
+        for cob_id, data in frames:
+            self.send(cob_id, data)
+
+    def recv(self, timeout: float) -> tuple[int, bytes] | None:
+        """One standard data frame, or None after `timeout` s (extended/remote/error frames dropped)."""
+        msg = self.bus.recv(timeout)
+        if msg is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return None
+        return msg.arbitration_id, bytes(msg.data)
+
+
+_CAN_FRAME = struct.Struct("=IB3x8s")
+_EFF_RTR_ERR = 0xE0000000
+
+
+class SocketcanIO(BusIO):
+    """Fast path on a python-can SocketcanBus: reads and writes `struct can_frame` on its raw socket
+    directly (no Message objects; one syscall per frame)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        self.sock = bus.socket  # type: ignore[attr-defined]
+        self.fd = self.sock.fileno()
+        self._pack = _CAN_FRAME.pack
+        self._unpack = _CAN_FRAME.unpack_from
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        frame = self._pack(cob_id, len(data), data)
+        for attempt in range(50):
+            try:
+                self.sock.send(frame)
+                return
+            except OSError as exc:
+                if exc.errno != errno.ENOBUFS:
+                    self.send_errors += 1
+                    return
+                select.select([], [self.fd], [], 0.001)
+        self.send_errors += 1
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        send = self.send
+        for cob_id, data in frames:
+            send(cob_id, data)
+
+    def recv(self, timeout: float) -> tuple[int, bytes] | None:
+        if timeout > 0:
+            ready, _, _ = select.select([self.fd], [], [], timeout)
+            if not ready:
+                return None
+        try:
+            raw = self.sock.recv(72, 0 if timeout > 0 else _MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        can_id, dlc, data = self._unpack(raw)
+        if can_id & _EFF_RTR_ERR:
+            return None
+        return can_id, data[:dlc]
+
+
+_MSG_DONTWAIT = 0x40
+
+
+def make_io(bus: can.BusABC, fast: bool = True) -> BusIO:
+    """The fastest I/O the bus allows: SocketcanIO on socketcan, BusIO otherwise."""
+    if fast and type(bus).__name__ == "SocketcanBus" and hasattr(bus, "socket"):
+        return SocketcanIO(bus)
+    return BusIO(bus)
+
+
+class SimNetwork:
+    """Simulated drives sharing one bus. Threaded: `start()`/`stop()`. Manual (tests): `poll()`
+    processes received frames, `tick()` runs timers, `step(dt)` advances a SteppedClock and does both."""
+
+    def __init__(self, bus: can.BusABC, params: Mapping[int, SimDriveParams], *, clock: Clock | None = None,
+                 on_event: EventFn | None = None, fast_io: bool = True, boot: bool = True) -> None:
+        self.bus = bus
+        self.io = make_io(bus, fast_io)
+        self.clock: Clock = clock or time.monotonic
+        self.on_event = on_event
+        self.t0 = self.clock()
+        self.stats = {"rx": 0, "tx": 0, "sync": 0, "ignored": 0, "nmt": 0}
+        self._pending_faults: list[FaultSpec] = []
+        self._active_faults: list[tuple[float, FaultSpec]] = []
+        self._inject_queue: deque[FaultSpec] = deque()
+        self._routes: dict[int, Callable[[bytes], None]] = {}
+        self._hb_watchers: dict[int, list[SimDrive]] = {}
+        self._sync_out: list[tuple[int, bytes]] = []
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._last_tick = -1.0
+        self.drives: dict[int, SimDrive] = {}
+        for node in sorted(params):
+            self.drives[node] = SimDrive(node, params[node], self._send, self.clock, on_event=on_event,
+                                         on_reroute=self._reroute)
+        self._drive_list = list(self.drives.values())
+        if boot:
+            self.boot()
+
+    # --- sending -----------------------------------------------------------------------------------
+    def _send(self, cob_id: int, data: bytes) -> None:
+        self.stats["tx"] += 1
+        self.io.send(cob_id, data)
+
+    @property
+    def send_errors(self) -> int:
+        """Frames the bus refused to take."""
+        return self.io.send_errors
+
+    # --- setup -------------------------------------------------------------------------------------
+    def boot(self) -> None:
+        """Power up every drive: each sends its boot-up frame."""
+        self._booting = True
+        for d in self._drive_list:
+            d.boot()
+        self._booting = False
+        self._reroute()
+
+    def _reroute(self) -> None:
+        if getattr(self, "_booting", False) or len(self.drives) != len(self._drive_list):
+            return
+        routes: dict[int, Callable[[bytes], None]] = {}
+        watchers: dict[int, list[SimDrive]] = {}
+        for d in self._drive_list:
+            routes.update(d.rx_cob_ids())
+            for node in d.consumer_nodes():
+                watchers.setdefault(node, []).append(d)
+        self._routes = routes
+        self._hb_watchers = watchers
+
+    # --- frames ----------------------------------------------------------------------------------
+    def dispatch(self, cob_id: int, data: bytes) -> None:
+        """Handle one received frame (any thread that owns the network)."""
+        self.stats["rx"] += 1
+        if cob_id == p.SYNC_COB_ID:
+            self.stats["sync"] += 1
+            out = self._sync_out
+            for d in self._drive_list:
+                d.on_sync(out)
+            if out:
+                self.stats["tx"] += len(out)
+                self.io.send_many(out)
+                out.clear()
+            return
+        handler = self._routes.get(cob_id)
+        if handler is not None:
+            handler(data)
+            return
+        if cob_id == p.NMT_COB_ID:
+            if len(data) >= 2:
+                self.stats["nmt"] += 1
+                cs, node = data[0], data[1]
+                if node == 0:
+                    for d in self._drive_list:
+                        d.on_nmt(cs)
+                else:
+                    d = self.drives.get(node)
+                    if d is not None:
+                        d.on_nmt(cs)
+            return
+        if p.HEARTBEAT_BASE < cob_id <= p.HEARTBEAT_BASE + p.MAX_NODE_ID:
+            for d in self._hb_watchers.get(cob_id - p.HEARTBEAT_BASE, ()):
+                d.on_heartbeat(cob_id - p.HEARTBEAT_BASE, data)
+            return
+        self.stats["ignored"] += 1
+
+    def poll(self, max_frames: int = 100_000) -> int:
+        """Manual mode: dispatch every frame already received; returns how many."""
+        n = 0
+        recv = self.io.recv
+        while n < max_frames:
+            frame = recv(0.0)
+            if frame is None:
+                break
+            self.dispatch(*frame)
+            n += 1
+        return n
+
+    def tick(self) -> None:
+        """Run every drive's timers and the fault schedule at the clock's time."""
+        now = self.clock()
+        while self._inject_queue:
+            self._apply(self._inject_queue.popleft(), now)
+        if self._pending_faults:
+            due = [f for f in self._pending_faults if self.t0 + f.at <= now]
+            if due:
+                self._pending_faults = [f for f in self._pending_faults if self.t0 + f.at > now]
+                for f in due:
+                    self._apply(f, now)
+        if self._active_faults:
+            ended = [(t, f) for t, f in self._active_faults if t <= now]
+            if ended:
+                self._active_faults = [(t, f) for t, f in self._active_faults if t > now]
+                for _, f in ended:
+                    for d in self._targets(f):
+                        clear_fault(d, f)
+        for d in self._drive_list:
+            d.tick(now)
+
+    def step(self, dt: float = 0.0) -> None:
+        """Manual mode with a SteppedClock: advance it by dt, then poll and tick."""
+        if dt:
+            advance = getattr(self.clock, "advance", None)
+            if advance is None:
+                raise TypeError("step(dt) needs a SteppedClock")
+            advance(dt)
+        self.poll()
+        self.tick()
+
+    # --- faults ----------------------------------------------------------------------------------
+    def _targets(self, spec: FaultSpec) -> list[SimDrive]:
+        if spec.node is None:
+            return list(self._drive_list)
+        d = self.drives.get(spec.node)
+        return [d] if d else []
+
+    def _apply(self, spec: FaultSpec, now: float) -> None:
+        for d in self._targets(spec):
+            apply_fault(d, spec)
+        if spec.duration is not None:
+            self._active_faults.append((now + spec.duration, spec))
+
+    def schedule(self, spec: FaultSpec) -> None:
+        """Inject `spec` at t0 + spec.at (thread-safe in effect: applied by the network's own thread)."""
+        if spec.node is not None and spec.node not in self.drives:
+            raise ValueError(f"fault {spec}: node {spec.node} is not simulated here ({sorted(self.drives)})")
+        self._pending_faults.append(spec)
+
+    def inject(self, spec: FaultSpec | str) -> None:
+        """Inject a fault now (at the next tick; safe to call from another thread)."""
+        if isinstance(spec, str):
+            spec = FaultSpec.parse(spec)
+        if spec.node is not None and spec.node not in self.drives:
+            raise ValueError(f"fault {spec}: node {spec.node} is not simulated here ({sorted(self.drives)})")
+        self._inject_queue.append(spec)
+        if self._thread is None:
+            self.tick()
+
+    # --- threaded mode ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Run the receive/timer loop on a daemon thread."""
+        if self._thread is not None:
+            return
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="cdpr-sim", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread (the bus stays open: its owner shuts it down)."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        """Run the loop in the calling thread until `should_stop()` or `stop()`."""
+        self._running = True
+        self._loop(should_stop)
+
+    def _loop(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        recv = self.io.recv
+        dispatch = self.dispatch
+        clock = self.clock
+        tick_every = 0.001
+        stepped = isinstance(clock, SteppedClock)
+        last_tick = clock() - 1.0
+        while self._running and not should_stop():
+            frame = recv(0.002)
+            if frame is not None:
+                dispatch(*frame)
+                for _ in range(256):  # drain a burst before the timers
+                    frame = recv(0.0)
+                    if frame is None:
+                        break
+                    dispatch(*frame)
+            now = clock()
+            if (now - last_tick >= tick_every or now < last_tick or self._inject_queue
+                    or (stepped and now != last_tick)):
+                last_tick = now
+                self.tick()
+
+    def __enter__(self) -> SimNetwork:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

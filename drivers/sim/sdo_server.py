@@ -1,0 +1,202 @@
+"""SDO server of the simulated drive: expedited and segmented upload/download (CiA 301), with
+abort codes, and an optional response delay for the slow-SDO fault."""
+from __future__ import annotations
+
+import struct
+from typing import TYPE_CHECKING
+
+from drivers import protocol as p
+from drivers.sim import objects as ob
+
+if TYPE_CHECKING:
+    from drivers.sim.slave import SimDrive
+
+_HDR = struct.Struct("<BHB")
+_SIZE = struct.Struct("<I")
+_STRINGS = frozenset({ob.VISIBLE_STRING, ob.OCTET_STRING, ob.DOMAIN})
+
+
+def encode_value(entry: ob.Entry, value: int | str) -> bytes:
+    """Bytes of a value as the entry's data type (strings latin-1)."""
+    if entry.dtype in _STRINGS:
+        return value.encode("latin-1") if isinstance(value, str) else bytes(value)
+    return ob.STRUCTS[entry.dtype].pack(int(value))
+
+
+def decode_value(entry: ob.Entry, data: bytes, size_known: bool) -> tuple[int | str | None, int]:
+    """`(value, 0)` or `(None, abort_code)` for raw SDO data written to `entry`."""
+    if entry.dtype in _STRINGS:
+        return data.decode("latin-1"), 0
+    st = ob.STRUCTS[entry.dtype]
+    if len(data) != st.size:
+        if not size_known and len(data) > st.size:
+            data = data[:st.size]
+        elif len(data) > st.size:
+            return None, p.SDO_ABORT_LENGTH_HIGH
+        else:
+            return None, p.SDO_ABORT_LENGTH_LOW
+    return st.unpack(data)[0], 0
+
+
+class SdoServer:
+    """The drive's SDO server state: one transfer at a time, responses on 0x580 + node."""
+
+    def __init__(self, drive: SimDrive) -> None:
+        self.drive = drive
+        self.delayed: list[tuple[float, bytes]] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Drop any transfer in progress (reset, abort)."""
+        self.mode = ""  # "", "upload", "download"
+        self.key = (0, 0)
+        self.buf = b""
+        self.pos = 0
+        self.toggle = 0
+        self.size = 0
+
+    def _send(self, data: bytes) -> None:
+        self.drive.send(p.sdo_tx_cob_id(self.drive.node), data)
+
+    def _abort(self, index: int, sub: int, code: int) -> None:
+        self.reset()
+        self._send(p.sdo_abort(index, sub, code))
+
+    def on_request(self, data: bytes) -> None:
+        """A request frame from the client; handled now or after the injected delay."""
+        delay = self.drive.sdo_delay_s
+        if delay > 0:
+            self.delayed.append((self.drive.clock() + delay, bytes(data)))
+            return
+        self.handle(data)
+
+    def tick(self, now: float) -> None:
+        """Answer delayed requests that are due."""
+        if not self.delayed:
+            return
+        due = [d for d in self.delayed if d[0] <= now]
+        if due:
+            self.delayed = [d for d in self.delayed if d[0] > now]
+            for _, data in due:
+                self.handle(data)
+
+    def handle(self, data: bytes) -> None:
+        """Serve one SDO request frame."""
+        if len(data) != 8:
+            return  # CiA 301: SDO frames are always 8 bytes; ignore others
+        cs = data[0]
+        ccs = cs >> 5
+        if ccs == p.SDO_CS_ABORT:
+            self.reset()
+            return
+        if ccs == p.SDO_CCS_UPLOAD_INITIATE:
+            self._upload_initiate(data)
+        elif ccs == p.SDO_CCS_UPLOAD_SEGMENT:
+            self._upload_segment(cs)
+        elif ccs == p.SDO_CCS_DOWNLOAD_INITIATE:
+            self._download_initiate(data)
+        elif ccs == p.SDO_CCS_DOWNLOAD_SEGMENT:
+            self._download_segment(data)
+        else:
+            _, index, sub = _HDR.unpack_from(data)
+            self._abort(index, sub, p.SDO_ABORT_COMMAND)
+
+    def _lookup(self, index: int, sub: int) -> ob.Entry | int:
+        entry = ob.ENTRIES.get((index, sub))
+        if entry is None:
+            return p.SDO_ABORT_NO_SUBINDEX if index in ob.OBJECT_INDEX else p.SDO_ABORT_NO_OBJECT
+        return entry
+
+    def _upload_initiate(self, data: bytes) -> None:
+        _, index, sub = _HDR.unpack_from(data)
+        entry = self._lookup(index, sub)
+        if isinstance(entry, int):
+            self._abort(index, sub, entry)
+            return
+        if entry.access == "wo":
+            self._abort(index, sub, p.SDO_ABORT_WRITE_ONLY)
+            return
+        raw = encode_value(entry, self.drive.read_value((index, sub)))
+        self.reset()
+        if 0 < len(raw) <= 4:
+            self._send(p.sdo_expedited_upload_response(index, sub, raw))
+            return
+        self.mode, self.key, self.buf, self.pos, self.toggle = "upload", (index, sub), raw, 0, 0
+        cs = (p.SDO_SCS_UPLOAD_INITIATE << 5) | p.SDO_SIZE_INDICATED
+        self._send(_HDR.pack(cs, index, sub) + _SIZE.pack(len(raw)))
+
+    def _upload_segment(self, cs: int) -> None:
+        index, sub = self.key
+        if self.mode != "upload":
+            self._abort(index, sub, p.SDO_ABORT_COMMAND)
+            return
+        toggle = (cs >> 4) & 1
+        if toggle != self.toggle:
+            self._abort(index, sub, p.SDO_ABORT_TOGGLE)
+            return
+        chunk = self.buf[self.pos:self.pos + 7]
+        self.pos += len(chunk)
+        last = self.pos >= len(self.buf)
+        out = (p.SDO_SCS_UPLOAD_SEGMENT << 5) | (toggle << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)
+        self._send(bytes([out]) + chunk.ljust(7, b"\0"))
+        self.toggle ^= 1
+        if last:
+            self.reset()
+
+    def _download_initiate(self, data: bytes) -> None:
+        cs, index, sub = _HDR.unpack_from(data)
+        entry = self._lookup(index, sub)
+        if isinstance(entry, int):
+            self._abort(index, sub, entry)
+            return
+        if entry.access in ("ro", "const"):
+            self._abort(index, sub, p.SDO_ABORT_READ_ONLY)
+            return
+        self.reset()
+        if cs & p.SDO_EXPEDITED:
+            size_known = bool(cs & p.SDO_SIZE_INDICATED)
+            n = 4 - ((cs >> 2) & 3) if size_known else 4
+            self._finish_write(entry, data[4:4 + n], size_known)
+            return
+        self.mode, self.key, self.buf, self.toggle = "download", (index, sub), b"", 0
+        self.size = _SIZE.unpack_from(data, 4)[0] if cs & p.SDO_SIZE_INDICATED else -1
+        self._send(p.sdo_download_response(index, sub))
+
+    def _download_segment(self, data: bytes) -> None:
+        index, sub = self.key
+        if self.mode != "download":
+            self._abort(index, sub, p.SDO_ABORT_COMMAND)
+            return
+        cs = data[0]
+        toggle = (cs >> 4) & 1
+        if toggle != self.toggle:
+            self._abort(index, sub, p.SDO_ABORT_TOGGLE)
+            return
+        n = 7 - ((cs >> 1) & 7)
+        self.buf += data[1:1 + n]
+        self.toggle ^= 1
+        if cs & p.SDO_NO_MORE_SEGMENTS:
+            buf, size = self.buf, self.size
+            entry = ob.ENTRIES[(index, sub)]
+            self.reset()
+            if size >= 0 and size != len(buf):
+                self._abort(index, sub, p.SDO_ABORT_LENGTH_MISMATCH)
+                return
+            code = self._write(entry, buf, True)
+            if code:
+                self._abort(index, sub, code)
+                return
+        self._send(bytes([(p.SDO_SCS_DOWNLOAD_SEGMENT << 5) | (toggle << 4)]) + bytes(7))
+
+    def _write(self, entry: ob.Entry, raw: bytes, size_known: bool) -> int:
+        value, code = decode_value(entry, raw, size_known)
+        if code:
+            return code
+        return self.drive.write_value(entry, value)  # type: ignore[arg-type]
+
+    def _finish_write(self, entry: ob.Entry, raw: bytes, size_known: bool) -> None:
+        code = self._write(entry, raw, size_known)
+        if code:
+            self._abort(entry.index, entry.sub, code)
+        else:
+            self._send(p.sdo_download_response(entry.index, entry.sub))

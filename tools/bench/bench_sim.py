@@ -1,0 +1,94 @@
+"""Benchmark: CPU cost of one SYNC for 16 simulated drives in CSP (latch RPDOs, motion, TPDOs),
+printed against the bare python-can sends of the same 16 TPDO frames in the same run."""
+from __future__ import annotations
+
+import argparse
+import time
+
+import can
+
+from drivers import protocol as p
+from drivers.sim.network import SimNetwork, SteppedClock, make_io
+from drivers.sim.testing import default_params
+
+
+class _NullIO:
+    """Counts frames instead of sending them: isolates the simulator's own cost."""
+
+    send_errors = 0
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        pass
+
+    def send_many(self, frames) -> None:  # type: ignore[no-untyped-def]
+        pass
+
+
+def _setup(bus: can.BusABC) -> SimNetwork:
+    net = SimNetwork(bus, default_params(range(1, 17)), clock=SteppedClock())
+    for d in net.drives.values():
+        d.mode = d.mode_display = 8
+        d.on_nmt(p.NMT_START)
+        d.write_controlword(0x06)
+        d.write_controlword(0x0F)
+    return net
+
+
+def main() -> int:
+    """Print µs per SYNC (16 drives) for: sim only, sim + sends, bare sends, on the chosen bus."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--interface", default="virtual")
+    ap.add_argument("--channel", default="bench-sim")
+    ap.add_argument("--cycles", type=int, default=2000)
+    a = ap.parse_args()
+    bus = can.Bus(interface=a.interface, channel=a.channel)
+    sink = can.Bus(interface=a.interface, channel=a.channel) if a.interface == "virtual" else None
+    net = _setup(bus)
+    pos = {n: d.position_actual for n, d in net.drives.items()}
+    frames = [(p.tpdo_cob_id(1, n), p.pack_tpdo1(0x1237, pos[n])) for n in pos]
+
+    def run_sim(cycles: int) -> float:
+        t0 = time.perf_counter()
+        for k in range(cycles):
+            for n in pos:
+                net.drives[n].on_rpdo(1, p.pack_rpdo1(0x0F, pos[n] + 30 * k))
+            net.dispatch(p.SYNC_COB_ID, b"")
+        return (time.perf_counter() - t0) / cycles * 1e6
+
+    def drain() -> None:
+        if sink is not None:
+            while sink.recv(0) is not None:
+                pass
+
+    real_io = net.io
+    net.io = _NullIO()  # type: ignore[assignment]
+    sim_only = run_sim(a.cycles)
+    net.io = real_io
+    with_io = run_sim(a.cycles)
+    drain()
+    io = make_io(bus)
+    t0 = time.perf_counter()
+    for _ in range(a.cycles):
+        io.send_many(frames)
+    fast_sends = (time.perf_counter() - t0) / a.cycles * 1e6
+    drain()
+    t0 = time.perf_counter()
+    for _ in range(a.cycles):
+        for cob, data in frames:
+            bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+    bare = (time.perf_counter() - t0) / a.cycles * 1e6
+    drain()
+    print(f"bench_sim on {a.interface}:{a.channel}, 16 drives in CSP, {a.cycles} SYNCs")
+    print(f"  simulator logic only (RPDO latch + motion + TPDO pack): {sim_only:8.1f} us/SYNC")
+    print(f"  simulator incl. sending its TPDOs (16 TPDO1 + 1.6 TPDO2): {with_io:8.1f} us/SYNC")
+    print(f"  baseline: bare python-can bus.send of 16 TPDO1 frames: {bare:8.1f} us/SYNC")
+    print(f"  (our send path alone for the same 16 frames: {fast_sends:8.1f} us)")
+    print(f"  ratio simulator / bare sends: {with_io / bare:5.2f}x")
+    bus.shutdown()
+    if sink is not None:
+        sink.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,143 @@
+"""`cdpr sim`: run simulated CiA 402 drives on a CAN bus until SIGINT/SIGTERM (exit 0)."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `sim` sub-command."""
+    ps = sub.add_parser("sim", help="run simulated CiA 402 drives on a CAN bus",
+                        description="Simulated CiA 402 servo drives (one CANopen slave per node) on one bus; "
+                                    "runs until SIGINT/SIGTERM.")
+    ps.add_argument("--config", default=None, help="robot YAML (default: config/skatebot.yaml)")
+    ps.add_argument("--interface", default=None, help="python-can interface (default: the config's bus.interface)")
+    ps.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: the config's bus.channel)")
+    ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
+    ps.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                    help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable)")
+    ps.add_argument("--heartbeat-ms", type=int, default=0, help="producer heartbeat after boot (0x1017; default 0)")
+    ps.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until signalled)")
+    ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
+    ps.set_defaults(func=run_sim)
+
+
+def parse_nodes(text: str) -> list[int]:
+    """'1-16' / '1,3,5-8' -> sorted node ids; ValueError naming the bad part."""
+    nodes: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            raise ValueError(f"--nodes {text!r}: empty item")
+        lo_s, sep, hi_s = part.partition("-")
+        try:
+            lo = int(lo_s)
+            hi = int(hi_s) if sep else lo
+        except ValueError:
+            raise ValueError(f"--nodes {text!r}: {part!r} is not a node id or range like 1-16") from None
+        if not (1 <= lo <= hi <= 127):
+            raise ValueError(f"--nodes {text!r}: {part!r} must lie within 1..127, low to high")
+        nodes.update(range(lo, hi + 1))
+    return sorted(nodes)
+
+
+def _load(path: str | None) -> Any:
+    from bridge.config import load_config
+
+    return load_config(path)
+
+
+def _params(cfg: Any, nodes: list[int], heartbeat_ms: int) -> dict:
+    from drivers.sim import drive_params_from_mm
+
+    ident = cfg.drives.get("expect_identity", {})
+    out = {}
+    for node in nodes:
+        car = cfg.carriage(node)
+        prm = drive_params_from_mm([node], counts_per_mm=car.counts_per_mm, max_speed_mm_s=car.max_speed_mm_s,
+                                   max_accel_mm_s2=car.max_accel_mm_s2, lag_s=car.lag_s,
+                                   travel_mm=tuple(car.travel_mm),
+                                   vendor_id=int(ident.get("vendor_id", 0x00000CDA)),
+                                   product_code=int(ident.get("product_code", 0x00402016)))[node]
+        prm.heartbeat_ms = heartbeat_ms
+        out[node] = prm
+    return out
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    """Open the bus, boot the drives, serve until a signal (or --duration), close cleanly."""
+    import can
+
+    from bridge.errors import UserError
+    from drivers.sim import FaultSpec, SimNetwork
+
+    cfg = _load(args.config)
+    known = list(cfg.nodes)
+    try:
+        nodes = parse_nodes(args.nodes) if args.nodes else known
+    except ValueError as exc:
+        raise UserError(str(exc), 2) from None
+    missing = [n for n in nodes if n not in known]
+    if missing:
+        raise UserError(f"--nodes: {missing} not carriages in {cfg.path} (nodes {known[0]}-{known[-1]})", 2)
+    faults = []
+    for text in args.fault:
+        try:
+            spec = FaultSpec.parse(text)
+        except ValueError as exc:
+            raise UserError(f"--fault: {exc}", 2) from None
+        if spec.node is not None and spec.node not in nodes:
+            raise UserError(f"--fault {text!r}: node {spec.node} is not simulated (--nodes {nodes[0]}-{nodes[-1]})", 2)
+        faults.append(spec)
+    if args.heartbeat_ms < 0 or args.heartbeat_ms > 0xFFFF:
+        raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
+    if args.duration is not None and not args.duration >= 0:
+        raise UserError(f"--duration {args.duration}: must be >= 0 seconds", 2)
+    interface = args.interface or cfg.bus.get("interface", "virtual")
+    channel = args.channel or cfg.bus.get("channel", "cdpr")
+    try:
+        bus = can.Bus(interface=interface, channel=channel)
+    except Exception as exc:  # python-can raises many types for a bad interface/channel
+        raise UserError(f"cannot open CAN bus {interface}:{channel}: {exc}", 1) from None
+
+    stop = {"flag": False}
+
+    def _on_signal(signum: int, frame: object) -> None:
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _print_event(node: int, kind: str, text: str) -> None:
+        print(f"[node {node:3d}] {kind}: {text}", file=sys.stderr, flush=True)
+
+    try:
+        net = SimNetwork(bus, _params(cfg, nodes, args.heartbeat_ms), on_event=_print_event if args.verbose else None)
+        for spec in faults:
+            net.schedule(spec)
+        print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {interface}:{channel}; "
+              f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        net.run(lambda: stop["flag"] or (t_end is not None and time.monotonic() >= t_end))
+        s = net.stats
+        print(f"cdpr sim: stopped; rx {s['rx']} frames ({s['sync']} SYNC), tx {s['tx']}, "
+              f"send errors {net.send_errors}", file=sys.stderr, flush=True)
+    finally:
+        for s_, h in old.items():
+            signal.signal(s_, h)
+        bus.shutdown()
+    return 0
+
+
+def _ranges(nodes: list[int]) -> str:
+    out, start, prev = [], nodes[0], nodes[0]
+    for n in nodes[1:] + [None]:  # type: ignore[list-item]
+        if n is not None and n == prev + 1:
+            prev = n
+            continue
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+        if n is not None:
+            start = prev = n
+    return ",".join(out)
