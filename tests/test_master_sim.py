@@ -63,7 +63,9 @@ class Rig:
         self.sim_bus = can.Bus(interface="virtual", channel=ch)
         self.net = SimNetwork(self.sim_bus, PARAMS, clock=self.clock.now)
         ref.append(self.net)
-        self.master = Master(self.bus, settings(), clock=self.clock)
+        # lockstep: every TPDO is in as soon as the sim has run, so a generous real-time deadline only
+        # guards against the scheduler (2 shared cores), it never slows a cycle whose TPDOs are all in
+        self.master = Master(self.bus, settings(tpdo_deadline_ms=100), clock=self.clock)
         self.events: list[Event] = []
         self.master.events.subscribe(self.events.append)
 
