@@ -51,6 +51,10 @@ class SteppedClock:
         """The current stepped time in s."""
         return self._t
 
+    def __call__(self) -> float:
+        """The same as `now()`, so the clock also serves where a plain time callable is taken (drivers.sim)."""
+        return self._t
+
     def advance(self, dt: float) -> float:
         """Move time forward by dt (≥ 0) and return the new time."""
         if dt < 0:

@@ -13,27 +13,11 @@ from collections.abc import Callable, Iterable, Mapping
 import can
 
 from drivers import protocol as p
+from drivers.events import SteppedClock
 from drivers.sim.faults import FaultSpec, apply_fault, clear_fault
 from drivers.sim.slave import EventFn, SimDrive, SimDriveParams
 
 Clock = Callable[[], float]
-
-
-class SteppedClock:
-    """A clock that moves only when told: `clock()` reads it, `advance(dt)` moves it."""
-
-    def __init__(self, start: float = 0.0) -> None:
-        self.t = float(start)
-
-    def __call__(self) -> float:
-        return self.t
-
-    def advance(self, dt: float) -> float:
-        """Move time forward by dt seconds (dt >= 0); returns the new time."""
-        if dt < 0:
-            raise ValueError(f"clock cannot go back (dt = {dt})")
-        self.t += dt
-        return self.t
 
 
 class BusIO:
