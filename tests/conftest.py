@@ -1,0 +1,58 @@
+"""Shared pytest fixtures and hooks.  Sections are owned by their authors; add yours below."""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+# ---------------------------------------------------------------------------------------------
+# vcan section (tools/vcan owner): real SocketCAN on vcan0, natively or inside User-Mode Linux.
+# Tests marked `vcan` take the `vcan_channel` fixture.  Outside vcan0 they skip; in CI (CI=true)
+# a vcan test that does not run is a failure, not a skip (issue 3).
+# ---------------------------------------------------------------------------------------------
+
+
+def _in_ci() -> bool:
+    """True when running under CI (CI=true/1/yes), where skipped vcan tests count as failures."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def vcan_available(channel: str) -> bool:
+    """`channel` exists here as an up SocketCAN device (ARPHRD_CAN = 280)."""
+    base = Path("/sys/class/net") / channel
+    try:
+        kind = (base / "type").read_text().strip()
+        flags = int((base / "flags").read_text().strip(), 16)
+    except (OSError, ValueError):
+        return False
+    return kind == "280" and bool(flags & 0x1)
+
+
+@pytest.fixture(scope="session")
+def vcan_channel() -> Iterator[str]:
+    """The SocketCAN channel for vcan tests ($CDPR_CAN_CHANNEL, default vcan0); skips if absent."""
+    channel = os.environ.get("CDPR_CAN_CHANNEL", "vcan0")
+    if not vcan_available(channel):
+        msg = f"{channel} is not an up SocketCAN device here: run `python tools/vcan/run.py`"
+        if _in_ci():
+            pytest.fail(f"CI: {msg}", pytrace=False)
+        pytest.skip(msg)
+    yield channel
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Iterator[None]:
+    """In CI, a skipped `vcan` test is turned into a failure (it did not run, so it proved nothing)."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and _in_ci() and item.get_closest_marker("vcan") is not None and not hasattr(report, "wasxfail"):
+        report.outcome = "failed"
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        reason = reason.removeprefix("Skipped: ")
+        report.longrepr = f"CI: vcan test skipped, counted as failure: {reason}"
+
+# ---------------------------------------------------------------------------------------------
+# end of vcan section
+# ---------------------------------------------------------------------------------------------

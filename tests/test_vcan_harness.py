@@ -1,0 +1,213 @@
+"""The vcan harness itself (runs on the host, not marked vcan): module folder, RAM dir, shim, job
+script, one UML boot, junit bookkeeping and the CI rule that a skipped vcan test fails."""
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.vcan import harness, run
+
+ROOT = Path(__file__).resolve().parent.parent
+PTRACE_TRACEME, PTRACE_CONT, PTRACE_GETREGSET, PTRACE_SETREGSET = 0, 7, 0x4204, 0x4205
+NT_X86_XSTATE = 0x202
+UML_XSTATE_BYTES = 2696  # the fixed buffer Debian's UML 6.1 passes
+
+
+def _need_uml() -> None:
+    """Skip (fail in CI) when this machine cannot boot User-Mode Linux."""
+    if harness.find_uml() is None or not harness.UML_MODULES.is_dir():
+        msg = "linux.uml or /usr/lib/uml/modules missing (Debian user-mode-linux)"
+        if run.in_ci():
+            pytest.fail(f"CI: {msg}", pytrace=False)
+        pytest.skip(msg)
+
+
+def _fake_modules(root: Path, version: str, modules: list[str]) -> Path:
+    d = root / version
+    d.mkdir(parents=True)
+    (d / "modules.dep").write_text("".join(f"kernel/{m}.ko: \n" for m in modules))
+    return d
+
+
+def test_find_module_dir_picks_the_folder_with_vcan(tmp_path: Path) -> None:
+    """The newest folder whose modules.dep lists vcan and can-raw wins; folders without them are passed over."""
+    _fake_modules(tmp_path, "6.1.9", ["drivers/net/can/vcan", "net/can/can-raw"])
+    _fake_modules(tmp_path, "6.1.10", ["drivers/net/can/vcan", "net/can/can-raw"])
+    _fake_modules(tmp_path, "6.2.0", ["net/can/can-raw"])  # newest, but no vcan
+    assert harness.find_module_dir(tmp_path) == tmp_path / "6.1.10"
+
+
+def test_find_module_dir_errors_name_the_folder(tmp_path: Path) -> None:
+    """No usable folder gives an error naming the root and what it holds."""
+    _fake_modules(tmp_path, "6.1.1", ["net/can/can"])
+    with pytest.raises(harness.HarnessError, match=r"no module folder with vcan.ko.*6\.1\.1"):
+        harness.find_module_dir(tmp_path)
+    with pytest.raises(harness.HarnessError, match="no UML module folder"):
+        harness.find_module_dir(tmp_path / "absent")
+
+
+def test_real_module_dir_has_vcan() -> None:
+    """On this machine the found folder really holds vcan.ko (not hard-coded: found by modules.dep)."""
+    _need_uml()
+    d = harness.find_module_dir()
+    assert list(d.rglob("vcan.ko")), d
+
+
+def test_ram_dir_checks(tmp_path: Path) -> None:
+    """A RAM dir too small or absent is refused with the reason; a fitting one is accepted."""
+    assert harness.check_ram_dir(tmp_path, 16) is None
+    assert "not a directory" in (harness.check_ram_dir(tmp_path / "nope", 16) or "")
+    free_mb = shutil.disk_usage(tmp_path).free // (1024 * 1024)
+    assert "MiB free" in (harness.check_ram_dir(tmp_path, free_mb + 1024) or "")
+    with pytest.raises(harness.HarnessError, match="no directory for the guest RAM file"):
+        harness.pick_ram_dir(free_mb + 1024, [tmp_path])
+
+
+def test_job_script_sets_env_cwd_and_quotes(tmp_path: Path) -> None:
+    """job.sh exports the environment, enters cwd and runs argv exactly, quoting included."""
+    (tmp_path / "job.sh").write_text(harness._job_script(
+        [sys.executable, "-c", "import os,sys; print(os.getcwd(), os.environ['X_Y'], sys.argv[1:])", "a b", "$HOME"],
+        tmp_path, {"X_Y": "it's $x"}))
+    out = subprocess.run(["sh", str(tmp_path / "job.sh")], capture_output=True, text=True,
+                         env={"VCAN_JOBDIR": str(tmp_path), "PATH": os.environ["PATH"]}, check=True).stdout
+    assert out.strip() == f"{tmp_path} it's $x ['a b', '$HOME']"
+    assert float((tmp_path / "started").read_text()) > 0
+    with pytest.raises(harness.HarnessError, match="bad variable name"):
+        harness._job_script(["true"], tmp_path, {"A-B": "1"})
+
+
+def test_shim_builds_and_fixes_short_xstate_setregset(tmp_path: Path) -> None:
+    """The shim's ptrace() accepts UML's 2,696-byte XSTATE GET/SET on a stopped tracee and returns the same prefix as libc."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc missing")
+    so = harness.build_shim(build_dir=tmp_path)
+    assert harness.build_shim(build_dir=tmp_path) == so  # cached by source hash
+    shim = ctypes.CDLL(str(so), use_errno=True)
+    libc = ctypes.CDLL(None, use_errno=True)
+    for f in (shim.ptrace, libc.ptrace):
+        f.restype = ctypes.c_long
+        f.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
+
+    class IoVec(ctypes.Structure):
+        _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+    pid = os.fork()
+    if pid == 0:  # tracee: ask to be traced, stop, wait to be killed
+        libc.ptrace(PTRACE_TRACEME, 0, None, None)
+        os.kill(os.getpid(), signal.SIGSTOP)
+        os._exit(0)
+    try:
+        _, status = os.waitpid(pid, os.WUNTRACED)
+        assert os.WIFSTOPPED(status)
+        via_shim = ctypes.create_string_buffer(UML_XSTATE_BYTES)
+        via_libc = ctypes.create_string_buffer(UML_XSTATE_BYTES)
+        iov_s = IoVec(ctypes.cast(via_shim, ctypes.c_void_p), UML_XSTATE_BYTES)
+        iov_l = IoVec(ctypes.cast(via_libc, ctypes.c_void_p), UML_XSTATE_BYTES)
+        assert shim.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_s)) == 0, os.strerror(ctypes.get_errno())
+        assert libc.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_l)) == 0
+        assert iov_s.len == UML_XSTATE_BYTES
+        assert via_shim.raw == via_libc.raw[:UML_XSTATE_BYTES]
+        rc = shim.ptrace(PTRACE_SETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_s))
+        assert rc == 0, f"SETREGSET through shim: {os.strerror(ctypes.get_errno())}"
+        big = ctypes.create_string_buffer(65536)
+        iov_b = IoVec(ctypes.cast(big, ctypes.c_void_p), 65536)
+        assert libc.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_b)) == 0
+        if iov_b.len > UML_XSTATE_BYTES:  # this host has the mismatch: plain libc must fail, as UML saw
+            assert libc.ptrace(PTRACE_SETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_l)) == -1
+            assert ctypes.get_errno() == 14  # EFAULT
+    finally:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+
+
+def test_uml_boot_runs_command_with_vcan0_and_returns_its_exit_code() -> None:
+    """One real boot: vcan0 is up, root is read-only, the workspace is writable, exit code 7 comes back."""
+    _need_uml()
+    scratch = ROOT / ".vcan"
+    scratch.mkdir(exist_ok=True)
+    probe = scratch / f"probe-{os.getpid()}"
+    probe.unlink(missing_ok=True)
+    script = (f"test \"$(cat /sys/class/net/vcan0/type)\" = 280 || exit 4; "
+              f"touch /etc/cdpr-vcan-probe 2>/dev/null && exit 3; "
+              f"echo guest-$X_PROBE > {probe}; exit 7")
+    result = harness.run_in_uml(["sh", "-c", script], env={"X_PROBE": "ok"}, mem_mb=256, timeout_s=60, echo=False)
+    try:
+        assert result.exit_code == 7, result.output
+        assert probe.read_text().strip() == "guest-ok"
+        assert result.boot_s is not None and 0 < result.boot_s < result.wall_s
+    finally:
+        probe.unlink(missing_ok=True)
+
+
+def test_junit_keys_match_collected_node_ids(tmp_path: Path) -> None:
+    """read_junit() names tests by the same node ids pytest collects (classes, params), outcomes sorted right."""
+    (tmp_path / "test_fake.py").write_text(
+        "import pytest\n"
+        "def test_ok(record_property): record_property('rate', '12')\n"
+        "def test_bad(): assert 1 == 2\n"
+        "def test_skip(): pytest.skip('why')\n"
+        "class TestK:\n"
+        "    @pytest.mark.parametrize('v', [1, 2])\n"
+        "    def test_p(self, v): pass\n")
+    base = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c", os.devnull, "--rootdir", str(tmp_path)]
+    collected = subprocess.run(base + ["--collect-only", "test_fake.py"], cwd=tmp_path, capture_output=True, text=True).stdout
+    ids = [line for line in collected.splitlines() if "::" in line]
+    subprocess.run(base + ["--junitxml=j.xml", "-o", "junit_family=xunit1", "test_fake.py"], cwd=tmp_path, capture_output=True)
+    tally = run.read_junit(tmp_path / "j.xml")
+    assert len(ids) == 5
+    assert sorted(ids) == sorted(tally.passed + tally.failed + tally.skipped)
+    assert tally.failed == ["test_fake.py::test_bad"]
+    assert tally.skipped == ["test_fake.py::test_skip"]
+    assert len(tally.passed) == 3
+    assert ("test_ok", "rate", "12") in tally.properties
+
+
+def test_summary_line_and_ci_rules(capsys: pytest.CaptureFixture[str]) -> None:
+    """All passed: exit 0 and the summary line; skipped or missing tests fail only in CI."""
+    ok = run.Tally(passed=["tests/test_a.py::test_x", "tests/test_a.py::test_y"])
+    assert run.summarise(ok, ["tests/test_a.py::test_x", "tests/test_a.py::test_y"], 0, "user-mode linux", 1.5, ci=True) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "2 vcan tests passed on vcan0 (user-mode linux)"
+    partial = run.Tally(passed=["tests/test_a.py::test_x"], skipped=["tests/test_a.py::test_y"])
+    expected = ["tests/test_a.py::test_x", "tests/test_a.py::test_y", "tests/test_a.py::test_z"]
+    assert run.summarise(partial, expected, 0, "native", None, ci=False) == 0
+    assert run.summarise(partial, expected, 0, "native", None, ci=True) == 1
+    out = capsys.readouterr().out
+    assert "did not run tests/test_a.py::test_z (CI: failure)" in out
+    assert out.splitlines()[-1] == "1 vcan tests passed, 1 skipped, 1 did not run on vcan0 (native)"
+    failed = run.Tally(passed=["tests/test_a.py::test_x"], failed=["tests/test_a.py::test_y"])
+    assert run.summarise(failed, expected[:2], 1, "native", None, ci=False) == 1
+
+
+def test_conftest_turns_skipped_vcan_test_into_failure_in_ci(tmp_path: Path) -> None:
+    """With CI=true a vcan test whose channel is absent fails; without CI it skips."""
+    shutil.copy(ROOT / "tests" / "conftest.py", tmp_path / "conftest.py")
+    (tmp_path / "test_needs_bus.py").write_text(
+        "import pytest\n@pytest.mark.vcan\ndef test_bus(vcan_channel): assert vcan_channel\n"
+        "@pytest.mark.vcan\ndef test_skips(): pytest.skip('no drives here')\n")
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c", os.devnull, "--rootdir", str(tmp_path),
+           "-W", "ignore::pytest.PytestUnknownMarkWarning", "test_needs_bus.py"]
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    env["CDPR_CAN_CHANNEL"] = "nosuchcan9"
+    local = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert local.returncode == 0 and "2 skipped" in local.stdout, local.stdout
+    ci = subprocess.run(cmd, cwd=tmp_path, env=dict(env, CI="true"), capture_output=True, text=True)
+    assert ci.returncode == 1, ci.stdout
+    assert "1 failed, 1 error" in ci.stdout and "nosuchcan9" in ci.stdout, ci.stdout  # fixture fails in setup
+    assert "vcan test skipped, counted as failure: no drives here" in ci.stdout, ci.stdout  # the hook
+
+
+def test_guest_that_never_reports_is_a_harness_error(tmp_path: Path) -> None:
+    """A kernel that dies without writing rc gives a HarnessError carrying its last console line."""
+    _need_uml()  # the module folder must exist; the kernel itself is a stand-in
+    fake = tmp_path / "linux.uml"
+    fake.write_text("#!/bin/sh\necho 'SELinux: noise'\necho 'Kernel panic - not syncing: fake'\nexit 1\n")
+    fake.chmod(0o755)
+    with pytest.raises(harness.HarnessError, match="guest gave no exit code.*Kernel panic - not syncing: fake"):
+        harness.run_in_uml(["true"], uml=str(fake), mem_mb=64, timeout_s=10, echo=False, shim=False)
