@@ -112,9 +112,3 @@ def frame_bits(data_bytes: int, worst_case: bool = False) -> int:
     if not worst_case:
         return base
     return base + (34 + 8 * data_bytes - 1) // 4
-
-
-def bus_load(bitrate: int, sync_period_s: float, n_drives: int, worst_case: bool = False) -> float:
-    """Fraction of the bus the cycle uses: SYNC + n×RPDO1 + n×TPDO1 + n/10 TPDO2 per period."""
-    bits = frame_bits(0, worst_case) + n_drives * (2 * frame_bits(6, worst_case) + frame_bits(6, worst_case) / TPDO2_TYPE)
-    return bits / (bitrate * sync_period_s)

@@ -6,7 +6,7 @@ import copy
 import pytest
 
 from drivers.errors import SettingsError
-from drivers.pdo import bus_load, config_plan, frame_bits
+from drivers.pdo import config_plan, frame_bits
 from drivers.settings import MasterSettings
 from tests.test_master_helpers import LIMITS, NODES, yaml_sections
 
@@ -56,7 +56,7 @@ def test_missing_key_and_bad_nodes() -> None:
         _make(limits={**LIMITS, 1: (10, 10)})
 
 
-def test_plan_and_bus_load_match_design_numbers() -> None:
+def test_plan_and_frame_bits_match_design_numbers() -> None:
     s = _make()
     plan = config_plan(s, 4)
     idx = [(w.index, w.sub) for w in plan]
@@ -66,4 +66,3 @@ def test_plan_and_bus_load_match_design_numbers() -> None:
     assert [w.value for w in plan[i:i + 4]] == [0, 0x60410010, 0x60640020, 2]
     assert plan[i + 5].value == 0x184
     assert frame_bits(6) == 95 and frame_bits(6, worst_case=True) == 115
-    assert 0.32 < bus_load(1_000_000, 0.01, 16) < 0.33 and 0.38 < bus_load(1_000_000, 0.01, 16, True) < 0.40

@@ -1,0 +1,142 @@
+"""CAN bus budget of one SYNC cycle (DESIGN §7): bits per cycle from the PDO maps, load at the bitrate.
+
+Standard 11-bit frames take 47 + 8·n bits (n data bytes), plus up to ⌊(34 + 8·n − 1)/4⌋ stuff bits in
+the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+from bridge.errors import UserError
+from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, frame_bits
+
+if TYPE_CHECKING:
+    from bridge.config import Config
+
+MAX_LOAD_REAL_BUS = 0.80          # worst-case fraction refused above on a real bus
+HEARTBEAT_BYTES = 1               # NMT state byte
+SYNC_BYTES = 0                    # SYNC without counter
+
+
+def pdo_bytes(mapping: tuple[tuple[int, int, int], ...]) -> int:
+    """Data bytes of a PDO from its map entries (index, sub, bits)."""
+    bits = sum(e[2] for e in mapping)
+    return (bits + 7) // 8
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    """Traffic of one SYNC cycle on one bus and the fraction of the bitrate it uses.
+
+    `fraction`/`cycle_time_s` are nominal (no stuff bits); the `_worst` fields add worst-case bit
+    stuffing. Cycle figures count SYNC + PDOs (TPDO2 averaged over its transmission type);
+    the fractions also include the heartbeats averaged per cycle.
+    """
+
+    bitrate: int                    # bit/s
+    sync_period_s: float
+    nodes: int
+    frames_per_cycle: float         # average, heartbeats included
+    cycle_bits: float               # SYNC + RPDOs + TPDOs per cycle, nominal (average)
+    cycle_bits_worst: float
+    heartbeat_bits: float           # heartbeats averaged per cycle, nominal
+    heartbeat_bits_worst: float
+    peak_cycle_bits: float          # the cycle where every TPDO fires (TPDO2 on its n-th SYNC), nominal
+    peak_cycle_bits_worst: float
+    pdo_frame_bits: dict[str, tuple[int, int]]   # name → (nominal, worst-case) bits of one frame
+    virtual: bool = False           # computed for a bus without a real bitrate (python-can virtual)
+
+    @property
+    def cycle_time_s(self) -> float:
+        """Bus time of one average cycle's SYNC + PDOs, nominal (s)."""
+        return self.cycle_bits / self.bitrate
+
+    @property
+    def cycle_time_worst_s(self) -> float:
+        """Bus time of one average cycle's SYNC + PDOs with worst-case stuffing (s)."""
+        return self.cycle_bits_worst / self.bitrate
+
+    @property
+    def peak_cycle_time_worst_s(self) -> float:
+        """Bus time of the busiest cycle (all TPDOs due), worst-case stuffing (s)."""
+        return self.peak_cycle_bits_worst / self.bitrate
+
+    @property
+    def fraction(self) -> float:
+        """Nominal share of the bus (0..1+) used by the cycle and the heartbeats."""
+        return (self.cycle_bits + self.heartbeat_bits) / (self.bitrate * self.sync_period_s)
+
+    @property
+    def fraction_worst(self) -> float:
+        """Worst-case (full bit stuffing) share of the bus: the figure the 80 % gate uses."""
+        return (self.cycle_bits_worst + self.heartbeat_bits_worst) / (self.bitrate * self.sync_period_s)
+
+    def describe(self) -> str:
+        """One line: load range, bus time per cycle, bitrate and SYNC period."""
+        note = " (virtual bus: load the same traffic would put on this bitrate)" if self.virtual else ""
+        return (f"bus load {100 * self.fraction:.1f}-{100 * self.fraction_worst:.1f} % "
+                f"({self.cycle_time_s * 1e3:.2f}-{self.cycle_time_worst_s * 1e3:.2f} ms of bus time per "
+                f"{self.sync_period_s * 1e3:g} ms SYNC cycle, {self.nodes} drives, "
+                f"{self.bitrate / 1e6:g} Mbit/s){note}")
+
+
+def _period(cfg: Config, sync_period_s: float | None) -> float:
+    if sync_period_s is None:
+        return float(cfg.bus["sync_period_ms"]) / 1e3
+    p = float(sync_period_s)
+    if not (math.isfinite(p) and p > 0):
+        raise UserError(f"SYNC period: expected a positive number of seconds, got {sync_period_s!r}", 2)
+    return p
+
+
+def bus_load(cfg: Config, *, sync_period_s: float | None = None) -> BusLoad:
+    """The bus budget of the configured drives and PDO maps at cfg.bus.bitrate and the SYNC period
+    (default cfg.bus.sync_period_ms)."""
+    period = _period(cfg, sync_period_s)
+    bitrate = int(cfg.bus["bitrate"])
+    n = len(cfg.nodes)
+    frames = {"SYNC": SYNC_BYTES, "RPDO1": pdo_bytes(RPDO1_MAP), "TPDO1": pdo_bytes(TPDO1_MAP),
+              "TPDO2": pdo_bytes(TPDO2_MAP), "heartbeat": HEARTBEAT_BYTES}
+    fb = {k: (frame_bits(b), frame_bits(b, worst_case=True)) for k, b in frames.items()}
+    # frames per cycle: SYNC once, RPDO1 every SYNC, TPDOk every type-th SYNC (per drive)
+    per_cycle = {"SYNC": 1.0, "RPDO1": float(n), "TPDO1": n / TPDO1_TYPE, "TPDO2": n / TPDO2_TYPE}
+    peak = {"SYNC": 1.0, "RPDO1": float(n), "TPDO1": float(n), "TPDO2": float(n)}
+    # heartbeats: every drive at drives.heartbeat_ms, the master at bus.master_heartbeat_ms
+    hb_per_cycle = n * period / (cfg.drives["heartbeat_ms"] / 1e3) + period / (cfg.bus["master_heartbeat_ms"] / 1e3)
+
+    def total(counts: dict[str, float], w: int) -> float:
+        return sum(c * fb[k][w] for k, c in counts.items())
+
+    return BusLoad(
+        bitrate=bitrate, sync_period_s=period, nodes=n,
+        frames_per_cycle=sum(per_cycle.values()) + hb_per_cycle,
+        cycle_bits=total(per_cycle, 0), cycle_bits_worst=total(per_cycle, 1),
+        heartbeat_bits=hb_per_cycle * fb["heartbeat"][0], heartbeat_bits_worst=hb_per_cycle * fb["heartbeat"][1],
+        peak_cycle_bits=total(peak, 0), peak_cycle_bits_worst=total(peak, 1),
+        pdo_frame_bits=fb, virtual=str(cfg.bus["interface"]) == "virtual",
+    )
+
+
+def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None = None) -> BusLoad:
+    """`bus_load`, refused with UserError on a real bus above 80 % worst case, or when the busiest
+    cycle (every TPDO due) does not fit in one SYNC period; on a virtual bus it is only reported."""
+    load = replace(bus_load(cfg, sync_period_s=sync_period_s), virtual=not real_bus)
+    if not real_bus:
+        return load
+    # shortest SYNC period that keeps the worst case within the limit (the heartbeats scale with it too)
+    hb_rate = load.heartbeat_bits_worst / load.sync_period_s
+    min_for_load = load.cycle_bits_worst / (MAX_LOAD_REAL_BUS * load.bitrate - hb_rate)
+    min_period = max(min_for_load, load.peak_cycle_time_worst_s)
+    if load.fraction_worst > MAX_LOAD_REAL_BUS or load.peak_cycle_time_worst_s > load.sync_period_s:
+        why = (f"bus load {100 * load.fraction_worst:.0f} % (worst case; {100 * load.fraction:.0f} % nominal) "
+               f"is above the {100 * MAX_LOAD_REAL_BUS:.0f} % limit"
+               if load.fraction_worst > MAX_LOAD_REAL_BUS else
+               f"the busiest cycle (all TPDOs due) needs {load.peak_cycle_time_worst_s * 1e3:.2f} ms of bus time "
+               f"(worst case), more than the period")
+        raise UserError(
+            f"{why} at a {load.sync_period_s * 1e3:g} ms SYNC for {load.nodes} drives at "
+            f"{load.bitrate / 1e6:g} Mbit/s: use a SYNC period of at least "
+            f"{math.ceil(min_period * 1e4) / 10:g} ms (--sync-ms) or split the drives over more buses", 2)
+    return load

@@ -1,0 +1,113 @@
+"""Bus budget of DESIGN §7: frame sizes, bus time per cycle, the 80 % gate on real buses only."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from bridge.busload import MAX_LOAD_REAL_BUS, bus_load, check_bus_load
+from bridge.config import default_config_path, load_config
+from bridge.errors import UserError
+
+
+def _config_with(tmp_path: Path, **bus: object):
+    """The default config with some `bus:` keys changed, written to a temp file and loaded."""
+    doc = yaml.safe_load(default_config_path().read_text())
+    doc["bus"].update(bus)
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return load_config(path)
+
+
+def test_pdo_frames_are_95_and_115_bits() -> None:
+    load = bus_load(load_config())
+    for pdo in ("RPDO1", "TPDO1", "TPDO2"):
+        assert load.pdo_frame_bits[pdo] == (95, 115), pdo
+    assert load.pdo_frame_bits["SYNC"][0] == 47          # 0 data bytes: 47 + 8·0
+    assert load.pdo_frame_bits["heartbeat"][0] == 55
+
+
+def test_cycle_time_at_1_mbit_is_3_2_to_3_9_ms() -> None:
+    load = bus_load(load_config())
+    assert load.bitrate == 1_000_000 and load.nodes == 16
+    assert 3.2e-3 <= load.cycle_time_s < load.cycle_time_worst_s <= 3.95e-3
+    # SYNC + 16 RPDO1 + 16 TPDO1 + 1.6 TPDO2 per cycle, counted from the maps
+    assert load.cycle_bits == pytest.approx(47 + 32 * 95 + 1.6 * 95)
+    assert load.cycle_bits_worst == pytest.approx(55 + 32 * 115 + 1.6 * 115)
+    # the 10th-SYNC burst where every TPDO2 is due too
+    assert load.peak_cycle_bits == pytest.approx(47 + 48 * 95)
+
+
+def test_load_fraction_at_10_ms_includes_heartbeats() -> None:
+    load = bus_load(load_config())
+    assert load.sync_period_s == pytest.approx(0.010)
+    # the design's 32–39 % for the PDOs, plus 17 one-byte heartbeats per 100 ms
+    hb_nominal = 17 * 55 * 0.010 / 0.100
+    assert load.heartbeat_bits == pytest.approx(hb_nominal)
+    assert load.fraction == pytest.approx((load.cycle_bits + hb_nominal) / 10_000)
+    assert 0.32 < load.fraction < load.fraction_worst < 0.41
+    text = load.describe()
+    assert "\n" not in text and "%" in text and "10 ms" in text
+
+
+def test_load_scales_with_period_and_bitrate(tmp_path: Path) -> None:
+    cfg = load_config()
+    fast = bus_load(cfg, sync_period_s=0.005)
+    slow = bus_load(cfg, sync_period_s=0.020)
+    assert fast.fraction == pytest.approx(4 * slow.fraction, rel=0.05)   # heartbeats do not scale
+    half = bus_load(_config_with(tmp_path, bitrate=500_000))
+    assert half.cycle_time_s == pytest.approx(2 * bus_load(cfg).cycle_time_s)
+    assert half.fraction == pytest.approx(2 * bus_load(cfg).fraction)
+
+
+def test_1_ms_sync_refused_on_a_real_bus() -> None:
+    cfg = load_config()
+    with pytest.raises(UserError) as err:
+        check_bus_load(cfg, real_bus=True, sync_period_s=0.001)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert "80 %" in msg and "1 ms" in msg
+    assert "SYNC period" in msg and "more buses" in msg
+    assert err.value.exit_code != 0
+
+
+def test_1_ms_sync_reported_on_virtual() -> None:
+    load = check_bus_load(load_config(), real_bus=False, sync_period_s=0.001)
+    assert load.virtual
+    assert load.fraction_worst > 1.0               # the same traffic would not fit a real bus
+    assert "virtual" in load.describe()
+
+
+def test_suggested_period_passes_the_gate() -> None:
+    cfg = load_config()
+    with pytest.raises(UserError) as err:
+        check_bus_load(cfg, real_bus=True, sync_period_s=0.004)
+    suggested_ms = float(str(err.value).split("at least ")[1].split(" ms")[0])
+    ok = check_bus_load(cfg, real_bus=True, sync_period_s=suggested_ms / 1e3)
+    assert ok.fraction_worst <= MAX_LOAD_REAL_BUS
+    assert not ok.virtual
+    # and 0.2 ms shorter is refused: the suggestion is the boundary, not a guess
+    with pytest.raises(UserError):
+        check_bus_load(cfg, real_bus=True, sync_period_s=(suggested_ms - 0.2) / 1e3)
+
+
+def test_default_10_ms_passes_on_a_real_bus() -> None:
+    load = check_bus_load(load_config(), real_bus=True)
+    assert load.fraction_worst < MAX_LOAD_REAL_BUS
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.01, float("nan")])
+def test_bad_sync_period_is_a_user_error(bad: float) -> None:
+    with pytest.raises(UserError, match="SYNC period"):
+        bus_load(load_config(), sync_period_s=bad)
+
+
+def test_busiest_cycle_must_fit_in_the_period() -> None:
+    cfg = load_config()
+    load = bus_load(cfg, sync_period_s=0.005)
+    # 5 ms keeps the average under 80 %, but the cycle with every TPDO2 due does not fit in 5 ms
+    assert load.fraction_worst < MAX_LOAD_REAL_BUS < load.peak_cycle_time_worst_s / 0.005
+    with pytest.raises(UserError, match="busiest cycle"):
+        check_bus_load(cfg, real_bus=True, sync_period_s=0.005)
+    assert check_bus_load(cfg, real_bus=False, sync_period_s=0.005).virtual
