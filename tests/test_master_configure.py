@@ -12,7 +12,7 @@ import pytest
 from drivers.errors import ConfigMismatchError, IdentityError, SdoAbortError
 from drivers.master import Master
 from drivers.pdo import config_plan
-from tests.test_master_helpers import LIMITS, NODES, channel, settings
+from tests.master_rig import LIMITS, NODES, channel, settings
 
 EDS = Path(__file__).resolve().parents[1] / "drivers" / "eds" / "cdpr_drive.eds"
 

@@ -11,7 +11,7 @@ from drivers.errors import TargetError
 from drivers.events import EventKind, SteppedClock
 from drivers.master import Master
 from drivers.nmt import NmtCommand
-from tests.test_master_helpers import LIMITS, NODES, Responder, channel, settings
+from tests.master_rig import LIMITS, NODES, Responder, channel, settings
 
 
 @pytest.fixture()

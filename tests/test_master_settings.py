@@ -8,7 +8,7 @@ import pytest
 from drivers.errors import SettingsError
 from drivers.pdo import config_plan, frame_bits
 from drivers.settings import MasterSettings
-from tests.test_master_helpers import LIMITS, NODES, yaml_sections
+from tests.master_rig import LIMITS, NODES, yaml_sections
 
 
 def _make(bus=None, drives=None, nodes=NODES, limits=LIMITS):

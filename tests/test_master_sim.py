@@ -14,7 +14,7 @@ from drivers.events import Event, EventKind, SteppedClock
 from drivers.master import Master
 from drivers.sim.network import SimNetwork
 from drivers.sim.testing import default_params
-from tests.test_master_helpers import NODES, channel, settings
+from tests.master_rig import NODES, channel, settings
 
 PERIOD = 0.01
 PARAMS = default_params(NODES)
