@@ -423,7 +423,7 @@ def _node_key(v: _V, key: Any, path: str) -> int:
 
 def _carriages(v: _V, c: Any) -> dict:
     p = "carriages"
-    v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True})
+    v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True, "home_pose": False})
     d = v.mapping(c["defaults"], f"{p}.defaults", {k: True for k in _CARRIAGE_KEYS})
     defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in _CARRIAGE_KEYS}
 
@@ -457,7 +457,9 @@ def _carriages(v: _V, c: Any) -> dict:
             raise v.fail(op, f"duplicate node id {node}")
         v.mapping(ov, op, {k: False for k in _CARRIAGE_KEYS})
         overrides[node] = {k: _carriage_field(v, k, ov[k], f"{op}.{k}") for k in ov}
-    return {"defaults": defaults, "overrides": dict(sorted(overrides.items())), "rope_of_node": rope_of_node}
+    home_pose = v.vector(c.get("home_pose", [0.0, 0.0, 1400.0, 0.0, 0.0, 0.0]), f"{p}.home_pose", 6)
+    return {"defaults": defaults, "overrides": dict(sorted(overrides.items())), "rope_of_node": rope_of_node,
+            "home_pose": home_pose}
 
 
 def _bus(v: _V, b: Any) -> dict:

@@ -54,7 +54,8 @@ clearance_mm: 10.0                    # rope-rope closest approach allowed
 
 ropes:
   l0_mm: [2200.0, 2200.0, 2200.0, 2200.0, 2900.0, 2900.0, 2900.0, 2900.0]  # free length at s = 0
-  max_speed_mm_s: 800.0
+  # rope speed limit, mm/s: 2 carriages x 2 (moving pulley) x 250 mm/s; the carriages bind first
+  max_speed_mm_s: 1000.0
 
 carriages:                            # rope i runs over carriages (nodes) 2i-1 and 2i; K = -2 each
   defaults:
@@ -65,6 +66,10 @@ carriages:                            # rope i runs over carriages (nodes) 2i-1 
     max_accel_mm_s2: 5000.0
     lag_s: 0.02                       # first-order lag tau of the drive's position loop
   overrides: {}                       # per node, e.g. {3: {travel_mm: [0, 350]}}
+  # The platform pose (x y z mm, alpha beta gamma rad) at which the carriages are homed: the platform
+  # sits in its jig there when homing method 35 (current position = home) runs, and each carriage's
+  # home position is its allocated position at that pose (mid-travel split).
+  home_pose: [0.0, 0.0, 1400.0, 0.0, 0.0, 0.0]
   rope_of_node: {1: 1, 2: 1, 3: 2, 4: 2, 5: 3, 6: 3, 7: 4, 8: 4,
                  9: 5, 10: 5, 11: 6, 12: 6, 13: 7, 14: 7, 15: 8, 16: 8}
 
@@ -89,12 +94,11 @@ drives:
     homing: 30000
   homing:
     method: 35                        # 35: current position is home
-    offset_mm: 0.0
-  # following error = demand - actual; with the first-order lag lag_s it runs at lag_s * v
-  # (0.02 s * 250 mm/s = 5 mm) in normal motion, so the window is 8 mm (104858 counts). A drive
-  # with velocity feed-forward follows closer: tighten it there. The supervisor also checks
-  # actual against its own lag model, much tighter than this window.
-  following_error_window_counts: 104858
+    offset_mm: 0.0                    # added to every carriage's home position (carriages.home_pose)
+  # allowed deviation from the drive's lag model, counts (13107 = 1 mm of carriage): the master
+  # checks actual against its own first-order-lag model with this window; each drive's 0x6065
+  # gets this plus the nominal lag at full speed, v_max * lag_s (250 mm/s * 0.02 s = 5 mm).
+  following_error_window_counts: 13107
   following_error_timeout_ms: 20
   quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
 

@@ -150,7 +150,8 @@ def test_tilt_outside_the_angle_limit(cfg: Config) -> None:
     expected = first_time(t, lambda k: path.sample(t[k])[0, 4] > cfg.workspace["angle_rad"])
     r = preflight(cfg, path, T)
     assert r.failure[0] == pytest.approx(expected)
-    assert "pose beta=" in r.failure[1] and "angle_rad [-0.25, 0.25]" in r.failure[1]
+    a = cfg.workspace["angle_rad"]
+    assert "pose beta=" in r.failure[1] and f"angle_rad [{-a:g}, {a:g}]" in r.failure[1]
 
 
 def test_rope_too_fast(cfg: Config, geom: Geometry) -> None:
@@ -163,7 +164,7 @@ def test_rope_too_fast(cfg: Config, geom: Geometry) -> None:
     r = preflight(cfg, path, T)
     assert expected is not None and r.failure[0] == pytest.approx(expected)
     rope = int(np.argmax(speed(round(expected / T)))) + 1
-    assert f"rope {rope} speed" in r.failure[1] and r.failure[1].endswith("mm/s > 800 mm/s")
+    assert f"rope {rope} speed" in r.failure[1] and r.failure[1].endswith(f"mm/s > {limit:g} mm/s")
     assert list(r.first_failures) == ["rope_speed"]
 
 

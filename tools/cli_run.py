@@ -1,15 +1,189 @@
-"""`cdpr demo` and `cdpr run`: placeholder until the supervisor lands."""
+"""`cdpr run` (a trajectory on the configured bus) and `cdpr demo` (the main job on 16 simulated drives).
+
+Both end with a summary table; the exit code is 0 for a completed run, 3 when a safety fault
+stopped it, 130/143 on SIGINT/SIGTERM (controlled stop), 1–2 for refusals and bad arguments.
+"""
 from __future__ import annotations
 
 import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the demo sub-command."""
-    p = sub.add_parser("demo", help="the main job on 16 simulated drives (not yet built)")
-    p.set_defaults(func=_demo)
+    """Add the `run` and `demo` sub-commands."""
+    pr = sub.add_parser("run", help="execute a trajectory on the drives (SYNC cycle, safe stops, logs)",
+                        description="Execute a trajectory: pre-flight, boot, configure, home, enable, ramp, run, "
+                                    "stop, disable. " + __doc__.splitlines()[2])
+    pr.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name like 'paper')")
+    pr.add_argument("--interface", default=None, help="python-can interface (default: the config's bus.interface)")
+    pr.add_argument("--channel", default=None, help="CAN channel, e.g. can0 (default: the config's bus.channel)")
+    pr.add_argument("--trajectory", default="stride", metavar="stride|poses|FILE.csv",
+                    help="stride (skating stride), poses (the paper's Table 1 with dwell) or a CSV with header "
+                         "t,x,y,z,alpha,beta,gamma (default stride)")
+    pr.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="stride length in s (default 20); for poses/CSV a controlled stop at S s")
+    pr.add_argument("--sync-ms", type=float, default=None, metavar="MS", help="SYNC period (default: bus.sync_period_ms)")
+    pr.add_argument("--rrd", default=None, metavar="FILE", help="write the Rerun recording to FILE")
+    pr.add_argument("--can-log", default=None, metavar="FILE.log", help="write every frame to a candump -l log")
+    pr.add_argument("--assume-homed", action="store_true", help="skip homing (drives without homing)")
+    pr.add_argument("--no-progress", action="store_true", help="no progress output")
+    pr.set_defaults(func=_run)
+
+    pd = sub.add_parser("demo", help="the main job on 16 simulated drives in-process (writes demo.rrd, demo.log)",
+                        description="16 simulated CiA 402 drives on python-can virtual, homing method 35, a skating "
+                                    "stride at 80-95 %% of the carriage speed limit; writes demo.rrd and demo.log.")
+    pd.add_argument("--out", default=".", metavar="DIR", help="folder for demo.rrd and demo.log (default: here)")
+    pd.add_argument("--duration", type=float, default=20.0, metavar="S", help="stride length in s (default 20)")
+    pd.add_argument("--sync-ms", type=float, default=10.0, metavar="MS", help="SYNC period (default 10)")
+    pd.add_argument("--no-progress", action="store_true", help="no progress output")
+    pd.set_defaults(func=_demo)
+
+
+def _period(sync_ms: float | None, default_ms: float) -> float:
+    from bridge.errors import UserError
+
+    ms = default_ms if sync_ms is None else sync_ms
+    if not (math.isfinite(ms) and 1.0 <= ms <= 100.0):
+        raise UserError(f"--sync-ms {ms:g}: expected a SYNC period between 1 and 100 ms", 2)
+    if abs(ms * 1000 - round(ms * 1000)) > 1e-6:
+        raise UserError(f"--sync-ms {ms:g}: expected whole microseconds", 2)
+    return ms / 1000.0
+
+
+def _duration(d: float | None) -> None:
+    from bridge.errors import UserError
+
+    if d is not None and not (math.isfinite(d) and d > 0):
+        raise UserError(f"--duration {d:g}: expected a positive number of seconds", 2)
+
+
+def _out_file(path: str | None, what: str) -> Path | None:
+    from bridge.errors import UserError
+
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{what} {path}: is a directory, expected a file name", 2)
+    if not p.parent.exists():
+        raise UserError(f"{what} {path}: directory {p.parent} does not exist", 2)
+    return p
+
+
+def _err(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -> tuple[Any, Any]:
+    from bridge.canlog import CanLogWriter
+    from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
+    from tools import __version__
+
+    tel = None
+    if rrd is not None:
+        tel = TelemetryWriter(SceneGeometry.from_config(cfg), SinkSpec(rrd=rrd), node_ids=cfg.nodes,
+                              meta={"config": str(cfg.path), "config_sha256": cfg.sha256,
+                                    "program": f"cdpr-bridge {__version__}"},
+                              tension_range_n=(cfg.tension["min_n"], cfg.tension["max_n"]),
+                              flush_period_s=0.1)
+    log = CanLogWriter(can_log, channel=channel) if can_log is not None else None
+    return tel, log
+
+
+def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: str) -> int:
+    from bridge.session import format_summary
+
+    if tel is not None:
+        st = tel.close()
+        if st.cycles_dropped:
+            _err(f"telemetry: {st.cycles_dropped} cycles dropped (queue full)")
+    if log is not None:
+        log.close()
+    if result is None:
+        return 1
+    if result.stats is not None:
+        print(f"{title}:")
+        print(format_summary(result.summary, result.reason))
+    for f in files:
+        if f is not None and f.exists():
+            _err(f"wrote {f}")
+    if result.reason is not None:
+        _err(f"stopped: {result.reason}")
+    return int(result.exit_code)
 
 
 def _demo(args: argparse.Namespace) -> int:
-    print("no demo yet: the supervisor is being built (issue 4)")
-    return 0
+    from bridge.config import load_config
+    from bridge.demo import SimRig
+    from bridge.errors import UserError
+    from bridge.session import Progress, Session, demo_stride
+
+    period = _period(args.sync_ms, 10.0)
+    _duration(args.duration)
+    out = Path(args.out)
+    if not out.is_dir():
+        raise UserError(f"--out {args.out}: not an existing directory", 2)
+    cfg = load_config(None)
+    traj = demo_stride(cfg, args.duration, period)
+    rrd, can_log = out / "demo.rrd", out / "demo.log"
+    tel, log = _open_logs(cfg, rrd, can_log, str(cfg.bus["channel"]))
+    progress = None if args.no_progress else Progress()
+    result = None
+    rig = SimRig(cfg, mode="threaded", can_log=log)
+    try:
+        rig.start()
+        _err(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
+             f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm")
+        sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
+                       telemetry=tel, progress=progress, log=lambda s: _err(f"  {s}"))
+        result = sess.run(traj)
+    finally:
+        if progress is not None:
+            progress.done()
+        rig.close()
+        code = _finish(result, tel, log, [rrd, can_log], "cdpr demo summary")
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    import can
+
+    from bridge.buslog import LoggedBus
+    from bridge.config import load_config
+    from bridge.errors import UserError
+    from bridge.session import Progress, Session, build_trajectory
+
+    cfg = load_config(args.config)
+    period = _period(args.sync_ms, float(cfg.bus["sync_period_ms"]))
+    _duration(args.duration)
+    rrd = _out_file(args.rrd, "--rrd")
+    can_log = _out_file(args.can_log, "--can-log")
+    traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period)
+    stop_after = args.duration if args.trajectory != "stride" else None
+    interface = args.interface or cfg.bus["interface"]
+    channel = args.channel or cfg.bus["channel"]
+    kw: dict[str, Any] = {}
+    if interface not in ("virtual",) and cfg.bus.get("bitrate"):
+        kw["bitrate"] = cfg.bus["bitrate"]
+    try:
+        raw = can.Bus(interface=interface, channel=channel, **kw)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise UserError(f"--interface {interface} --channel {channel}: cannot open the CAN bus: {exc}", 2) from None
+    tel, log = _open_logs(cfg, rrd, can_log, str(channel))
+    progress = None if args.no_progress else Progress()
+    result = None
+    try:
+        _err(f"cdpr run: {desc} on {interface}:{channel}, SYNC {period * 1e3:g} ms")
+        sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=interface != "virtual",
+                       assume_homed=args.assume_homed, telemetry=tel, progress=progress,
+                       log=lambda s: _err(f"  {s}"))
+        result = sess.run(traj, stop_after_s=stop_after)
+    finally:
+        if progress is not None:
+            progress.done()
+        raw.shutdown()
+        code = _finish(result, tel, log, [rrd, can_log], "cdpr run summary")
+    return code

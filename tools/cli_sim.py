@@ -51,15 +51,17 @@ def _load(path: str | None) -> Any:
 
 
 def _params(cfg: Any, nodes: list[int], heartbeat_ms: int) -> dict:
+    from bridge.homing import home_positions_mm
     from drivers.sim import drive_params_from_mm
 
     ident = cfg.drives.get("expect_identity", {})
+    home = dict(zip(cfg.nodes, home_positions_mm(cfg).tolist()))   # the platform powers up at the home pose
     out = {}
     for node in nodes:
         car = cfg.carriage(node)
         prm = drive_params_from_mm([node], counts_per_mm=car.counts_per_mm, max_speed_mm_s=car.max_speed_mm_s,
                                    max_accel_mm_s2=car.max_accel_mm_s2, lag_s=car.lag_s,
-                                   travel_mm=tuple(car.travel_mm),
+                                   travel_mm=tuple(car.travel_mm), initial_mm=home.get(node),
                                    vendor_id=int(ident.get("vendor_id", 0x00000CDA)),
                                    product_code=int(ident.get("product_code", 0x00402016)))[node]
         prm.heartbeat_ms = heartbeat_ms

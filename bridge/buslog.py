@@ -1,0 +1,66 @@
+"""A thin python-can bus wrapper that copies every frame sent and received into a CanLogWriter.
+
+The master owns the bus during the cycle and is the only reader, so wrapping its bus object puts
+every frame on the wire (ours and everyone else's) into the candump `-l` log (DESIGN §10) without
+a second reader. Logging only enqueues (CanLogWriter formats on its own thread): the cycle never
+waits for the disk.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import can
+
+from bridge.canlog import CanLogWriter
+
+
+class LoggedBus:
+    """Duck-typed python-can bus: `send`/`recv` go to `inner` and are copied to `log` (if any).
+
+    Counts what it saw (`sent`, `received`, `send_errors`) so tests and the summary can report it;
+    a failed send is logged nowhere (it never reached the wire) and re-raised to the caller.
+    """
+
+    def __init__(self, inner: can.BusABC, log: CanLogWriter | None = None) -> None:
+        self.inner = inner
+        self.log = log
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+
+    @property
+    def channel_info(self) -> str:
+        """The wrapped bus' description."""
+        return str(getattr(self.inner, "channel_info", "bus"))
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send on the wrapped bus, then queue the frame for the log with the send time."""
+        try:
+            self.inner.send(msg, timeout)
+        except can.CanError:
+            self.send_errors += 1
+            raise
+        self.sent += 1
+        if self.log is not None:
+            self.log.log(time.time(), msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id,
+                         is_rtr=msg.is_remote_frame, is_error=msg.is_error_frame,
+                         dlc=msg.dlc if msg.is_remote_frame else None)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Receive from the wrapped bus; a frame is queued for the log with its receive timestamp."""
+        msg = self.inner.recv(timeout)
+        if msg is not None:
+            self.received += 1
+            if self.log is not None:
+                self.log.log(msg.timestamp or time.time(), msg.arbitration_id, bytes(msg.data),
+                             is_extended=msg.is_extended_id, is_rtr=msg.is_remote_frame,
+                             is_error=msg.is_error_frame, dlc=msg.dlc if msg.is_remote_frame else None)
+        return msg
+
+    def shutdown(self) -> None:
+        """Shut the wrapped bus down (the log is closed by its owner)."""
+        self.inner.shutdown()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)

@@ -1,0 +1,482 @@
+"""The SYNC cycle (DESIGN §2): path time → pose → IK → limits → allocation → counts → RPDOs/SYNC/TPDOs
+→ carriages → rope lengths → warm FK → residual, tensions → safety checks → telemetry.
+
+One thread runs it and owns the bus (through the Master). Timing uses absolute deadlines
+(next = t0 + k·T) on the injected clock: `PerfClock` in the field, a stepped clock in tests. A
+cycle that starts late, overruns its period or misses a TPDO counts as missed. On the first fault
+the path clock ramps the path rate to 0 (all 16 targets decelerate together along the path); a
+faulty carriage is pinned at its actual position and its partner takes the rest of that rope.
+"""
+from __future__ import annotations
+
+import gc
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from bridge.allocation import AllocationError, Allocator
+from bridge.pathclock import PathClock, stop_time_s
+from bridge.residual import LagModel
+from bridge.safety import SafetyMonitor, faults_from_events
+from bridge.supervisor import Fault, State, Supervisor
+from drivers import cia402
+from drivers.cia402 import State as DriveState
+from drivers.errors import TargetError
+from kinematics.forward import forward_kinematics
+from kinematics.geometry import Geometry
+from kinematics.inverse import inverse_kinematics
+from kinematics.tension import TensionCheck
+
+if TYPE_CHECKING:
+    from drivers.master import Master
+
+#: causes after which the master cannot command the drives: the drives' own quick stop is the fallback
+BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_error"})
+TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
+_NAN2 = np.array([math.nan, math.nan])
+
+
+class Trajectory(Protocol):
+    """What the cycle samples: `duration` (s) and `sample(t) -> (N, 6)` poses."""
+
+    duration: float
+
+    def sample(self, t: Any) -> np.ndarray: ...
+
+
+class PerfClock:
+    """Real time on time.perf_counter (the cycle's deadlines), with the Master's Clock interface."""
+
+    def now(self) -> float:
+        """Seconds, monotonic, high resolution."""
+        return time.perf_counter()
+
+    def sleep(self, dt: float) -> None:
+        """Sleep dt seconds of real time (no-op for dt ≤ 0)."""
+        if dt > 0:
+            time.sleep(dt)
+
+    def idle(self, dt: float) -> None:
+        """A recv that timed out already let dt pass."""
+
+
+@dataclass
+class CycleRecord:
+    """Per-cycle history the summary and the tests read (row k = cycle k of this run)."""
+
+    time_s: list[float] = field(default_factory=list)
+    tau_s: list[float] = field(default_factory=list)
+    rate: list[float] = field(default_factory=list)
+    pose: list[np.ndarray] = field(default_factory=list)
+    pose_target: list[np.ndarray] = field(default_factory=list)
+    targets_mm: list[np.ndarray] = field(default_factory=list)
+    positions_mm: list[np.ndarray] = field(default_factory=list)
+    residual_mm: list[float] = field(default_factory=list)
+    residual_comp_mm: list[float] = field(default_factory=list)
+    margin_n: list[float] = field(default_factory=list)
+    tension_n: list[np.ndarray] = field(default_factory=list)  # [min, max] every 10th cycle, else NaN
+    following_mm: list[float] = field(default_factory=list)   # max |actual − lag model| over drives
+    controlwords: list[np.ndarray] = field(default_factory=list)
+    sent: list[bool] = field(default_factory=list)            # new targets went out this cycle
+    state: list[str] = field(default_factory=list)
+    work_s: list[float] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every column as a numpy array."""
+        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class RunStats:
+    """Outcome of one `CycleRunner.run`: counts, the record, the reason if a fault stopped it."""
+
+    cycles: int
+    missed_cycles: int
+    late_starts: int
+    overruns: int
+    missing_tpdo_cycles: int
+    reason: Fault | None
+    quick_stop_fallback: bool
+    record: CycleRecord
+    trip_cycle: int | None
+    ramp_start_cycle: int | None
+    rest_cycle: int | None
+    pinned_nodes: list[int]
+
+
+class CycleRunner:
+    """Runs trajectories through the SYNC cycle on a started, enabled Master (see module docstring)."""
+
+    def __init__(self, master: Master, *, geom: Geometry, allocator: Allocator, supervisor: Supervisor,
+                 safety: SafetyMonitor, lag: LagModel, tension: TensionCheck | None, period_s: float,
+                 clock: Any, telemetry: Any = None, bus_load: float | None = None,
+                 hooks: list[Callable[[CycleRunner, int], None]] | None = None,
+                 progress: Callable[[int, float, float, float], None] | None = None,
+                 stop_request: Callable[[], Fault | None] | None = None,
+                 settle_s: float = 0.15, quick_stop_timeout_s: float = 2.0) -> None:
+        self.master = master
+        self.geom = geom
+        self.alloc = allocator
+        self.sup = supervisor
+        self.safety = safety
+        self.lag = lag
+        self.tension = tension
+        self.T = float(period_s)
+        self.clock = clock
+        self.telemetry = telemetry
+        self.bus_load = bus_load
+        self.hooks = list(hooks or [])
+        self.progress = progress
+        self.stop_request = stop_request
+        self.settle_cycles = max(2, int(math.ceil(settle_s / self.T)))
+        self.qs_timeout_cycles = int(math.ceil(quick_stop_timeout_s / self.T))
+        n = len(allocator.nodes)
+        self.n = n
+        self.partner = np.empty(n, dtype=int)
+        self.partner[allocator.col_a] = allocator.col_b
+        self.partner[allocator.col_b] = allocator.col_a
+        self.col_of_node = {node: j for j, node in enumerate(allocator.nodes)}
+        self.amin = float(np.min(safety.limits.carriage_amax_mm_s2))
+        self.cycle_index = 0
+        self.pinned: dict[int, float] = {}
+        self.last_counts: np.ndarray | None = None
+        self.last_s: np.ndarray | None = None
+        self.null_offset: np.ndarray | None = None
+        self.null_offset_until_s = 0.0
+        self._prev_sent: np.ndarray | None = None
+        self.tau_s = 0.0                  # path time of the last cycle (hooks read it)
+        self._pos_reads: dict[int, Any] = {}
+        self._tensions: np.ndarray | None = None
+
+    # -- helpers ------------------------------------------------------------------------------
+    def set_split_blend(self, offset_mm: np.ndarray, until_s: float) -> None:
+        """Blend a null-space carriage offset (K·offset = 0) out over path time [0, until_s], so a
+        start from a split other than the minimum-norm one never jumps."""
+        self.null_offset = np.asarray(offset_mm, dtype=float)
+        self.null_offset_until_s = float(until_s)
+
+    def _blend(self, s: np.ndarray, tau: float) -> np.ndarray:
+        if self.null_offset is None or self.null_offset_until_s <= 0 or tau >= self.null_offset_until_s:
+            return s
+        u = min(max(tau / self.null_offset_until_s, 0.0), 1.0)
+        w = 1.0 - u ** 3 * (10 - 15 * u + 6 * u * u)
+        return s + w * self.null_offset
+
+    def _pin(self, node: int | None, s_meas: np.ndarray) -> None:
+        """Freeze a faulty carriage at its actual position (its partner takes the rest of the rope)."""
+        if node is None or node not in self.col_of_node:
+            return
+        j = self.col_of_node[node]
+        if j not in self.pinned:
+            self.pinned[j] = float(s_meas[j])
+
+    def _apply_pins(self, s: np.ndarray, s_meas: np.ndarray, fresh: np.ndarray, s_prev: np.ndarray | None,
+                    s_prev2: np.ndarray | None) -> np.ndarray:
+        """Pinned carriages hold their frozen position; each partner takes d − (the pinned one's actual).
+        Both move there within the carriage speed and acceleration limits (no target jump)."""
+        if not self.pinned:
+            return s
+        s = s.copy()
+        lo, hi = self.safety.limits.travel_lo_mm, self.safety.limits.travel_hi_mm
+        for j, frozen in self.pinned.items():
+            p = self.partner[j]
+            d = s[j] + s[p]
+            s[j] = self._limit_step(frozen, j, s_prev, s_prev2)
+            if p in self.pinned:
+                s[p] = self._limit_step(self.pinned[p], p, s_prev, s_prev2)
+                continue
+            actual_j = float(s_meas[j]) if fresh[j] else self._sdo_actual(j, float(s[j]))
+            s[p] = self._limit_step(min(max(d - actual_j, lo[p]), hi[p]), p, s_prev, s_prev2)
+        return s
+
+    def _sdo_actual(self, j: int, fallback: float) -> float:
+        """The position a silent pinned node reported by SDO (0x6064, read once, asynchronously), else fallback."""
+        tr = self._pos_reads.get(j)
+        if tr is None:
+            try:
+                self._pos_reads[j] = self.master.sdo.upload(self.alloc.nodes[j], 0x6064, 0)
+            except Exception:  # noqa: BLE001 - no SDO: keep the fallback
+                self._pos_reads[j] = None
+            return fallback
+        if not tr.done or tr.error is not None or len(tr.payload) < 4:
+            return fallback
+        counts = int.from_bytes(bytes(tr.payload[:4]), "little", signed=True)
+        return counts / float(self.alloc.counts_per_mm[j])
+
+    def _limit_step(self, want: float, j: int, s_prev: np.ndarray | None, s_prev2: np.ndarray | None) -> float:
+        """The next target of carriage j towards `want` within 95 % of its speed and acceleration limits."""
+        if s_prev is None or s_prev2 is None:
+            return want
+        lim = self.safety.limits
+        T = self.T
+        v0 = (s_prev[j] - s_prev2[j]) / T
+        amax = 0.95 * lim.carriage_amax_mm_s2[j]
+        vmax = 0.95 * lim.carriage_vmax_mm_s[j]
+        err = want - s_prev[j]
+        # brake-aware: the speed that can still stop at `want`
+        v_want = math.copysign(min(abs(err) / T, math.sqrt(2.0 * amax * abs(err)), vmax), err)
+        v1 = min(max(v_want, v0 - amax * T), v0 + amax * T)
+        return float(s_prev[j] + v1 * T)
+
+    def _event(self, kind: str, text: str, node: int | None, t: float) -> None:
+        if self.telemetry is not None:
+            from bridge.telemetry import Event as TEvent
+            self.telemetry.log_event(TEvent(time_s=t, cycle=self.cycle_index, node=node, kind=kind, text=text))
+
+    # -- the loop -----------------------------------------------------------------------------
+    def run(self, trajectory: Trajectory, q_start: np.ndarray, *, stop_at_s: float | None = None) -> RunStats:
+        """Execute `trajectory` from path time 0 until its end (at rest), a fault's stop, or a controlled
+        stop begun at path time `stop_at_s` (not a fault); returns RunStats."""
+        master, alloc, sup, clock, T = self.master, self.alloc, self.sup, self.clock, self.T
+        rec = CycleRecord()
+        pc = PathClock(period_s=T)
+        res0 = master.last_result
+        if res0 is None:
+            raise RuntimeError("CycleRunner.run: the master has not run a cycle yet (start and enable first)")
+        s_meas = alloc.counts_to_mm(res0.positions.astype(np.int64))
+        self.lag.reset(s_meas)
+        q_prev = np.asarray(q_start, dtype=float).copy()
+        counts = np.rint(s_meas * alloc.counts_per_mm).astype(np.int64)
+        self.last_counts = counts
+        self.last_s = alloc.counts_to_mm(counts)
+        self._q_star = q_prev.copy()
+        sup.go(State.MOVING, "trajectory start")
+        gc.freeze()  # start-up objects leave the collector's view: no long gen-2 pauses mid-run
+        # (collect beforehand, while the drives are not yet cyclic: a full collection takes > 3 SYNCs)
+        try:
+            return self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s)
+        finally:
+            gc.unfreeze()
+
+    def _loop(self, trajectory: Trajectory, rec: CycleRecord, pc: PathClock, s_meas: np.ndarray,
+              q_prev: np.ndarray, stop_at_s: float | None) -> RunStats:
+        """The cycle loop proper (see `run`)."""
+        master, alloc, sup, clock, T = self.master, self.alloc, self.sup, self.clock, self.T
+        q_comp_prev = q_prev.copy()
+        l_prev: np.ndarray | None = None
+        s_prev: np.ndarray | None = s_meas.copy()
+        s_prev2: np.ndarray | None = s_meas.copy()
+        counts = self.last_counts
+        cw = np.full(self.n, cia402.CW_ENABLE_OPERATION, dtype=np.int64)
+        fresh = np.ones(self.n, dtype=bool)
+        missed = late = overruns = missing_cycles = 0
+        trip_cycle: int | None = None
+        ramp_start: int | None = None
+        rest_cycle: int | None = None
+        qs_mode = False
+        hold_left: int | None = None
+        qs_left = self.qs_timeout_cycles
+        duration = float(trajectory.duration)
+        t0 = clock.now()
+        k = 0
+        while True:
+            self.cycle_index = k
+            self.tau_s = pc.tau_s
+            deadline = t0 + k * T
+            now = clock.now()
+            if now < deadline:
+                clock.sleep(deadline - now)
+            elif now - deadline > 0.5 * T:
+                late += 1
+            t_start = max(now, deadline)
+            for hook in self.hooks:
+                hook(self, k)
+            if self.stop_request is not None and not sup.faults:
+                req = self.stop_request()
+                if req is not None:
+                    self._trip(Fault(req.cause, req.detail, cycle=k, time_s=t_start - t0), s_meas, pc, s_prev)
+                    trip_cycle = k
+            # 1. path time and targets
+            stopping = sup.state is State.STOPPING
+            new_targets = False
+            if qs_mode:
+                cw = np.full(self.n, cia402.CW_QUICK_STOP, dtype=np.int64)
+                tau = pc.tau_s
+            elif hold_left is None:
+                tau = pc.advance() if not pc.at_rest else pc.tau_s
+                tau = min(tau, duration)
+                q_star = trajectory.sample(tau)[0]
+                l_star = inverse_kinematics(self.geom, q_star)
+                try:
+                    s_star = self._blend(alloc.allocate(l_star), tau)
+                    s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
+                    fault = self.safety.check_targets(l_star, l_prev, s_star, s_prev, s_prev2, k, t_start - t0,
+                                                      skip=list(self.pinned) + [int(self.partner[j]) for j in self.pinned])
+                    if fault is None:
+                        c_new = alloc.mm_to_counts(s_star)
+                        counts = c_new
+                        new_targets = True
+                    else:
+                        self._trip(fault, s_meas, pc, s_prev)
+                        trip_cycle = k if trip_cycle is None else trip_cycle
+                except AllocationError as exc:  # includes ScalingError: no frame with that target
+                    cause = "scaling" if type(exc).__name__ == "ScalingError" else "allocation"
+                    self._trip(Fault(cause, str(exc), node=getattr(exc, "node", None), cycle=k,
+                                     time_s=t_start - t0), s_meas, pc, s_prev)
+                    trip_cycle = k if trip_cycle is None else trip_cycle
+                if new_targets:
+                    l_prev = l_star
+                    s_prev2, s_prev = s_prev, s_star
+                self._q_star = q_star
+            # 2. the exchange
+            try:
+                res = master.exchange(cw, counts, t_start)
+            except TargetError as exc:
+                self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_start - t0), s_meas, pc, s_prev)
+                trip_cycle = k if trip_cycle is None else trip_cycle
+                res = master.exchange(cw, self.last_counts, t_start)
+                counts = self.last_counts
+            self.last_counts = counts
+            s_sent = counts / alloc.counts_per_mm
+            self._prev_sent = self.last_s
+            self.last_s = s_sent
+            # 3. feedback
+            fresh = ~res.missing_mask
+            if not res.all_in:
+                missing_cycles += 1
+            s_meas = alloc.counts_to_mm(res.positions.astype(np.int64))
+            not_following = np.array([st is not DriveState.OPERATION_ENABLED for st in res.states])
+            s_pred = self.lag.step(s_sent)
+            if not_following.any():
+                self.lag.freeze(s_meas, not_following & fresh)
+                s_pred = self.lag.actual
+            if t_start - deadline > 0.5 * T or (k > 0 and rec.work_s and rec.work_s[-1] > T):
+                # a late SYNC: the drives have extrapolated on their own, the model re-anchors on the
+                # measurement (no slip detection in this one cycle)
+                v_sent = (s_sent - (s_sent if self._prev_sent is None else self._prev_sent)) / T
+                self.lag.resync(s_meas, s_sent, v_sent, fresh & ~not_following)
+                s_pred = self.lag.actual.copy()
+            if not fresh.all():  # a missing TPDO: the model's estimate stands in for the stale value
+                s_meas = np.where(fresh, s_meas, s_pred)
+            l_meas = alloc.lengths_from_carriages(s_meas)
+            fk = forward_kinematics(self.geom, l_meas, q_prev)
+            q_act = fk.pose if np.all(np.isfinite(fk.pose)) else q_prev
+            l_comp = alloc.lengths_from_carriages(s_meas + np.where(not_following, 0.0, s_sent - s_pred))
+            fkc = forward_kinematics(self.geom, l_comp, q_comp_prev)
+            q_comp_prev = fkc.pose if np.all(np.isfinite(fkc.pose)) else q_comp_prev
+            q_prev = q_act
+            margin = self.tension.margin(q_act) if self.tension is not None else math.nan
+            tens_mm = _NAN2
+            self._tensions = None
+            if self.tension is not None and k % TELEMETRY_TENSION_EVERY == 0:
+                feas = self.tension.check(q_act)
+                if feas.feasible:
+                    self._tensions = feas.tensions_n[0]
+                    tens_mm = np.array([feas.tensions_n.min(), feas.tensions_n.max()])
+            # 4. safety
+            t_rel = t_start - t0
+            faults = faults_from_events(res.events, k, t_rel)
+            expect = np.ones(self.n, dtype=bool)
+            for j in self.pinned:
+                expect[j] = False
+            if qs_mode:
+                expect[:] = False
+            faults += self.safety.check_feedback(res.states, res.statuswords, fresh, s_meas, s_pred,
+                                                 fkc.residual_mm, expect, k, t_rel)
+            for f in faults:
+                first = self._trip(f, s_meas, pc, s_prev)
+                if first:
+                    trip_cycle = k
+                if f.cause in BUS_DEAD_CAUSES and not qs_mode:
+                    qs_mode = True
+                    self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive", None, t_rel)
+            if sup.faults and ramp_start is None and (pc.stopping or qs_mode):
+                ramp_start = k + 1
+            # 5. telemetry (enqueue only) and the record
+            work = clock.now() - t_start
+            if work > T:
+                overruns += 1
+            if (work > T) or (not res.all_in) or (t_start - deadline > 0.5 * T):
+                missed += 1
+            self._log(k, t_rel, res, q_act, s_meas, s_sent, l_meas, fk.residual_mm, work)
+            rec.time_s.append(t_rel)
+            rec.tau_s.append(pc.tau_s)
+            rec.rate.append(pc.rate)
+            rec.pose.append(q_act)
+            rec.pose_target.append(self._q_star)
+            rec.targets_mm.append(s_sent)
+            rec.positions_mm.append(s_meas)
+            rec.residual_mm.append(fk.residual_mm)
+            rec.residual_comp_mm.append(fkc.residual_mm)
+            rec.margin_n.append(margin)
+            rec.tension_n.append(tens_mm)
+            rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
+            rec.controlwords.append(cw.copy())
+            rec.sent.append(new_targets)
+            rec.state.append(sup.state.value)
+            rec.work_s.append(work)
+            if self.progress is not None:
+                self.progress(k, pc.tau_s, duration, t_rel)
+            k += 1
+            # 6. end conditions
+            if qs_mode:
+                qs_left -= 1
+                done = all(st in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT, DriveState.SWITCH_ON_DISABLED)
+                           for st in res.states) and bool(res.all_in)
+                if done or qs_left <= 0:
+                    rest_cycle = k
+                    break
+            elif hold_left is None:
+                if stop_at_s is not None and tau >= stop_at_s and not pc.stopping:
+                    pc.stop(stop_time_s(max(self._speed_now(), 1e-3), self.amin))
+                path_done = (pc.at_rest and pc.stopping) or (not pc.stopping and tau >= duration)
+                # pinned partners may still be catching up (rate-limited): rest once targets stop changing
+                settled = not self.pinned or (self._prev_sent is not None
+                                              and float(np.max(np.abs(s_sent - self._prev_sent))) < 1e-6)
+                if path_done and settled:
+                    hold_left = self.settle_cycles
+                    rest_cycle = k
+            else:
+                hold_left -= 1
+                if hold_left <= 0:
+                    break
+        if sup.state is State.MOVING:
+            sup.go(State.ENABLED, "trajectory done")
+        return RunStats(cycles=k, missed_cycles=missed, late_starts=late, overruns=overruns,
+                        missing_tpdo_cycles=missing_cycles, reason=sup.reason, quick_stop_fallback=qs_mode,
+                        record=rec, trip_cycle=trip_cycle, ramp_start_cycle=ramp_start, rest_cycle=rest_cycle,
+                        pinned_nodes=[alloc.nodes[j] for j in sorted(self.pinned)])
+
+    def _trip(self, fault: Fault, s_meas: np.ndarray, pc: PathClock, s_prev: np.ndarray | None) -> bool:
+        """Record a fault; on the first one start the synchronised ramp-down; pin a faulty node."""
+        first = self.sup.trip(fault)
+        self._event("FAULT", str(fault), fault.node, fault.time_s)
+        # pin the faulty carriage; a residual alarm names a node only as the first fault (later ones are
+        # consequences of the stop itself, e.g. a drive that stopped on its own ramp)
+        pin = fault.cause not in ("carriage_speed", "carriage_accel", "travel", "scaling")
+        if fault.cause == "fk_residual" and not first:
+            pin = False
+        if fault.node is not None and pin:
+            self._pin(fault.node, s_meas)
+        if not pc.stopping:
+            pc.stop(stop_time_s(max(self._speed_now(), 1e-3), self.amin))
+        return first
+
+    def _speed_now(self) -> float:
+        """Fastest carriage target speed of the last two cycles, mm/s (sizes the stop ramp)."""
+        if self._prev_sent is None or self.last_s is None:
+            return 0.0
+        return float(np.max(np.abs(self.last_s - self._prev_sent))) / self.T
+
+    def _log(self, k: int, t: float, res: Any, q: np.ndarray, s_meas: np.ndarray, s_sent: np.ndarray,
+             l_meas: np.ndarray, residual: float, work: float) -> None:
+        tel = self.telemetry
+        if tel is None:
+            return
+        from bridge.telemetry import CycleSample, Event as TEvent
+        tensions = self._tensions
+        fe = None
+        if k % 10 == 0:
+            fe = res.following_errors / self.alloc.counts_per_mm
+        for ev in res.events:
+            tel.log_event(TEvent.from_bus_event(ev, k))
+        tel.log_cycle(CycleSample(
+            cycle=k, time_s=t, pose=q.copy(), pose_target=np.array(self._q_star, dtype=float),
+            lengths=l_meas, lengths_target=self.alloc.lengths_from_carriages(s_sent), positions_mm=s_meas,
+            targets_mm=s_sent, tensions=tensions, following_error_mm=fe,
+            drive_states=res.statuswords.tolist(), bus_load=self.bus_load, cycle_time_s=work,
+            fk_residual_mm=residual))

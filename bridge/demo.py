@@ -1,0 +1,215 @@
+"""The embedded simulator rig of `cdpr demo` and of the tests: 16 simulated drives on python-can
+`virtual`, built from the robot YAML, parked at a known pose with their home marks there.
+
+Two modes: `threaded` (the demo: SimNetwork on its own thread and bus object, real time) and
+`lockstep` (tests: no thread; every frame the master sends is processed by the drives at once and
+one stepped clock drives both sides, so runs are deterministic and faster than real time).
+`FlakyBus` injects CAN send failures for the fault tests.
+"""
+from __future__ import annotations
+
+import itertools
+import threading
+from typing import Any
+
+import can
+import numpy as np
+
+from bridge.buslog import LoggedBus
+from bridge.canlog import CanLogWriter
+from bridge.config import Config
+from bridge.homing import home_offsets_counts, home_positions_mm
+from drivers.sim import SimNetwork, drive_params_from_mm
+
+_channels = itertools.count()
+
+
+class LockstepClock:
+    """One stepped clock for master (now/sleep/idle) and simulator (callable, advance)."""
+
+    def __init__(self, start: float = 1000.0) -> None:
+        self.t = float(start)
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        return self.t
+
+    def now(self) -> float:
+        """The stepped time, s."""
+        return self.t
+
+    def advance(self, dt: float) -> float:
+        """Move forward by dt ≥ 0."""
+        if dt > 0:
+            with self._lock:
+                self.t += dt
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        """Advance instead of blocking."""
+        self.advance(dt)
+
+    def idle(self, dt: float) -> None:
+        """A recv that found nothing counts as dt of stepped time."""
+        self.advance(dt)
+
+
+class LockstepBus:
+    """Master-side bus that lets the in-process drives handle every frame the moment it is sent."""
+
+    def __init__(self, inner: can.BusABC, net: SimNetwork) -> None:
+        self.inner = inner
+        self.net = net
+        self._last_tick: float | None = None
+
+    def _pump(self) -> None:
+        self.net.poll()
+        now = self.net.clock()
+        if now != self._last_tick:
+            self._last_tick = now
+            self.net.tick()
+            self.net.poll()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send, then let the drives react (they answer into our receive queue)."""
+        self.inner.send(msg, timeout)
+        self._pump()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """What the drives sent so far (never blocks: the drives have already answered)."""
+        self._pump()
+        return self.inner.recv(0.0)
+
+    def shutdown(self) -> None:
+        """Shut the wrapped bus down."""
+        self.inner.shutdown()
+
+
+class FlakyBus:
+    """Bus wrapper whose sends fail (can.CanOperationError) while `failing` is set: the
+    'CAN send failure' trigger of DESIGN §8 (transmit queue full / bus-off on a real interface)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.failing = False
+        self.refused = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Refuse while failing, else pass on."""
+        if self.failing:
+            self.refused += 1
+            raise can.CanOperationError("transmit buffer full (injected)")
+        self.inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Pass on."""
+        return self.inner.recv(timeout)
+
+    def shutdown(self) -> None:
+        """Pass on."""
+        self.inner.shutdown()
+
+
+class SimRig:
+    """16 simulated drives + the master's bus object on one fresh virtual channel (see module doc).
+
+    `bus` is what the Master gets (logged into `can_log` if given); `clock` is the clock to give
+    the Master and the cycle; `home_offsets` (counts) are the config's (bridge.homing).
+    """
+
+    def __init__(self, cfg: Config, *, mode: str = "lockstep", channel: str | None = None,
+                 park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None) -> None:
+        if mode not in ("lockstep", "threaded"):
+            raise ValueError(f"SimRig mode must be 'lockstep' or 'threaded', got {mode!r}")
+        from bridge.cycle import PerfClock
+
+        self.cfg = cfg
+        self.mode = mode
+        self.channel = channel or f"cdpr-rig-{next(_channels)}"
+        # the drives power up with the platform at the park pose (default: the home pose, where
+        # homing method 35 then gives each carriage its home offset)
+        park = home_positions_mm(cfg, park_pose)
+        self.park_mm = park
+        self.home_offsets = home_offsets_counts(cfg)
+        d = cfg.carriage_list[0]
+        overrides = {c.node: {"travel_mm": c.travel_mm, "max_speed_mm_s": c.max_speed_mm_s,
+                              "max_accel_mm_s2": c.max_accel_mm_s2, "lag_s": c.lag_s,
+                              "counts_per_mm": c.counts_per_mm, "initial_mm": float(park[j])}
+                     for j, c in enumerate(cfg.carriage_list)}
+        ident = cfg.drives.get("expect_identity", {})
+        params = drive_params_from_mm(cfg.nodes, counts_per_mm=d.counts_per_mm, max_speed_mm_s=d.max_speed_mm_s,
+                                      max_accel_mm_s2=d.max_accel_mm_s2, lag_s=d.lag_s, overrides=overrides,
+                                      vendor_id=ident.get("vendor_id", 0x00000CDA),
+                                      product_code=ident.get("product_code", 0x00402016))
+        if mode == "threaded":
+            # the simulator shares the host's CPUs with everything else: its SYNC-loss watchdog (0x2000)
+            # allows 10 periods instead of 3, so a host stall does not read as a dead master
+            for prm in params.values():
+                prm.extra_defaults[(0x2000, 0)] = 10
+        self.sim_bus = can.Bus(interface="virtual", channel=self.channel)
+        self.master_bus = can.Bus(interface="virtual", channel=self.channel)
+        if mode == "lockstep":
+            self.clock: Any = LockstepClock()
+            self.net = SimNetwork(self.sim_bus, params, clock=self.clock, boot=False)
+            base: Any = LockstepBus(self.master_bus, self.net)
+        else:
+            self.clock = PerfClock()
+            self.net = SimNetwork(self.sim_bus, params, boot=False)
+            base = self.master_bus
+        self.flaky = FlakyBus(base)
+        self.bus = LoggedBus(self.flaky, can_log)  # type: ignore[arg-type]
+        self._started = False
+
+    def start(self) -> None:
+        """Power the drives up (each sends its boot-up); threaded mode starts the simulator thread."""
+        if self._started:
+            return
+        self._started = True
+        if self.mode == "threaded":
+            self.net.start()
+        self.net.boot()
+
+    def other_bus(self) -> can.BusABC:
+        """A further bus object on the rig's channel (a second master, a sniffer)."""
+        return can.Bus(interface="virtual", channel=self.channel)
+
+    def close(self) -> None:
+        """Stop the simulator thread and shut both bus objects down."""
+        self.net.stop()
+        self.sim_bus.shutdown()
+        self.master_bus.shutdown()
+
+    def __enter__(self) -> SimRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s: float = 0.01,
+               hooks: list[Any] | None = None, rig_hooks: list[Any] | None = None,
+               can_log: CanLogWriter | None = None, telemetry: Any = None, stop_after_s: float | None = None,
+               handle_signals: bool = True) -> tuple[Any, SimRig, list[str]]:
+    """One Session on a fresh SimRig (tests, bench): returns (SessionResult, rig, log lines).
+
+    `rig_hooks` are called as hook(rig, runner, cycle) at the start of every cycle (fault injection).
+    The rig is closed on return; its drives stay readable (`rig.net.drives`).
+    """
+    from bridge.session import Session
+
+    lines: list[str] = []
+    rig = SimRig(cfg, mode=mode, can_log=can_log)
+    all_hooks = list(hooks or [])
+    for h in rig_hooks or []:
+        all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))
+    try:
+        rig.start()
+        sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets,
+                       telemetry=telemetry, hooks=all_hooks, log=lines.append, handle_signals=handle_signals)
+        result = sess.run(trajectory, stop_after_s=stop_after_s)
+        lines.extend(result.messages)
+        if result.reason is not None:
+            lines.append(f"stopped: {result.reason}")
+        return result, rig, lines
+    finally:
+        rig.close()

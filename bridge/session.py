@@ -1,0 +1,580 @@
+"""Start-up and shut-down around the SYNC cycle (DESIGN §2, §8): pre-flight, boot, identity,
+configure, bus load, home, enable, pose from the encoders, a C2 ramp to the trajectory's start,
+the run, the stop, disable, and the logs closed (telemetry and CAN log renamed atomically).
+
+SIGINT/SIGTERM during a session is a controlled stop (the same synchronised ramp), then disable,
+flush and exit 130/143. Trajectory builders for `cdpr run`/`cdpr demo` live here too: the demo
+stride (scaled to 80–95 % of the carriage speed limit), the paper's Table 1 poses, CSV files.
+"""
+from __future__ import annotations
+
+import csv
+import gc
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.allocation import Allocator
+from bridge.config import Config
+from bridge.cycle import CycleRunner, RunStats
+from bridge.errors import UserError
+from bridge.homing import home_offsets_counts
+from bridge.residual import LagModel
+from bridge.safety import SafetyLimits, SafetyMonitor
+from bridge.supervisor import Fault, State, Supervisor
+from kinematics.forward import forward_kinematics_cold
+from kinematics.geometry import Geometry
+from kinematics.inverse import inverse_kinematics
+from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
+from kinematics.trajectory import PosePath, SkatingStride, smoothstep5
+
+#: the paper's Table 1 poses [x, y, z (mm), α, β, γ (rad)]
+TABLE1_POSES = np.array([[142, 231, 1275, 0.120, 0.160, 0.210], [279, -361, 1342, 0.181, 0.239, 0.171],
+                         [-299, 182, 1538, 0.117, 0.144, 0.253], [152, 203, 1603, 0.214, 0.233, 0.190],
+                         [141, -179, 1751, 0.142, 0.214, 0.167]], dtype=float)
+EXIT_FAULT = 3            # a safety fault stopped the run
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+CSV_HEADER = ("t", "x", "y", "z", "alpha", "beta", "gamma")
+STRIDE_SPEED_FRACTION = (0.80, 0.95)
+RAMP_SPEED_MM_S = 150.0   # pose speed of the start-up ramp
+RAMP_RATE_RAD_S = 0.3
+
+
+# =========================================================================== trajectories
+
+class TimedPath:
+    """Rest-to-rest quintic legs between timed waypoints (from a CSV), C2; holds the first pose before t0."""
+
+    def __init__(self, times: np.ndarray, poses: np.ndarray) -> None:
+        self.times = np.asarray(times, dtype=float)
+        self.poses = np.asarray(poses, dtype=float)
+        self.duration = float(self.times[-1])
+
+    def _state(self, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        if len(self.times) == 1:
+            z = np.zeros(len(tt), dtype=np.intp)
+            return z, np.zeros(len(tt)), np.zeros(len(tt))
+        k = np.clip(np.searchsorted(self.times, tt, side="right") - 1, 0, len(self.times) - 2)
+        h = self.times[k + 1] - self.times[k]
+        u = np.where(tt < self.times[0], 0.0, (tt - self.times[k]) / h)
+        s, ds = smoothstep5(u)
+        return k, s, np.where((u > 0) & (u < 1), ds / h, 0.0)
+
+    def sample(self, t: Any) -> np.ndarray:
+        """Poses (N, 6) at times t."""
+        k, s, _ = self._state(t)
+        if len(self.times) == 1:
+            return np.repeat(self.poses, len(k), axis=0)
+        return self.poses[k] + s[:, None] * (self.poses[k + 1] - self.poses[k])
+
+    def sample_velocity(self, t: Any) -> np.ndarray:
+        """Pose rates (N, 6) at times t."""
+        k, _, ds = self._state(t)
+        if len(self.times) == 1:
+            return np.zeros((len(k), 6))
+        return ds[:, None] * (self.poses[k + 1] - self.poses[k])
+
+
+class ChainedPath:
+    """A start-up ramp followed by the main trajectory, one path time (both C2 and ending at rest)."""
+
+    def __init__(self, first: Any, second: Any) -> None:
+        self.first = first
+        self.second = second
+        self.split_s = float(first.duration)
+        self.duration = self.split_s + float(second.duration)
+
+    def _parts(self, t: Any) -> tuple[np.ndarray, np.ndarray]:
+        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        return tt, tt < self.split_s
+
+    def sample(self, t: Any) -> np.ndarray:
+        """Poses (N, 6)."""
+        tt, a = self._parts(t)
+        out = np.empty((len(tt), 6))
+        if a.any():
+            out[a] = self.first.sample(tt[a])
+        if (~a).any():
+            out[~a] = self.second.sample(tt[~a] - self.split_s)
+        return out
+
+    def sample_velocity(self, t: Any) -> np.ndarray:
+        """Pose rates (N, 6)."""
+        tt, a = self._parts(t)
+        out = np.empty((len(tt), 6))
+        if a.any():
+            out[a] = self.first.sample_velocity(tt[a])
+        if (~a).any():
+            out[~a] = self.second.sample_velocity(tt[~a] - self.split_s)
+        return out
+
+
+def carriage_speed_fraction(cfg: Config, traj: Any, period_s: float) -> float:
+    """Peak |Δs|/T over the nodes' limits for `traj` sampled at the SYNC period (IK + allocation)."""
+    geom = Geometry.from_dict(cfg.geometry)
+    alloc = Allocator.from_config(cfg)
+    t = np.arange(0.0, traj.duration + 0.5 * period_s, period_s)
+    s = alloc.allocate(inverse_kinematics(geom, traj.sample(t)))
+    v = np.abs(np.diff(s, axis=0)).max(axis=0) / period_s
+    vmax = np.array([c.max_speed_mm_s for c in cfg.carriage_list])
+    return float(np.max(v / vmax))
+
+
+def demo_stride(cfg: Config, duration_s: float = 20.0, period_s: float = 0.01,
+                target_fraction: float = 0.88) -> SkatingStride:
+    """A skating stride of about `duration_s` whose peak carriage speed is ≈ target_fraction of the limit."""
+    if not (math.isfinite(duration_s) and duration_s >= 3.0):
+        raise UserError(f"--duration {duration_s:g}: a stride needs at least 3 s (one stride plus ramps)", 2)
+    period = 2.0
+    strides = max(1, int(round(duration_s / period)) - 2)
+    period = duration_s / (strides + 2)
+    scale = 1.0
+    for _ in range(4):
+        traj = SkatingStride(amplitude_mm=250.0 * scale, period_s=period, height_mm=50.0 * scale,
+                             tilt_rad=0.15 * scale, strides=strides)
+        f = carriage_speed_fraction(cfg, traj, period_s)
+        if abs(f - target_fraction) < 0.01:
+            break
+        scale *= target_fraction / f
+        scale = min(scale, 1.4)  # y amplitude 350 mm: stays inside the ±400 mm workspace
+    return traj
+
+
+def load_csv_path(path: str | Path) -> TimedPath:
+    """A TimedPath from a CSV with header t,x,y,z,alpha,beta,gamma; errors name file, row and column."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{p}: trajectory file not found", 2) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{p}: cannot read trajectory file: {exc}", 2) from None
+    rows = list(csv.reader(text.splitlines()))
+    if not rows:
+        raise UserError(f"{p}: empty trajectory file (expected header {','.join(CSV_HEADER)})", 2)
+    header = tuple(h.strip() for h in rows[0])
+    if header != CSV_HEADER:
+        raise UserError(f"{p}: row 1: header must be {','.join(CSV_HEADER)}, got {','.join(header)}", 2)
+    data = []
+    for r, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 7:
+            raise UserError(f"{p}: row {r}: expected 7 values, got {len(row)}", 2)
+        vals = []
+        for c, cell in enumerate(row):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {cell.strip()!r} is not a number", 2) from None
+            if not math.isfinite(v):
+                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {cell.strip()!r} is not finite", 2)
+            vals.append(v)
+        if data and vals[0] <= data[-1][0]:
+            raise UserError(f"{p}: row {r}, column t: {vals[0]:g} s is not after the previous row's "
+                            f"{data[-1][0]:g} s", 2)
+        if not data and vals[0] < 0:
+            raise UserError(f"{p}: row {r}, column t: {vals[0]:g} s is negative", 2)
+        data.append(vals)
+    if not data:
+        raise UserError(f"{p}: no poses after the header", 2)
+    a = np.array(data)
+    return TimedPath(a[:, 0], a[:, 1:])
+
+
+def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s: float) -> tuple[Any, str]:
+    """`stride` | `poses` | FILE.csv → (trajectory, description)."""
+    if kind == "stride":
+        traj = demo_stride(cfg, 20.0 if duration_s is None else duration_s, period_s)
+        return traj, (f"skating stride: {traj.strides} strides of {traj.period_s:.2f} s, amplitude "
+                      f"{traj.amplitude_mm:.0f} mm")
+    if kind == "poses":
+        return PosePath(TABLE1_POSES, dwell_s=1.0, max_speed_mm_s=200.0, max_rate_rad_s=0.3), \
+            "the paper's Table 1 poses, 1 s dwell each"
+    if kind.lower().endswith(".csv"):
+        return load_csv_path(kind), f"poses from {kind}"
+    raise UserError(f"--trajectory {kind!r}: expected stride, poses or a FILE.csv", 2)
+
+
+def pose_speed_peaks(traj: Any, period_s: float) -> tuple[float, float]:
+    """Peak translational (mm/s) and angular (rad/s) speed of a trajectory at the SYNC samples."""
+    t = np.arange(0.0, traj.duration + 0.5 * period_s, period_s)
+    v = traj.sample_velocity(t)
+    return float(np.max(np.linalg.norm(v[:, :3], axis=1))), float(np.max(np.linalg.norm(v[:, 3:], axis=1)))
+
+
+# =========================================================================== the session
+
+@dataclass
+class SessionResult:
+    """What a session did: the run's stats, the figures for the summary, and the exit code."""
+
+    exit_code: int
+    reason: Fault | None
+    stats: RunStats | None
+    summary: dict[str, Any] = field(default_factory=dict)
+    preflight: Any = None
+    ramp_s: float = 0.0
+    messages: list[str] = field(default_factory=list)
+    cfg: Config | None = None
+
+
+def safety_limits(cfg: Config) -> SafetyLimits:
+    """The per-cycle thresholds from the YAML (carriages, ropes, drives, fk sections)."""
+    cl = cfg.carriage_list
+    cpm = np.array([c.counts_per_mm for c in cl])
+    return SafetyLimits(
+        rope_max_speed_mm_s=float(cfg.ropes["max_speed_mm_s"]),
+        carriage_vmax_mm_s=np.array([c.max_speed_mm_s for c in cl]),
+        carriage_amax_mm_s2=np.array([c.max_accel_mm_s2 for c in cl]),
+        travel_lo_mm=np.array([c.travel_mm[0] for c in cl]), travel_hi_mm=np.array([c.travel_mm[1] for c in cl]),
+        following_window_mm=cfg.drives["following_error_window_counts"] / cpm,
+        residual_alarm_mm=float(cfg.fk["residual_alarm_mm"]))
+
+
+def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] | None = None) -> Any:
+    """MasterSettings from the YAML. The drives' own following-error window is widened by the nominal
+    lag at full speed (v_max·τ): a first-order-lag drive lags by v·τ, so the YAML window is the
+    allowed deviation beyond it; the master checks that same YAML window against its lag model."""
+    from drivers.settings import MasterSettings
+
+    cl = cfg.carriage_list
+    limits = {c.node: (int(math.ceil(c.travel_mm[0] * c.counts_per_mm)), int(math.floor(c.travel_mm[1] * c.counts_per_mm)))
+              for c in cl}
+    lag_counts = max(c.max_speed_mm_s * c.lag_s * c.counts_per_mm for c in cl)
+    drives = dict(cfg.drives)
+    drives["following_error_window_counts"] = int(cfg.drives["following_error_window_counts"] + math.ceil(lag_counts))
+    bus = dict(cfg.bus)
+    bus["sync_period_ms"] = period_s * 1000.0
+    return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets)
+
+
+class Session:
+    """One start-up → run → shut-down on a bus object (python-can or a wrapper), see module doc."""
+
+    def __init__(self, cfg: Config, bus: Any, *, period_s: float, clock: Any = None, real_bus: bool = False,
+                 assume_homed: bool = False, home_offsets: dict[int, int] | None = None, telemetry: Any = None,
+                 hooks: list[Callable[[CycleRunner, int], None]] | None = None,
+                 progress: Callable[[int, float, float, float], None] | None = None,
+                 log: Callable[[str], None] | None = None, handle_signals: bool = True) -> None:
+        from bridge.cycle import PerfClock
+
+        self.cfg = cfg
+        self.bus = bus
+        self.T = float(period_s)
+        self.clock = clock or PerfClock()
+        self.real_bus = real_bus
+        self.assume_homed = assume_homed
+        self.home_offsets = home_offsets_counts(cfg) if home_offsets is None else home_offsets
+        self.telemetry = telemetry
+        self.hooks = hooks or []
+        self.progress = progress
+        self.log = log or (lambda s: None)
+        self.handle_signals = handle_signals
+        self.geom = Geometry.from_dict(cfg.geometry)
+        self.alloc = Allocator.from_config(cfg)
+        self.sup = Supervisor()
+        self.master: Any = None
+        self.runner: CycleRunner | None = None
+        self._signal: int | None = None
+        self.load: Any = None
+
+    # -- signals --------------------------------------------------------------------------------
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self._signal = signum
+
+    def _stop_request(self) -> Fault | None:
+        if self._signal is None:
+            return None
+        name = signal.Signals(self._signal).name
+        return Fault("interrupted", f"{name}: controlled stop requested")
+
+    def _check_signal(self, where: str) -> None:
+        if self._signal is not None:
+            name = signal.Signals(self._signal).name
+            raise _Interrupted(self._signal, f"{name} during {where}")
+
+    # -- the sequence ---------------------------------------------------------------------------
+    def run(self, trajectory: Any, *, stop_after_s: float | None = None) -> SessionResult:
+        """Pre-flight, start-up, ramp, run, stop, disable; returns the result (never leaves drives enabled)."""
+        old: dict[int, Any] = {}
+        if self.handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    old[sig] = signal.signal(sig, self._on_signal)
+                except ValueError:  # not the main thread
+                    pass
+        try:
+            return self._run(trajectory, stop_after_s)
+        except _Interrupted as exc:
+            self._shutdown(None)
+            return SessionResult(EXIT_SIGNAL.get(exc.signum, 1), Fault("interrupted", exc.text), None,
+                                 messages=[f"interrupted: {exc.text}"])
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+
+    def _run(self, trajectory: Any, stop_after_s: float | None) -> SessionResult:
+        from bridge.busload import check_bus_load
+        from bridge.preflight import preflight
+        from drivers.cia402 import Mode
+        from drivers.errors import DriverError
+        from drivers.master import Master
+
+        cfg, T = self.cfg, self.T
+        # 1. bus load and pre-flight of the trajectory: refused before any frame is sent
+        self.load = check_bus_load(cfg, real_bus=self.real_bus, sync_period_s=T)
+        self.log(f"bus load: {self.load.describe()}")
+        pre = preflight(cfg, trajectory, T, geom=self.geom)
+        pre.raise_if_failed()
+        self.log(f"pre-flight passed: peak carriage speed {pre.peak_carriage_speed_mm_s:.0f} mm/s "
+                 f"({100 * pre.peak_carriage_speed_fraction:.0f} % of the limit), min tension margin "
+                 f"{pre.min_gate_margin_n:.0f} N, min rope clearance {pre.min_clearance_mm:.0f} mm")
+        self._warm_up()
+        self._check_signal("pre-flight")
+        # 2. boot, identity, configure (everything the cycle needs is built first: once the drives
+        # are cyclic, nothing may stall the bus thread for more than a SYNC period or two)
+        settings = master_settings(cfg, T, self.home_offsets)
+        self.master = m = Master(self.bus, settings, clock=self.clock)
+        cl = cfg.carriage_list
+        lag = LagModel(np.array([c.lag_s for c in cl]), T, np.array([c.max_speed_mm_s for c in cl]),
+                       np.array([c.max_accel_mm_s2 for c in cl]))
+        sets = load_sets(self.geom, cfg.loads)
+        tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
+        self.runner = CycleRunner(
+            m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
+            safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T), lag=lag, tension=tension, period_s=T,
+            clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction, hooks=self.hooks,
+            progress=self.progress, stop_request=self._stop_request)
+        gc.collect()
+        try:
+            m.reset_communication()
+            self._check_signal("boot")
+            self.sup.go(State.PREOP, "drives booted")
+            rep = m.configure()
+            self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
+            self._check_signal("configure")
+            # 3. operational, CSP, enable, home
+            m.start()
+            m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
+            self.sup.go(State.READY, "operational, CSP")
+            m.enable_all()
+            self.sup.go(State.ENABLED, "all drives enabled")
+            self._check_signal("enable")
+            if not self.assume_homed:
+                hr = m.home_all()
+                self.log(f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
+            self._check_signal("homing")
+            m.run_hold(3)
+        except DriverError as exc:
+            self.sup.trip(Fault("start_up", str(exc)))
+            self._shutdown(None)
+            raise UserError(f"start-up failed: {exc}", 1) from None
+        # 4. pose from the encoders (cold FK), ramp to the start, pre-flight the ramp
+        res = m.last_result
+        s_now = self.alloc.counts_to_mm(res.positions.astype(np.int64))
+        l_now = self.alloc.lengths_from_carriages(s_now)
+        fk = self._while_holding(lambda: forward_kinematics_cold(
+            self.geom, l_now, workspace=cfg.workspace, residual_tol_mm=max(0.5, cfg.fk["residual_converged_mm"])))
+        if not fk.converged:
+            self.sup.trip(Fault("pose_unknown", f"cold FK of the encoder lengths did not converge "
+                                                f"(residual {fk.residual_mm:.3f} mm): ropes or homing wrong"))
+            self._shutdown(None)
+            raise UserError(f"start-up refused: the pose cannot be computed from the encoders "
+                            f"(FK residual {fk.residual_mm:.3f} mm)", 1)
+        q_now = fk.pose
+        q_start = trajectory.sample(0.0)[0]
+        offset = s_now - self.alloc.allocate(inverse_kinematics(self.geom, q_now))
+        ramp = PosePath(np.stack([q_now, q_start]), dwell_s=[0.2, 0.1], max_speed_mm_s=RAMP_SPEED_MM_S,
+                        max_rate_rad_s=RAMP_RATE_RAD_S)
+        vmin = min(c.max_speed_mm_s for c in cfg.carriage_list)
+        split_s = 1.875 * float(np.max(np.abs(offset))) / (0.4 * vmin)
+        if split_s > ramp.duration - 0.3:
+            ramp = PosePath(np.stack([q_now, q_start]), dwell_s=[0.2, 0.1], max_speed_mm_s=RAMP_SPEED_MM_S,
+                            max_rate_rad_s=RAMP_RATE_RAD_S, min_leg_s=split_s)
+        chain = ChainedPath(ramp, trajectory)
+        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom))
+        if not pre_ramp.ok:
+            self.sup.trip(Fault("preflight", f"start-up ramp refused: {pre_ramp.failure}"))
+            self._shutdown(None)
+            pre_ramp.raise_if_failed()
+        self.log(f"pose from encoders {np.array2string(q_now, precision=3)}; ramp to the start {ramp.duration:.2f} s")
+        # 5. run
+        runner = self.runner
+        runner.set_split_blend(offset, ramp.duration)
+        stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
+        # 6. stop, disable, report
+        self._shutdown(stats)
+        summary = self._summary(stats, chain, pre)
+        reason = self.sup.reason
+        if reason is None:
+            code = 0
+        elif reason.cause == "interrupted":
+            code = 130 if "SIGINT" in reason.detail else 143
+        else:
+            code = EXIT_FAULT
+        return SessionResult(code, reason, stats, summary, pre, ramp.duration, cfg=cfg)
+
+    def _while_holding(self, fn: Callable[[], Any]) -> Any:
+        """Run fn on a helper thread while this thread keeps SYNC and heartbeats going (hold cycles):
+        the drives' SYNC-loss and heartbeat watchdogs must not fire during start-up work."""
+        import threading
+
+        box: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                box["value"] = fn()
+            except BaseException as exc:  # noqa: BLE001 - re-raised on the caller's thread
+                box["error"] = exc
+
+        th = threading.Thread(target=work, name="session-work", daemon=True)
+        th.start()
+        while th.is_alive():
+            self.master.hold_cycle()
+            th.join(0.0)
+        if "error" in box:
+            raise box["error"]
+        return box["value"]
+
+    def _warm_up(self) -> None:
+        """Compile and touch the per-cycle kernels (FK, tension LP) before any drive is started."""
+        from kinematics.forward import forward_kinematics
+
+        q = np.array([0.0, 0.0, 1500.0, 0.0, 0.0, 0.0])
+        l = inverse_kinematics(self.geom, q)
+        forward_kinematics(self.geom, l, q + 1.0)
+        sets = load_sets(self.geom, self.cfg.loads)
+        tc = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(self.cfg.tension))
+        tc.margin(q)
+        tc.check(q)
+        self.alloc.allocate(l)
+
+    def _shutdown(self, stats: RunStats | None) -> None:
+        """Hold the last targets, NMT-stop a faulty node that still answers, disable, pre-op."""
+        m = self.master
+        if m is None or not m.cyclic:
+            if self.sup.faults and self.sup.state not in (State.FAULT,):
+                self._to_fault()
+            return
+        if self.runner is not None and self.runner.last_counts is not None:
+            m.hold[:] = [int(x) for x in self.runner.last_counts]
+        faulty = [] if stats is None else stats.pinned_nodes
+        try:
+            m.disable_all(check=False, timeout_s=0.5)
+        except Exception as exc:  # noqa: BLE001 - the bus may be dead: the drives' own watchdogs stop them
+            self.log(f"disable failed: {exc}")
+        try:
+            m.stop()
+        except Exception as exc:  # noqa: BLE001
+            self.log(f"pre-operational failed: {exc}")
+        for node in faulty:
+            if node not in m.heartbeat.lost and m.heartbeat.last_seen.get(node) is not None:
+                m.nmt(0x02, node)  # NMT stop: the faulty node goes silent and stays stopped
+                self.log(f"node {node}: NMT stopped (faulty)")
+        if self.sup.faults:
+            self._to_fault()
+        elif self.sup.state in (State.ENABLED,):
+            self.sup.go(State.READY, "disabled")
+
+    def _to_fault(self) -> None:
+        if self.sup.state is State.STOPPING:
+            self.sup.go(State.FAULT, "at rest")
+        elif self.sup.state is not State.FAULT:
+            self.sup.go(State.FAULT, str(self.sup.reason))
+
+    def _summary(self, stats: RunStats, traj: Any, pre: Any) -> dict[str, Any]:
+        r = stats.record.arrays()
+        pose, tgt = r["pose"], r["pose_target"]
+        dp = np.linalg.norm(pose[:, :3] - tgt[:, :3], axis=1)
+        da = np.linalg.norm(pose[:, 3:] - tgt[:, 3:], axis=1) * 1e3
+        vmax, wmax = pose_speed_peaks(traj, self.T)
+        tau = max(c.lag_s for c in self.cfg.carriage_list)
+        tens = r["tension_n"]
+        tens = tens[np.isfinite(tens).all(axis=1)] if len(tens) else np.zeros((0, 2))
+        return {
+            "cycles": stats.cycles, "missed_cycles": stats.missed_cycles, "missing_tpdo_cycles": stats.missing_tpdo_cycles,
+            "overruns": stats.overruns, "late_starts": stats.late_starts,
+            "track_max_mm": float(dp.max()), "track_rms_mm": float(np.sqrt(np.mean(dp ** 2))),
+            "track_max_mrad": float(da.max()), "track_rms_mrad": float(np.sqrt(np.mean(da ** 2))),
+            "bound_mm": (tau + self.T) * vmax, "bound_mrad": (tau + self.T) * wmax * 1e3,
+            "v_pose_max_mm_s": vmax, "w_pose_max_rad_s": wmax, "tau_s": tau,
+            "residual_max_mm": float(np.max(r["residual_mm"])),
+            "residual_comp_max_mm": float(np.max(r["residual_comp_mm"])),
+            "residual_comp_p99_mm": float(np.percentile(r["residual_comp_mm"], 99)),
+            "following_max_mm": float(np.nanmax(r["following_mm"])),
+            "tension_min_n": float(tens[:, 0].min()) if tens.size else math.nan,
+            "tension_max_n": float(tens[:, 1].max()) if tens.size else math.nan,
+            "margin_min_n": float(np.nanmin(r["margin_n"])),
+            "bus_load": float(self.load.fraction) if self.load is not None else math.nan,
+            "peak_carriage_fraction": float(pre.peak_carriage_speed_fraction),
+            "work_max_ms": float(np.max(r["work_s"]) * 1e3), "work_mean_ms": float(np.mean(r["work_s"]) * 1e3),
+        }
+
+
+class _Interrupted(Exception):
+    def __init__(self, signum: int, text: str) -> None:
+        super().__init__(text)
+        self.signum = signum
+        self.text = text
+
+
+def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
+    """The end-of-run table (cdpr run / demo)."""
+    rows = [
+        ("cycles", f"{s['cycles']}"),
+        ("missed cycles", f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
+                          f"missing TPDOs {s['missing_tpdo_cycles']})"),
+        ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
+                                          f"(bound (τ+T)·v = {s['bound_mm']:.3f} mm)"),
+        ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "
+                                          f"(bound (τ+T)·ω = {s['bound_mrad']:.3f} mrad)"),
+        ("FK residual (raw)", f"max {s['residual_max_mm']:.4f} mm"),
+        ("FK residual (lag-compensated)", f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"),
+        ("following error vs lag model", f"max {s['following_max_mm']:.4f} mm"),
+        ("rope tension (max-margin model)", f"min {s['tension_min_n']:.1f} N, max {s['tension_max_n']:.1f} N; "
+                                            f"min margin {s['margin_min_n']:.1f} N"),
+        ("bus load", f"{100 * s['bus_load']:.1f} %"),
+        ("peak carriage speed", f"{100 * s['peak_carriage_fraction']:.0f} % of the limit"),
+        ("cycle work", f"mean {s['work_mean_ms']:.2f} ms, max {s['work_max_ms']:.2f} ms"),
+        ("result", "ok" if reason is None else f"STOPPED: {reason}"),
+    ]
+    w = max(len(a) for a, _ in rows)
+    return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
+
+
+class Progress:
+    """Progress on stderr: one line rewritten ≤ 4×/s on a terminal, else a line every `every_s`."""
+
+    def __init__(self, stream: Any = None, every_s: float = 5.0, tty: bool | None = None) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.every = 0.25 if self.tty else every_s
+        self._last = -math.inf
+        self._t0 = time.monotonic()
+
+    def __call__(self, k: int, tau: float, duration: float, t: float) -> None:
+        now = time.monotonic()
+        if now - self._last < self.every:
+            return
+        self._last = now
+        text = f"cycle {k:6d}  path {tau:6.2f}/{duration:.2f} s  ({100 * tau / max(duration, 1e-9):3.0f} %)"
+        if self.tty:
+            self.stream.write("\r" + text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        """End the rewritten line."""
+        if self.tty and self._last > -math.inf:
+            self.stream.write("\n")
+            self.stream.flush()

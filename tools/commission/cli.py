@@ -1,0 +1,97 @@
+"""`cdpr commission SUBCOMMAND`: field commissioning of the 16 drives — scan, check, write, home, jog,
+enable, disable, fault-reset, verify, monitor (docs/commissioning.md)."""
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from typing import Any
+
+#: sub-command -> (module, function, starts the SYNC cycle, takes --nodes, help)
+COMMANDS: dict[str, tuple[str, str, bool, bool, str]] = {
+    "scan": ("scan", "run_scan", False, True, "reset communication; who booted, identity and device type"),
+    "check": ("objects", "run_check", False, True, "read back the configured objects; diff against the YAML"),
+    "write": ("objects", "run_write", False, True, "configure the drives (PDO maps, heartbeats, limits) and verify"),
+    "home": ("motion", "run_home", True, True, "homing with the YAML's method; per-node result and position"),
+    "jog": ("motion", "run_jog", True, True, "move one carriage by D mm (CSP, smooth profile), then hold"),
+    "enable": ("motion", "run_enable", True, True, "enable operation in parallel (disabled again on exit)"),
+    "disable": ("motion", "run_disable", True, True, "disable (switch on disabled) in parallel"),
+    "fault-reset": ("motion", "run_fault_reset", True, True, "reset drives in fault in parallel"),
+    "verify": ("verify", "run_verify", False, False, "positions -> rope lengths -> cold FK: pose and residuals"),
+    "monitor": ("monitor", "run_monitor", True, True, "live table of NMT/402 state, position, errors, heartbeats"),
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `commission` and its sub-commands to the `cdpr` parser."""
+    pc = sub.add_parser("commission", help="field commissioning of the drives (scan, check, write, home, jog, ...)",
+                        description=__doc__)
+    cs = pc.add_subparsers(dest="commission_command", metavar="SUBCOMMAND", parser_class=type(pc))
+    pc.set_defaults(func=_no_subcommand(pc))
+    for name, (_, _, _, has_nodes, text) in COMMANDS.items():
+        p = cs.add_parser(name, help=text, description=text)
+        p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
+        p.add_argument("--interface", default=None, help="python-can interface, e.g. socketcan (default bus.interface)")
+        p.add_argument("--channel", default=None, help="CAN channel, e.g. can0 (default: bus.channel)")
+        if has_nodes:
+            p.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
+        _extra_args(name, p)
+        p.set_defaults(func=_command(name))
+
+
+def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
+    if name == "write":
+        p.add_argument("--store", action="store_true", help="also save to non-volatile memory (0x1010:1 'save')")
+    elif name == "jog":
+        p.add_argument("--node", type=int, required=True, help="the carriage (node id) to move")
+        p.add_argument("--mm", type=float, required=True, metavar="D", help="distance in mm (+ or -)")
+        p.add_argument("--speed", type=float, default=None, metavar="MM_S",
+                       help="peak carriage speed in mm/s (default 10, at most the carriage/rope limit)")
+        p.add_argument("--hold", type=float, default=None, metavar="S", help="hold after the move (default 0.5 s)")
+        p.add_argument("--yes", action="store_true", help="do not ask: the platform will move")
+    elif name == "enable":
+        p.add_argument("--hold", type=float, default=0.0, metavar="S",
+                       help="stay enabled holding position for S s (Ctrl-C ends), then disable (default 0)")
+    elif name == "monitor":
+        p.add_argument("--seconds", type=float, default=None, metavar="S", help="end after S s (default: Ctrl-C)")
+
+
+def _no_subcommand(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace], int]:
+    def fn(args: argparse.Namespace) -> int:
+        parser.print_usage()
+        from bridge.errors import UserError
+
+        raise UserError(f"a sub-command is needed: {', '.join(COMMANDS)}", 2)
+    return fn
+
+
+def select_nodes(text: str | None, known: list[int]) -> list[int]:
+    """--nodes parsed and checked against the YAML's carriages; UserError exit 2 naming the bad part."""
+    from bridge.errors import UserError
+    from tools.cli_sim import parse_nodes
+
+    if text is None:
+        return list(known)
+    try:
+        nodes = parse_nodes(text)
+    except ValueError as exc:
+        raise UserError(str(exc), 2) from None
+    bad = [n for n in nodes if n not in known]
+    if bad:
+        raise UserError(f"--nodes {text}: {bad} not carriages of the YAML (nodes {known[0]}-{known[-1]})", 2)
+    return nodes
+
+
+def _command(name: str) -> Callable[[argparse.Namespace], int]:
+    def fn(args: argparse.Namespace) -> int:
+        import importlib
+
+        from bridge.config import load_config
+        from tools.commission.connect import link
+
+        module, func, cyclic, _, _ = COMMANDS[name]
+        run: Any = getattr(importlib.import_module(f"tools.commission.{module}"), func)
+        cfg = load_config(args.config)
+        nodes = select_nodes(getattr(args, "nodes", None), cfg.nodes)
+        with link(cfg, args.interface, args.channel, nodes, release=cyclic) as lk:
+            return int(run(args, lk, nodes))
+    return fn

@@ -1,0 +1,198 @@
+"""Connect `cdpr commission` to the drives: open the CAN bus, build the Master from the YAML, bring the
+drives up for cyclic work, and leave them safe on exit (disabled, pre-operational, master watch off).
+
+`bridge/session.py` has no reusable "connect" helper (its Session does boot → run in one go), so this
+module holds the commissioning one; the Master's settings come from `bridge.session.master_settings`
+so that `check` compares against exactly what `cdpr run` writes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import struct
+import sys
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from bridge.config import Config
+from bridge.errors import UserError
+from drivers.cia402 import Mode, State
+from drivers.errors import BootError, DriverError, StateError
+from drivers.master import Master
+from drivers.settings import MasterSettings
+
+#: 0x603F error codes worth a name in the one-line refusals (CiA 402 / 301).
+ERROR_CODE_TEXT = {0x0000: "no error", 0x8130: "heartbeat/life guard", 0x8611: "following error",
+                   0x8612: "reference limit", 0x5441: "limit switch", 0x8210: "PDO length"}
+
+
+def node_ranges(nodes: Sequence[int]) -> str:
+    """[1,2,3,5] -> '1-3,5' (compact node lists for one-line messages)."""
+    ns = sorted(nodes)
+    if not ns:
+        return "none"
+    out, start, prev = [], ns[0], ns[0]
+    for n in ns[1:] + [-1]:
+        if n == prev + 1:
+            prev = n
+            continue
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+        start = prev = n
+    return ",".join(out)
+
+
+class WatchBus:
+    """Bus pass-through that notes every heartbeat/boot-up frame of any node id (1..127), so a scan
+    can list nodes that are not in the YAML; the Master's own consumer watches only its nodes."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.bootups: dict[int, int] = {}
+        self.heard: dict[int, int] = {}  # node -> last NMT state byte
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Pass on."""
+        self.inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Pass on, noting heartbeats."""
+        msg = self.inner.recv(timeout)
+        if msg is not None and 0x701 <= msg.arbitration_id <= 0x77F and not msg.is_extended_id and msg.data:
+            node = msg.arbitration_id - 0x700
+            self.heard[node] = msg.data[0] & 0x7F
+            if msg.data[0] == 0:
+                self.bootups[node] = self.bootups.get(node, 0) + 1
+        return msg
+
+    def shutdown(self) -> None:
+        """Shut the wrapped bus down."""
+        self.inner.shutdown()
+
+
+@dataclass
+class Link:
+    """An open bus plus the Master on it; `where` names interface:channel for error messages."""
+
+    cfg: Config
+    bus: WatchBus
+    master: Master
+    interface: str
+    channel: str
+    period_s: float
+
+    @property
+    def where(self) -> str:
+        """'socketcan:can0' — named in every 'no drive answers' error."""
+        return f"{self.interface}:{self.channel}"
+
+
+def commission_settings(cfg: Config, nodes: Sequence[int], extra_nodes: Sequence[int] = ()) -> MasterSettings:
+    """MasterSettings for `nodes` (the same values `cdpr run` writes) plus `extra_nodes` (unknown ids
+    found by a scan: no limits of their own, so the full int32 range)."""
+    from bridge.homing import home_offsets_counts
+    from bridge.session import master_settings
+
+    period = float(cfg.bus["sync_period_ms"]) / 1000.0
+    s = master_settings(cfg, period, home_offsets_counts(cfg))
+    limits = dict(s.soft_limits)
+    for n in extra_nodes:
+        limits[n] = (-2**31, 2**31 - 1)
+    return dataclasses.replace(s, nodes=tuple(nodes) + tuple(extra_nodes), soft_limits=limits)
+
+
+def open_bus(cfg: Config, interface: str | None, channel: str | None) -> tuple[Any, str, str]:
+    """python-can bus from --interface/--channel (default: the YAML's bus section); UserError exit 2."""
+    iface = interface or str(cfg.bus["interface"])
+    chan = channel or str(cfg.bus["channel"])
+    kw: dict[str, Any] = {}
+    if iface != "virtual" and cfg.bus.get("bitrate"):
+        kw["bitrate"] = int(cfg.bus["bitrate"])
+    try:
+        bus = can.Bus(interface=iface, channel=chan, **kw)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        raise UserError(f"--interface {iface} --channel {chan}: cannot open the CAN bus: {exc}", 2) from None
+    return bus, iface, chan
+
+
+@contextmanager
+def link(cfg: Config, interface: str | None, channel: str | None, nodes: Sequence[int],
+         extra_nodes: Sequence[int] = (), release: bool = True) -> Iterator[Link]:
+    """Open the bus and a Master for `nodes`; on exit leave the drives safe (see `leave`) and close.
+    Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text)."""
+    raw, iface, chan = open_bus(cfg, interface, channel)
+    bus = WatchBus(raw)
+    settings = commission_settings(cfg, nodes, extra_nodes)
+    m = Master(bus, settings)
+    lk = Link(cfg, bus, m, iface, chan, settings.sync_period_s)
+    try:
+        try:
+            yield lk
+        except BootError as exc:
+            raise no_answer(lk, exc) from None
+        except DriverError as exc:
+            raise UserError(str(exc), 1) from None
+        finally:
+            if release:
+                leave(lk)
+    finally:
+        m.close()
+        bus.shutdown()
+
+
+def no_answer(lk: Link, exc: BootError) -> UserError:
+    """The one-line error for drives that did not boot: all silent names the bus and what was waited for."""
+    t = lk.master.settings.boot_timeout_s
+    if set(exc.missing) >= set(lk.master.nodes):
+        return UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_ranges(exc.missing)} "
+                         f"within {t:.1f} s after NMT reset communication (check wiring, power, bitrate "
+                         f"{lk.cfg.bus.get('bitrate')} bit/s, node ids)", 1)
+    return UserError(f"on {lk.where}: node(s) {node_ranges(exc.missing)} sent no boot-up within {t:.1f} s "
+                     f"after NMT reset communication (others answered)", 1)
+
+
+def bring_up(lk: Link, *, refuse_faults: bool = True) -> None:
+    """Reset communication, configure (volatile), start SYNC, CSP; refuse drives in FAULT (recovery is
+    explicit: `cdpr commission fault-reset`) unless refuse_faults is False."""
+    m = lk.master
+    m.reset_communication()
+    m.configure(store=False)
+    m.start()
+    if refuse_faults:
+        faulted = [n for n, s in zip(m.nodes, m.cycle.states) if s in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
+        if faulted:
+            raise UserError(f"node(s) {node_ranges(faulted)} in FAULT ({fault_codes(m, faulted)}): "
+                            "run `cdpr commission fault-reset` first", 1)
+    m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
+
+
+def fault_codes(m: Master, nodes: Sequence[int]) -> str:
+    """'node 3: 0x8611 following error, …' from 0x603F (read in parallel; unreadable ones say so)."""
+    trs = m.sdo_batch(uploads=[(n, 0x603F, 0) for n in nodes])
+    parts = []
+    for n, t in zip(nodes, trs):
+        if t.error is not None:
+            parts.append(f"node {n}: 0x603F unreadable")
+            continue
+        code = struct.unpack("<H", t.payload.ljust(2, b"\0")[:2])[0]
+        parts.append(f"node {n}: 0x{code:04X} {ERROR_CODE_TEXT.get(code, 'error')}")
+    return ", ".join(parts)
+
+
+def leave(lk: Link) -> None:
+    """Leave the drives safe when this program ends: disable (switch on disabled), NMT pre-operational,
+    then switch their master-heartbeat watch (0x1016:1) off so they do not fault when our heartbeat
+    stops. Only for commands that started the cycle; best effort (the bus may be gone)."""
+    m = lk.master
+    if not m.cyclic:
+        return
+    try:
+        enabled = [n for n, s in zip(m.nodes, m.cycle.states) if s is not State.SWITCH_ON_DISABLED]
+        if enabled:
+            m.disable_all(enabled, check=False, timeout_s=0.5)
+        m.stop()
+        m.sdo_batch(downloads=[(n, 0x1016, 1, struct.pack("<I", 0)) for n in m.nodes])
+    except (DriverError, StateError, can.CanError) as exc:
+        print(f"cdpr commission: warning: leaving the drives safe failed: {exc}", file=sys.stderr)

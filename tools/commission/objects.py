@@ -1,0 +1,144 @@
+"""`check` and `write`: the drive configuration of the YAML (what `Master.configure` writes) read back
+from every drive and compared object by object; `write` configures, verifies and optionally stores."""
+from __future__ import annotations
+
+import argparse
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from bridge.errors import UserError
+from drivers.errors import SdoTimeoutError
+from drivers.master import Master
+from drivers.pdo import ObjectWrite, config_plan
+from tools.commission.connect import Link, node_ranges
+from tools.commission.table import format_table
+
+#: names of the configured objects (CiA 301 / 402) for the diff table
+OBJECT_NAMES = {0x1005: "SYNC COB-ID", 0x1006: "cycle period (us)", 0x1016: "consumer heartbeat",
+                0x1017: "producer heartbeat (ms)", 0x1018: "identity", 0x1000: "device type",
+                0x60C2: "interpolation period", 0x607D: "software position limit",
+                0x6065: "following error window", 0x6066: "following error timeout (ms)",
+                0x605A: "quick stop option", 0x6098: "homing method", 0x607C: "home offset",
+                0x6099: "homing speeds"}
+
+
+def object_name(index: int, sub: int) -> str:
+    """'TPDO2 mapping', 'RPDO1 communication', or the OBJECT_NAMES entry."""
+    for base, what in ((0x1400, "RPDO{} communication"), (0x1600, "RPDO{} mapping"),
+                       (0x1800, "TPDO{} communication"), (0x1A00, "TPDO{} mapping")):
+        if base <= index < base + 4:
+            return what.format(index - base + 1)
+    return OBJECT_NAMES.get(index, "")
+
+
+def wanted_objects(master: Master, node: int) -> list[ObjectWrite]:
+    """The final value of every object the configuration writes on `node` (the last write wins:
+    a remap's intermediate 'COB-ID invalid' and 'sub0 = 0' steps are not the configured state)."""
+    last: dict[tuple[int, int], ObjectWrite] = {}
+    for w in config_plan(master.settings, node):
+        last.pop((w.index, w.sub), None)
+        last[(w.index, w.sub)] = w
+    return list(last.values())
+
+
+@dataclass
+class Diff:
+    """One object whose drive value differs from the YAML's (or could not be read)."""
+
+    node: int
+    index: int
+    sub: int
+    drive: str
+    wanted: str
+
+    def row(self) -> list[object]:
+        """Cells of the diff table."""
+        return [self.node, f"0x{self.index:04X}:{self.sub}", object_name(self.index, self.sub), self.drive, self.wanted]
+
+
+def _show(v: int, fmt: str) -> str:
+    return f"{v} (0x{v & 0xFFFFFFFF:08X})" if fmt == "I" else str(v)
+
+
+def probe(lk: Link, nodes: Sequence[int]) -> list[int]:
+    """Read 0x1000 from `nodes` in parallel; returns the silent ones; all silent is a one-line UserError."""
+    m = lk.master
+    trs = m.sdo_batch(uploads=[(n, 0x1000, 0) for n in nodes])
+    silent = [t.node for t in trs if isinstance(t.error, SdoTimeoutError)]
+    if nodes and len(silent) == len(nodes):
+        s = m.settings
+        raise UserError(f"no drive answers on {lk.where}: SDO upload of 0x1000 from nodes {node_ranges(silent)} "
+                        f"timed out ({s.sdo_retries + 1} attempts of {s.sdo_timeout_s * 1000:.0f} ms each)", 1)
+    return silent
+
+
+def config_diff(lk: Link, nodes: Sequence[int]) -> tuple[list[Diff], int]:
+    """Read back every configured object (and the expected identity) of `nodes`; (diffs, objects read)."""
+    m = lk.master
+    s = m.settings
+    plans = {n: wanted_objects(m, n) for n in nodes}
+    ident: list[tuple[int, int, str, int]] = []
+    if s.vendor_id is not None:
+        ident.append((0x1018, 1, "I", s.vendor_id))
+    if s.product_code is not None:
+        ident.append((0x1018, 2, "I", s.product_code))
+    keys = [(n, i, k, f, v) for n in nodes for i, k, f, v in ident]
+    keys += [(n, w.index, w.sub, w.fmt, w.value) for n in nodes for w in plans[n]]
+    trs = m.sdo_batch(uploads=[(n, i, k) for n, i, k, _, _ in keys])
+    diffs = []
+    for (n, i, k, fmt, want), t in zip(keys, trs):
+        if t.error is not None:
+            text = getattr(t.error, "text", None) or str(t.error).split(": ", 2)[-1]
+            diffs.append(Diff(n, i, k, f"unreadable: {text}", _show(want, fmt)))
+            continue
+        size = struct.calcsize(fmt)
+        if len(t.payload) < size:
+            diffs.append(Diff(n, i, k, f"{len(t.payload)} bytes: {t.payload.hex()}", _show(want, fmt)))
+            continue
+        got = struct.unpack("<" + fmt, t.payload[:size])[0]
+        if got != want:
+            diffs.append(Diff(n, i, k, _show(got, fmt), _show(want, fmt)))
+    return diffs, len(keys)
+
+
+def print_diff(diffs: list[Diff], count: int, nodes: Sequence[int]) -> None:
+    """The diff table, or one line saying everything matches."""
+    if not diffs:
+        print(f"configuration matches the YAML: {count} objects on {len(nodes)} drive(s) "
+              f"(nodes {node_ranges(nodes)})")
+        return
+    print(format_table(["node", "object", "name", "drive value", "wanted (YAML)"], [d.row() for d in diffs]))
+    print(f"{len(diffs)} of {count} objects differ on node(s) {node_ranges(sorted({d.node for d in diffs}))}; "
+          "`cdpr commission write` sets them")
+
+
+def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
+    """`check`: diff of drive values against the YAML; exit 1 if any differ or a node is silent."""
+    silent = probe(lk, nodes)
+    live = [n for n in nodes if n not in silent]
+    diffs, count = config_diff(lk, live)
+    print_diff(diffs, count, live)
+    if silent:
+        print(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out)")
+    return 1 if diffs or silent else 0
+
+
+def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
+    """`write [--store]`: configure (remap, heartbeats, limits, …), verify by read-back, store if asked."""
+    silent = probe(lk, nodes)
+    if silent:
+        raise UserError(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out); "
+                        "nothing written", 1)
+    rep = lk.master.configure(store=args.store)
+    diffs, count = config_diff(lk, nodes)
+    print_diff(diffs, count, nodes)
+    if diffs:
+        return 1
+    where = ("stored to non-volatile memory (0x1010:1 'save')" if rep.stored
+             else "not stored: volatile until power-off or reset (add --store to keep it)")
+    print(f"wrote {rep.writes} SDO objects in {rep.duration_s * 1e3:.0f} ms, read back and verified; {where}")
+    print("note: the drives now watch the master heartbeat (0x1016); when this program ends they report "
+          "EMCY 0x8130 and fault. `cdpr commission fault-reset` clears it; other commissioning commands "
+          "switch the watch off when they end.")
+    return 0

@@ -1,0 +1,84 @@
+"""`scan`: NMT reset communication, who booted (expected and unexpected node ids), and each node's
+identity 0x1018 (vendor, product, revision, serial) and device type 0x1000 against the YAML."""
+from __future__ import annotations
+
+import argparse
+import struct
+
+from bridge.errors import UserError
+from drivers.errors import BootError
+from drivers.master import Master
+from tools.commission.connect import Link, commission_settings, node_ranges
+from tools.commission.table import format_table, hex32
+
+IDENTITY_OBJECTS = ((0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1018, 3), (0x1018, 4))
+LATE_BOOT_S = 0.2  # after the expected nodes booted, listen this long for unexpected ones
+
+
+def _boot(lk: Link) -> list[int]:
+    """Reset communication on the whole bus and wait for boot-ups; returns the expected nodes missing."""
+    m = lk.master
+    lk.bus.bootups.clear()
+    try:
+        m.reset_communication()
+        missing: list[int] = []
+    except BootError as exc:
+        missing = list(exc.missing)
+    m.wait(lambda: False, LATE_BOOT_S)
+    return missing
+
+
+def _identities(lk: Link, nodes: list[int], extra: list[int]) -> dict[int, list[int | None]]:
+    """0x1000, 0x1018:1-4 of every node in parallel (None where unreadable)."""
+    m2 = Master(lk.bus, commission_settings(lk.cfg, nodes, extra))
+    try:
+        ups = [(n, i, s) for n in nodes + extra for i, s in IDENTITY_OBJECTS]
+        trs = m2.sdo_batch(uploads=ups)
+    finally:
+        m2.close()
+    out: dict[int, list[int | None]] = {n: [] for n in nodes + extra}
+    for t in trs:
+        ok = t.error is None and len(t.payload) >= 1
+        out[t.node].append(struct.unpack("<I", t.payload.ljust(4, b"\0")[:4])[0] if ok else None)
+    return out
+
+
+def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
+    """Print the scan table; exit 1 if an expected node is missing or has the wrong identity."""
+    s = lk.master.settings
+    missing = _boot(lk)
+    booted = [n for n in nodes if n not in missing]
+    extra = sorted(n for n in lk.bus.bootups if n not in lk.cfg.nodes and n != s.master_node_id)
+    if not booted and not extra:
+        raise UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_ranges(nodes)} within "
+                        f"{s.boot_timeout_s:.1f} s after NMT reset communication (check wiring, power, bitrate "
+                        f"{lk.cfg.bus.get('bitrate')} bit/s, node ids)", 1)
+    ids = _identities(lk, booted, extra)
+    rows, bad = [], 0
+    for n in sorted(nodes + extra):
+        if n in missing:
+            rows.append([n, "no", "-", "-", "-", "-", "-", "MISSING: no boot-up"])
+            bad += 1
+            continue
+        dev, ven, prod, rev, ser = ids[n]
+        problems = []
+        if n in extra:
+            problems.append("UNEXPECTED: not a node of the YAML")
+        else:
+            if dev is None or ven is None or prod is None:
+                problems.append("identity unreadable")
+            if dev is not None and s.device_type is not None and dev & 0xFFFF != s.device_type & 0xFFFF:
+                problems.append(f"device type, expected {hex32(s.device_type)}")
+            if ven is not None and s.vendor_id is not None and ven != s.vendor_id:
+                problems.append(f"WRONG vendor, expected {hex32(s.vendor_id)}")
+            if prod is not None and s.product_code is not None and prod != s.product_code:
+                problems.append(f"WRONG product, expected {hex32(s.product_code)}")
+            bad += bool(problems)
+        rows.append([n, "yes", hex32(ven), hex32(prod), hex32(rev), "-" if ser is None else ser, hex32(dev),
+                     "; ".join(problems) or "ok"])
+    print(format_table(["node", "booted", "vendor", "product", "revision", "serial", "device type", "result"], rows))
+    ok = len(nodes) - bad
+    tail = f"; {len(extra)} unexpected node(s) {node_ranges(extra)}" if extra else ""
+    worse = f", {bad} missing or wrong" if bad else ""
+    print(f"{ok} of {len(nodes)} expected drives ok on {lk.where}{worse}{tail}")
+    return 1 if bad else 0
