@@ -229,8 +229,12 @@ class Master:
                     self.clock.idle(wait)
                 else:
                     self._dispatch(msg, self.clock.now())
+                    # drain the burst, servicing the timers (our heartbeat, SDO timeouts) as we go: a long
+                    # SDO burst must not starve the master heartbeat the drives' 0x1016 watches
                     while (msg := self.bus.recv(0.0)) is not None:
-                        self._dispatch(msg, self.clock.now())
+                        now = self.clock.now()
+                        self._dispatch(msg, now)
+                        self._service(now)
 
     # -- SDO -------------------------------------------------------------------------------------
     def _sdo_wait(self, transfers: Sequence[SdoTransfer]) -> None:
