@@ -1,11 +1,18 @@
 """The SYNC cycle (DESIGN §2): path time → pose → IK → limits → allocation → counts → RPDOs/SYNC/TPDOs
 → carriages → rope lengths → warm FK → residual, tensions → safety checks → telemetry.
 
-One thread runs it and owns the bus (through the Master). Timing uses absolute deadlines
-(next = t0 + k·T) on the injected clock: `PerfClock` in the field, a stepped clock in tests. A
-cycle that starts late, overruns its period or misses a TPDO counts as missed. On the first fault
-the path clock ramps the path rate to 0 (all 16 targets decelerate together along the path); a
-faulty carriage is pinned at its actual position and its partner takes the rest of that rope.
+One thread runs it and owns the bus (through the Master). Timing uses deadlines next = t0 + k·T on
+the injected clock: `PerfClock` in the field, a stepped clock in tests. A cycle whose SYNC goes out
+more than T/2 late, that overruns its period, misses a TPDO or finds the drives a period ahead (they
+ran on their own through a host stall) counts as missed; a late SYNC re-bases the schedule (no burst
+of catch-up SYNCs). None of these is a fault by itself: the lag model re-identifies how many periods
+the drives ran (`LagModel.step_after_gap`) and a TPDO that answers the previous SYNC is recognised.
+On the first fault the path clock ramps the path rate to 0 (all 16 targets decelerate together along
+the path); a faulty carriage is pinned at its actual position and its partner takes the rest of it.
+Each cycle computes its targets first and then waits for its deadline, so the SYNC goes out on time
+even when that computation is slow; "work" counts the computation on both sides of the wait.
+Per cycle the nominal targets (pose, IK, allocation at the path clock's grid) come from a table
+computed in blocks, so only the checks, the exchange, FK and the bookkeeping run every cycle.
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from bridge.allocation import AllocationError, Allocator
+from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
 from bridge.safety import SafetyMonitor, faults_from_events
@@ -37,7 +44,60 @@ if TYPE_CHECKING:
 #: causes after which the master cannot command the drives: the drives' own quick stop is the fallback
 BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_error"})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
+MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
+FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
+TABLE_BLOCK = 128                 # nominal targets computed per block
 _NAN2 = np.array([math.nan, math.nan])
+_OE = DriveState.OPERATION_ENABLED
+
+
+class TargetTable:
+    """Nominal targets at the path clock's grid τ_i (i SYNC periods after the start, clamped to the
+    end): pose, rope lengths (IK) and carriage split (allocation), computed TABLE_BLOCK rows at a time.
+    A block that cannot be allocated ends the table: those cycles compute (and refuse) on their own."""
+
+    def __init__(self, trajectory: Trajectory, geom: Geometry, alloc: Allocator, period_s: float) -> None:
+        self.traj = trajectory
+        self.geom = geom
+        self.alloc = alloc
+        self.T = float(period_s)
+        self.duration = float(trajectory.duration)
+        self._start = -1
+        self._tau_last = 0.0        # τ of the row before the current block (same sums as PathClock)
+        self._next_start = 0
+        self.q = self.l = self.s = self.tau = None  # type: ignore[assignment]
+        self.broken_at: int | None = None
+
+    def _fill(self, start: int) -> bool:
+        if start != self._next_start or (self.broken_at is not None and start >= self.broken_at):
+            return False
+        taus = np.empty(TABLE_BLOCK)
+        t = self._tau_last
+        for j in range(TABLE_BLOCK):
+            t += self.T
+            taus[j] = t
+        tt = np.minimum(taus, self.duration)
+        try:
+            q = self.traj.sample(tt)
+            l = inverse_kinematics(self.geom, q)
+            s = self.alloc.allocate(l)
+        except Exception:  # noqa: BLE001 - the cycle computes these rows itself (and trips there)
+            self.broken_at = start
+            return False
+        self.q, self.l, self.s, self.tau = q, l, s, tt
+        self._start = start
+        self._tau_last = float(taus[-1])
+        self._next_start = start + TABLE_BLOCK
+        return True
+
+    def row(self, i: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+        """(τ, q*, l*, s*) of grid row i ≥ 1 (τ_i = i advances of the path clock), or None."""
+        j = i - 1 - self._start
+        if self._start < 0 or not 0 <= j < TABLE_BLOCK:
+            if i < 1 or not self._fill((i - 1) // TABLE_BLOCK * TABLE_BLOCK):
+                return None
+            j = i - 1 - self._start
+        return float(self.tau[j]), self.q[j], self.l[j], self.s[j]
 
 
 class Trajectory(Protocol):
@@ -84,6 +144,7 @@ class CycleRecord:
     sent: list[bool] = field(default_factory=list)            # new targets went out this cycle
     state: list[str] = field(default_factory=list)
     work_s: list[float] = field(default_factory=list)
+    sync_late_s: list[float] = field(default_factory=list)    # SYNC send time − its deadline
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every column as a numpy array."""
@@ -106,6 +167,8 @@ class RunStats:
     ramp_start_cycle: int | None
     rest_cycle: int | None
     pinned_nodes: list[int]
+    drives_ahead_cycles: int = 0     # cycles where the drives had run periods of their own (host stall)
+    stale_tpdos: int = 0             # TPDO1s recognised as answering the previous SYNC
 
 
 class CycleRunner:
@@ -117,7 +180,8 @@ class CycleRunner:
                  hooks: list[Callable[[CycleRunner, int], None]] | None = None,
                  progress: Callable[[int, float, float, float], None] | None = None,
                  stop_request: Callable[[], Fault | None] | None = None,
-                 settle_s: float = 0.15, quick_stop_timeout_s: float = 2.0) -> None:
+                 settle_s: float = 0.15, quick_stop_timeout_s: float = 2.0,
+                 time_origin: float | None = None) -> None:
         self.master = master
         self.geom = geom
         self.alloc = allocator
@@ -142,6 +206,7 @@ class CycleRunner:
         self.col_of_node = {node: j for j, node in enumerate(allocator.nodes)}
         self.amin = float(np.min(safety.limits.carriage_amax_mm_s2))
         self.cycle_index = 0
+        self.sync_count = 0               # the master's SYNC count of this cycle (telemetry's `cycle`)
         self.pinned: dict[int, float] = {}
         self.last_counts: np.ndarray | None = None
         self.last_s: np.ndarray | None = None
@@ -149,6 +214,10 @@ class CycleRunner:
         self.null_offset_until_s = 0.0
         self._prev_sent: np.ndarray | None = None
         self.tau_s = 0.0                  # path time of the last cycle (hooks read it)
+        self.time_origin = time_origin    # clock time of the run's t = 0 (default: the first cycle)
+        self._origin = 0.0
+        self._sample_cls: Any = None
+        self._event_cls: Any = None
         self._pos_reads: dict[int, Any] = {}
         self._tensions: np.ndarray | None = None
 
@@ -225,15 +294,15 @@ class CycleRunner:
     def _event(self, kind: str, text: str, node: int | None, t: float) -> None:
         if self.telemetry is not None:
             from bridge.telemetry import Event as TEvent
-            self.telemetry.log_event(TEvent(time_s=t, cycle=self.cycle_index, node=node, kind=kind, text=text))
+            self.telemetry.log_event(TEvent(time_s=t, cycle=self.sync_count, node=node, kind=kind, text=text))
 
     # -- the loop -----------------------------------------------------------------------------
     def run(self, trajectory: Trajectory, q_start: np.ndarray, *, stop_at_s: float | None = None) -> RunStats:
         """Execute `trajectory` from path time 0 until its end (at rest), a fault's stop, or a controlled
         stop begun at path time `stop_at_s` (not a fault); returns RunStats."""
-        master, alloc, sup, clock, T = self.master, self.alloc, self.sup, self.clock, self.T
+        master, alloc, sup = self.master, self.alloc, self.sup
         rec = CycleRecord()
-        pc = PathClock(period_s=T)
+        pc = PathClock(period_s=self.T)
         res0 = master.last_result
         if res0 is None:
             raise RuntimeError("CycleRunner.run: the master has not run a cycle yet (start and enable first)")
@@ -244,26 +313,74 @@ class CycleRunner:
         self.last_counts = counts
         self.last_s = alloc.counts_to_mm(counts)
         self._q_star = q_prev.copy()
+        table = TargetTable(trajectory, self.geom, alloc, self.T)
+        table.row(1)  # the first block before the first SYNC
+        self.safety.warm_up()
+        self.lag.warm_up()
+        if self.telemetry is not None:  # imported before the cycle, not in it
+            from bridge.telemetry import CycleSample, Event as TEvent
+            self._sample_cls, self._event_cls = CycleSample, TEvent
         sup.go(State.MOVING, "trajectory start")
         gc.freeze()  # start-up objects leave the collector's view: no long gen-2 pauses mid-run
         # (collect beforehand, while the drives are not yet cyclic: a full collection takes > 3 SYNCs)
+        thresholds = gc.get_threshold()
+        # no automatic full collection during the run (one took 33 ms here); young generations stay
+        gc.set_threshold(thresholds[0], thresholds[1], 1 << 30)
         try:
-            return self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s)
+            return self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
         finally:
+            gc.set_threshold(*thresholds)
             gc.unfreeze()
 
+    def _predict(self, res: Any, s_sent: np.ndarray, s_meas: np.ndarray, fresh: np.ndarray,
+                 following: np.ndarray | None) -> tuple[np.ndarray, bool]:
+        """Step the lag model over this SYNC; returns (prediction, drives ran periods of their own).
+
+        A late SYNC (gap > 1.5 T): each carriage keeps the number of free periods its measurement
+        fits. Otherwise a deviation above FREE_RUN_TRIGGER_MM on most moving carriages at once, that
+        one common number of free periods explains, is the simulator's thread stalled between SYNCs;
+        a deviation on a single carriage is left alone (a slip stays visible)."""
+        lag, T = self.lag, self.T
+        m = fresh if following is None else fresh & following
+        amb = res.ambiguous_mask
+        if amb is not None and amb.any():
+            m = m & ~amb
+        gap = res.sync_gap_s
+        if gap > 1.5 * T:
+            s_pred = lag.step_after_gap(s_sent, min(int(gap / T) + 1, 50), s_meas, m)
+            return s_pred, bool(lag.extra_periods.any())
+        saved = (lag.demand, lag.velocity, lag.actual, lag.prev_actual, lag.target, list(lag._queue),
+                 list(lag.history))
+        s_pred = lag.step(s_sent)
+        if not m.any():
+            return s_pred, False
+        dev = np.abs(s_meas - s_pred)
+        if float(np.max(dev[m])) <= FREE_RUN_TRIGGER_MM:
+            return s_pred, False
+        lag.demand, lag.velocity, lag.actual, lag.prev_actual, lag.target, lag._queue, hist = saved
+        lag.history.clear()
+        lag.history.extend(hist)
+        s_alt = lag.step_after_gap(s_sent, 4, s_meas, m, common=True, within_mm=FREE_RUN_TRIGGER_MM)
+        return s_alt, bool(lag.extra_periods.any())
+
     def _loop(self, trajectory: Trajectory, rec: CycleRecord, pc: PathClock, s_meas: np.ndarray,
-              q_prev: np.ndarray, stop_at_s: float | None) -> RunStats:
+              q_prev: np.ndarray, stop_at_s: float | None, table: TargetTable) -> RunStats:
         """The cycle loop proper (see `run`)."""
         master, alloc, sup, clock, T = self.master, self.alloc, self.sup, self.clock, self.T
+        geom, lag, safety, tension = self.geom, self.lag, self.safety, self.tension
+        cpm = alloc.counts_per_mm
+        l0, ca, cb, gain = alloc.l0_mm, alloc.col_a, alloc.col_b, float(PULLEY_GAIN)
+        n = self.n
         q_comp_prev = q_prev.copy()
         l_prev: np.ndarray | None = None
         s_prev: np.ndarray | None = s_meas.copy()
         s_prev2: np.ndarray | None = s_meas.copy()
         counts = self.last_counts
-        cw = np.full(self.n, cia402.CW_ENABLE_OPERATION, dtype=np.int64)
-        fresh = np.ones(self.n, dtype=bool)
-        missed = late = overruns = missing_cycles = 0
+        cw_enable = np.full(n, cia402.CW_ENABLE_OPERATION, dtype=np.int64)
+        cw = cw_enable
+        fresh = np.ones(n, dtype=bool)
+        expect_all = np.ones(n, dtype=bool)
+        missed = late = overruns = missing_cycles = ahead = stale = 0
         trip_cycle: int | None = None
         ramp_start: int | None = None
         rest_cycle: int | None = None
@@ -271,44 +388,59 @@ class CycleRunner:
         hold_left: int | None = None
         qs_left = self.qs_timeout_cycles
         duration = float(trajectory.duration)
+        path_i = 0
         t0 = clock.now()
+        origin = t0 if self.time_origin is None else float(self.time_origin)
+        self._origin = origin
         k = 0
         while True:
             self.cycle_index = k
+            self.sync_count = master.cycle.cycle + 1   # the SYNC count this cycle's SYNC will have
             self.tau_s = pc.tau_s
             deadline = t0 + k * T
-            now = clock.now()
-            if now < deadline:
-                clock.sleep(deadline - now)
-            elif now - deadline > 0.5 * T:
-                late += 1
-            t_start = max(now, deadline)
+            t_begin = clock.now()             # the targets are computed before the deadline (slack time):
+            t_start = max(t_begin, deadline)  # a stall there delays no SYNC; t_start = when it goes out
+            t_rel = t_start - origin
             for hook in self.hooks:
                 hook(self, k)
             if self.stop_request is not None and not sup.faults:
                 req = self.stop_request()
                 if req is not None:
-                    self._trip(Fault(req.cause, req.detail, cycle=k, time_s=t_start - t0), s_meas, pc, s_prev)
+                    self._trip(Fault(req.cause, req.detail, cycle=k, time_s=t_rel), s_meas, pc, s_prev)
                     trip_cycle = k
             # 1. path time and targets
-            stopping = sup.state is State.STOPPING
             new_targets = False
             if qs_mode:
-                cw = np.full(self.n, cia402.CW_QUICK_STOP, dtype=np.int64)
+                cw = np.full(n, cia402.CW_QUICK_STOP, dtype=np.int64)
                 tau = pc.tau_s
             elif hold_left is None:
-                tau = pc.advance() if not pc.at_rest else pc.tau_s
+                row = None
+                if not pc.at_rest:
+                    if not pc.stopping:
+                        path_i += 1
+                        row = table.row(path_i)
+                    tau = pc.advance()
+                else:
+                    tau = pc.tau_s
                 tau = min(tau, duration)
-                q_star = trajectory.sample(tau)[0]
-                l_star = inverse_kinematics(self.geom, q_star)
+                q_star = self._q_star
                 try:
-                    s_star = self._blend(alloc.allocate(l_star), tau)
-                    s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
-                    fault = self.safety.check_targets(l_star, l_prev, s_star, s_prev, s_prev2, k, t_start - t0,
-                                                      skip=list(self.pinned) + [int(self.partner[j]) for j in self.pinned])
+                    if row is not None and row[0] == tau:
+                        _, q_star, l_star, s_star = row
+                    else:
+                        q_star = trajectory.sample(tau)[0]
+                        l_star = inverse_kinematics(geom, q_star)
+                        s_star = alloc.allocate(l_star)
+                    s_star = self._blend(s_star, tau)
+                    if self.pinned:
+                        s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
+                        skip = list(self.pinned) + [int(self.partner[j]) for j in self.pinned]
+                    else:
+                        skip = None
+                    fault = safety.check_targets(l_star, l_prev, s_star, s_prev, s_prev2, k, t_rel, skip=skip)
                     if fault is None:
-                        c_new = alloc.mm_to_counts(s_star)
-                        counts = c_new
+                        # check_targets has verified finite values within travel: the encode is exact
+                        counts = np.rint(s_star * cpm).astype(np.int64)
                         new_targets = True
                     else:
                         self._trip(fault, s_meas, pc, s_prev)
@@ -316,67 +448,96 @@ class CycleRunner:
                 except AllocationError as exc:  # includes ScalingError: no frame with that target
                     cause = "scaling" if type(exc).__name__ == "ScalingError" else "allocation"
                     self._trip(Fault(cause, str(exc), node=getattr(exc, "node", None), cycle=k,
-                                     time_s=t_start - t0), s_meas, pc, s_prev)
+                                     time_s=t_rel), s_meas, pc, s_prev)
                     trip_cycle = k if trip_cycle is None else trip_cycle
                 if new_targets:
                     l_prev = l_star
                     s_prev2, s_prev = s_prev, s_star
                 self._q_star = q_star
-            # 2. the exchange
+            # 2. the exchange, at the deadline
+            now = clock.now()
+            if now < deadline:
+                clock.sleep(deadline - now)
+            t_start = max(now, deadline)
+            t_rel = t_start - origin
+            pre_work = now - t_begin
             try:
                 res = master.exchange(cw, counts, t_start)
             except TargetError as exc:
-                self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_start - t0), s_meas, pc, s_prev)
+                self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_rel), s_meas, pc, s_prev)
                 trip_cycle = k if trip_cycle is None else trip_cycle
                 res = master.exchange(cw, self.last_counts, t_start)
                 counts = self.last_counts
             self.last_counts = counts
-            s_sent = counts / alloc.counts_per_mm
+            s_sent = counts / cpm
             self._prev_sent = self.last_s
             self.last_s = s_sent
+            sync_late = res.sync_s - deadline
+            if sync_late > 0.5 * T:
+                late += 1
+                t0 += sync_late  # re-base: the next SYNC one period after this one, no catch-up burst
             # 3. feedback
             fresh = ~res.missing_mask
             if not res.all_in:
                 missing_cycles += 1
-            s_meas = alloc.counts_to_mm(res.positions.astype(np.int64))
-            not_following = np.array([st is not DriveState.OPERATION_ENABLED for st in res.states])
-            s_pred = self.lag.step(s_sent)
-            if not_following.any():
-                self.lag.freeze(s_meas, not_following & fresh)
-                s_pred = self.lag.actual
-            if t_start - deadline > 0.5 * T or (k > 0 and rec.work_s and rec.work_s[-1] > T):
-                # a late SYNC: the drives have extrapolated on their own, the model re-anchors on the
-                # measurement (no slip detection in this one cycle)
-                v_sent = (s_sent - (s_sent if self._prev_sent is None else self._prev_sent)) / T
-                self.lag.resync(s_meas, s_sent, v_sent, fresh & ~not_following)
-                s_pred = self.lag.actual.copy()
+            s_meas = res.positions / cpm
+            states = res.states
+            following = None
+            if not all(st is _OE for st in states):
+                following = np.array([st is _OE for st in states])
+            s_pred, drives_ahead = self._predict(res, s_sent, s_meas, fresh, following)
+            if drives_ahead:
+                ahead += 1
+            amb = res.ambiguous_mask
+            if amb is not None and amb.any():
+                for j in np.flatnonzero(amb & fresh):
+                    # the only TPDO1 of a node that owed some: does it answer an earlier SYNC?
+                    behind = lag.cycles_behind(int(j), float(s_meas[j]))
+                    if behind:
+                        fresh[j] = False
+                        stale += 1
+                        master.cycle.reclassify_stale(int(j), t_start, behind)
+            if following is not None:
+                not_following = ~following
+                lag.freeze(s_meas, not_following & fresh)
+                s_pred = lag.actual
             if not fresh.all():  # a missing TPDO: the model's estimate stands in for the stale value
                 s_meas = np.where(fresh, s_meas, s_pred)
-            l_meas = alloc.lengths_from_carriages(s_meas)
-            fk = forward_kinematics(self.geom, l_meas, q_prev)
-            q_act = fk.pose if np.all(np.isfinite(fk.pose)) else q_prev
-            l_comp = alloc.lengths_from_carriages(s_meas + np.where(not_following, 0.0, s_sent - s_pred))
-            fkc = forward_kinematics(self.geom, l_comp, q_comp_prev)
-            q_comp_prev = fkc.pose if np.all(np.isfinite(fkc.pose)) else q_comp_prev
+            l_meas = l0 + gain * (s_meas[ca] + s_meas[cb])     # l = l0 + K·s
+            fk = forward_kinematics(geom, l_meas, q_prev)
+            q_act = fk.pose if math.isfinite(float(fk.pose.sum())) else q_prev
+            comp = s_sent - s_pred
+            if following is not None:
+                comp = np.where(following, comp, 0.0)
+            sc = s_meas + comp
+            l_comp = l0 + gain * (sc[ca] + sc[cb])
+            fkc = forward_kinematics(geom, l_comp, q_comp_prev)
+            q_comp_prev = fkc.pose if math.isfinite(float(fkc.pose.sum())) else q_comp_prev
             q_prev = q_act
-            margin = self.tension.margin(q_act) if self.tension is not None else math.nan
+            margin = math.nan
             tens_mm = _NAN2
             self._tensions = None
-            if self.tension is not None and k % TELEMETRY_TENSION_EVERY == 0:
-                feas = self.tension.check(q_act)
-                if feas.feasible:
-                    self._tensions = feas.tensions_n[0]
-                    tens_mm = np.array([feas.tensions_n.min(), feas.tensions_n.max()])
+            if tension is not None:
+                if k % TELEMETRY_TENSION_EVERY == 0:
+                    feas = tension.check(q_act)
+                    margin = feas.margin_n
+                    if feas.feasible:
+                        self._tensions = feas.tensions_n[0]
+                        tens_mm = np.array([feas.tensions_n.min(), feas.tensions_n.max()])
+                elif k % MARGIN_EVERY == 0 or sup.faults:
+                    margin = tension.margin(q_act)
             # 4. safety
-            t_rel = t_start - t0
-            faults = faults_from_events(res.events, k, t_rel)
-            expect = np.ones(self.n, dtype=bool)
-            for j in self.pinned:
-                expect[j] = False
-            if qs_mode:
-                expect[:] = False
-            faults += self.safety.check_feedback(res.states, res.statuswords, fresh, s_meas, s_pred,
-                                                 fkc.residual_mm, expect, k, t_rel)
+            faults = faults_from_events(res.events, k, t_rel) if res.events else []
+            if self.pinned or qs_mode:
+                expect = expect_all.copy()
+                for j in self.pinned:
+                    expect[j] = False
+                if qs_mode:
+                    expect[:] = False
+            else:
+                expect = expect_all
+            faults += safety.check_feedback(states, res.statuswords, fresh, s_meas, s_pred,
+                                            fkc.residual_mm, expect, k, t_rel)
             for f in faults:
                 first = self._trip(f, s_meas, pc, s_prev)
                 if first:
@@ -387,12 +548,14 @@ class CycleRunner:
             if sup.faults and ramp_start is None and (pc.stopping or qs_mode):
                 ramp_start = k + 1
             # 5. telemetry (enqueue only) and the record
-            work = clock.now() - t_start
+            work = clock.now() - t_start + pre_work
             if work > T:
                 overruns += 1
-            if (work > T) or (not res.all_in) or (t_start - deadline > 0.5 * T):
+            if work > T or not res.all_in or sync_late > 0.5 * T or drives_ahead:
                 missed += 1
-            self._log(k, t_rel, res, q_act, s_meas, s_sent, l_meas, fk.residual_mm, work)
+            if self.telemetry is not None:
+                self.sync_count = res.cycle
+                self._log(res.cycle, t_rel, res, q_act, s_meas, s_sent, l_meas, fk.residual_mm, work)
             rec.time_s.append(t_rel)
             rec.tau_s.append(pc.tau_s)
             rec.rate.append(pc.rate)
@@ -404,11 +567,15 @@ class CycleRunner:
             rec.residual_comp_mm.append(fkc.residual_mm)
             rec.margin_n.append(margin)
             rec.tension_n.append(tens_mm)
-            rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
-            rec.controlwords.append(cw.copy())
+            if fresh.all():
+                rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred))))
+            else:
+                rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
+            rec.controlwords.append(cw)
             rec.sent.append(new_targets)
             rec.state.append(sup.state.value)
             rec.work_s.append(work)
+            rec.sync_late_s.append(sync_late)
             if self.progress is not None:
                 self.progress(k, pc.tau_s, duration, t_rel)
             k += 1
@@ -416,7 +583,7 @@ class CycleRunner:
             if qs_mode:
                 qs_left -= 1
                 done = all(st in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT, DriveState.SWITCH_ON_DISABLED)
-                           for st in res.states) and bool(res.all_in)
+                           for st in states) and bool(res.all_in)
                 if done or qs_left <= 0:
                     rest_cycle = k
                     break
@@ -439,7 +606,8 @@ class CycleRunner:
         return RunStats(cycles=k, missed_cycles=missed, late_starts=late, overruns=overruns,
                         missing_tpdo_cycles=missing_cycles, reason=sup.reason, quick_stop_fallback=qs_mode,
                         record=rec, trip_cycle=trip_cycle, ramp_start_cycle=ramp_start, rest_cycle=rest_cycle,
-                        pinned_nodes=[alloc.nodes[j] for j in sorted(self.pinned)])
+                        pinned_nodes=[alloc.nodes[j] for j in sorted(self.pinned)],
+                        drives_ahead_cycles=ahead, stale_tpdos=stale)
 
     def _trip(self, fault: Fault, s_meas: np.ndarray, pc: PathClock, s_prev: np.ndarray | None) -> bool:
         """Record a fault; on the first one start the synchronised ramp-down; pin a faulty node."""
@@ -464,19 +632,21 @@ class CycleRunner:
 
     def _log(self, k: int, t: float, res: Any, q: np.ndarray, s_meas: np.ndarray, s_sent: np.ndarray,
              l_meas: np.ndarray, residual: float, work: float) -> None:
+        """Enqueue this cycle's sample and its bus events, on the `cycle` timeline as the master's SYNC
+        count `k` (what replay counts in the CAN log) and stamped on the run's time base."""
+        TEvent = self._event_cls
         tel = self.telemetry
-        if tel is None:
-            return
-        from bridge.telemetry import CycleSample, Event as TEvent
-        tensions = self._tensions
-        fe = None
-        if k % 10 == 0:
-            fe = res.following_errors / self.alloc.counts_per_mm
-        for ev in res.events:
-            tel.log_event(TEvent.from_bus_event(ev, k))
-        tel.log_cycle(CycleSample(
-            cycle=k, time_s=t, pose=q.copy(), pose_target=np.array(self._q_star, dtype=float),
-            lengths=l_meas, lengths_target=self.alloc.lengths_from_carriages(s_sent), positions_mm=s_meas,
-            targets_mm=s_sent, tensions=tensions, following_error_mm=fe,
+        alloc = self.alloc
+        fe = res.following_errors / self.alloc.counts_per_mm if self.cycle_index % 10 == 0 else None
+        if res.events:
+            origin = self._origin
+            for ev in res.events:
+                e = TEvent.from_bus_event(ev, k)
+                e.time_s = float(ev.time_s) - origin
+                tel.log_event(e)
+        tel.log_cycle(self._sample_cls(
+            cycle=k, time_s=t, pose=q, pose_target=self._q_star, lengths=l_meas,
+            lengths_target=alloc.l0_mm + PULLEY_GAIN * (s_sent[alloc.col_a] + s_sent[alloc.col_b]), positions_mm=s_meas,
+            targets_mm=s_sent, tensions=self._tensions, following_error_mm=fe,
             drive_states=res.statuswords.tolist(), bus_load=self.bus_load, cycle_time_s=work,
             fk_residual_mm=residual))

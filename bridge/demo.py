@@ -87,16 +87,31 @@ class LockstepBus:
 
 class FlakyBus:
     """Bus wrapper whose sends fail (can.CanOperationError) while `failing` is set: the
-    'CAN send failure' trigger of DESIGN §8 (transmit queue full / bus-off on a real interface)."""
+    'CAN send failure' trigger of DESIGN §8 (transmit queue full / bus-off on a real interface).
 
-    def __init__(self, inner: Any) -> None:
+    With an `owner` (an object with an `inner` bus, e.g. the LoggedBus) it puts itself into the
+    owner's chain only while failing, so a healthy run pays nothing for it."""
+
+    def __init__(self, inner: Any, owner: Any = None) -> None:
         self.inner = inner
-        self.failing = False
+        self._failing = False
         self.refused = 0
+        self.owner = owner
+
+    @property
+    def failing(self) -> bool:
+        """True while sends are refused."""
+        return self._failing
+
+    @failing.setter
+    def failing(self, value: bool) -> None:
+        self._failing = bool(value)
+        if self.owner is not None:
+            self.owner.inner = self if self._failing else self.inner
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Refuse while failing, else pass on."""
-        if self.failing:
+        if self._failing:
             self.refused += 1
             raise can.CanOperationError("transmit buffer full (injected)")
         self.inner.send(msg, timeout)
@@ -156,8 +171,8 @@ class SimRig:
             self.clock = PerfClock()
             self.net = SimNetwork(self.sim_bus, params, boot=False)
             base = self.master_bus
-        self.flaky = FlakyBus(base)
-        self.bus = LoggedBus(self.flaky, can_log)  # type: ignore[arg-type]
+        self.bus = LoggedBus(base, can_log)  # type: ignore[arg-type]
+        self.flaky = FlakyBus(base, owner=self.bus)
         self._started = False
 
     def start(self) -> None:
@@ -165,9 +180,9 @@ class SimRig:
         if self._started:
             return
         self._started = True
+        self.net.boot()  # before the simulator thread: its timers must never see a drive half booted
         if self.mode == "threaded":
             self.net.start()
-        self.net.boot()
 
     def other_bus(self) -> can.BusABC:
         """A further bus object on the rig's channel (a second master, a sniffer)."""

@@ -20,12 +20,13 @@ import numpy as np
 from bridge.allocation import allocator_for
 from bridge.canlog import CanRecord, LogStats, read_log
 from bridge.config import Config
-from bridge.telemetry import CycleColumns, Event, SceneGeometry, SinkSpec, TelemetryWriter, statusword_state
+from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, statusword_state
 from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO2_MAP, frame_bits
 from drivers.protocol import (EMCY_BASE, HEARTBEAT_BASE, RPDO_BASES, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID,
                               TPDO_BASES, abort_text, emcy_text)
 from kinematics.forward import forward_kinematics_batch, forward_kinematics_cold
 from kinematics.geometry import Geometry
+from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
 
 OBJ_CONTROLWORD, OBJ_STATUSWORD, OBJ_POSITION = 0x6040, 0x6041, 0x6064
 OBJ_TARGET, OBJ_FOLLOWING_ERROR, OBJ_TORQUE = 0x607A, 0x60F4, 0x6077
@@ -36,6 +37,10 @@ NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81
                 0x82: "reset communication"}
 _FMT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I", (32, True): "i",
         (64, False): "Q", (64, True): "q"}
+#: unanswered SYNCs remembered per drive, as drivers.cycle.OWED_MAX (older answers count as lost)
+OWED_MAX = 4
+#: tensions are computed on every 10th cycle, as the live cycle sends them (bridge.cycle)
+TENSION_EVERY = 10
 # frame kinds in the dispatch table
 _K_SYNC, _K_NMT, _K_EMCY, _K_PDO, _K_SDO_RX, _K_SDO_TX, _K_HB, _K_OTHER = range(8)
 # what a mapped PDO field writes
@@ -53,6 +58,8 @@ class DriveStats:
     tpdo2: int = 0
     rpdo: int = 0
     missing_tpdo1: int = 0
+    late_tpdo1: int = 0          # answers to an earlier, unanswered SYNC (not used for their window)
+    duplicate_tpdo1: int = 0     # a second TPDO1 in one SYNC window with none owed: dropped
     emcy: int = 0
     heartbeats: int = 0
     nmt_state: str = "-"
@@ -76,6 +83,7 @@ class ReplayResult:
     events: int = 0
     fk_not_converged: int = 0
     fk_max_residual_mm: float = float("nan")
+    cycles_before_positions: int = 0
     drives: dict[int, DriveStats] = field(default_factory=dict)
     rrd: Path | None = None
     elapsed_s: float = 0.0
@@ -93,8 +101,13 @@ class ReplayResult:
         if self.undecodable:
             parts.append("undecodable frames skipped: " + ", ".join(f"{r} {n}" for r, n in sorted(self.undecodable.items())))
         parts.append(self.log.summary())
+        if self.cycles_before_positions:
+            parts.append(f"{self.cycles_before_positions} SYNC cycles before every drive had reported a "
+                         f"position: no pose, not written")
         if self.fk_not_converged:
             parts.append(f"FK did not converge on {self.fk_not_converged} cycles")
+        if np.isfinite(self.fk_max_residual_mm):
+            parts.append(f"FK residual max {self.fk_max_residual_mm:.4f} mm")
         if self.elapsed_s > 0 and self.log_duration_s > 0:
             parts.append(f"{self.log_duration_s:.1f} s of log in {self.elapsed_s:.2f} s "
                          f"({self.log_duration_s / self.elapsed_s:.0f}x real time)")
@@ -144,8 +157,10 @@ class _Layout:
 class LogReplayer:
     """Decodes one CAN log against a robot config into per-cycle columns, events and statistics."""
 
-    def __init__(self, cfg: Config, *, first_cycle: int = 1) -> None:
+    def __init__(self, cfg: Config, *, first_cycle: int = 1, tension_every: int = TENSION_EVERY) -> None:
         self.cfg = cfg
+        self.tension_every = int(tension_every)
+        self.cycles_before_positions = 0
         self.nodes = list(cfg.nodes)
         self.col = {n: j for j, n in enumerate(self.nodes)}
         self.alloc = allocator_for(cfg)
@@ -192,6 +207,9 @@ class LogReplayer:
         got_pos = [False] * n
         ferr_seen = False
         have_pos = [False] * n
+        self._complete: list[bool] = []   # per cycle: every drive has reported a position by then
+        owed = [0] * n                    # per drive: SYNCs left without a TPDO1 (answers still owed)
+        held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]] = {}   # late TPDO1s of this window
         cyc_t: list[float] = []
         cyc_pos: list[list[int]] = []
         cyc_tgt: list[list[int]] = []
@@ -246,6 +264,20 @@ class LogReplayer:
                     continue
                 bits += 47 + 8 * len(data)
                 decoded += 1
+                if label == "tpdo1":
+                    if got_pos[j]:
+                        # a second TPDO1 since the SYNC: dropped, as the master does
+                        if lo <= t <= hi:
+                            pdo_counts[j]["tpdo1 duplicate"] += 1
+                        continue
+                    if owed[j]:
+                        # the late answer to an earlier SYNC this node left unanswered (the master's
+                        # convention, drivers.cycle): the next one is this cycle's
+                        owed[j] -= 1
+                        held[j] = (codec, fields, data)
+                        if lo <= t <= hi:
+                            pdo_counts[j]["tpdo1 late"] += 1
+                        continue
                 for f, v in zip(fields, codec.unpack(data)):
                     if f == _F_POS:
                         pos[j] = v
@@ -280,6 +312,7 @@ class LogReplayer:
                     continue
                 decoded += 1
                 if in_cycle:
+                    self._settle_owed(owed, held, got_pos, have_pos, pos)
                     self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
                                 missing if cyc_in_window else None, have_pos)
                 cyc_in_window = lo <= t <= hi
@@ -338,6 +371,7 @@ class LogReplayer:
             else:
                 decoded += 1
         if in_cycle:
+            self._settle_owed(owed, held, got_pos, have_pos, pos)
             self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
                         missing if cyc_in_window else None, have_pos)
         res.frames, res.decoded, res.undecodable, res.cycles = frames, decoded, undecodable, len(cyc_t)
@@ -347,6 +381,8 @@ class LogReplayer:
             stats[node].missing_tpdo1 = missing[j]
             stats[node].tpdo1 = pdo_counts[j]["tpdo1"]
             stats[node].tpdo2 = pdo_counts[j]["tpdo2"]
+            stats[node].duplicate_tpdo1 = pdo_counts[j]["tpdo1 duplicate"]
+            stats[node].late_tpdo1 = pdo_counts[j]["tpdo1 late"]
             stats[node].rpdo = pdo_counts[j]["rpdo"]
             stats[node].state = last_state[j] or "-"
         res.drives = stats
@@ -355,11 +391,30 @@ class LogReplayer:
         res.cycles_written = len(cols)
         return cols, events, res
 
+    @staticmethod
+    def _settle_owed(owed: list[int], held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]],
+                     got_pos: list[bool], have_pos: list[bool], pos: list[int]) -> None:
+        """End of a SYNC window, as `drivers.cycle.CyclicExchange` does it: a drive that sent only late
+        answers gets the last one as this cycle's position (the master flags it ambiguous); a drive
+        that sent nothing owes one more answer (up to OWED_MAX)."""
+        for j, (codec, fields, data) in held.items():
+            if not got_pos[j]:
+                for f, v in zip(fields, codec.unpack(data)):
+                    if f == _F_POS:
+                        pos[j] = v
+                        got_pos[j] = have_pos[j] = True
+                owed[j] = 0
+        held.clear()
+        for j, ok in enumerate(got_pos):
+            if not ok and have_pos[j] and owed[j] < OWED_MAX:
+                owed[j] += 1
+
     def _close(self, cyc_pos: list[list[int]], cyc_sw: list[list[int]], cyc_ferr: list[list[int] | None],
                cyc_bits: list[int], pos: list[int], sw: list[int], ferr: list[int], ferr_seen: bool, bits: int,
                got_pos: list[bool], missing: list[int] | None, have_pos: list[bool]) -> None:
         """End a cycle: snapshot what the drives reported since its SYNC (last value if missing)."""
         cyc_pos.append(pos.copy())
+        self._complete.append(all(have_pos))
         cyc_sw.append(sw.copy())
         cyc_ferr.append(ferr.copy() if ferr_seen else None)
         cyc_bits.append(bits)
@@ -394,6 +449,10 @@ class LogReplayer:
         """Counts → mm → lengths → FK, for the cycles inside the window."""
         t = np.asarray(cyc_t, dtype=np.float64)
         keep = np.ones(t.shape, dtype=bool)
+        complete = np.asarray(self._complete, dtype=bool)
+        if complete.any():   # SYNCs before every drive has reported a position have no pose: skipped
+            keep[:int(np.argmax(complete))] = False
+        self.cycles_before_positions = int(np.argmax(complete)) if complete.any() else 0
         if t_from is not None:
             keep &= t >= t_from
         if t_to is not None:
@@ -413,6 +472,7 @@ class LogReplayer:
         if m:
             self.fk_not_converged = int((~ok).sum())
             self.fk_max_residual = float(np.nanmax(resid)) if np.isfinite(resid).any() else float("nan")
+        tensions = self._tensions(cycle, pose)
         sw = np.asarray(cyc_sw, dtype=np.int64).reshape(-1, n_d)[idx]
         states = np.empty(sw.shape, dtype=object)
         for v in np.unique(sw):
@@ -442,12 +502,32 @@ class LogReplayer:
                     st.max_abs_following_error_mm = float(np.nanmax(np.abs(col)))
         return CycleColumns(cycle=cycle, time_s=t[idx], pose=pose, pose_target=pose_t, lengths=lengths,
                             lengths_target=lengths_t, positions_mm=s, targets_mm=s_t,
-                            following_error_mm=fe if have_fe else None, drive_states=states,
+                            tensions=tensions, following_error_mm=fe if have_fe else None, drive_states=states,
                             bus_load=load, cycle_time_s=cycle_time, fk_residual_mm=resid)
 
+    def _tensions(self, cycle: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
+        """Tension vectors (N) as the live cycle computes them (max-margin model, first load vertex),
+        on every `tension_every`-th cycle whose pose is known and feasible; NaN rows elsewhere."""
+        if self.tension_every <= 0 or cycle.size == 0:
+            return None
+        rows = np.flatnonzero((cycle % self.tension_every == 0) & np.isfinite(pose).all(axis=1))
+        if rows.size == 0:
+            return None
+        geom = Geometry.from_dict(self.cfg.geometry)
+        check = TensionCheck(geom, gated_load_set(load_sets(geom, self.cfg.loads)),
+                             TensionLimits.from_dict(self.cfg.tension))
+        out = np.full((cycle.size, self.alloc.K.shape[0]), np.nan)
+        for r in rows:
+            feas = check.check(pose[r])
+            if feas.feasible:
+                out[r] = feas.tensions_n[0]
+        return out
+
     def _fk(self, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Batched FK, first good row cold-started, every later row warm; rows with impossible
-        lengths (≤ 0 or not finite, e.g. from a corrupt frame) get NaN and count as not converged."""
+        """Batched FK, first good row cold-started, every later row warm-started from the row before
+        (the live cycle's chain); converged = the step fell below xtol (the residual is reported on
+        its own: in motion the drives' lag makes it 0.1–0.6 mm). Rows with impossible lengths
+        (≤ 0 or not finite, e.g. from a corrupt frame) get NaN and count as not converged."""
         n = lengths.shape[0]
         pose = np.full((n, 6), np.nan)
         resid = np.full(n, np.nan)
@@ -457,8 +537,7 @@ class LogReplayer:
             return pose, resid, ok
         geom = Geometry.from_dict(self.cfg.geometry)
         first = forward_kinematics_cold(geom, lengths[good[0]], workspace=self.cfg.workspace)
-        batch = forward_kinematics_batch(geom, lengths[good], first.pose,
-                                         residual_tol_mm=float(self.cfg.fk.get("residual_converged_mm", 0.01)))
+        batch = forward_kinematics_batch(geom, lengths[good], first.pose, residual_tol_mm=1e6)
         pose[good], resid[good], ok[good] = batch.pose, batch.residual_mm, batch.converged
         return pose, resid, ok
 
@@ -488,11 +567,11 @@ def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, 
     res.log = log_stats
     res.fk_not_converged = replayer.fk_not_converged
     res.fk_max_residual_mm = replayer.fk_max_residual
+    res.cycles_before_positions = replayer.cycles_before_positions
     if write and sinks is not None and sinks.enabled and res.decoded:
         info = {"source_log": str(path), "config_hash": cfg.sha256, "config": str(cfg.path), "replayed": True}
         info.update(meta or {})
-        writer = TelemetryWriter(SceneGeometry.from_config(cfg), sinks, node_ids=cfg.nodes, meta=info,
-                                 tension_range_n=(float(cfg.tension["min_n"]), float(cfg.tension["max_n"])))
+        writer = TelemetryWriter.for_config(cfg, sinks, meta=info)
         try:
             writer.write_columns(cols, events)
         finally:
@@ -503,9 +582,10 @@ def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, 
 
 def iter_summary(res: ReplayResult) -> Iterator[str]:
     """Lines of the per-drive statistics table for `--summary`."""
-    yield (f"{'node':>4} {'TPDO1':>7} {'missing':>7} {'TPDO2':>6} {'RPDO':>7} {'EMCY':>5} {'HB':>5} "
+    yield (f"{'node':>4} {'TPDO1':>7} {'missing':>7} {'late':>4} {'dup':>4} {'TPDO2':>6} {'RPDO':>7} {'EMCY':>5} {'HB':>5} "
            f"{'NMT':>15} {'402 state':>22} {'trans':>5} {'pos min mm':>11} {'pos max mm':>11} {'|ferr| max mm':>13}")
     for node, d in sorted(res.drives.items()):
-        yield (f"{node:>4} {d.tpdo1:>7} {d.missing_tpdo1:>7} {d.tpdo2:>6} {d.rpdo:>7} {d.emcy:>5} {d.heartbeats:>5} "
+        yield (f"{node:>4} {d.tpdo1:>7} {d.missing_tpdo1:>7} {d.late_tpdo1:>4} {d.duplicate_tpdo1:>4} {d.tpdo2:>6} {d.rpdo:>7} "
+               f"{d.emcy:>5} {d.heartbeats:>5} "
                f"{d.nmt_state:>15} {d.state:>22} {d.transitions:>5} {d.pos_min_mm:>11.3f} {d.pos_max_mm:>11.3f} "
                f"{d.max_abs_following_error_mm:>13.4f}")

@@ -286,6 +286,7 @@ class Session:
         self.runner: CycleRunner | None = None
         self._signal: int | None = None
         self.load: Any = None
+        self._origin = 0.0
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -355,12 +356,16 @@ class Session:
             clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction, hooks=self.hooks,
             progress=self.progress, stop_request=self._stop_request)
         gc.collect()
+        self._origin = self.clock.now()    # the run's t = 0: just before the first frame
+        self.runner.time_origin = self._origin
+        unsub = m.events.subscribe(self._to_telemetry)
         try:
             m.reset_communication()
             self._check_signal("boot")
             self.sup.go(State.PREOP, "drives booted")
             rep = m.configure()
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
+            self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             self._check_signal("configure")
             # 3. operational, CSP, enable, home
             m.start()
@@ -368,15 +373,19 @@ class Session:
             self.sup.go(State.READY, "operational, CSP")
             m.enable_all()
             self.sup.go(State.ENABLED, "all drives enabled")
+            self._note("INFO", "all drives operation enabled (CSP)")
             self._check_signal("enable")
             if not self.assume_homed:
                 hr = m.home_all()
                 self.log(f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
+                self._note("INFO", f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
             self._check_signal("homing")
             m.run_hold(3)
         except DriverError as exc:
             self.sup.trip(Fault("start_up", str(exc)))
+            self._note("FAULT", f"start-up failed: {exc}")
             self._shutdown(None)
+            unsub()
             raise UserError(f"start-up failed: {exc}", 1) from None
         # 4. pose from the encoders (cold FK), ramp to the start, pre-flight the ramp
         res = m.last_result
@@ -410,9 +419,15 @@ class Session:
         # 5. run
         runner = self.runner
         runner.set_split_blend(offset, ramp.duration)
-        stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
+        self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
+        unsub()  # during the run the cycle logs the bus events with their cycle
+        try:
+            stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
+        finally:
+            unsub = m.events.subscribe(self._to_telemetry)
         # 6. stop, disable, report
         self._shutdown(stats)
+        unsub()
         summary = self._summary(stats, chain, pre)
         reason = self.sup.reason
         if reason is None:
@@ -422,6 +437,26 @@ class Session:
         else:
             code = EXIT_FAULT
         return SessionResult(code, reason, stats, summary, pre, ramp.duration, cfg=cfg)
+
+    def _to_telemetry(self, ev: Any) -> None:
+        """A bus event outside the run (boot-ups, NMT, 402 transitions, homing): to the telemetry
+        `events`, stamped on the run's time base (seconds since the first frame of the session)."""
+        if self.telemetry is None:
+            return
+        from bridge.telemetry import Event as TEvent
+
+        e = TEvent.from_bus_event(ev, None)
+        e.time_s = float(ev.time_s) - self._origin
+        self.telemetry.log_event(e)
+
+    def _note(self, kind: str, text: str) -> None:
+        """A session milestone as a telemetry event (run time base)."""
+        if self.telemetry is None:
+            return
+        from bridge.telemetry import Event as TEvent
+
+        self.telemetry.log_event(TEvent(time_s=self.clock.now() - self._origin, cycle=None, node=None,
+                                        kind=kind, text=text))
 
     def _while_holding(self, fn: Callable[[], Any]) -> Any:
         """Run fn on a helper thread while this thread keeps SYNC and heartbeats going (hold cycles):
@@ -503,6 +538,7 @@ class Session:
         return {
             "cycles": stats.cycles, "missed_cycles": stats.missed_cycles, "missing_tpdo_cycles": stats.missing_tpdo_cycles,
             "overruns": stats.overruns, "late_starts": stats.late_starts,
+            "drives_ahead_cycles": stats.drives_ahead_cycles, "stale_tpdos": stats.stale_tpdos,
             "track_max_mm": float(dp.max()), "track_rms_mm": float(np.sqrt(np.mean(dp ** 2))),
             "track_max_mrad": float(da.max()), "track_rms_mrad": float(np.sqrt(np.mean(da ** 2))),
             "bound_mm": (tau + self.T) * vmax, "bound_mrad": (tau + self.T) * wmax * 1e3,
@@ -533,6 +569,8 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         ("cycles", f"{s['cycles']}"),
         ("missed cycles", f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
                           f"missing TPDOs {s['missing_tpdo_cycles']})"),
+        ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
+                                      f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
         ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
                                           f"(bound (τ+T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "

@@ -3,6 +3,13 @@
 It owns the bus while it runs (the only reader): frames that are not our TPDOs (EMCY, heartbeat,
 SDO, someone else's SYNC/RPDO) go to the master's dispatcher in this same thread, without a copy.
 Targets are validated (integer counts within each node's software limits) and never clamped.
+
+A TPDO1 that misses its deadline is owed: the next TPDO1 of that node is taken as that late answer
+(frames of one node keep their order; up to OWED_MAX SYNCs are remembered) and the one after all
+owed ones as this cycle's. If the window ends with only owed answers, the last is used but flagged
+`ambiguous` (a frame may have been lost instead); the caller, which can predict the positions of
+this and the previous SYNCs, may `reclassify_stale` it. The SYNC's own send time (the master's clock) and its gap to the previous
+SYNC are reported, so a late SYNC (host stall) is seen where it happened.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ from drivers.pdo import RPDO1, TPDO1, TPDO2
 from drivers.protocol import RPDO_BASES, SYNC_COB_ID, TPDO_BASES
 
 _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+OWED_MAX = 4   # unanswered SYNCs remembered per node (older answers are taken as lost)
 
 
 @dataclass(slots=True)
@@ -36,6 +44,9 @@ class CycleResult:
     states: list[State]
     events: list[Event] = field(default_factory=list)
     rx_s: float = 0.0             # real time from SYNC sent to the last TPDO1 (or the deadline)
+    sync_s: float = 0.0           # clock time the SYNC was handed to the bus
+    sync_gap_s: float = 0.0       # clock time since the previous SYNC (0 for the first)
+    ambiguous_mask: np.ndarray | None = None  # bool: the only TPDO1 may answer the previous SYNC
 
     @property
     def all_in(self) -> bool:
@@ -60,7 +71,8 @@ class CyclicExchange:
     def __init__(self, bus: can.BusABC, nodes: Sequence[int], soft_limits: dict[int, tuple[int, int]],
                  dispatch: Callable[[can.Message, float], None], events: EventStream, *,
                  deadline_s: float = 0.008, missing_limit: int = 3,
-                 on_cycle_end: Callable[[float], None] | None = None) -> None:
+                 on_cycle_end: Callable[[float], None] | None = None,
+                 clock: Callable[[], float] | None = None) -> None:
         self.bus = bus
         self.nodes = tuple(nodes)
         n = len(self.nodes)
@@ -70,6 +82,12 @@ class CyclicExchange:
         self.deadline_s = deadline_s
         self.missing_limit = missing_limit
         self._on_cycle_end = on_cycle_end
+        self._clock = clock or time.perf_counter
+        self._last_sync_s: float | None = None
+        self._owed = [0] * n            # TPDO1s of earlier SYNCs still on their way
+        self._deferred: list[Event] = []
+        self._amb_run: dict[int, int] = {}   # missing-in-a-row before an ambiguous answer was accepted
+        self._no_amb = np.zeros(n, dtype=bool)
         self.lo = np.array([soft_limits[x][0] for x in self.nodes], dtype=np.int64)
         self.hi = np.array([soft_limits[x][1] for x in self.nodes], dtype=np.int64)
         self._rpdo_msgs = [can.Message(arbitration_id=RPDO_BASES[0] + x, data=bytes(6), is_extended_id=False)
@@ -161,6 +179,11 @@ class CyclicExchange:
         unpack1 = TPDO1.unpack_from
         unpack2 = TPDO2.unpack_from
         # frames that came in since the last cycle: late TPDO1s, TPDO2s, everything else
+        if self._deferred:
+            for ev in self._deferred:
+                self._events.publish(ev)
+            self._deferred = []
+        owed = self._owed
         while True:
             msg = recv(0.0)
             if msg is None:
@@ -169,7 +192,10 @@ class CyclicExchange:
             if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
                 dispatch(msg, now)
             elif aid in tp1:
-                c.late[tp1[aid]] += 1
+                i = tp1[aid]
+                c.late[i] += 1
+                if owed[i]:
+                    owed[i] -= 1
             elif aid in tp2:
                 self._tpdo2(tp2[aid], msg.data)
             else:
@@ -190,10 +216,15 @@ class CyclicExchange:
                                        f"RPDO send 0x{bad_id:03X} failed: {type(err).__name__}: {err}",
                                        {"cob_id": bad_id, "error": type(err).__name__}))
         self.last_controlwords = cws
+        sync_s = self._clock()
         self._send(self._sync_msg, now)
         t0 = time.perf_counter()
+        gap = 0.0 if self._last_sync_s is None else sync_s - self._last_sync_s
+        self._last_sync_s = sync_s
         deadline = t0 + self.deadline_s
         got = [False] * self.n
+        owed = self._owed
+        held: dict[int, tuple[int, int]] | None = None   # late TPDO1s seen this window
         remaining = self.n
         while remaining:
             t = deadline - time.perf_counter()
@@ -209,6 +240,12 @@ class CyclicExchange:
                     c.malformed += 1
                 elif got[i]:
                     c.duplicates[i] += 1
+                elif owed[i]:
+                    owed[i] -= 1
+                    c.late[i] += 1
+                    if held is None:
+                        held = {}
+                    held[i] = unpack1(msg.data)
                 else:
                     got[i] = True
                     remaining -= 1
@@ -219,6 +256,17 @@ class CyclicExchange:
                 continue
             dispatch(msg, now)
         rx_s = time.perf_counter() - t0
+        amb = self._no_amb
+        if held:
+            # a late TPDO1 and nothing after it: use it (the caller may reclassify it as stale)
+            amb = np.zeros(self.n, dtype=bool)
+            for i, (w, x) in held.items():
+                if not got[i]:
+                    got[i] = True
+                    amb[i] = True
+                    owed[i] = 0
+                    self._amb_run[i] = c.in_a_row[i]
+                    sw[i], pos[i] = w, x
         # bookkeeping: missing TPDOs and CiA 402 state changes
         limit = self.missing_limit
         missing = np.zeros(self.n, dtype=bool)
@@ -230,6 +278,8 @@ class CyclicExchange:
                     self._state_changed(i, s, now)
             else:
                 missing[i] = True
+                if owed[i] < OWED_MAX:
+                    owed[i] += 1
                 c.missing[i] += 1
                 c.in_a_row[i] += 1
                 if c.in_a_row[i] == limit:
@@ -244,7 +294,21 @@ class CyclicExchange:
             statuswords=np.array(sw, dtype=np.uint16), positions=np.array(pos, dtype=np.int32),
             following_errors=np.array(self.following_errors, dtype=np.int32),
             torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
-            states=list(self.states), events=events, rx_s=rx_s)
+            states=list(self.states), events=events, rx_s=rx_s, sync_s=sync_s, sync_gap_s=gap,
+            ambiguous_mask=amb)
+
+    def reclassify_stale(self, i: int, now: float, behind: int = 1) -> None:
+        """The caller found slot i's ambiguous TPDO1 to answer the SYNC `behind` cycles before this
+        one: count this cycle's as missing (the answers to the `behind` SYNCs since are still owed);
+        a TPDO_MISSING event that follows from it is published at the next exchange."""
+        c = self.counters
+        c.missing[i] += 1
+        c.in_a_row[i] = self._amb_run.pop(i, c.in_a_row[i]) + 1
+        self._owed[i] = min(max(int(behind), 1), OWED_MAX)
+        if c.in_a_row[i] == self.missing_limit:
+            self._deferred.append(Event(now, self.nodes[i], EventKind.TPDO_MISSING,
+                                        f"{self.missing_limit} TPDO1 in a row missing (one answered the "
+                                        f"previous SYNC)", {"in_a_row": self.missing_limit}))
 
     def _tpdo2(self, i: int, data: bytearray) -> None:
         if len(data) < 6:

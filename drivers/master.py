@@ -31,6 +31,7 @@ from drivers.sdo import SdoEngine, SdoTransfer
 from drivers.settings import MasterSettings
 
 _U32 = struct.Struct("<I")
+_OE = State.OPERATION_ENABLED
 _ERR_CLASS = {0x001: "TX timeout", 0x002: "lost arbitration", 0x004: "controller problem",
               0x008: "protocol violation", 0x010: "transceiver status", 0x020: "no ACK on transmission",
               0x040: "bus-off", 0x080: "bus error", 0x100: "controller restarted"}
@@ -108,7 +109,7 @@ class Master:
                                           NmtState.PREOPERATIONAL)
         self.cycle = CyclicExchange(bus, self.nodes, settings.soft_limits, self._dispatch, self.events,
                                     deadline_s=settings.tpdo_deadline_s, missing_limit=settings.missing_tpdo_limit,
-                                    on_cycle_end=self._service)
+                                    on_cycle_end=self._service, clock=self.clock.now)
         self.cyclic = False            # True after start(): waits run SYNC cycles
         self.controlwords = [0] * len(self.nodes)
         self.hold = [0] * len(self.nodes)
@@ -422,10 +423,12 @@ class Master:
         res = self.cycle.exchange(controlwords, targets, self.clock.now() if now is None else now)
         self.last_result = res
         self.controlwords = list(self.cycle.last_controlwords)
-        pos = res.positions.tolist()
-        for i, s in enumerate(res.states):
-            if s is not State.OPERATION_ENABLED:
-                self.hold[i] = min(max(pos[i], self._lo[i]), self._hi[i])
+        states = res.states
+        if not all(s is _OE for s in states):
+            pos = res.positions.tolist()
+            for i, s in enumerate(states):
+                if s is not _OE:
+                    self.hold[i] = min(max(pos[i], self._lo[i]), self._hi[i])
         return res
 
     def hold_cycle(self) -> CycleResult:

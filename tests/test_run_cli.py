@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tools.cli import main
@@ -66,3 +67,14 @@ def test_demo_end_to_end_writes_both_files(tmp_path) -> None:
     assert "result" in out and "ok" in out
     lines = (tmp_path / "demo.log").read_text().splitlines()
     assert lines[0].startswith("(") and "#" in lines[0]
+    # start-up events (boot-ups, 402 transitions, homing) are in the recording, on the run's time base
+    from bridge.telemetry.readback import read_rrd
+
+    rrd = read_rrd(tmp_path / "demo.rrd")
+    t_ev, text = rrd.column("events", "TextLog:text", timeline="time")
+    t_cyc, _ = rrd.scalars("bus/cycle_time", timeline="time")
+    joined = " ".join(str(x) for x in text).lower()
+    for needle in ("bootup", "operation enabled", "homed", "trajectory start"):
+        assert needle in joined, (needle, joined[:500])
+    assert len(t_cyc) and np.all(np.asarray(t_ev) >= 0.0) and np.all(np.asarray(t_ev) <= float(np.max(t_cyc)) + 5.0)
+    assert float(np.min(t_ev)) < float(np.min(t_cyc))  # start-up comes before the first cycle

@@ -206,17 +206,19 @@ def test_quaternion_matches_rotation_matrix() -> None:
     np.testing.assert_array_equal(strips[0, :, 1], np.eye(8, 3))
 
 
-def test_cables_coloured_by_tension_else_by_length_error(tmp_path: Path, geometry: SceneGeometry) -> None:
-    samples = make_samples(2, tension_every=2)
+def test_cables_coloured_by_tension_carried_to_cycles_without_one(tmp_path: Path, geometry: SceneGeometry) -> None:
+    samples = make_samples(3, tension_every=10)
     samples[0].tensions = np.full(8, 2000.0)                       # max tension → red
-    samples[1].lengths_target = samples[1].lengths.copy()          # no tension, zero error → green
-    samples[1].time_s = samples[0].time_s + 1.0
+    for k, s in enumerate(samples):
+        s.time_s = samples[0].time_s + k                            # one scene per sample
+    samples[1].lengths_target = samples[1].lengths.copy()          # zero length error, but no tension:
     with TelemetryWriter(geometry, SinkSpec(rrd=tmp_path / "a.rrd"), node_ids=NODES) as w:
-        w.write_batch(samples)
+        w.write_batch(samples[:2])                                   # the last tension vector still rules
+        w.write_batch(samples[2:])                                   # ... across batches too
     _, colours = read_rrd(tmp_path / "a.rrd").column("world/cables", "LineStrips3D:colors")
-    red, green = colours[0][0], colours[1][0]
-    assert (red >> 24) & 0xFF == 255 and (red >> 16) & 0xFF < 100       # RGBA packed as u32
-    assert (green >> 16) & 0xFF == 200 and (green >> 24) & 0xFF < 100
+    assert len(colours) == 3
+    for c in colours:
+        assert (c[0] >> 24) & 0xFF == 255 and (c[0] >> 16) & 0xFF < 100       # RGBA packed as u32: red
 
 
 def test_rrd_is_written_atomically(tmp_path: Path, geometry: SceneGeometry) -> None:

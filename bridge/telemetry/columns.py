@@ -1,10 +1,12 @@
 """Send `CycleColumns` and `Event`s to a RecordingStream as columns (`send_columns`), many cycles a call.
 
 One `ColumnSender` per recording; it remembers what must carry across batches (last drawn scene
-bucket, last 402 state per drive) so that live batching and one-shot replay send the same rows.
+bucket, last 402 state per drive, last tension vector for the rope colours, cycle → time for
+stamping events) so that live batching and one-shot replay send the same rows.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import threading
 import time
@@ -20,6 +22,7 @@ from .scene import decimate, error_colours, quaternions_xyzw, rope_strips, tensi
 POSE_NAMES = ["x (mm)", "y (mm)", "z (mm)", "α (rad)", "β (rad)", "γ (rad)"]
 CYCLE = "cycle"
 TIME = "time"
+CYCLE_MEMORY = 10_000     # cycles whose time is remembered for stamping events (100 s at 10 ms)
 
 
 def _index(cycle: np.ndarray, time_s: np.ndarray) -> list[rr.TimeColumn]:
@@ -44,6 +47,9 @@ class ColumnSender:
         self.length_error_full_scale_mm = float(length_error_full_scale_mm)
         self._last_bucket: int | None = None
         self._last_states: list[str] = [""] * len(self.node_ids)
+        self._last_tensions: np.ndarray | None = None   # last complete tension vector (colours)
+        self._cycle_time: dict[int, float] = {}          # cycle → time of recent rows (events)
+        self.max_cycle = -(2 ** 62)                      # highest cycle sent so far
         self._lock = threading.Lock()
         self.rows_sent = 0
         self.scenes_sent = 0
@@ -124,6 +130,7 @@ class ColumnSender:
             if cols.cycle_time_s is not None:
                 self._masked("bus/cycle_time", cols, cols.cycle_time_s, np.isfinite(cols.cycle_time_s))
             self._send_scene(cols)
+            self._remember_cycles(cols)
             self.rows_sent += n
 
     def _send_states(self, cols: CycleColumns) -> None:
@@ -161,12 +168,10 @@ class ColumnSender:
             self._pause()
         g = self.geometry
         strips = rope_strips(pose, g.frame_anchors, g.platform_points)
+        tens, have = self._carried_tensions(cols, keep)
         colours = error_colours(cols.lengths[keep] - cols.lengths_target[keep], self.length_error_full_scale_mm)
-        if cols.tensions is not None:
-            tens = cols.tensions[keep]
-            have = np.isfinite(tens).all(axis=1)
-            if have.any():
-                colours[have] = tension_colours(tens[have], *self.tension_range_n)
+        if have.any():
+            colours[have] = tension_colours(tens[have], *self.tension_range_n)
         n_r = g.n_ropes
         self.stream.send_columns(
             "world/cables", indexes=idx,
@@ -175,13 +180,66 @@ class ColumnSender:
         self._pause()
         self.scenes_sent += m
 
+    def _carried_tensions(self, cols: CycleColumns, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last complete tension vector at or before each kept row (carried across batches).
+
+        Tensions arrive on some cycles only (every 10th live); between them the ropes keep the
+        colour of the last vector seen. Returns (tensions (m, n_ropes), mask of rows that have one).
+        """
+        n_r = cols.n_ropes
+        m = keep.size
+        out = np.full((m, n_r), np.nan)
+        rows = np.arange(len(cols))
+        if cols.tensions is not None:
+            full = np.isfinite(cols.tensions).all(axis=1)
+            last = np.maximum.accumulate(np.where(full, rows, -1))     # last tension row ≤ r, −1 if none
+            src = last[keep]
+            got = src >= 0
+            out[got] = cols.tensions[src[got]]
+            if full.any():
+                carry = cols.tensions[int(np.flatnonzero(full)[-1])].copy()
+            else:
+                carry = self._last_tensions
+        else:
+            got = np.zeros(m, dtype=bool)
+            carry = self._last_tensions
+        if self._last_tensions is not None:
+            out[~got] = self._last_tensions
+            got = np.ones(m, dtype=bool)
+        self._last_tensions = carry
+        return out, got
+
+    # -- events on the run's own timeline ------------------------------------------------------
+    def _remember_cycles(self, cols: CycleColumns) -> None:
+        """Keep cycle → time of the rows sent (the most recent `CYCLE_MEMORY` cycles)."""
+        ct = self._cycle_time
+        ct.update(zip(cols.cycle.tolist(), cols.time_s.tolist()))
+        self.max_cycle = max(self.max_cycle, int(cols.cycle.max()))
+        if len(ct) > 2 * CYCLE_MEMORY:
+            for c in list(itertools.islice(ct, len(ct) - CYCLE_MEMORY)):
+                del ct[c]
+
+    def waits_for_its_cycle(self, ev: Event) -> bool:
+        """True if `ev` names a cycle not sent yet (live: its sample is still queued)."""
+        return ev.cycle is not None and ev.cycle > self.max_cycle
+
+    def stamp(self, ev: Event) -> tuple[int, float]:
+        """(cycle, time) an event is shown at: its cycle's own time when that cycle was sent, else its
+        own time (and, for an event without a cycle, the last sent cycle at or before that time)."""
+        if ev.cycle is not None:
+            t = self._cycle_time.get(ev.cycle)
+            return ev.cycle, (float(ev.time_s) if t is None else t)
+        before = [c for c, t in self._cycle_time.items() if t <= ev.time_s]
+        return (max(before) if before else 0), float(ev.time_s)
+
     def send_events(self, events: Sequence[Event]) -> None:
-        """The `events` TextLog rows, one per event, on both timelines."""
+        """The `events` TextLog rows, one per event, on both timelines (see `stamp`)."""
         if not events:
             return
         with self._lock:
-            cyc = np.fromiter((e.cycle for e in events), dtype=np.int64, count=len(events))
-            ts = np.fromiter((e.time_s for e in events), dtype=np.float64, count=len(events))
+            stamped = [self.stamp(e) for e in events]
+            cyc = np.fromiter((c for c, _ in stamped), dtype=np.int64, count=len(events))
+            ts = np.fromiter((t for _, t in stamped), dtype=np.float64, count=len(events))
             self.stream.send_columns("events", indexes=_index(cyc, ts),
                                      columns=rr.TextLog.columns(text=[e.line() for e in events],
                                                                 level=[e.level for e in events]))

@@ -65,20 +65,24 @@ class Event:
 
     `kind` is free text; "EMCY", "FAULT" and "ERROR" are logged at level ERROR, "WARN" at WARN,
     everything else at INFO. `node` is the CANopen node id, or None for bus-wide events.
+    The writer shows an event with a `cycle` at that cycle's own `time` (whatever clock `time_s`
+    came from, e.g. the master's monotonic clock); `time_s` is used only when that cycle was never
+    logged or `cycle` is None.
     """
 
     time_s: float
-    cycle: int
+    cycle: int | None
     node: int | None
     kind: str
     text: str
 
     @classmethod
-    def from_bus_event(cls, ev: Any, cycle: int) -> Event:
+    def from_bus_event(cls, ev: Any, cycle: int | None) -> Event:
         """From a `drivers.events.Event` (time_s, node, kind enum, detail, is_fault), duck-typed."""
         kind = getattr(ev.kind, "value", ev.kind)
         kind = "FAULT" if getattr(ev, "is_fault", False) and str(kind).lower() != "emcy" else str(kind).upper()
-        return cls(time_s=float(ev.time_s), cycle=int(cycle), node=ev.node, kind=kind, text=str(ev.detail))
+        return cls(time_s=float(ev.time_s), cycle=None if cycle is None else int(cycle), node=ev.node, kind=kind,
+                   text=str(ev.detail))
 
     @property
     def level(self) -> str:

@@ -22,6 +22,21 @@ from .records import CycleColumns, CycleSample, Event, SceneGeometry
 from .sinks import OpenRecording, SinkSpec
 
 APPLICATION_ID = "cdpr-bridge"
+#: full scale of the length-error colours when no config is given: skatebot's normal lag bound,
+#: rope speed limit × (drive lag + SYNC period) = 1000 mm/s × (0.02 + 0.01) s
+DEFAULT_LENGTH_ERROR_SCALE_MM = 30.0
+
+
+def length_error_scale_mm(cfg: Any, period_s: float | None = None) -> float:
+    """|l − l*| a healthy lagging drive reaches at full rope speed: v_rope,max · (τ_max + T), mm.
+
+    A first-order-lag drive trails its target by v·τ, and the measurement is one SYNC period
+    older than the target, so this is where the length-error colours reach red. `cfg` is a
+    bridge Config (ropes.max_speed_mm_s, carriages' lag_s, bus.sync_period_ms).
+    """
+    period = float(cfg.bus["sync_period_ms"]) / 1e3 if period_s is None else float(period_s)
+    lag = max(float(c.lag_s) for c in cfg.carriage_list)
+    return float(cfg.ropes["max_speed_mm_s"]) * (lag + period)
 
 
 @dataclass(frozen=True)
@@ -48,7 +63,8 @@ class TelemetryWriter:
                  node_ids: Sequence[int] = tuple(range(1, 17)), meta: Mapping[str, Any] | None = None,
                  scene_hz: float = 30.0, flush_period_s: float = 0.1, queue_size: int = 10_000,
                  tension_range_n: tuple[float, float] = (20.0, 2000.0),
-                 length_error_full_scale_mm: float = 1.0, application_id: str = APPLICATION_ID,
+                 length_error_full_scale_mm: float = DEFAULT_LENGTH_ERROR_SCALE_MM,
+                 application_id: str = APPLICATION_ID,
                  recording_id: str | None = None) -> None:
         if queue_size < 1:
             raise ValueError(f"TelemetryWriter: queue_size: expected >= 1, got {queue_size}")
@@ -69,6 +85,7 @@ class TelemetryWriter:
         self.queue_size = int(queue_size)
         self._cycles: deque[CycleSample] = deque()
         self._events: deque[Event] = deque()
+        self._pending: list[Event] = []      # events whose cycle has not been sent yet
         self._queued = 0
         self._dropped = 0
         self._rejected = 0
@@ -80,6 +97,15 @@ class TelemetryWriter:
         self._drain_lock = threading.Lock()
         self._rrd: Path | None = None
         self._start()  # now, so the first log_cycle does not pay for a thread start
+
+    @classmethod
+    def for_config(cls, cfg: Any, sinks: SinkSpec | None = None, *, period_s: float | None = None,
+                   **kwargs: Any) -> TelemetryWriter:
+        """A writer for a robot config: its geometry, nodes, tension range and lag error scale."""
+        kwargs.setdefault("node_ids", cfg.nodes)
+        kwargs.setdefault("tension_range_n", (float(cfg.tension["min_n"]), float(cfg.tension["max_n"])))
+        kwargs.setdefault("length_error_full_scale_mm", length_error_scale_mm(cfg, period_s))
+        return cls(SceneGeometry.from_config(cfg), sinks, **kwargs)
 
     @property
     def stream(self) -> rr.RecordingStream:
@@ -112,24 +138,28 @@ class TelemetryWriter:
             self._wake.wait(self.flush_period_s)
             self._wake.clear()
             self._drain()
-        self._drain()
+        self._drain(final=True)
 
-    def _drain(self) -> None:
-        """Send what is queued: events first, then all queued cycles as one set of columns."""
+    def _drain(self, final: bool = False) -> None:
+        """Send what is queued: all queued cycles as one set of columns, then the events."""
         with self._drain_lock:
-            self._drain_locked()
+            self._drain_locked(final)
 
-    def _drain_locked(self) -> None:
-        events: list[Event] = []
+    def _drain_locked(self, final: bool = False) -> None:
+        """Cycles first (so their times are known), then the events; an event naming a cycle not
+        sent yet waits for the next drain (its sample may still be on its way), except at the end."""
+        events: list[Event] = self._pending
         while self._events:
             events.append(self._events.popleft())
         batch: list[CycleSample] = []
         while self._cycles:
             batch.append(self._cycles.popleft())
-        if events:
-            self.sender.send_events(events)
         if batch:
             self._send_samples(batch)
+        self._pending = [] if final else [e for e in events if self.sender.waits_for_its_cycle(e)]
+        ready = events if final else [e for e in events if not self.sender.waits_for_its_cycle(e)]
+        if ready:
+            self.sender.send_events(ready)
 
     def _send_samples(self, batch: list[CycleSample]) -> None:
         """Send samples; a malformed one is rejected and counted, never kills the thread."""
@@ -152,14 +182,15 @@ class TelemetryWriter:
 
     # -- replay path ----------------------------------------------------------------------------
     def write_batch(self, samples: Sequence[CycleSample], events: Iterable[Event] = ()) -> None:
-        """Send many samples now, on this thread (replay); a malformed sample raises ValueError."""
-        self.sender.send_events(list(events))
+        """Send many samples now, on this thread (replay); a malformed sample raises ValueError.
+        Events are stamped on their cycle's time (`ColumnSender.stamp`)."""
         self.sender.send(CycleColumns.from_samples(samples, self.geometry.n_ropes, len(self.node_ids)))
+        self.sender.send_events(list(events))
 
     def write_columns(self, cols: CycleColumns, events: Iterable[Event] = ()) -> None:
-        """Send already-stacked columns now (the fastest path, used by replay)."""
-        self.sender.send_events(list(events))
+        """Send already-stacked columns now (the fastest path, used by replay), then the events."""
         self.sender.send(cols)
+        self.sender.send_events(list(events))
 
     # -- end ------------------------------------------------------------------------------------
     def flush(self, timeout_s: float = 5.0) -> None:

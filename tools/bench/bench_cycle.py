@@ -1,17 +1,21 @@
 """Benchmark of the whole SYNC cycle (run by hand; prints numbers, asserts nothing).
 
 1. CPU cost per cycle of the bridge's cycle (IK + allocation + encode + I/O + decode + FK ×2 +
-   tension check + telemetry enqueue), measured as this thread's CPU time on the lockstep rig with the
-   drives' share subtracted, against the bare frame-I/O floor (16 RPDO1 + SYNC out, 16 TPDO1 in on
-   the same rig, no bridge work). Target: ratio ≤ 2×.
+   tension check + telemetry enqueue), measured as this thread's CPU time inside CycleRunner's loop
+   on the lockstep rig (start-up and pre-flight excluded) with the drives' share (time inside the
+   lockstep pump) subtracted, against the bare frame-I/O floor (16 RPDO1 + SYNC out, 16 TPDO1 in on
+   the same rig, no bridge work, drives' share subtracted the same way). Target: ratio ≤ 2×.
 2. Sustained SYNC rate with 16 simulated drives on `virtual` (simulator on its own thread, real
    time): the shortest period with 0 missed cycles over `--seconds` (default 60; target ≥ 250 Hz).
 Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60] [--periods 4,3,2.5]
+(--cycles 0 or --seconds 0 skips that part)
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from collections import deque
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,16 +25,42 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bridge.config import load_config  # noqa: E402
-from bridge.demo import SimRig, run_on_rig  # noqa: E402
-from bridge.session import TimedPath, demo_stride  # noqa: E402
-from drivers.pdo import RPDO1  # noqa: E402
+from bridge.cycle import CycleRunner  # noqa: E402
+from bridge.demo import LockstepBus, SimRig, run_on_rig  # noqa: E402
+from bridge.session import demo_stride  # noqa: E402
+from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter  # noqa: E402
+from drivers.pdo import RPDO1, TPDO1  # noqa: E402
 
 
-def _bare_io(rig: SimRig, cycles: int) -> tuple[float, float]:
-    """CPU s per cycle of bare frame I/O + the drives' share (lockstep: drives run in this thread)."""
-    bus = rig.bus.inner.inner  # LockstepBus (drives answer inside send)
+class _DriveMeter:
+    """Counts this thread's CPU time spent inside the lockstep drives (LockstepBus._pump), so the
+    bridge's own share of a lockstep cycle can be separated from the simulated drives' work."""
+
+    def __init__(self) -> None:
+        self.cpu_s = 0.0
+        self._orig = LockstepBus._pump
+        meter = self
+
+        def pump(bus: LockstepBus) -> None:
+            t = time.thread_time()
+            meter._orig(bus)
+            meter.cpu_s += time.thread_time() - t
+
+        LockstepBus._pump = pump  # type: ignore[method-assign]
+
+    def close(self) -> None:
+        """Put the original pump back."""
+        LockstepBus._pump = self._orig  # type: ignore[method-assign]
+
+
+def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter) -> float:
+    """CPU s per cycle of bare frame I/O (drives' share taken out): build + send 16 RPDO1 + SYNC,
+    receive 16 TPDO1, on the same lockstep bus object the master gets (without the log tap)."""
+    bus = rig.bus.inner  # LockstepBus (drives answer inside send)
     msgs = [can.Message(arbitration_id=0x200 + n, data=bytes(6), is_extended_id=False) for n in range(1, 17)]
     sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    pos = [0] * 16
+    d0 = meter.cpu_s
     t0 = time.thread_time()
     for k in range(cycles):
         for m in msgs:
@@ -42,50 +72,94 @@ def _bare_io(rig: SimRig, cycles: int) -> tuple[float, float]:
             m = bus.recv(0.0)
             if m is None:
                 break
-            got += 0x181 <= m.arbitration_id <= 0x190
+            i = m.arbitration_id - 0x181
+            if 0 <= i < 16:
+                pos[i] = TPDO1.unpack_from(m.data)[1]
+                got += 1
         rig.clock.advance(0.01)
-    total = (time.thread_time() - t0) / cycles
-    # the drives' share: SimNetwork.dispatch of the same frames, timed alone
-    net = rig.net
-    t0 = time.thread_time()
-    for k in range(cycles):
-        for n in range(1, 17):
-            net.dispatch(0x200 + n, RPDO1.pack(0x0F, 2_000_000 + k))
-        net.dispatch(0x080, b"")
-        while rig.master_bus.recv(0.0) is not None:
-            pass
-    sim = (time.thread_time() - t0) / cycles
-    return total, sim
+    return ((time.thread_time() - t0) - (meter.cpu_s - d0)) / cycles
 
 
-def cpu_cost(cycles: int) -> None:
-    """Part 1: bridge cycle vs bare I/O, CPU per cycle."""
+class _EnqueueOnly:
+    """A telemetry sink that only enqueues (what the cycle itself pays for telemetry)."""
+
+    def __init__(self) -> None:
+        self.cycles: deque = deque()
+        self.events: deque = deque()
+
+    def log_cycle(self, sample) -> None:  # type: ignore[no-untyped-def]
+        """Enqueue a sample."""
+        self.cycles.append(sample)
+
+    def log_event(self, event) -> None:  # type: ignore[no-untyped-def]
+        """Enqueue an event."""
+        self.events.append(event)
+
+    def close(self) -> None:
+        """Nothing to flush."""
+
+
+def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: bool = False) -> tuple[float, int, dict]:
+    """Bridge CPU s per cycle of CycleRunner's loop on the lockstep rig (start-up and pre-flight
+    excluded, drives' share taken out), the cycle count and the run's summary. Telemetry goes to
+    an enqueue-only sink, or (`writer`) to the real TelemetryWriter writing an .rrd on its thread."""
+    box: dict[str, float] = {}
+    orig = CycleRunner._loop
+
+    def loop(self, *a, **k):  # type: ignore[no-untyped-def]
+        d0, t0 = meter.cpu_s, time.thread_time()
+        try:
+            return orig(self, *a, **k)
+        finally:
+            box["cpu"] = (time.thread_time() - t0) - (meter.cpu_s - d0)
+
+    CycleRunner._loop = loop  # type: ignore[method-assign]
+    with tempfile.TemporaryDirectory() as tmp:
+        tel = (TelemetryWriter(SceneGeometry.from_config(cfg), SinkSpec(rrd=Path(tmp) / "bench.rrd"),
+                               node_ids=cfg.nodes, flush_period_s=0.1) if writer else _EnqueueOnly())
+        try:
+            result, _, lines = run_on_rig(cfg, traj, handle_signals=False, telemetry=tel)
+        finally:
+            CycleRunner._loop = orig  # type: ignore[method-assign]
+            tel.close()
+    if result.stats is None or result.reason is not None:
+        raise RuntimeError(f"bench run did not complete: {result.reason} {lines[-3:]}")
+    return box["cpu"] / result.stats.cycles, result.stats.cycles, result.summary
+
+
+def cpu_cost(cycles: int, repeats: int = 3) -> float:
+    """Part 1: bridge cycle vs bare I/O, CPU per cycle; returns the ratio."""
+    from bridge.session import master_settings
+    from drivers.master import Master
+
     cfg = load_config(None)
     traj = demo_stride(cfg, max(3.0, cycles * 0.01), 0.01)
-    t0 = time.thread_time()
-    result, rig, _ = run_on_rig(cfg, traj, handle_signals=False)
-    cyc = result.stats.cycles
-    total_run = time.thread_time() - t0
-    # the run's start-up (pre-flight, configure, homing) is timed separately on a 0-length trajectory
-    t1 = time.thread_time()
-    still = TimedPath(np.array([0.0]), traj.sample(0.0))
-    r0, _, _ = run_on_rig(cfg, still, handle_signals=False)
-    startup = time.thread_time() - t1
-    per_cycle = (total_run - startup) / max(cyc - r0.stats.cycles, 1)
-    with SimRig(cfg, mode="lockstep") as rig2:
-        rig2.start()
-        # drives must be operational to answer SYNCs
-        from bridge.session import master_settings
-        from drivers.master import Master
-        m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets), clock=rig2.clock)
-        m.reset_communication(); m.configure(); m.start()
-        bare, sim = _bare_io(rig2, cycles)
-        m.close()
-    bridge_cpu = per_cycle - sim
-    floor = bare - sim
-    print(f"cycle CPU (lockstep, {cyc} cycles): bridge {bridge_cpu * 1e6:.0f} us/cycle "
-          f"(total {per_cycle * 1e6:.0f} us incl. drives {sim * 1e6:.0f} us)")
-    print(f"bare frame I/O floor: {floor * 1e6:.0f} us/cycle; ratio {bridge_cpu / floor:.2f}x (target <= 2x)")
+    meter = _DriveMeter()
+    try:
+        _loop_cpu(cfg, demo_stride(cfg, 3.0, 0.01), meter)  # warm-up (numba, caches)
+        # best of `repeats` for both sides: the machine is shared, the minimum is the cost
+        runs = [_loop_cpu(cfg, traj, meter) for _ in range(repeats)]
+        per_cycle, cyc = min(r[0] for r in runs), runs[0][1]
+        with_writer = min(_loop_cpu(cfg, traj, meter, writer=True)[0] for _ in range(repeats))
+        with SimRig(cfg, mode="lockstep") as rig2:
+            rig2.start()
+            m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets), clock=rig2.clock)
+            m.reset_communication()
+            m.configure()
+            m.start()  # drives operational: they answer SYNCs
+            _bare_io(rig2, 200, meter)
+            floor = min(_bare_io(rig2, cycles, meter) for _ in range(repeats))
+            m.close()
+    finally:
+        meter.close()
+    ratio = per_cycle / floor
+    print(f"cycle CPU (lockstep, {cyc} cycles, best of {repeats}, drives' share excluded): "
+          f"bridge {per_cycle * 1e6:.0f} us/cycle")
+    print(f"bare frame I/O floor: {floor * 1e6:.0f} us/cycle; ratio {ratio:.2f}x (target <= 2x)")
+    print(f"with the real TelemetryWriter draining to an .rrd on its own thread: {with_writer * 1e6:.0f} us/cycle "
+          f"in the cycle thread ({with_writer / floor:.2f}x; the difference is the writer thread's GIL/cache "
+          f"interference, not enqueue work)")
+    return ratio
 
 
 def sustained(seconds: float, periods_ms: list[float]) -> None:
@@ -120,8 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--periods", default="4,3")
     args = ap.parse_args(argv)
-    cpu_cost(args.cycles)
-    sustained(args.seconds, [float(x) for x in args.periods.split(",")])
+    if args.cycles > 0:
+        cpu_cost(args.cycles)
+    if args.seconds > 0 and args.periods.strip():
+        sustained(args.seconds, [float(x) for x in args.periods.split(",")])
     return 0
 
 

@@ -1,0 +1,106 @@
+"""Host stalls are missed cycles, never faults: on the THREADED rig (real time, simulator thread) a
+cycle hook that sleeps 15–25 ms and a simulator thread that stalls 15 ms before answering a SYNC,
+mid-stride, are counted as missed cycles while the lag model stays exact and the run completes."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from bridge.config import load_config
+from bridge.demo import run_on_rig
+from bridge.residual import LagModel
+from bridge.session import demo_stride
+
+T = 0.01
+
+
+def test_lag_model_identifies_periods_the_drives_ran_alone() -> None:
+    n = 4
+    args = (np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
+    plant, model = LagModel(*args), LagModel(*args)
+    plant.reset(np.full(n, 100.0))
+    model.reset(np.full(n, 100.0))
+    v = np.array([220.0, -150.0, 60.0, 0.0])
+    for k in range(1, 40):
+        tgt = 100.0 + v * np.minimum(k, 30) * T
+        if k in (12, 25):
+            extra = 2 if k == 12 else 3
+            for _ in range(extra):          # the drives hold the last target over the stall
+                plant.step(plant.target)
+            plant.step(tgt)
+            got = model.step_after_gap(tgt, 4, plant.actual, np.ones(n, dtype=bool))
+            assert model.extra_periods[:3].tolist() == [extra] * 3  # node 4 at rest: any count fits, 0 kept
+        else:
+            plant.step(tgt)
+            got = model.step(tgt)
+        np.testing.assert_allclose(got, plant.actual, atol=1e-9)
+    # a lone TPDO1 equal to the prediction one SYNC back is recognised as stale
+    assert model.cycles_behind(0, float(model.history[-1][0])) == 1
+    assert model.cycles_behind(0, float(model.actual[0])) == 0
+
+
+def test_one_carriage_deviation_is_not_taken_for_a_free_run() -> None:
+    n = 16
+    lag = LagModel(np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
+    lag.reset(np.full(n, 100.0))
+    for k in range(1, 20):
+        lag.step(100.0 + 2.0 * k)
+    plant = LagModel(np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
+    plant.demand, plant.velocity, plant.actual = lag.demand.copy(), lag.velocity.copy(), lag.actual.copy()
+    plant.target = lag.target.copy()
+    for _ in range(2):
+        plant.step(plant.target)
+    meas = lag.actual + 0.0
+    meas[5] = plant.step(lag.target + 2.0)[5]  # only carriage 6 looks like it ran ahead (a slip would)
+    lag.step_after_gap(lag.target + 2.0, 4, meas, np.ones(n, dtype=bool), common=True, within_mm=0.02)
+    assert not lag.extra_periods.any()
+
+
+@pytest.fixture(scope="module")
+def stalled_run():
+    cfg = load_config(None)
+    traj = demo_stride(cfg, 3.0, T)
+    plan = {"master": [], "sim": []}
+
+    def hook(rig, runner, k):
+        d1 = rig.net.drives[1]
+        if not hasattr(d1, "_stall_next"):
+            d1._stall_next = 0.0
+            orig = d1.on_sync
+
+            def on_sync(out, d1=d1, orig=orig):
+                if d1._stall_next:
+                    dt, d1._stall_next = d1._stall_next, 0.0
+                    time.sleep(dt)       # the simulator thread stalls before answering this SYNC
+                orig(out)
+            d1.on_sync = on_sync
+        t_mid = runner.tau_s - runner.null_offset_until_s
+        if 0.5 < t_mid < 2.6 and k % 23 == 0:
+            if len(plan["master"]) <= len(plan["sim"]):
+                plan["master"].append(k)
+                time.sleep((0.015, 0.020, 0.025)[len(plan["master"]) % 3])   # the cycle thread stalls
+            else:
+                plan["sim"].append(k)
+                d1._stall_next = 0.015   # < 2 periods: at most 2 TPDOs in a row late (3 = a fault)
+
+    result, rig, lines = run_on_rig(cfg, traj, mode="threaded", rig_hooks=[hook], handle_signals=False)
+    return result, lines, plan
+
+
+def test_host_stalls_are_missed_cycles_not_faults(stalled_run) -> None:
+    result, lines, plan = stalled_run
+    s = result.summary
+    assert len(plan["master"]) >= 3 and len(plan["sim"]) >= 3, plan
+    assert result.exit_code == 0 and result.reason is None, lines[-3:]
+    # every stall is counted: a cycle stall overruns / delays its SYNC, a simulator stall loses TPDOs
+    assert s["missed_cycles"] >= len(plan["master"]) + len(plan["sim"]), s
+    assert s["missing_tpdo_cycles"] >= len(plan["sim"]), s
+    assert s["late_starts"] + s["overruns"] >= len(plan["master"]), s
+    # the lag model stays exact through them: no following deviation beyond quantisation-level noise
+    window = float(np.min(result.cfg.drives["following_error_window_counts"] /
+                          np.array([c.counts_per_mm for c in result.cfg.carriage_list])))
+    assert s["following_max_mm"] < 0.05 * window, s
+    assert s["residual_comp_max_mm"] < 0.5 * result.cfg.fk["residual_alarm_mm"], s
+    assert result.stats.record.sent[-1] is False   # ended at rest, holding
