@@ -211,6 +211,16 @@ class Master:
             self._dispatch(msg, self.clock.now())
             self._service(self.clock.now())
 
+    def drain(self, max_frames: int = 100_000) -> int:
+        """Dispatch every frame already waiting in the receive queue (not while cyclic); returns how many."""
+        n = 0
+        while n < max_frames and (msg := self.bus.recv(0.0)) is not None:
+            now = self.clock.now()
+            self._dispatch(msg, now)
+            self._service(now)
+            n += 1
+        return n
+
     def wait(self, done: Callable[[], bool], timeout_s: float) -> bool:
         """Pump the bus (or run hold cycles when cyclic) until done() or timeout_s of clock time."""
         deadline = self.clock.now() + timeout_s
@@ -309,6 +319,9 @@ class Master:
 
     def reset_communication(self, timeout_s: float | None = None) -> set[int]:
         """NMT reset communication to all, then wait for every boot-up."""
+        # The bus may have been open but unread for a while (pre-flight): the drives' heartbeats then
+        # fill the socket's receive queue and the kernel would drop the boot-ups that follow the reset.
+        self.drain()
         before = dict(self.heartbeat.bootups)
         for n in self.nodes:
             self.heartbeat.forget(n)

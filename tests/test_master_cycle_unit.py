@@ -7,7 +7,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.errors import TargetError
+from drivers.errors import BootError, TargetError
 from drivers.events import EventKind, SteppedClock
 from drivers.master import Master
 from drivers.nmt import NmtCommand
@@ -233,3 +233,28 @@ def test_random_foreign_frames_crash_nothing_and_are_counted(rig) -> None:
         assert res.all_in
     finally:
         other.shutdown()
+
+
+def test_reset_communication_drains_a_backlog_first() -> None:
+    """Frames queued while the bus was unread (heartbeats during pre-flight) are read before the NMT
+    reset goes out, so the boot-ups that follow have room in the receive queue."""
+    from drivers.protocol import NmtState, encode_heartbeat, heartbeat_cob_id
+
+    ch = channel()
+    bus = can.Bus(interface="virtual", channel=ch)
+    other = can.Bus(interface="virtual", channel=ch)
+    m = Master(bus, settings(), clock=SteppedClock(100.0))
+    for _ in range(50):
+        for n in NODES:
+            other.send(can.Message(arbitration_id=heartbeat_cob_id(n), is_extended_id=False,
+                                   data=encode_heartbeat(NmtState.PREOPERATIONAL)))
+    assert m.drain() == 50 * len(NODES)
+    assert bus.recv(0.0) is None and m.drain() == 0
+    for _ in range(50):
+        other.send(can.Message(arbitration_id=heartbeat_cob_id(1), is_extended_id=False,
+                               data=encode_heartbeat(NmtState.PREOPERATIONAL)))
+    with pytest.raises(BootError):   # nobody answers the reset
+        m.reset_communication(timeout_s=0.01)
+    assert m.stats.by_kind["heartbeat"] >= 51 * len(NODES) - 15   # the backlog was read first
+    bus.shutdown()
+    other.shutdown()
