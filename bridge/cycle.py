@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telem
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
 TABLE_BLOCK = 128                 # nominal targets computed per block
+SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
 _NAN2 = np.array([math.nan, math.nan])
 _OE = DriveState.OPERATION_ENABLED
 
@@ -326,9 +328,14 @@ class CycleRunner:
         thresholds = gc.get_threshold()
         # no automatic full collection during the run (one took 33 ms here); young generations stay
         gc.set_threshold(thresholds[0], thresholds[1], 1 << 30)
+        # other Python threads (telemetry writer, an in-process simulator) must hand the interpreter
+        # lock back within 0.5 ms when the cycle thread wakes, not after the default 5 ms
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
         try:
             return self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
         finally:
+            sys.setswitchinterval(switch)
             gc.set_threshold(*thresholds)
             gc.unfreeze()
 
