@@ -208,6 +208,8 @@ class LogReplayer:
         ferr_seen = False
         have_pos = [False] * n
         self._complete: list[bool] = []   # per cycle: every drive has reported a position by then
+        self._tgt_complete: list[bool] = []   # per cycle: an RPDO target of every drive seen by its SYNC
+        have_tgt = [False] * n
         owed = [0] * n                    # per drive: SYNCs left without a TPDO1 (answers still owed)
         held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]] = {}   # late TPDO1s of this window
         cyc_t: list[float] = []
@@ -298,6 +300,7 @@ class LogReplayer:
                         sw[j] = v
                     elif f == _F_TGT:
                         tgt[j] = v
+                        have_tgt[j] = True
                     elif f == _F_CW:
                         cw[j] = v
                     elif f == _F_FERR:
@@ -320,6 +323,7 @@ class LogReplayer:
                 in_cycle = True
                 cyc_t.append(t)
                 cyc_tgt.append(tgt.copy())
+                self._tgt_complete.append(all(have_tgt))
                 bits = frame_bits(len(data))
                 ferr_seen = False
                 for k in range(n):
@@ -466,6 +470,8 @@ class LogReplayer:
         s = self.alloc.counts_to_mm(pos_counts) if m else np.empty((0, n_d))
         s_t = self.alloc.counts_to_mm(tgt_counts) if m else np.empty((0, n_d))
         lengths = self.alloc.lengths_from_carriages(s) if m else np.empty((0, 8))
+        if m:   # a SYNC before every drive's first RPDO (a log cut mid-run) has no target: NaN, not 0 counts
+            s_t = np.where(np.asarray(self._tgt_complete, dtype=bool)[idx, None], s_t, np.nan)
         lengths_t = self.alloc.lengths_from_carriages(s_t) if m else np.empty((0, 8))
         pose, resid, ok = self._fk(lengths)
         pose_t, _, _ = self._fk(lengths_t)

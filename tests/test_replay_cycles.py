@@ -122,3 +122,26 @@ def test_tensions_on_every_tenth_cycle_as_the_live_cycle_computes_them(cfg: Conf
     assert np.all(cols.tensions[have] >= cfg.tension["min_n"] - 1e-6)
     cols0, _, _ = LogReplayer(cfg, tension_every=0).run(iter(recs))
     assert cols0.tensions is None
+
+
+def test_a_log_cut_mid_run_has_no_target_before_every_drive_s_first_rpdo(cfg: Config, tmp_path) -> None:
+    # the log starts at SYNC 1 itself (its RPDO1s were before the cut): no target for cycle 1, not 0 counts
+    from bridge.canlog import write_log
+    from bridge.replay import replay_log
+    from bridge.telemetry import SinkSpec
+
+    recs, sent = _log(cfg, 6)
+    first_sync = next(i for i, r in enumerate(recs) if r.arbitration_id == 0x080)
+    cut = recs[first_sync:]
+    cols, _, res = LogReplayer(cfg).run(iter(cut))
+    assert res.cycles == 6 and cols.cycle.tolist() == [1, 2, 3, 4, 5, 6]
+    assert np.isnan(cols.pose_target[0]).all() and np.isnan(cols.targets_mm[0]).all()
+    cpm = np.array([c.counts_per_mm for c in cfg.carriage_list])
+    np.testing.assert_allclose(cols.targets_mm[1:], sent[1:] / cpm, rtol=0, atol=1e-12)
+    assert np.isfinite(cols.pose_target[1:]).all() and np.isfinite(cols.pose).all()
+    np.testing.assert_allclose(cols.pose_target[1:], cols.pose[1:], atol=1e-6)   # the drives report the targets
+    # the NaN target row goes through the recording writer
+    log = tmp_path / "cut.log"
+    write_log(log, cut)
+    out = replay_log(log, cfg, SinkSpec(rrd=tmp_path / "cut.rrd"), progress=False)
+    assert out.rrd is not None and out.rrd.stat().st_size > 0 and out.cycles_written == 6
