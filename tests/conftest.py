@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -20,14 +19,10 @@ def _in_ci() -> bool:
 
 
 def vcan_available(channel: str) -> bool:
-    """`channel` exists here as an up SocketCAN device (ARPHRD_CAN = 280)."""
-    base = Path("/sys/class/net") / channel
-    try:
-        kind = (base / "type").read_text().strip()
-        flags = int((base / "flags").read_text().strip(), 16)
-    except (OSError, ValueError):
-        return False
-    return kind == "280" and bool(flags & 0x1)
+    """`channel` exists here as an up SocketCAN device (the harness's own check)."""
+    from tools.vcan.harness import is_can_up
+
+    return is_can_up(channel)
 
 
 @pytest.fixture(scope="session")

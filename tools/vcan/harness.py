@@ -167,7 +167,7 @@ def pick_ram_dir(mem_mb: int, candidates: Iterable[str | os.PathLike[str]] | Non
 
 def native_vcan(channel: str = "vcan0", create: bool = True) -> bool:
     """True if the host kernel has `channel` up as a CAN device, creating it if allowed and able."""
-    if _is_can_up(channel):
+    if is_can_up(channel):
         return True
     if not create or os.geteuid() != 0:
         return False
@@ -181,10 +181,10 @@ def native_vcan(channel: str = "vcan0", create: bool = True) -> bool:
         if subprocess.call([ip, "link", "add", "dev", channel, "type", "vcan"], **quiet) != 0:
             return False
     subprocess.call([ip, "link", "set", "up", channel], **quiet)
-    return _is_can_up(channel)
+    return is_can_up(channel)
 
 
-def _is_can_up(channel: str) -> bool:
+def is_can_up(channel: str) -> bool:
     """`channel` exists, is a CAN device (ARPHRD_CAN = 280) and is up."""
     base = Path("/sys/class/net") / channel
     try:
