@@ -3,6 +3,7 @@ stepping for tests) dispatching frames by COB-ID, an injectable clock, scheduled
 from __future__ import annotations
 
 import errno
+import queue
 import select
 import struct
 import threading
@@ -98,10 +99,69 @@ class SocketcanIO(BusIO):
 _MSG_DONTWAIT = 0x40
 
 
+class VirtualIO(BusIO):
+    """Fast send path on python-can's own VirtualBus: what `VirtualBus.send` does (one Message per
+    listening queue, stamped with time, channel and is_rx), minus building a Message only to deepcopy it."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        self._check_open = bus._check_if_open  # type: ignore[attr-defined]
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        bus = self.bus
+        try:
+            self._check_open()
+        except can.CanError:
+            self.send_errors += 1
+            return
+        timestamp = time.time()
+        own = bus.queue  # type: ignore[attr-defined]
+        skip_own = not bus.receive_own_messages  # type: ignore[attr-defined]
+        channel_id = bus.channel_id  # type: ignore[attr-defined]
+        all_sent = True
+        for bus_queue in bus.channel:  # type: ignore[attr-defined]
+            if bus_queue is own and skip_own:
+                continue
+            msg = _Message(timestamp=timestamp, arbitration_id=cob_id, is_extended_id=False,
+                           channel=channel_id, data=bytearray(data), is_rx=bus_queue is not own)
+            try:
+                bus_queue.put(msg, block=True, timeout=None)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            self.send_errors += 1
+
+    def send_many(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        send = self.send
+        for cob_id, data in frames:
+            send(cob_id, data)
+
+
+_Message = can.Message
+
+
+def _is_plain_virtual(bus: can.BusABC) -> bool:
+    """A python-can VirtualBus with its own send (not a subclass, not patched, no preserved timestamps)."""
+    from can.interfaces.virtual import VirtualBus
+    return (type(bus) is VirtualBus and "send" not in vars(bus) and type(bus).send is _VIRTUAL_SEND
+            and not getattr(bus, "preserve_timestamps", True))
+
+
+def _virtual_send() -> object:
+    from can.interfaces.virtual import VirtualBus
+    return VirtualBus.send
+
+
+_VIRTUAL_SEND = _virtual_send()
+
+
 def make_io(bus: can.BusABC, fast: bool = True) -> BusIO:
-    """The fastest I/O the bus allows: SocketcanIO on socketcan, BusIO otherwise."""
+    """The fastest I/O the bus allows: SocketcanIO on socketcan, VirtualIO on a plain VirtualBus,
+    BusIO otherwise."""
     if fast and type(bus).__name__ == "SocketcanBus" and hasattr(bus, "socket"):
         return SocketcanIO(bus)
+    if fast and _is_plain_virtual(bus):
+        return VirtualIO(bus)
     return BusIO(bus)
 
 

@@ -21,6 +21,20 @@ SUPPORTED_MODES = frozenset({int(c.Mode.PROFILE_POSITION), int(c.Mode.HOMING), i
 HOMING_METHODS = frozenset({17, 18, 35, 37})
 _ENABLED_LIKE = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
 
+# constants of the SYNC fast path (on_sync / _csp_sync)
+_OE = State.OPERATION_ENABLED
+_NMT_OPERATIONAL = p.NmtState.OPERATIONAL
+_TT_SYNC_MAX = p.TT_SYNC_MAX
+_DI_NEG = p.DIGITAL_INPUT_NEG_LIMIT
+_DI_POS = p.DIGITAL_INPUT_POS_LIMIT
+_NOT_GENERIC = ~p.ERR_REG_GENERIC
+_CSP_EXTRA = c.SW_VOLTAGE_ENABLED | c.SW_REMOTE | c.SW_CSP_FOLLOWS_COMMAND
+_SW_WARNING = c.SW_WARNING
+_SW_INTERNAL_LIMIT = c.SW_INTERNAL_LIMIT
+_SW_CSP_FE = c.SW_CSP_FOLLOWING_ERROR
+_SW_TARGET_REACHED = c.SW_TARGET_REACHED
+_OE_STATUSWORD: dict[int, int] = {}  # extra bits -> encode_statusword(OPERATION_ENABLED, extra)
+
 
 @dataclass
 class SimDriveParams:
@@ -77,7 +91,7 @@ def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_
 
 
 class _Rpdo:
-    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "attrs", "pending")
+    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "attrs", "pending", "cw_at", "plain", "has_mode")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -87,6 +101,10 @@ class _Rpdo:
         self.codec: p.PdoCodec | None = None
         self.attrs: tuple[str, ...] = ()
         self.pending: bytes | None = None
+        # fast-path view of attrs (set with them in _rebuild_rpdo)
+        self.cw_at = -1  # index of the first "controlword" in attrs, -1 if not mapped
+        self.plain: tuple[tuple[int, str], ...] = ()  # (index, attr) of the others except "mode"
+        self.has_mode = False
 
 
 class _Tpdo:
@@ -108,6 +126,8 @@ class _Tpdo:
 class SimDrive:
     """A CiA 402 drive on node `node`: feed it frames (`on_nmt`, `on_sync`, `on_rpdo`, `on_sdo`,
     `on_heartbeat`) and call `tick(now)`; it answers through `send(cob_id, data)`."""
+
+    fast_sync = True  # False: every SYNC takes the general path (benchmark baseline, cross-checks)
 
     def __init__(self, node: int, params: SimDriveParams, send: SendFn, clock: Callable[[], float],
                  on_event: EventFn | None = None, on_reroute: Callable[[], None] | None = None) -> None:
@@ -313,17 +333,43 @@ class SimDrive:
             self.write_controlword(values[slot.attrs.index("controlword")])
 
     def on_sync(self, out: list[tuple[int, bytes]]) -> None:
-        """SYNC: latch RPDOs, run one interpolation period of motion, append due TPDOs to `out`."""
-        if self.nmt != p.NmtState.OPERATIONAL or not self.powered:
+        """SYNC: latch RPDOs, run one interpolation period of motion, append due TPDOs to `out`.
+
+        Fast path for the cyclic case (operation enabled in CSP, controlword keeps it there): the
+        RPDO latch and the motion step skip the generic bookkeeping; anything else takes the
+        general path, with the same result bit for bit."""
+        if self.nmt != _NMT_OPERATIONAL or not self.powered:
             return
         now = self.clock()
         self.last_sync = now
         self.sync_lost = False
+        fast = self.fast_sync
         for slot in self.rpdos:
-            if slot.pending is not None:
-                data, slot.pending = slot.pending, None
+            data = slot.pending
+            if data is not None:
+                slot.pending = None
+                if fast and self.state is _OE and self.mode_display == 8 and not slot.has_mode:
+                    values = slot.codec.unpack(data)  # type: ignore[union-attr]
+                    cw_at = slot.cw_at
+                    if cw_at < 0 or values[cw_at] & 0x0F == 0x0F:
+                        # enable operation kept in CSP: no transition, no mode bits (see write_controlword);
+                        # the outputs are recomputed after the motion step below
+                        for i, attr in slot.plain:
+                            setattr(self, attr, values[i])
+                        if cw_at >= 0:
+                            cw = values[cw_at]
+                            self.controlword = cw
+                            self.prev_controlword = cw
+                        continue
                 self._apply_rpdo(slot, data)
-        self._integrate(self.interpolation_period_s)
+        # interpolation_period_s, inlined
+        dt = self.interp_mantissa * 10.0 ** self.interp_exponent
+        if not dt > 0:
+            dt = self.cycle_period_us / 1e6 if self.cycle_period_us > 0 else 0.01
+        if fast and self.state is _OE and self.mode_display == 8:
+            self._csp_sync(dt)
+        else:
+            self._integrate(dt)
         self.last_motion_wall = now
         if self.tpdo_silent:
             return
@@ -331,7 +377,7 @@ class SimDrive:
             if not t.valid:
                 continue
             tt = t.ttype
-            if 1 <= tt <= p.TT_SYNC_MAX:
+            if 1 <= tt <= _TT_SYNC_MAX:
                 t.count += 1
                 if t.count < tt:
                     continue
@@ -344,6 +390,75 @@ class SimDrive:
             t.last = data
             t.last_sent = now
             out.append((t.cob_id, data))
+
+    def _csp_sync(self, dt: float) -> None:
+        """`_integrate(dt)` for OPERATION ENABLED in CSP, inlined: clamp, CSP step, following-error
+        watch and the outputs with the CSP statusword bits (memoised encode)."""
+        axis = self.axis
+        self.motion_time += dt
+        target = float(self.target_position)
+        lo, hi = self.limit_min, self.limit_max
+        limit_active = False
+        if lo < hi:
+            if target < lo:
+                limit_active = True
+                target = float(lo)
+            elif target > hi:
+                limit_active = True
+                target = float(hi)
+        self.limit_active = limit_active
+        axis.csp_step(target, dt)
+        # following error (as _check_following_error)
+        window = self.following_error_window
+        fe_f = axis.demand - axis.actual
+        if window != 0xFFFFFFFF and abs(fe_f) > window:
+            if self.fe_since is None:
+                self.fe_since = self.motion_time
+            elif self.motion_time - self.fe_since >= self.following_error_timeout_ms / 1000.0 - 1e-9:
+                self.fault(p.EMCY_FOLLOWING_ERROR, p.ERR_REG_MANUFACTURER,
+                           data=struct.pack("<i", int(fe_f))[:4])
+        else:
+            self.fe_since = None
+        if self.state is not _OE:  # faulted just now
+            self._update_outputs()
+            return
+        # outputs (as _update_outputs for OPERATION ENABLED, mode 8)
+        actual = axis.actual
+        pos = int(round(actual))
+        demand = int(round(axis.demand))
+        self.position_actual = pos
+        self.position_demand = demand
+        self.velocity_actual = int(axis.velocity)
+        self.following_error = demand - pos
+        prm = self.params
+        amax = prm.amax
+        if amax:
+            tq = int(1000.0 * axis.accel / amax)
+            self.torque_actual = -3000 if tq < -3000 else (3000 if tq > 3000 else tq)
+        else:
+            self.torque_actual = 0
+        x = actual - self.encoder_offset
+        di = 0
+        sw = prm.neg_switch
+        if sw is not None and x <= sw:
+            di |= _DI_NEG
+        sw = prm.pos_switch
+        if sw is not None and x >= sw:
+            di |= _DI_POS
+        self.digital_inputs = di
+        extra = _CSP_EXTRA
+        if self.error_register & _NOT_GENERIC:
+            extra |= _SW_WARNING
+        if limit_active:
+            extra |= _SW_INTERNAL_LIMIT
+        if self.fe_since is not None:
+            extra |= _SW_CSP_FE
+        if abs(self.target_position - pos) <= self.position_window:
+            extra |= _SW_TARGET_REACHED
+        word = _OE_STATUSWORD.get(extra)
+        if word is None:
+            word = _OE_STATUSWORD[extra] = c.encode_statusword(_OE, extra)
+        self.statusword = word
 
     def _event_tpdos(self, now: float) -> None:
         if self.nmt != p.NmtState.OPERATIONAL or self.tpdo_silent:
@@ -379,6 +494,9 @@ class SimDrive:
         slot.valid = not cob & p.COB_ID_INVALID
         slot.ttype = int(self.od[(comm, 2)])
         slot.codec, slot.attrs = self._codec_for(self._mapping(p.rpdo_map_index(n)))
+        slot.cw_at = slot.attrs.index("controlword") if "controlword" in slot.attrs else -1
+        slot.plain = tuple((i, a) for i, a in enumerate(slot.attrs) if a not in ("controlword", "mode"))
+        slot.has_mode = "mode" in slot.attrs
         slot.pending = None
 
     def _rebuild_tpdo(self, n: int) -> None:

@@ -1,5 +1,6 @@
 """Benchmark: CPU cost of one SYNC for 16 simulated drives in CSP (latch RPDOs, motion, TPDOs),
-printed against the bare python-can sends of the same 16 TPDO frames in the same run."""
+fast path against the general path (SimDrive.fast_sync = False, generic BusIO) and against the bare
+python-can sends of the same 16 TPDO frames, all in the same run."""
 from __future__ import annotations
 
 import argparse
@@ -8,7 +9,8 @@ import time
 import can
 
 from drivers import protocol as p
-from drivers.sim.network import SimNetwork, SteppedClock, make_io
+from drivers.sim.network import BusIO, SimNetwork, SteppedClock, make_io
+from drivers.sim.slave import SimDrive
 from drivers.sim.testing import default_params
 
 
@@ -61,11 +63,16 @@ def main() -> int:
                 pass
 
     real_io = net.io
-    net.io = _NullIO()  # type: ignore[assignment]
-    sim_only = run_sim(a.cycles)
+    results: dict[str, float] = {}
+    for label, fast in (("general", False), ("fast", True)):
+        SimDrive.fast_sync = fast
+        net.io = _NullIO()  # type: ignore[assignment]
+        results[f"{label} logic"] = run_sim(a.cycles)
+        net.io = real_io if fast else BusIO(bus)
+        results[f"{label} with io"] = run_sim(a.cycles)
+        drain()
+    SimDrive.fast_sync = True
     net.io = real_io
-    with_io = run_sim(a.cycles)
-    drain()
     io = make_io(bus)
     t0 = time.perf_counter()
     for _ in range(a.cycles):
@@ -78,12 +85,17 @@ def main() -> int:
             bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
     bare = (time.perf_counter() - t0) / a.cycles * 1e6
     drain()
-    print(f"bench_sim on {a.interface}:{a.channel}, 16 drives in CSP, {a.cycles} SYNCs")
-    print(f"  simulator logic only (RPDO latch + motion + TPDO pack): {sim_only:8.1f} us/SYNC")
-    print(f"  simulator incl. sending its TPDOs (16 TPDO1 + 1.6 TPDO2): {with_io:8.1f} us/SYNC")
+    print(f"bench_sim on {a.interface}:{a.channel}, 16 drives in CSP, {a.cycles} SYNCs (io: {type(real_io).__name__})")
+    print("  simulator logic only (RPDO latch + motion + TPDO pack):")
+    print(f"    general path: {results['general logic']:8.1f} us/SYNC   fast path: {results['fast logic']:8.1f} us/SYNC"
+          f"   ratio {results['general logic'] / results['fast logic']:5.2f}x")
+    print("  simulator incl. sending its TPDOs (16 TPDO1 + 1.6 TPDO2):")
+    print(f"    general path + BusIO: {results['general with io']:8.1f} us/SYNC   fast path + "
+          f"{type(real_io).__name__}: {results['fast with io']:8.1f} us/SYNC"
+          f"   ratio {results['general with io'] / results['fast with io']:5.2f}x")
     print(f"  baseline: bare python-can bus.send of 16 TPDO1 frames: {bare:8.1f} us/SYNC")
-    print(f"  (our send path alone for the same 16 frames: {fast_sends:8.1f} us)")
-    print(f"  ratio simulator / bare sends: {with_io / bare:5.2f}x")
+    print(f"  (our send path alone for the same 16 frames:    {fast_sends:8.1f} us)")
+    print(f"  ratio fast simulator incl. sends / bare sends: {results['fast with io'] / bare:5.2f}x")
     bus.shutdown()
     if sink is not None:
         sink.shutdown()
