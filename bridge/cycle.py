@@ -7,6 +7,8 @@ more than T/2 late, that overruns its period, misses a TPDO or finds the drives 
 ran on their own through a host stall) counts as missed; a late SYNC re-bases the schedule (no burst
 of catch-up SYNCs). None of these is a fault by itself: the lag model re-identifies how many periods
 the drives ran (`LagModel.step_after_gap`) and a TPDO that answers the previous SYNC is recognised.
+A SYNC gap the model cannot explain, or longer than SYNC_STALL_PERIODS while moving, is one fault of
+its own (`sync_stall`): the lag-model checks are off from then on, so the reason names the stall.
 On the first fault the path clock ramps the path rate to 0 (all 16 targets decelerate together along
 the path); a faulty carriage is pinned at its actual position and its partner takes the rest of it.
 Each cycle computes its targets first and then waits for its deadline, so the SYNC goes out on time
@@ -29,7 +31,7 @@ import numpy as np
 from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
-from bridge.safety import SafetyMonitor, faults_from_events
+from bridge.safety import SafetyMonitor, faults_from_events, sync_stall_fault
 from bridge.supervisor import Fault, State, Supervisor
 from drivers import cia402
 from drivers.cia402 import State as DriveState
@@ -46,6 +48,7 @@ if TYPE_CHECKING:
 BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_error"})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
+SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
 TABLE_BLOCK = 128                 # nominal targets computed per block
 SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
@@ -222,6 +225,8 @@ class CycleRunner:
         self._event_cls: Any = None
         self._pos_reads: dict[int, Any] = {}
         self._tensions: np.ndarray | None = None
+        self.sync_stall_periods = SYNC_STALL_PERIODS
+        self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
 
     # -- helpers ------------------------------------------------------------------------------
     def set_split_blend(self, offset_mm: np.ndarray, until_s: float) -> None:
@@ -355,6 +360,7 @@ class CycleRunner:
         gap = res.sync_gap_s
         if gap > 1.5 * T:
             s_pred = lag.step_after_gap(s_sent, min(int(gap / T) + 1, 50), s_meas, m)
+            self._gap_dev = float(np.max(np.abs(s_meas - s_pred)[m])) if m.any() else 0.0
             return s_pred, bool(lag.extra_periods.any())
         saved = (lag.demand, lag.velocity, lag.actual, lag.prev_actual, lag.target, list(lag._queue),
                  list(lag.history))
@@ -388,6 +394,8 @@ class CycleRunner:
         fresh = np.ones(n, dtype=bool)
         expect_all = np.ones(n, dtype=bool)
         missed = late = overruns = missing_cycles = ahead = stale = 0
+        model_ok = True   # False once the master stalled: the lag model no longer describes the drives
+        window_min = float(np.min(safety.limits.following_window_mm))
         trip_cycle: int | None = None
         ramp_start: int | None = None
         rest_cycle: int | None = None
@@ -492,7 +500,20 @@ class CycleRunner:
             following = None
             if not all(st is _OE for st in states):
                 following = np.array([st is _OE for st in states])
+            moving = k > 0 and float(np.max(np.abs(lag.velocity))) > 1.0   # mm/s, before this SYNC
+            self._gap_dev = 0.0
             s_pred, drives_ahead = self._predict(res, s_sent, s_meas, fresh, following)
+            stall = None
+            gap = res.sync_gap_s
+            if model_ok and gap > 1.5 * T:
+                why = None
+                if moving and gap > self.sync_stall_periods * T:
+                    why = f"bound {self.sync_stall_periods:g} periods"
+                elif self._gap_dev > window_min:
+                    why = f"the lag model cannot explain it: {self._gap_dev:.3f} mm off"
+                if why is not None:
+                    stall = sync_stall_fault(gap, T, k, t_rel, why)
+                    model_ok = False
             if drives_ahead:
                 ahead += 1
             amb = res.ambiguous_mask
@@ -535,6 +556,8 @@ class CycleRunner:
                     margin = tension.margin(q_act)
             # 4. safety
             faults = faults_from_events(res.events, k, t_rel) if res.events else []
+            if stall is not None:
+                faults.insert(0, stall)
             if self.pinned or qs_mode:
                 expect = expect_all.copy()
                 for j in self.pinned:
@@ -544,7 +567,7 @@ class CycleRunner:
             else:
                 expect = expect_all
             faults += safety.check_feedback(states, res.statuswords, fresh, s_meas, s_pred,
-                                            fkc.residual_mm, expect, k, t_rel)
+                                            fkc.residual_mm, expect, k, t_rel, model_checks=model_ok)
             for f in faults:
                 first = self._trip(f, s_meas, pc, s_prev)
                 if first:

@@ -63,6 +63,13 @@ def faults_from_events(events: list[Event], cycle: int, time_s: float) -> list[F
     return out
 
 
+def sync_stall_fault(gap_s: float, period_s: float, cycle: int, time_s: float, why: str) -> Fault:
+    """The master's own stall as the cause: no SYNC for `gap_s` (the drives ran alone, the lag model's
+    following-error and residual checks are meaningless after it). `why` says which bound it broke."""
+    return Fault("sync_stall", f"no SYNC for {gap_s * 1e3:.1f} ms ({gap_s / period_s:.1f} periods) — the master "
+                               f"stalled ({why})", cycle=cycle, time_s=time_s)
+
+
 _OK, _NAN, _ROPE_SPEED, _TRAVEL, _CARRIAGE_SPEED, _CARRIAGE_ACCEL = range(6)
 
 
@@ -183,10 +190,11 @@ class SafetyMonitor:
 
     def check_feedback(self, states: list[State], statuswords: np.ndarray, fresh: np.ndarray,
                        s_meas: np.ndarray, s_pred: np.ndarray, residual_comp_mm: float, expect_enabled: np.ndarray,
-                       cycle: int, time_s: float) -> list[Fault]:
+                       cycle: int, time_s: float, *, model_checks: bool = True) -> list[Fault]:
         """After the TPDOs: drive states and statusword bit 13, the master's following-error check
         (actual vs lag model), and the lag-compensated FK residual. `fresh` marks TPDO1s received
-        this cycle; `expect_enabled` the drives that should be in operation enabled."""
+        this cycle; `expect_enabled` the drives that should be in operation enabled. `model_checks`
+        False skips the two lag-model checks (after a master stall the model no longer applies)."""
         lim = self.limits
         out: list[Fault] = []
         sw_all = statuswords
@@ -203,6 +211,8 @@ class SafetyMonitor:
             elif st is State.OPERATION_ENABLED and sw & SW_CSP_FOLLOWING_ERROR:
                 out.append(Fault("following_error", f"statusword 0x{sw:04X}: drive reports following error (bit 13)",
                                  node=node, cycle=cycle, time_s=time_s))
+        if not model_checks:
+            return out
         dev = np.abs(s_meas - s_pred)
         over = dev > self._window
         if over.any() and (bad := fresh & expect_enabled & over).any():

@@ -104,3 +104,67 @@ def test_host_stalls_are_missed_cycles_not_faults(stalled_run) -> None:
     assert s["following_max_mm"] < 0.05 * window, s
     assert s["residual_comp_max_mm"] < 0.5 * result.cfg.fk["residual_alarm_mm"], s
     assert result.stats.record.sent[-1] is False   # ended at rest, holding
+
+
+@pytest.fixture(scope="module")
+def long_stall_run():
+    cfg = load_config(None)
+    traj = demo_stride(cfg, 3.0, T)
+    done: list[int] = []
+    sups: list = []
+
+    def hook(rig, runner, k):
+        if not sups:
+            sups.append(runner.sup)
+        if not done and runner.tau_s - runner.null_offset_until_s > 1.0:
+            done.append(k)
+            time.sleep(0.060)       # the cycle thread stalls ~6 SYNC periods mid-stride
+
+    result, rig, lines = run_on_rig(cfg, traj, mode="threaded", rig_hooks=[hook], handle_signals=False)
+    return result, lines, done, sups[0]
+
+
+def test_a_long_master_stall_is_named_as_the_cause(long_stall_run) -> None:
+    result, lines, done, sup = long_stall_run
+    st = result.stats
+    assert len(done) == 1
+    assert result.exit_code != 0, lines[-3:]
+    reason = result.reason
+    assert reason is not None and reason.cause == "sync_stall", str(reason)
+    assert "the master stalled" in reason.detail and "no SYNC for" in reason.detail, reason.detail
+    # the stall is the only fault (no following_error / fk_residual consequences), no carriage pinned
+    assert [f.cause for f in sup.faults] == ["sync_stall"], [str(f) for f in sup.faults]
+    assert st.pinned_nodes == []
+    # tripped at the first SYNC after the stall, ramp-down begins within 2 periods and reaches rest
+    assert done[0] <= st.trip_cycle <= done[0] + 1, (done, st.trip_cycle)
+    assert st.ramp_start_cycle is not None and st.ramp_start_cycle - st.trip_cycle <= 2
+    rate = np.array(st.record.rate)
+    assert rate[st.trip_cycle] <= 1.0 and rate[-1] == 0.0
+    assert np.all(np.diff(rate[st.ramp_start_cycle:]) <= 1e-12)   # decelerating, never speeding up again
+    assert st.record.sent[-1] is False
+    # the drives followed the ramp-down: the measured positions converge on the last targets
+    final_dev = np.abs(st.record.positions_mm[-1] - st.record.targets_mm[-1])
+    assert float(final_dev.max()) < 0.05, final_dev
+
+
+def test_model_checks_off_skips_following_and_residual_but_not_drive_reports() -> None:
+    from bridge.safety import SafetyLimits, SafetyMonitor, sync_stall_fault
+    from drivers.cia402 import SW_CSP_FOLLOWING_ERROR, State
+
+    n = 4
+    lim = SafetyLimits(rope_max_speed_mm_s=800.0, carriage_vmax_mm_s=np.full(n, 250.0),
+                       carriage_amax_mm_s2=np.full(n, 5000.0), travel_lo_mm=np.zeros(n),
+                       travel_hi_mm=np.full(n, 400.0), following_window_mm=np.full(n, 1.0), residual_alarm_mm=0.03)
+    mon = SafetyMonitor([11, 12, 13, 14], lim, T)
+    states = [State.OPERATION_ENABLED] * n
+    sw = np.full(n, 0x1237, dtype=np.int64)
+    ok = np.ones(n, dtype=bool)
+    meas, pred = np.array([209.64, 100.0, 100.0, 100.0]), np.array([211.788, 100.0, 100.0, 100.0])
+    on = mon.check_feedback(states, sw, ok, meas, pred, 0.5, ok, 7, 0.07)
+    assert sorted(f.cause for f in on) == ["fk_residual", "following_error"]
+    assert mon.check_feedback(states, sw, ok, meas, pred, 0.5, ok, 7, 0.07, model_checks=False) == []
+    sw[2] |= SW_CSP_FOLLOWING_ERROR        # the drive's own report still counts
+    off = mon.check_feedback(states, sw, ok, meas, pred, 0.5, ok, 7, 0.07, model_checks=False)
+    assert [(f.cause, f.node) for f in off] == [("following_error", 13)]
+    f = sync_stall_fault(0.0483, T, 9, 0.09, "bound 4.5 periods")
+    assert f.cause == "sync_stall" and "48.3 ms (4.8 periods)" in f.detail and f.node is None
