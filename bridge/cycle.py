@@ -2,7 +2,7 @@
 → carriages → rope lengths → warm FK → residual, tensions → safety checks → telemetry.
 
 One thread runs it and owns the bus (through the Master). Timing uses deadlines next = t0 + k·T on
-the injected clock: `PerfClock` in the field, a stepped clock in tests. A cycle whose SYNC goes out
+the injected clock: `drivers.events.MonotonicClock` in the field, a stepped clock in tests. A cycle whose SYNC goes out
 more than T/2 late, that overruns its period, misses a TPDO or finds the drives a period ahead (they
 ran on their own through a host stall) counts as missed; a late SYNC re-bases the schedule (no burst
 of catch-up SYNCs). None of these is a fault by itself: the lag model re-identifies how many periods
@@ -21,7 +21,6 @@ from __future__ import annotations
 import gc
 import math
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
@@ -111,22 +110,6 @@ class Trajectory(Protocol):
     duration: float
 
     def sample(self, t: Any) -> np.ndarray: ...
-
-
-class PerfClock:
-    """Real time on time.perf_counter (the cycle's deadlines), with the Master's Clock interface."""
-
-    def now(self) -> float:
-        """Seconds, monotonic, high resolution."""
-        return time.perf_counter()
-
-    def sleep(self, dt: float) -> None:
-        """Sleep dt seconds of real time (no-op for dt ≤ 0)."""
-        if dt > 0:
-            time.sleep(dt)
-
-    def idle(self, dt: float) -> None:
-        """A recv that timed out already let dt pass."""
 
 
 @dataclass

@@ -9,7 +9,6 @@ one stepped clock drives both sides, so runs are deterministic and faster than r
 from __future__ import annotations
 
 import itertools
-import threading
 from typing import Any
 
 import can
@@ -19,39 +18,10 @@ from bridge.buslog import LoggedBus
 from bridge.canlog import CanLogWriter
 from bridge.config import Config
 from bridge.homing import home_offsets_counts, home_positions_mm
+from drivers.events import MonotonicClock, SteppedClock
 from drivers.sim import SimNetwork, drive_params_from_mm
 
 _channels = itertools.count()
-
-
-class LockstepClock:
-    """One stepped clock for master (now/sleep/idle) and simulator (callable, advance)."""
-
-    def __init__(self, start: float = 1000.0) -> None:
-        self.t = float(start)
-        self._lock = threading.Lock()
-
-    def __call__(self) -> float:
-        return self.t
-
-    def now(self) -> float:
-        """The stepped time, s."""
-        return self.t
-
-    def advance(self, dt: float) -> float:
-        """Move forward by dt ≥ 0."""
-        if dt > 0:
-            with self._lock:
-                self.t += dt
-        return self.t
-
-    def sleep(self, dt: float) -> None:
-        """Advance instead of blocking."""
-        self.advance(dt)
-
-    def idle(self, dt: float) -> None:
-        """A recv that found nothing counts as dt of stepped time."""
-        self.advance(dt)
 
 
 class LockstepBus:
@@ -136,7 +106,6 @@ class SimRig:
                  park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None) -> None:
         if mode not in ("lockstep", "threaded"):
             raise ValueError(f"SimRig mode must be 'lockstep' or 'threaded', got {mode!r}")
-        from bridge.cycle import PerfClock
 
         self.cfg = cfg
         self.mode = mode
@@ -164,11 +133,11 @@ class SimRig:
         self.sim_bus = can.Bus(interface="virtual", channel=self.channel)
         self.master_bus = can.Bus(interface="virtual", channel=self.channel)
         if mode == "lockstep":
-            self.clock: Any = LockstepClock()
+            self.clock: Any = SteppedClock(1000.0)   # one stepped clock for master and drives
             self.net = SimNetwork(self.sim_bus, params, clock=self.clock, boot=False)
             base: Any = LockstepBus(self.master_bus, self.net)
         else:
-            self.clock = PerfClock()
+            self.clock = MonotonicClock()
             self.net = SimNetwork(self.sim_bus, params, boot=False)
             base = self.master_bus
         self.bus = LoggedBus(base, can_log)  # type: ignore[arg-type]

@@ -265,12 +265,12 @@ class Session:
                  hooks: list[Callable[[CycleRunner, int], None]] | None = None,
                  progress: Callable[[int, float, float, float], None] | None = None,
                  log: Callable[[str], None] | None = None, handle_signals: bool = True) -> None:
-        from bridge.cycle import PerfClock
+        from drivers.events import MonotonicClock
 
         self.cfg = cfg
         self.bus = bus
         self.T = float(period_s)
-        self.clock = clock or PerfClock()
+        self.clock = clock or MonotonicClock()
         self.real_bus = real_bus
         self.assume_homed = assume_homed
         self.home_offsets = home_offsets_counts(cfg) if home_offsets is None else home_offsets

@@ -25,11 +25,12 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """Real time (time.monotonic); `idle` is a no-op since the wait already took real time."""
+    """Real time (time.perf_counter: monotonic, high resolution, the clock of the cycle's deadlines);
+    `idle` is a no-op since the wait already took real time."""
 
     def now(self) -> float:
         """Seconds from an arbitrary origin, monotonic."""
-        return time.monotonic()
+        return time.perf_counter()
 
     def sleep(self, dt: float) -> None:
         """Block for dt seconds of real time."""
