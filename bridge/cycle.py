@@ -35,6 +35,7 @@ from bridge.supervisor import Fault, State, Supervisor
 from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.errors import TargetError
+from drivers.realtime import RtStatus, fifo
 from kinematics.forward import forward_kinematics
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -157,6 +158,7 @@ class RunStats:
     pinned_nodes: list[int]
     drives_ahead_cycles: int = 0     # cycles where the drives had run periods of their own (host stall)
     stale_tpdos: int = 0             # TPDO1s recognised as answering the previous SYNC
+    rt_note: str = ""                # the cycle thread's scheduling, e.g. "SCHED_FIFO 20"
 
 
 class CycleRunner:
@@ -209,6 +211,9 @@ class CycleRunner:
         self._pos_reads: dict[int, Any] = {}
         self._tensions: np.ndarray | None = None
         self.sync_stall_periods = SYNC_STALL_PERIODS
+        self._prepared: tuple[Any, TargetTable] | None = None   # prepare()'s result for run()
+        self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
+        self.rt_status: RtStatus | None = None   # what the last run was granted
         self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
 
     # -- helpers ------------------------------------------------------------------------------
@@ -287,6 +292,21 @@ class CycleRunner:
             self.telemetry.log_event(TEvent(time_s=t, cycle=self.sync_count, node=node, kind=kind, text=text))
 
     # -- the loop -----------------------------------------------------------------------------
+    def prepare(self, trajectory: Trajectory) -> TargetTable:
+        """The work of `run` before its first SYNC: the first block of targets, the compiled safety and
+        lag kernels loaded, telemetry classes imported. It can take longer than the drives' watchdogs
+        allow without SYNC on a slow host, so the session calls it while holding (SYNC and heartbeat
+        going) and `run` then starts with the first SYNC."""
+        table = TargetTable(trajectory, self.geom, self.alloc, self.T)
+        table.row(1)  # the first block before the first SYNC
+        self.safety.warm_up()
+        self.lag.warm_up()
+        if self.telemetry is not None:  # imported before the cycle, not in it
+            from bridge.telemetry import CycleSample, Event as TEvent
+            self._sample_cls, self._event_cls = CycleSample, TEvent
+        self._prepared = (trajectory, table)
+        return table
+
     def run(self, trajectory: Trajectory, q_start: np.ndarray, *, stop_at_s: float | None = None) -> RunStats:
         """Execute `trajectory` from path time 0 until its end (at rest), a fault's stop, or a controlled
         stop begun at path time `stop_at_s` (not a fault); returns RunStats."""
@@ -303,13 +323,9 @@ class CycleRunner:
         self.last_counts = counts
         self.last_s = alloc.counts_to_mm(counts)
         self._q_star = q_prev.copy()
-        table = TargetTable(trajectory, self.geom, alloc, self.T)
-        table.row(1)  # the first block before the first SYNC
-        self.safety.warm_up()
-        self.lag.warm_up()
-        if self.telemetry is not None:  # imported before the cycle, not in it
-            from bridge.telemetry import CycleSample, Event as TEvent
-            self._sample_cls, self._event_cls = CycleSample, TEvent
+        prepared, self._prepared = self._prepared, None
+        table = prepared[1] if prepared is not None and prepared[0] is trajectory else self.prepare(trajectory)
+        self._prepared = None
         sup.go(State.MOVING, "trajectory start")
         gc.freeze()  # start-up objects leave the collector's view: no long gen-2 pauses mid-run
         # (collect beforehand, while the drives are not yet cyclic: a full collection takes > 3 SYNCs)
@@ -321,7 +337,10 @@ class CycleRunner:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
         try:
-            return self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
+            with fifo(self.rt_priority) as self.rt_status:   # real-time only for the cyclic phase
+                stats = self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
+                stats.rt_note = self.rt_status.note
+                return stats
         finally:
             sys.setswitchinterval(switch)
             gc.set_threshold(*thresholds)

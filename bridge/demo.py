@@ -144,14 +144,15 @@ class SimRig:
         self.flaky = FlakyBus(base, owner=self.bus)
         self._started = False
 
-    def start(self) -> None:
-        """Power the drives up (each sends its boot-up); threaded mode starts the simulator thread."""
+    def start(self, rt_priority: int = 0) -> None:
+        """Power the drives up (each sends its boot-up); threaded mode starts the simulator thread
+        (SCHED_FIFO at `rt_priority` if permitted: `net.rt_status` says what it got)."""
         if self._started:
             return
         self._started = True
         self.net.boot()  # before the simulator thread: its timers must never see a drive half booted
         if self.mode == "threaded":
-            self.net.start()
+            self.net.start(rt_priority)
 
     def other_bus(self) -> can.BusABC:
         """A further bus object on the rig's channel (a second master, a sniffer)."""
@@ -173,10 +174,11 @@ class SimRig:
 def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s: float = 0.01,
                hooks: list[Any] | None = None, rig_hooks: list[Any] | None = None,
                can_log: CanLogWriter | None = None, telemetry: Any = None, stop_after_s: float | None = None,
-               handle_signals: bool = True) -> tuple[Any, SimRig, list[str]]:
+               handle_signals: bool = True, rt_priority: int = 0) -> tuple[Any, SimRig, list[str]]:
     """One Session on a fresh SimRig (tests, bench): returns (SessionResult, rig, log lines).
 
     `rig_hooks` are called as hook(rig, runner, cycle) at the start of every cycle (fault injection).
+    `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
     The rig is closed on return; its drives stay readable (`rig.net.drives`).
     """
     from bridge.session import Session
@@ -187,9 +189,10 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     for h in rig_hooks or []:
         all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))
     try:
-        rig.start()
+        rig.start(rt_priority)
         sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets,
-                       telemetry=telemetry, hooks=all_hooks, log=lines.append, handle_signals=handle_signals)
+                       telemetry=telemetry, hooks=all_hooks, log=lines.append, handle_signals=handle_signals,
+                       rt_priority=rt_priority)
         result = sess.run(trajectory, stop_after_s=stop_after_s)
         lines.extend(result.messages)
         if result.reason is not None:

@@ -29,6 +29,7 @@ from bridge.homing import home_offsets_counts
 from bridge.residual import LagModel
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.supervisor import Fault, State, Supervisor
+from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -45,6 +46,10 @@ CSV_HEADER = ("t", "x", "y", "z", "alpha", "beta", "gamma")
 STRIDE_SPEED_FRACTION = (0.80, 0.95)
 RAMP_SPEED_MM_S = 150.0   # pose speed of the start-up ramp
 RAMP_RATE_RAD_S = 0.3
+POSES_DWELL_S = 1.0       # `--trajectory poses` defaults: dwell at each Table 1 pose,
+POSES_SPEED_MM_S = 200.0  # peak pose speed of a leg
+POSES_RATE_RAD_S = 0.3    # and peak rate of a leg
+POSES_MAX_DURATION_S = 3600.0  # the pre-flight samples the whole path at the SYNC period
 
 
 # =========================================================================== trajectories
@@ -190,18 +195,45 @@ def load_csv_path(path: str | Path) -> TimedPath:
     return TimedPath(a[:, 0], a[:, 1:])
 
 
-def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s: float) -> tuple[Any, str]:
-    """`stride` | `poses` | FILE.csv → (trajectory, description)."""
+def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s: float, *,
+                     dwell_s: float | None = None, speed_mm_s: float | None = None,
+                     rate_rad_s: float | None = None) -> tuple[Any, str]:
+    """`stride` | `poses` | FILE.csv → (trajectory, description).
+
+    `dwell_s`, `speed_mm_s`, `rate_rad_s` (None = POSES_DWELL_S, POSES_SPEED_MM_S, POSES_RATE_RAD_S) time
+    the Table 1 poses: the dwell at each pose and the peak pose speed and rate of each leg (the legs are
+    sized to them, at least 0.5 s). A stride and a CSV carry their own timing: given there, refused."""
+    given = [f"--{name}" for name, v in (("dwell", dwell_s), ("speed", speed_mm_s), ("rate", rate_rad_s))
+             if v is not None]
+    if given and kind != "poses":
+        raise UserError(f"{' '.join(given)}: only for --trajectory poses (a stride or a CSV file sets its own "
+                        f"timing), got --trajectory {kind}", 2)
     if kind == "stride":
         traj = demo_stride(cfg, 20.0 if duration_s is None else duration_s, period_s)
         return traj, (f"skating stride: {traj.strides} strides of {traj.period_s:.2f} s, amplitude "
                       f"{traj.amplitude_mm:.0f} mm")
     if kind == "poses":
-        return PosePath(TABLE1_POSES, dwell_s=1.0, max_speed_mm_s=200.0, max_rate_rad_s=0.3), \
-            "the paper's Table 1 poses, 1 s dwell each"
+        dwell = POSES_DWELL_S if dwell_s is None else _pose_option("--dwell", dwell_s, "s", zero_ok=True)
+        speed = POSES_SPEED_MM_S if speed_mm_s is None else _pose_option("--speed", speed_mm_s, "mm/s")
+        rate = POSES_RATE_RAD_S if rate_rad_s is None else _pose_option("--rate", rate_rad_s, "rad/s")
+        traj = PosePath(TABLE1_POSES, dwell_s=dwell, max_speed_mm_s=speed, max_rate_rad_s=rate)
+        if traj.duration > POSES_MAX_DURATION_S:
+            raise UserError(f"--dwell {dwell:g} --speed {speed:g} --rate {rate:g}: the poses would take "
+                            f"{traj.duration:.0f} s, more than {POSES_MAX_DURATION_S:g} s", 2)
+        return traj, (f"the paper's Table 1 poses, {dwell:g} s dwell each, legs at ≤ {speed:g} mm/s and "
+                      f"≤ {rate:g} rad/s ({traj.duration:.1f} s)")
     if kind.lower().endswith(".csv"):
         return load_csv_path(kind), f"poses from {kind}"
     raise UserError(f"--trajectory {kind!r}: expected stride, poses or a FILE.csv", 2)
+
+
+def _pose_option(name: str, value: float, unit: str, zero_ok: bool = False) -> float:
+    """A finite number > 0 (≥ 0 with zero_ok), else the one-line UserError naming the option."""
+    v = float(value)
+    if not (math.isfinite(v) and (v >= 0 if zero_ok else v > 0)):
+        want = "≥ 0" if zero_ok else "> 0"
+        raise UserError(f"{name} {value:g}: expected a finite number {want} ({unit})", 2)
+    return v
 
 
 def pose_speed_peaks(traj: Any, period_s: float) -> tuple[float, float]:
@@ -257,6 +289,31 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets)
 
 
+class TpdoWatch:
+    """Per-cycle flag "every TPDO1 of this cycle was fresh", from the exchange's missing-TPDO1 counters.
+
+    A cycle hook: at the start of cycle k the exchange of cycle k − 1 and its stale-answer checks are
+    done, so the growth of `counters.missing` since the previous call is what cycle k − 1 lacked (late,
+    missing and stale TPDO1s alike). `finish()` after the run closes the last cycle. In such a cycle the
+    cycle stood in the lag model's estimate for the missing positions: its FK residuals mean nothing."""
+
+    def __init__(self, counters: Any) -> None:
+        self.counters = counters
+        self.all_in: list[bool] = []
+        self._last: int | None = None
+
+    def __call__(self, runner: Any = None, k: int = 0) -> None:
+        total = sum(self.counters.missing)
+        if self._last is not None:
+            self.all_in.append(total == self._last)
+        self._last = total
+
+    def finish(self) -> None:
+        """Close the last cycle of the run."""
+        self()
+        self._last = None
+
+
 class Session:
     """One start-up → run → shut-down on a bus object (python-can or a wrapper), see module doc."""
 
@@ -264,7 +321,8 @@ class Session:
                  assume_homed: bool = False, home_offsets: dict[int, int] | None = None, telemetry: Any = None,
                  hooks: list[Callable[[CycleRunner, int], None]] | None = None,
                  progress: Callable[[int, float, float, float], None] | None = None,
-                 log: Callable[[str], None] | None = None, handle_signals: bool = True) -> None:
+                 log: Callable[[str], None] | None = None, handle_signals: bool = True,
+                 rt_priority: int = 0) -> None:
         from drivers.events import MonotonicClock
 
         self.cfg = cfg
@@ -279,6 +337,7 @@ class Session:
         self.progress = progress
         self.log = log or (lambda s: None)
         self.handle_signals = handle_signals
+        self.rt_priority = check_priority(rt_priority, "rt priority")   # SCHED_FIFO of the cycle thread
         self.geom = Geometry.from_dict(cfg.geometry)
         self.alloc = Allocator.from_config(cfg)
         self.sup = Supervisor()
@@ -287,6 +346,8 @@ class Session:
         self._signal: int | None = None
         self.load: Any = None
         self._origin = 0.0
+        self.tpdo_watch: TpdoWatch | None = None
+        self.released: dict[int, str] | None = None   # after shut-down: nodes whose 0x1016 stayed set
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -350,11 +411,14 @@ class Session:
                        np.array([c.max_accel_mm_s2 for c in cl]))
         sets = load_sets(self.geom, cfg.loads)
         tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
+        self.tpdo_watch = TpdoWatch(m.cycle.counters)
         self.runner = CycleRunner(
             m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
             safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T), lag=lag, tension=tension, period_s=T,
-            clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction, hooks=self.hooks,
+            clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
+            hooks=[self.tpdo_watch, *self.hooks],
             progress=self.progress, stop_request=self._stop_request)
+        self.runner.rt_priority = self.rt_priority
         gc.collect()
         self._origin = self.clock.now()    # the run's t = 0: just before the first frame
         self.runner.time_origin = self._origin
@@ -420,9 +484,11 @@ class Session:
         runner = self.runner
         runner.set_split_blend(offset, ramp.duration)
         self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
+        self._while_holding(lambda: runner.prepare(chain))  # first target block, kernels: SYNC keeps going
         unsub()  # during the run the cycle logs the bus events with their cycle
         try:
             stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
+            self.tpdo_watch.finish()
         finally:
             unsub = m.events.subscribe(self._to_telemetry)
         # 6. stop, disable, report
@@ -494,9 +560,12 @@ class Session:
         self.alloc.allocate(l)
 
     def _shutdown(self, stats: RunStats | None) -> None:
-        """Hold the last targets, NMT-stop a faulty node that still answers, disable, pre-op."""
+        """Hold the last targets, disable, pre-op, release the drives' heartbeat watch on the master,
+        NMT-stop a faulty node that still answers."""
         m = self.master
         if m is None or not m.cyclic:
+            if m is not None:   # start-up ended before the drives went cyclic: 0x1016 may be set already
+                self._release_heartbeat_watch(stats)
             if self.sup.faults and self.sup.state not in (State.FAULT,):
                 self._to_fault()
             return
@@ -511,6 +580,7 @@ class Session:
             m.stop()
         except Exception as exc:  # noqa: BLE001
             self.log(f"pre-operational failed: {exc}")
+        self._release_heartbeat_watch(stats)
         for node in faulty:
             if node not in m.heartbeat.lost and m.heartbeat.last_seen.get(node) is not None:
                 m.nmt(0x02, node)  # NMT stop: the faulty node goes silent and stays stopped
@@ -519,6 +589,30 @@ class Session:
             self._to_fault()
         elif self.sup.state in (State.ENABLED,):
             self.sup.go(State.READY, "disabled")
+
+    def _release_heartbeat_watch(self, stats: RunStats | None) -> None:
+        """A deliberate stop is not a dead master: clear the master's 0x1016 entry on every drive that
+        still answers, then stop the master heartbeat (`Master.release_heartbeat_watch`). Not when the
+        bus cannot be trusted (CAN send failure, bus error): there the drives' own watch is the stop."""
+        from bridge.cycle import BUS_DEAD_CAUSES
+
+        m = self.master
+        dead = sorted({f.cause for f in self.sup.faults if f.cause in BUS_DEAD_CAUSES})
+        if dead or (stats is not None and stats.quick_stop_fallback):
+            self.log(f"heartbeat watch left set: the bus cannot be trusted ({', '.join(dead) or 'quick stop'}); "
+                     f"the drives will report the master's heartbeat lost")
+            return
+        hb = m.heartbeat
+        nodes = [n for n in m.nodes if n not in hb.lost and hb.last_seen.get(n) is not None]
+        try:
+            failed = m.release_heartbeat_watch(nodes)
+        except Exception as exc:  # noqa: BLE001 - best effort at shut-down: the drives' watch stays
+            failed = {n: str(exc) for n in nodes}
+        failed.update({n: "no heartbeat" for n in m.nodes if n not in nodes})
+        self.released = failed
+        if failed:
+            self.log(f"heartbeat watch not released on node(s) {sorted(failed)} (they will report the master's "
+                     f"heartbeat lost): {next(iter(failed.values()))}")
 
     def _to_fault(self) -> None:
         if self.sup.state is State.STOPPING:
@@ -535,6 +629,14 @@ class Session:
         tau = max(c.lag_s for c in self.cfg.carriage_list)
         tens = r["tension_n"]
         tens = tens[np.isfinite(tens).all(axis=1)] if len(tens) else np.zeros((0, 2))
+        # FK residuals only of cycles with every TPDO1 fresh: in the others a model estimate stood in
+        # for the missing positions, and the residual of that mix means nothing
+        n = len(r["residual_mm"])
+        ok = np.ones(n, dtype=bool)
+        if self.tpdo_watch is not None:
+            flags = np.asarray(self.tpdo_watch.all_in[:n], dtype=bool)
+            ok[:len(flags)] = flags
+        raw, comp = r["residual_mm"][ok], r["residual_comp_mm"][ok]
         return {
             "cycles": stats.cycles, "missed_cycles": stats.missed_cycles, "missing_tpdo_cycles": stats.missing_tpdo_cycles,
             "overruns": stats.overruns, "late_starts": stats.late_starts,
@@ -543,9 +645,10 @@ class Session:
             "track_max_mrad": float(da.max()), "track_rms_mrad": float(np.sqrt(np.mean(da ** 2))),
             "bound_mm": (tau + self.T) * vmax, "bound_mrad": (tau + self.T) * wmax * 1e3,
             "v_pose_max_mm_s": vmax, "w_pose_max_rad_s": wmax, "tau_s": tau,
-            "residual_max_mm": float(np.max(r["residual_mm"])),
-            "residual_comp_max_mm": float(np.max(r["residual_comp_mm"])),
-            "residual_comp_p99_mm": float(np.percentile(r["residual_comp_mm"], 99)),
+            "residual_max_mm": float(np.max(raw)) if raw.size else math.nan,
+            "residual_comp_max_mm": float(np.max(comp)) if comp.size else math.nan,
+            "residual_comp_p99_mm": float(np.percentile(comp, 99)) if comp.size else math.nan,
+            "residual_excluded_cycles": int(n - np.count_nonzero(ok)),
             "following_max_mm": float(np.nanmax(r["following_mm"])),
             "tension_min_n": float(tens[:, 0].min()) if tens.size else math.nan,
             "tension_max_n": float(tens[:, 1].max()) if tens.size else math.nan,
@@ -553,6 +656,7 @@ class Session:
             "bus_load": float(self.load.fraction) if self.load is not None else math.nan,
             "peak_carriage_fraction": float(pre.peak_carriage_speed_fraction),
             "work_max_ms": float(np.max(r["work_s"]) * 1e3), "work_mean_ms": float(np.mean(r["work_s"]) * 1e3),
+            "rt_note": stats.rt_note,
         }
 
 
@@ -565,6 +669,8 @@ class _Interrupted(Exception):
 
 def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
     """The end-of-run table (cdpr run / demo)."""
+    nx = int(s.get("residual_excluded_cycles", 0))
+    excluded = f" ({nx} cycle{'s' if nx != 1 else ''} without all TPDOs excluded)" if nx else ""
     rows = [
         ("cycles", f"{s['cycles']}"),
         ("missed cycles", f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
@@ -575,14 +681,18 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
                                           f"(bound (τ+T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "
                                           f"(bound (τ+T)·ω = {s['bound_mrad']:.3f} mrad)"),
-        ("FK residual (raw)", f"max {s['residual_max_mm']:.4f} mm"),
-        ("FK residual (lag-compensated)", f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"),
+        ("FK residual (raw)", (f"max {s['residual_max_mm']:.4f} mm" if math.isfinite(s['residual_max_mm'])
+                               else "none: no cycle with all TPDOs") + excluded),
+        ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"
+                                           if math.isfinite(s['residual_comp_max_mm'])
+                                           else "none: no cycle with all TPDOs") + excluded),
         ("following error vs lag model", f"max {s['following_max_mm']:.4f} mm"),
         ("rope tension (max-margin model)", f"min {s['tension_min_n']:.1f} N, max {s['tension_max_n']:.1f} N; "
                                             f"min margin {s['margin_min_n']:.1f} N"),
         ("bus load", f"{100 * s['bus_load']:.1f} %"),
         ("peak carriage speed", f"{100 * s['peak_carriage_fraction']:.0f} % of the limit"),
-        ("cycle work", f"mean {s['work_mean_ms']:.2f} ms, max {s['work_max_ms']:.2f} ms"),
+        ("cycle work", f"mean {s['work_mean_ms']:.2f} ms, max {s['work_max_ms']:.2f} ms"
+                       + (f" ({s['rt_note']})" if s.get("rt_note") else "")),
         ("result", "ok" if reason is None else f"STOPPED: {reason}"),
     ]
     w = max(len(a) for a, _ in rows)

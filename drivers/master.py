@@ -372,6 +372,7 @@ class Master:
         t0 = time.perf_counter()
         self.nmt(NmtCommand.ENTER_PREOPERATIONAL)
         self.producer.state = NmtState.PREOPERATIONAL
+        self.producer.enabled = self.producer.period_s > 0   # again after a release_heartbeat_watch
         ids = self.check_identity()
         plans = {n: config_plan(self.settings, n) for n in self.nodes}
         downs = [(n, w.index, w.sub, w.data()) for n in self.nodes for w in plans[n]]
@@ -627,6 +628,28 @@ class Master:
         return StateReport([n for n in ns if n not in failed], failed, cycles, self.clock.now() - t0).check("homing")
 
     # -- teardown ------------------------------------------------------------------------------------
+    def release_heartbeat_watch(self, nodes: Sequence[int] | None = None) -> dict[int, str]:
+        """A deliberate stop: clear the master's entry in each drive's heartbeat consumer (0x1016, the
+        sub-index `configure` wrote, := 0 by SDO, in parallel), then stop our own heartbeat. Without it
+        the drives read the silence after the master exits as a dead master (consumer timeout, EMCY
+        0x8130). Call in pre-operational (after `stop()`), on the drives that still answer; `configure`
+        writes the entry and restarts the heartbeat again.
+        Returns {node: why} for drives whose entry could not be cleared (they will report the timeout)."""
+        if self.cyclic:
+            raise DriverError("release heartbeat watch: drives are started; call stop() first")
+        ns = list(self.nodes if nodes is None else nodes)
+        trs = []
+        for n in ns:
+            sub = next(w.sub for w in config_plan(self.settings, n) if w.index == 0x1016)
+            trs.append(self.sdo.download(n, 0x1016, sub, _U32.pack(0)))
+        try:
+            if trs:
+                self._sdo_wait(trs)
+        except DriverError:
+            self.sdo.cancel_all("cancelled: heartbeat watch release stalled")
+        self.producer.enabled = False
+        return {t.node: str(t.error) for t in trs if t.error is not None}
+
     def close(self) -> None:
         """Stop the cycle's event collection and cancel open SDO transfers (the bus is the caller's)."""
         self.cyclic = False

@@ -32,6 +32,8 @@ def _one_line_error(capsys, argv, code, *needles):
     (["run", "--trajectory", "missing.csv"], ("missing.csv", "not found")),
     (["run", "--config", "nosuch"], ("nosuch", "not found")),
     (["run", "--rrd", "/nonexistent/dir/x.rrd"], ("--rrd",)),
+    (["demo", "--rt-priority", "99"], ("--rt-priority 99", "0 (off) to 98")),
+    (["run", "--rt-priority", "-1"], ("--rt-priority -1", "0 (off) to 98")),
 ])
 def test_bad_arguments_one_line(capsys, argv, needles) -> None:
     _one_line_error(capsys, argv, 2, *needles)

@@ -11,6 +11,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from drivers.realtime import DEFAULT_RT_PRIORITY
+
+RT_HELP = ("SCHED_FIFO priority of the cycle thread while the drives are cyclic, if permitted (CAP_SYS_NICE or an "
+           "rtprio limit; otherwise normal scheduling, as the summary's cycle-work row says). 0 = off; "
+           "default %(default)s.")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `run` and `demo` sub-commands."""
@@ -25,11 +31,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "t,x,y,z,alpha,beta,gamma (default stride)")
     pr.add_argument("--duration", type=float, default=None, metavar="S",
                     help="stride length in s (default 20); for poses/CSV a controlled stop at S s")
+    pr.add_argument("--dwell", type=float, default=None, metavar="S",
+                    help="poses only: dwell at each Table 1 pose, s >= 0 (default 1)")
+    pr.add_argument("--speed", type=float, default=None, metavar="MM_S",
+                    help="poses only: peak pose speed of each leg, mm/s (default 200); the pre-flight "
+                         "refuses legs the ropes or carriages cannot follow")
+    pr.add_argument("--rate", type=float, default=None, metavar="RAD_S",
+                    help="poses only: peak angular rate of each leg, rad/s (default 0.3)")
     pr.add_argument("--sync-ms", type=float, default=None, metavar="MS", help="SYNC period (default: bus.sync_period_ms)")
     pr.add_argument("--rrd", default=None, metavar="FILE", help="write the Rerun recording to FILE")
     pr.add_argument("--can-log", default=None, metavar="FILE.log", help="write every frame to a candump -l log")
     pr.add_argument("--assume-homed", action="store_true", help="skip homing (drives without homing)")
     pr.add_argument("--no-progress", action="store_true", help="no progress output")
+    pr.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
+                    help=RT_HELP)
     pr.set_defaults(func=_run)
 
     pd = sub.add_parser("demo", help="the main job on 16 simulated drives in-process (writes demo.rrd, demo.log)",
@@ -39,7 +54,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     pd.add_argument("--duration", type=float, default=20.0, metavar="S", help="stride length in s (default 20)")
     pd.add_argument("--sync-ms", type=float, default=10.0, metavar="MS", help="SYNC period (default 10)")
     pd.add_argument("--no-progress", action="store_true", help="no progress output")
+    pd.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
+                    help=RT_HELP + " The simulator thread gets the same.")
     pd.set_defaults(func=_demo)
+
+
+def _rt_priority(value: int) -> int:
+    """--rt-priority checked: 0..98, else a one-line error (exit 2)."""
+    from bridge.errors import UserError
+    from drivers.realtime import check_priority
+
+    try:
+        return check_priority(value, f"--rt-priority {value}")
+    except ValueError as exc:
+        raise UserError(str(exc), 2) from None
 
 
 def _period(sync_ms: float | None, default_ms: float) -> float:
@@ -123,6 +151,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     period = _period(args.sync_ms, 10.0)
     _duration(args.duration)
+    rt = _rt_priority(args.rt_priority)
     out = Path(args.out)
     if not out.is_dir():
         raise UserError(f"--out {args.out}: not an existing directory", 2)
@@ -134,11 +163,13 @@ def _demo(args: argparse.Namespace) -> int:
     result = None
     rig = SimRig(cfg, mode="threaded", can_log=log)
     try:
-        rig.start()
+        rig.start(rt)
         _err(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
              f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm")
+        if rig.net.rt_status is not None:
+            _err(f"  simulator thread: {rig.net.rt_status.note}")
         sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
-                       telemetry=tel, progress=progress, log=lambda s: _err(f"  {s}"))
+                       telemetry=tel, progress=progress, log=lambda s: _err(f"  {s}"), rt_priority=rt)
         result = sess.run(traj)
     finally:
         if progress is not None:
@@ -159,9 +190,11 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     period = _period(args.sync_ms, float(cfg.bus["sync_period_ms"]))
     _duration(args.duration)
+    rt = _rt_priority(args.rt_priority)
     rrd = _out_file(args.rrd, "--rrd")
     can_log = _out_file(args.can_log, "--can-log")
-    traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period)
+    traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period,
+                                  dwell_s=args.dwell, speed_mm_s=args.speed, rate_rad_s=args.rate)
     stop_after = args.duration if args.trajectory != "stride" else None
     interface = args.interface or cfg.bus["interface"]
     channel = args.channel or cfg.bus["channel"]
@@ -179,7 +212,7 @@ def _run(args: argparse.Namespace) -> int:
         _err(f"cdpr run: {desc} on {interface}:{channel}, SYNC {period * 1e3:g} ms")
         sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=interface != "virtual",
                        assume_homed=args.assume_homed, telemetry=tel, progress=progress,
-                       log=lambda s: _err(f"  {s}"))
+                       log=lambda s: _err(f"  {s}"), rt_priority=rt)
         result = sess.run(traj, stop_after_s=stop_after)
     finally:
         if progress is not None:

@@ -7,6 +7,8 @@ import sys
 import time
 from typing import Any
 
+from drivers.realtime import DEFAULT_RT_PRIORITY, check_priority, fifo
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `sim` sub-command."""
@@ -22,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--heartbeat-ms", type=int, default=0, help="producer heartbeat after boot (0x1017; default 0)")
     ps.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until signalled)")
     ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
+    ps.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
+                    help="SCHED_FIFO priority of the simulator loop, if permitted (the drives stand in for hardware "
+                         "that answers every SYNC); 0 = off; default %(default)s")
     ps.set_defaults(func=run_sim)
 
 
@@ -94,6 +99,10 @@ def run_sim(args: argparse.Namespace) -> int:
         if spec.node is not None and spec.node not in nodes:
             raise UserError(f"--fault {text!r}: node {spec.node} is not simulated (--nodes {nodes[0]}-{nodes[-1]})", 2)
         faults.append(spec)
+    try:
+        rt = check_priority(args.rt_priority, f"--rt-priority {args.rt_priority}")
+    except ValueError as exc:
+        raise UserError(str(exc), 2) from None
     if args.heartbeat_ms < 0 or args.heartbeat_ms > 0xFFFF:
         raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
     if args.duration is not None and not args.duration >= 0:
@@ -122,7 +131,10 @@ def run_sim(args: argparse.Namespace) -> int:
         print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {interface}:{channel}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         t_end = None if args.duration is None else time.monotonic() + args.duration
-        net.run(lambda: stop["flag"] or (t_end is not None and time.monotonic() >= t_end))
+        with fifo(rt) as st:
+            if args.verbose:
+                print(f"cdpr sim: {st.note}", file=sys.stderr, flush=True)
+            net.run(lambda: stop["flag"] or (t_end is not None and time.monotonic() >= t_end))
         s = net.stats
         print(f"cdpr sim: stopped; rx {s['rx']} frames ({s['sync']} SYNC), tx {s['tx']}, "
               f"send errors {net.send_errors}", file=sys.stderr, flush=True)

@@ -15,6 +15,7 @@ import can
 
 from drivers import protocol as p
 from drivers.events import SteppedClock
+from drivers.realtime import RtStatus, check_priority, set_fifo
 from drivers.sim.faults import FaultSpec, apply_fault, clear_fault
 from drivers.sim.slave import EventFn, SimDrive, SimDriveParams
 
@@ -185,6 +186,7 @@ class SimNetwork:
         self._sync_out: list[tuple[int, bytes]] = []
         self._thread: threading.Thread | None = None
         self._running = False
+        self.rt_status: RtStatus | None = None   # the simulator thread's scheduling (threaded mode)
         self._last_tick = -1.0
         self.drives: dict[int, SimDrive] = {}
         for node in sorted(params):
@@ -334,13 +336,23 @@ class SimNetwork:
             self.tick()
 
     # --- threaded mode ---------------------------------------------------------------------------
-    def start(self) -> None:
-        """Run the receive/timer loop on a daemon thread."""
+    def start(self, rt_priority: int = 0) -> None:
+        """Run the receive/timer loop on a daemon thread (SCHED_FIFO at `rt_priority` if permitted:
+        the simulated drives stand in for hardware that does not wait for a CPU; see `rt_status`)."""
         if self._thread is not None:
             return
+        check_priority(rt_priority, "simulator rt priority")
         self._running = True
-        self._thread = threading.Thread(target=self._loop, name="cdpr-sim", daemon=True)
+        started = threading.Event()
+
+        def body() -> None:
+            self.rt_status = set_fifo(rt_priority)
+            started.set()
+            self._loop()
+
+        self._thread = threading.Thread(target=body, name="cdpr-sim", daemon=True)
         self._thread.start()
+        started.wait(2.0)
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the thread (the bus stays open: its owner shuts it down)."""

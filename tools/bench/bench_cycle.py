@@ -13,6 +13,7 @@ Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections import deque
 import tempfile
@@ -29,7 +30,9 @@ from bridge.cycle import CycleRunner  # noqa: E402
 from bridge.demo import LockstepBus, SimRig, run_on_rig  # noqa: E402
 from bridge.session import demo_stride  # noqa: E402
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter  # noqa: E402
+from drivers.events import MonotonicClock  # noqa: E402
 from drivers.pdo import RPDO1, TPDO1  # noqa: E402
+from drivers.realtime import fifo  # noqa: E402
 
 
 class _DriveMeter:
@@ -162,29 +165,71 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
     return ratio
 
 
-def sustained(seconds: float, periods_ms: list[float]) -> None:
-    """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles."""
+def steal_s() -> float | None:
+    """CPU time the hypervisor took from this VM so far (/proc/stat `steal`, all CPUs), s; None if unknown."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def timer_floor(seconds: float, period_s: float, rt_priority: int) -> tuple[int, float, str]:
+    """The machine's own floor for part 2: a bare thread that only sleeps to each deadline t0 + k·T (the
+    cycle's clock and wait, no bus, no work), at the same priority. Returns (wake-ups later than T/2, the
+    cycle's `late` criterion; the latest wake-up in s; the scheduling note)."""
+    clock = MonotonicClock()
+    n = max(1, int(seconds / period_s))
+    late, worst = 0, 0.0
+    with fifo(rt_priority) as st:
+        t0 = clock.now()
+        for k in range(1, n + 1):
+            d = t0 + k * period_s
+            now = clock.now()
+            if now < d:
+                clock.sleep(d - now)
+                now = clock.now()
+            worst = max(worst, now - d)
+            if now - d > 0.5 * period_s:
+                late += 1
+                t0 += now - d  # re-based like the cycle: no catch-up burst
+    return late, worst, st.note
+
+
+def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None:
+    """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles, each after the
+    machine's bare-timer floor over the same time (same-run baseline) and with the VM's steal time."""
     cfg = load_config(None)
     for p_ms in periods_ms:
         T = p_ms / 1000.0
-        cfg_p = cfg
-        # a slow stride (10 % of the speed limit) keeps the pre-flight happy at any period
-        traj = demo_stride(cfg_p, seconds, T, target_fraction=0.3)
+        st0 = steal_s()
+        late, worst, note = timer_floor(seconds, T, rt_priority)
+        st1 = steal_s()
+        stolen = f", VM steal {st1 - st0:.2f} s" if st0 is not None and st1 is not None else ""
+        print(f"SYNC {p_ms:g} ms floor: a bare timer thread ({note}) woke > T/2 late {late} times in "
+              f"{seconds:g} s, latest by {worst * 1e3:.2f} ms{stolen}")
+        # a slow stride (30 % of the speed limit) keeps the pre-flight happy at any period
+        traj = demo_stride(cfg, seconds, T, target_fraction=0.3)
         t0 = time.perf_counter()
+        st0 = steal_s()
         try:
-            result, rig, lines = run_on_rig(cfg_p, traj, mode="threaded", period_s=T, handle_signals=False)
+            result, rig, lines = run_on_rig(cfg, traj, mode="threaded", period_s=T, handle_signals=False,
+                                            rt_priority=rt_priority)
         except Exception as exc:  # noqa: BLE001 - report and go on with the next period
             print(f"SYNC {p_ms:g} ms: failed to run: {exc}")
             continue
         wall = time.perf_counter() - t0
+        st1 = steal_s()
+        stolen = f", VM steal {st1 - st0:.2f} s" if st0 is not None and st1 is not None else ""
         s = result.summary
         if result.stats is None:
             print(f"SYNC {p_ms:g} ms: no run ({result.reason})")
             continue
-        print(f"SYNC {p_ms:g} ms ({1000 / p_ms:.0f} Hz): {s['cycles']} cycles in {wall:.1f} s, missed "
-              f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, missing TPDOs "
-              f"{s['missing_tpdo_cycles']}), work mean {s['work_mean_ms']:.2f} ms max {s['work_max_ms']:.2f} ms, "
-              f"result {'ok' if result.reason is None else result.reason}")
+        rt = result.stats.rt_note
+        print(f"SYNC {p_ms:g} ms ({1000 / p_ms:.0f} Hz){' ' + rt if rt else ''}: {s['cycles']} cycles in "
+              f"{wall:.1f} s, missed {s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
+              f"missing TPDOs {s['missing_tpdo_cycles']}), work mean {s['work_mean_ms']:.2f} ms max "
+              f"{s['work_max_ms']:.2f} ms{stolen}, result {'ok' if result.reason is None else result.reason}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,11 +238,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--periods", default="4,3")
+    ap.add_argument("--rt-priority", type=int, default=20,
+                    help="SCHED_FIFO priority of the cycle and simulator threads in part 2 (0 = off; default 20)")
     args = ap.parse_args(argv)
     if args.cycles > 0:
         cpu_cost(args.cycles)
     if args.seconds > 0 and args.periods.strip():
-        sustained(args.seconds, [float(x) for x in args.periods.split(",")])
+        sustained(args.seconds, [float(x) for x in args.periods.split(",")], args.rt_priority)
     return 0
 
 

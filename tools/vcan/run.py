@@ -183,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tools/vcan/run.py", description=__doc__.splitlines()[0])
     parser.add_argument("--uml", action="store_true", help="use user-mode linux even if the host has vcan")
     parser.add_argument("--mem", type=int, default=1024, help="guest RAM, MiB (default 1024)")
-    parser.add_argument("--timeout", type=float, default=240.0, help="guest wall-time limit, s (default 240)")
+    parser.add_argument("--timeout", type=float, default=600.0, help="guest wall-time limit, s (default 600)")
     args, pytest_args = parser.parse_known_args(argv)
     try:
         return run(pytest_args, args.uml, args.mem, args.timeout)

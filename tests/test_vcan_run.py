@@ -7,18 +7,20 @@ log (no live Rerun: its threads starve the guest's one CPU); `cdpr replay LOG -o
 `platform/pose` (TPDO positions) and `platform/pose_target` (RPDO targets) through the same FK, the .rrd
 reads back, and Debian can-utils' `log2asc` reads the CAN log.
 
-PENDING (issue 4, open): this file is deliberately not named test_*.py, so `make test` does not
-collect it. In User-Mode Linux the stride test passed, the Table 1 test failed once (the replayed
-pose stayed at home while the target moved: not explained yet), and the pair takes ~3 min of guest
-time with widened watchdogs (SYNC-loss 25 periods, missing_tpdo_limit 5). Run it by hand with
-`CI=true .venv/bin/python tools/vcan/run.py --uml tests/vcan_run_pending.py`; rename it back to
-test_vcan_run.py when it is reliable.
+On a failure the test keeps what it needs to explain it: the CAN log, the run's stdout and stderr, the
+config and the CSV path go to `.vcan/failed/<test>-<time>/` (inside the workspace, so it survives the
+guest), and the assertion message ends with `cdpr replay LOG --summary` of that log.
+
+Guest time: about 2 min for the pair (each `cdpr run` 30-35 s, each replay 17 s on the guest's one CPU).
 """
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,11 +64,16 @@ LOG2ASC = Path("/usr/bin/log2asc")
 # - the SYNC-loss watch is 25 periods (500 ms) for these two tests: with 10 (200 ms), 3 of 3 runs of this
 #   file at host load 0.6-1.1 stopped at the start of the run (cycle 0-1, cycle work max 56-156 ms) on
 #   EMCY 0x8130 from the drives; widening the drives' 0x1016 consumer to 500 ms instead did not help.
+# - `drives.master_consumer_ms` = 500 (default 2.5 x the master's 100 ms heartbeat = 250 ms), the same
+#   500 ms as the SYNC-loss watch: 2 of 4 runs at host load 1.2 stopped at cycle 0 on EMCY 0x8130 after
+#   the guest stalled the master for 260-330 ms (no SYNC, no heartbeat) right at the start of the run.
 SYNC_LOSS_PERIODS = 25
+MASTER_CONSUMER_MS = 500
 MISSING_TPDO_LIMIT = 5
 SIM_HEARTBEAT_MS = 100
 TPDO_DEADLINE_MS = 0.9 * PERIOD_MS
 CONFIG = ROOT / "config" / "skatebot.yaml"
+KEEP_DIR = ROOT / ".vcan" / "failed"   # gitignored; written from inside the guest too
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(240)]
 
 
@@ -122,15 +129,19 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
 
 
 def vcan_config(out: Path) -> Path:
-    """config/skatebot.yaml with `bus.tpdo_deadline_ms` added and `bus.missing_tpdo_limit` replaced (line
-    edits in the `bus:` section, so every other line, comment and key stays as it is)."""
+    """config/skatebot.yaml with `bus.tpdo_deadline_ms` and `drives.master_consumer_ms` added and
+    `bus.missing_tpdo_limit` replaced (line edits, so every other line, comment and key stays as it is)."""
     text = CONFIG.read_text()
     assert text.count("\nbus:\n") == 1, f"{CONFIG}: no single top-level `bus:` section"
     limit = re.compile(r"^  missing_tpdo_limit: *\d+", re.MULTILINE)
     assert len(limit.findall(text)) == 1, f"{CONFIG}: no single `bus.missing_tpdo_limit` line"
     text = limit.sub(f"  missing_tpdo_limit: {MISSING_TPDO_LIMIT}", text)
+    assert text.count("\ndrives:\n") == 1 and "master_consumer_ms" not in text, \
+        f"{CONFIG}: no single top-level `drives:` section, or it sets master_consumer_ms already"
+    text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_MS:g}\n")
+    text = text.replace("\ndrives:\n", f"\ndrives:\n  master_consumer_ms: {MASTER_CONSUMER_MS}\n")
     path = out / "skatebot-vcan.yaml"
-    path.write_text(text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_MS:g}\n"))
+    path.write_text(text)
     return path
 
 
@@ -180,6 +191,8 @@ def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = (
         wall = time.monotonic() - t0
     finally:
         sim_rc = stop_process(sim)
+    (out / f"{name}.stdout").write_text(p.stdout)
+    (out / f"{name}.stderr").write_text(p.stderr)
     empty = np.zeros((0, 6))
     run = CliRun(p.returncode, p.stdout, p.stderr, wall, 0.0, rrd, log, np.zeros(0, np.int64), empty, empty)
     assert p.returncode == 0, run.describe()
@@ -193,6 +206,35 @@ def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = (
     common, ia, ib = np.intersect1d(ci, ct, return_indices=True)
     run.cycles, run.pose, run.target = common, pose[ia], target[ib]
     return run
+
+
+def replay_summary(config: Path, log: Path) -> str:
+    """`cdpr replay LOG --summary` (per-drive statistics of a log), for a failure message."""
+    try:
+        p = subprocess.run([*cdpr_command(), "replay", "--config", str(config), "--summary", "--no-progress", str(log)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=REPLAY_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return f"cdpr replay --summary: no answer within {REPLAY_TIMEOUT_S:.0f} s"
+    return f"cdpr replay --summary (exit {p.returncode}):\n" + (p.stdout + p.stderr).strip()[-3000:]
+
+
+@contextmanager
+def kept_on_failure(test: str, out: Path) -> Iterator[None]:
+    """On an AssertionError (or a timeout) inside the block: copy the files of `out` (CAN log, stdout,
+    stderr, config, CSV; not the .rrd) to KEEP_DIR/<test>-<time>/ and re-raise with that folder and the
+    log's replay summary appended, so a failure in the guest can be explained afterwards."""
+    try:
+        yield
+    except (AssertionError, subprocess.TimeoutExpired) as exc:
+        dest = KEEP_DIR / f"{test}-{time.strftime('%Y%m%d-%H%M%S')}"
+        dest.mkdir(parents=True, exist_ok=True)
+        for f in out.iterdir():
+            if f.is_file() and f.suffix in (".log", ".stdout", ".stderr", ".yaml", ".csv"):
+                shutil.copy2(f, dest / f.name)
+        logs = sorted(dest.glob("*.log"))
+        config = dest / "skatebot-vcan.yaml"
+        summary = replay_summary(config if config.is_file() else CONFIG, logs[0]) if logs else "no CAN log written"
+        raise AssertionError(f"{exc}\n-- kept in {dest}\n{summary}") from exc
 
 
 def constant_windows(cycles: np.ndarray, target: np.ndarray, min_cycles: int) -> list[tuple[int, int]]:
@@ -240,61 +282,63 @@ def test_stride_on_vcan_settles_on_the_commanded_pose(vcan_channel: str, tmp_pat
     """A 6 s stride at a 20 ms SYNC: exit 0, summary and CAN log written, the replayed .rrd reads back; at
     the end of the final hold (at rest) within 0.1 mm / 0.1 mrad of the commanded pose; log2asc reads
     every frame of the log."""
-    run = run_cli(vcan_channel, "stride", tmp_path, ("--duration", f"{STRIDE_S:g}"))
-    cycles, missed = record_common(run, record_property, "stride")
-    n = len(run.cycles)
-    assert n >= STRIDE_S * 1000 / PERIOD_MS, f"only {n} cycles in the recording for a {STRIDE_S} s stride"
-    # the replay has a cycle per SYNC of the whole log (ramps and holds included): at least the run's cycles
-    assert n >= cycles >= STRIDE_S * 1000 / PERIOD_MS, f"run: {cycles} cycles, replayed log: {n}"
-    # the target moved (a stride, not a hold) ...
-    span = np.ptp(run.target[:, :3], axis=0).max()
-    assert span > 50.0, f"the commanded pose moved only {span:.1f} mm"
-    # ... and ends at rest: the recording ends with the target held (the cycle's settle hold, ≥ 0.1 s);
-    # at its end the pose from TPDOs + FK is on the commanded pose
-    windows = constant_windows(run.cycles, run.target, int(round(HOLD_MIN_S * 1000 / PERIOD_MS)))
-    assert windows and windows[-1][1] == n - 1, f"the stride does not end held at rest: windows {windows[-3:]}"
-    first, last = windows[-1]
-    dp, da = pose_error(run.pose[last], run.target[last])
-    hold_s = (last - first) * PERIOD_MS / 1000
-    record_property("stride_final_hold_s", f"{hold_s:.2f}")
-    record_property("stride_settled_err_mm", f"{dp:.5f}")
-    record_property("stride_settled_err_mrad", f"{da:.5f}")
-    print(f"stride: {cycles} cycles, {missed} missed; after a {hold_s:.2f} s hold: {dp:.5f} mm, {da:.5f} mrad; "
-          f"cdpr run {run.wall_s:.1f} s")
-    assert dp <= POS_TOL_MM and da <= ANG_TOL_RAD * 1e3, f"settled error {dp:.4f} mm, {da:.4f} mrad"
-    recs, stats = load_log(run.can_log)
-    assert stats.bad_lines == 0
-    ids = [r.arbitration_id for r in recs]
-    assert ids.count(0x080) >= n - 1, "fewer SYNCs in the CAN log than cycles recorded"
-    assert sum(1 for i in ids if 0x181 <= i <= 0x190) >= 16 * (n - 1) * 0.95, "TPDO1s missing from the CAN log"
-    assert check_log2asc(run.can_log, tmp_path) == len(recs)
+    with kept_on_failure("stride", tmp_path):
+        run = run_cli(vcan_channel, "stride", tmp_path, ("--duration", f"{STRIDE_S:g}"))
+        cycles, missed = record_common(run, record_property, "stride")
+        n = len(run.cycles)
+        assert n >= STRIDE_S * 1000 / PERIOD_MS, f"only {n} cycles in the recording for a {STRIDE_S} s stride"
+        # the replay has a cycle per SYNC of the whole log (ramps and holds included): at least the run's cycles
+        assert n >= cycles >= STRIDE_S * 1000 / PERIOD_MS, f"run: {cycles} cycles, replayed log: {n}"
+        # the target moved (a stride, not a hold) ...
+        span = np.ptp(run.target[:, :3], axis=0).max()
+        assert span > 50.0, f"the commanded pose moved only {span:.1f} mm"
+        # ... and ends at rest: the recording ends with the target held (the cycle's settle hold, ≥ 0.1 s);
+        # at its end the pose from TPDOs + FK is on the commanded pose
+        windows = constant_windows(run.cycles, run.target, int(round(HOLD_MIN_S * 1000 / PERIOD_MS)))
+        assert windows and windows[-1][1] == n - 1, f"the stride does not end held at rest: windows {windows[-3:]}"
+        first, last = windows[-1]
+        dp, da = pose_error(run.pose[last], run.target[last])
+        hold_s = (last - first) * PERIOD_MS / 1000
+        record_property("stride_final_hold_s", f"{hold_s:.2f}")
+        record_property("stride_settled_err_mm", f"{dp:.5f}")
+        record_property("stride_settled_err_mrad", f"{da:.5f}")
+        print(f"stride: {cycles} cycles, {missed} missed; after a {hold_s:.2f} s hold: {dp:.5f} mm, {da:.5f} mrad; "
+              f"cdpr run {run.wall_s:.1f} s")
+        assert dp <= POS_TOL_MM and da <= ANG_TOL_RAD * 1e3, f"settled error {dp:.4f} mm, {da:.4f} mrad"
+        recs, stats = load_log(run.can_log)
+        assert stats.bad_lines == 0
+        ids = [r.arbitration_id for r in recs]
+        assert ids.count(0x080) >= n - 1, "fewer SYNCs in the CAN log than cycles recorded"
+        assert sum(1 for i in ids if 0x181 <= i <= 0x190) >= 16 * (n - 1) * 0.95, "TPDO1s missing from the CAN log"
+        assert check_log2asc(run.can_log, tmp_path) == len(recs)
 
 
 def test_table1_poses_on_vcan_reached_at_the_end_of_each_dwell(vcan_channel: str, tmp_path: Path,
                                                                 record_property) -> None:
     """The paper's five Table 1 poses (a CSV path, 0.5 s dwell) at a 20 ms SYNC: each is held for ≥ 0.3 s,
     in order, and at the end of each dwell the pose from TPDOs + FK is within 0.1 mm / 0.1 mrad of it."""
-    run = run_cli(vcan_channel, str(table1_csv(tmp_path, CONFIG)), tmp_path)
-    cycles, missed = record_common(run, record_property, "poses")
-    windows = constant_windows(run.cycles, run.target, int(round(DWELL_MIN_S * 1000 / PERIOD_MS)))
-    # the dwell windows at a Table 1 pose, in order (the start-up ramp's own dwells are at other poses)
-    at_pose: list[tuple[int, tuple[int, int]]] = []
-    for w in windows:
-        d = np.abs(TABLE1_POSES - run.target[w[1]])
-        hit = np.flatnonzero(np.all(d[:, :3] <= MATCH_TOL_MM, axis=1) & np.all(d[:, 3:] <= MATCH_TOL_RAD, axis=1))
-        if hit.size:
-            at_pose.append((int(hit[0]), w))
-    assert [k for k, _ in at_pose] == list(range(len(TABLE1_POSES))), \
-        f"dwells at Table 1 poses {[k for k, _ in at_pose]}, expected 0-4 once each; windows {windows}"
-    worst = (0.0, 0.0)
-    for k, (_, last) in at_pose:
-        dp, da = pose_error(run.pose[last], run.target[last])
-        print(f"Table 1 pose {k + 1}: {dp:.5f} mm, {da:.5f} mrad at the end of its dwell (cycle {run.cycles[last]})")
-        assert dp <= POS_TOL_MM and da <= ANG_TOL_RAD * 1e3, f"pose {k + 1}: {dp:.4f} mm, {da:.4f} mrad"
-        worst = (max(worst[0], dp), max(worst[1], da))
-    record_property("poses_settled_err_max_mm", f"{worst[0]:.5f}")
-    record_property("poses_settled_err_max_mrad", f"{worst[1]:.5f}")
-    print(f"poses: {cycles} cycles, {missed} missed; cdpr run {run.wall_s:.1f} s")
-    recs, stats = load_log(run.can_log)
-    assert stats.bad_lines == 0 and recs
-    assert check_log2asc(run.can_log, tmp_path) == len(recs)
+    with kept_on_failure("table1", tmp_path):
+        run = run_cli(vcan_channel, str(table1_csv(tmp_path, CONFIG)), tmp_path)
+        cycles, missed = record_common(run, record_property, "poses")
+        windows = constant_windows(run.cycles, run.target, int(round(DWELL_MIN_S * 1000 / PERIOD_MS)))
+        # the dwell windows at a Table 1 pose, in order (the start-up ramp's own dwells are at other poses)
+        at_pose: list[tuple[int, tuple[int, int]]] = []
+        for w in windows:
+            d = np.abs(TABLE1_POSES - run.target[w[1]])
+            hit = np.flatnonzero(np.all(d[:, :3] <= MATCH_TOL_MM, axis=1) & np.all(d[:, 3:] <= MATCH_TOL_RAD, axis=1))
+            if hit.size:
+                at_pose.append((int(hit[0]), w))
+        assert [k for k, _ in at_pose] == list(range(len(TABLE1_POSES))), \
+            f"dwells at Table 1 poses {[k for k, _ in at_pose]}, expected 0-4 once each; windows {windows}"
+        worst = (0.0, 0.0)
+        for k, (_, last) in at_pose:
+            dp, da = pose_error(run.pose[last], run.target[last])
+            print(f"Table 1 pose {k + 1}: {dp:.5f} mm, {da:.5f} mrad at the end of its dwell (cycle {run.cycles[last]})")
+            assert dp <= POS_TOL_MM and da <= ANG_TOL_RAD * 1e3, f"pose {k + 1}: {dp:.4f} mm, {da:.4f} mrad"
+            worst = (max(worst[0], dp), max(worst[1], da))
+        record_property("poses_settled_err_max_mm", f"{worst[0]:.5f}")
+        record_property("poses_settled_err_max_mrad", f"{worst[1]:.5f}")
+        print(f"poses: {cycles} cycles, {missed} missed; cdpr run {run.wall_s:.1f} s")
+        recs, stats = load_log(run.can_log)
+        assert stats.bad_lines == 0 and recs
+        assert check_log2asc(run.can_log, tmp_path) == len(recs)
