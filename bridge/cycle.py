@@ -134,6 +134,7 @@ class CycleRecord:
     state: list[str] = field(default_factory=list)
     work_s: list[float] = field(default_factory=list)
     sync_late_s: list[float] = field(default_factory=list)    # SYNC send time − its deadline
+    all_in: list[bool] = field(default_factory=list)          # every TPDO1 fresh (none missing, late, stale)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every column as a numpy array."""
@@ -608,6 +609,7 @@ class CycleRunner:
             rec.state.append(sup.state.value)
             rec.work_s.append(work)
             rec.sync_late_s.append(sync_late)
+            rec.all_in.append(bool(fresh.all()))
             if self.progress is not None:
                 self.progress(k, pc.tau_s, duration, t_rel)
             k += 1

@@ -289,31 +289,6 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets)
 
 
-class TpdoWatch:
-    """Per-cycle flag "every TPDO1 of this cycle was fresh", from the exchange's missing-TPDO1 counters.
-
-    A cycle hook: at the start of cycle k the exchange of cycle k − 1 and its stale-answer checks are
-    done, so the growth of `counters.missing` since the previous call is what cycle k − 1 lacked (late,
-    missing and stale TPDO1s alike). `finish()` after the run closes the last cycle. In such a cycle the
-    cycle stood in the lag model's estimate for the missing positions: its FK residuals mean nothing."""
-
-    def __init__(self, counters: Any) -> None:
-        self.counters = counters
-        self.all_in: list[bool] = []
-        self._last: int | None = None
-
-    def __call__(self, runner: Any = None, k: int = 0) -> None:
-        total = sum(self.counters.missing)
-        if self._last is not None:
-            self.all_in.append(total == self._last)
-        self._last = total
-
-    def finish(self) -> None:
-        """Close the last cycle of the run."""
-        self()
-        self._last = None
-
-
 class Session:
     """One start-up → run → shut-down on a bus object (python-can or a wrapper), see module doc."""
 
@@ -346,7 +321,6 @@ class Session:
         self._signal: int | None = None
         self.load: Any = None
         self._origin = 0.0
-        self.tpdo_watch: TpdoWatch | None = None
         self.released: dict[int, str] | None = None   # after shut-down: nodes whose 0x1016 stayed set
 
     # -- signals --------------------------------------------------------------------------------
@@ -411,12 +385,11 @@ class Session:
                        np.array([c.max_accel_mm_s2 for c in cl]))
         sets = load_sets(self.geom, cfg.loads)
         tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
-        self.tpdo_watch = TpdoWatch(m.cycle.counters)
         self.runner = CycleRunner(
             m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
             safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T), lag=lag, tension=tension, period_s=T,
             clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
-            hooks=[self.tpdo_watch, *self.hooks],
+            hooks=list(self.hooks),
             progress=self.progress, stop_request=self._stop_request)
         self.runner.rt_priority = self.rt_priority
         gc.collect()
@@ -488,7 +461,6 @@ class Session:
         unsub()  # during the run the cycle logs the bus events with their cycle
         try:
             stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
-            self.tpdo_watch.finish()
         finally:
             unsub = m.events.subscribe(self._to_telemetry)
         # 6. stop, disable, report
@@ -631,11 +603,7 @@ class Session:
         tens = tens[np.isfinite(tens).all(axis=1)] if len(tens) else np.zeros((0, 2))
         # FK residuals only of cycles with every TPDO1 fresh: in the others a model estimate stood in
         # for the missing positions, and the residual of that mix means nothing
-        n = len(r["residual_mm"])
-        ok = np.ones(n, dtype=bool)
-        if self.tpdo_watch is not None:
-            flags = np.asarray(self.tpdo_watch.all_in[:n], dtype=bool)
-            ok[:len(flags)] = flags
+        ok = r["all_in"].astype(bool) if len(r["all_in"]) else np.ones(len(r["residual_mm"]), dtype=bool)
         raw, comp = r["residual_mm"][ok], r["residual_comp_mm"][ok]
         return {
             "cycles": stats.cycles, "missed_cycles": stats.missed_cycles, "missing_tpdo_cycles": stats.missing_tpdo_cycles,
@@ -648,7 +616,7 @@ class Session:
             "residual_max_mm": float(np.max(raw)) if raw.size else math.nan,
             "residual_comp_max_mm": float(np.max(comp)) if comp.size else math.nan,
             "residual_comp_p99_mm": float(np.percentile(comp, 99)) if comp.size else math.nan,
-            "residual_excluded_cycles": int(n - np.count_nonzero(ok)),
+            "residual_excluded_cycles": int(len(ok) - np.count_nonzero(ok)),
             "following_max_mm": float(np.nanmax(r["following_mm"])),
             "tension_min_n": float(tens[:, 0].min()) if tens.size else math.nan,
             "tension_max_n": float(tens[:, 1].max()) if tens.size else math.nan,
