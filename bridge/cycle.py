@@ -160,6 +160,7 @@ class RunStats:
     drives_ahead_cycles: int = 0     # cycles where the drives had run periods of their own (host stall)
     stale_tpdos: int = 0             # TPDO1s recognised as answering the previous SYNC
     rt_note: str = ""                # the cycle thread's scheduling, e.g. "SCHED_FIFO 20"
+    origin_s: float = 0.0            # clock time of record.time_s = 0 (the run's t = 0)
 
 
 class CycleRunner:
@@ -324,7 +325,7 @@ class CycleRunner:
         self.last_counts = counts
         self.last_s = alloc.counts_to_mm(counts)
         self._q_star = q_prev.copy()
-        prepared, self._prepared = self._prepared, None
+        prepared = self._prepared
         table = prepared[1] if prepared is not None and prepared[0] is trajectory else self.prepare(trajectory)
         self._prepared = None
         sup.go(State.MOVING, "trajectory start")
@@ -341,6 +342,7 @@ class CycleRunner:
             with fifo(self.rt_priority) as self.rt_status:   # real-time only for the cyclic phase
                 stats = self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
                 stats.rt_note = self.rt_status.note
+                stats.origin_s = self._origin
                 return stats
         finally:
             sys.setswitchinterval(switch)

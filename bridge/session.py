@@ -9,6 +9,7 @@ stride (scaled to 80–95 % of the carriage speed limit), the paper's Table 1 po
 from __future__ import annotations
 
 import csv
+from contextlib import ExitStack
 import gc
 import math
 import signal
@@ -29,7 +30,7 @@ from bridge.homing import home_offsets_counts
 from bridge.residual import LagModel
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.supervisor import Fault, State, Supervisor
-from drivers.realtime import check_priority
+from drivers.realtime import RtStatus, check_priority, fifo
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -216,10 +217,11 @@ def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s:
         dwell = POSES_DWELL_S if dwell_s is None else _pose_option("--dwell", dwell_s, "s", zero_ok=True)
         speed = POSES_SPEED_MM_S if speed_mm_s is None else _pose_option("--speed", speed_mm_s, "mm/s")
         rate = POSES_RATE_RAD_S if rate_rad_s is None else _pose_option("--rate", rate_rad_s, "rad/s")
-        traj = PosePath(TABLE1_POSES, dwell_s=dwell, max_speed_mm_s=speed, max_rate_rad_s=rate)
-        if traj.duration > POSES_MAX_DURATION_S:
+        with np.errstate(all="ignore"):   # a tiny --speed: an overflow is a refusal below, not a warning
+            traj = PosePath(TABLE1_POSES, dwell_s=dwell, max_speed_mm_s=speed, max_rate_rad_s=rate)
+        if not traj.duration <= POSES_MAX_DURATION_S:
             raise UserError(f"--dwell {dwell:g} --speed {speed:g} --rate {rate:g}: the poses would take "
-                            f"{traj.duration:.0f} s, more than {POSES_MAX_DURATION_S:g} s", 2)
+                            f"{traj.duration:.3g} s, more than {POSES_MAX_DURATION_S:g} s", 2)
         return traj, (f"the paper's Table 1 poses, {dwell:g} s dwell each, legs at ≤ {speed:g} mm/s and "
                       f"≤ {rate:g} rad/s ({traj.duration:.1f} s)")
     if kind.lower().endswith(".csv"):
@@ -313,6 +315,9 @@ class Session:
         self.log = log or (lambda s: None)
         self.handle_signals = handle_signals
         self.rt_priority = check_priority(rt_priority, "rt priority")   # SCHED_FIFO of the cycle thread
+        self.rt_status: RtStatus | None = None   # what this thread got while the drives were cyclic
+        self._rt = ExitStack()
+        self._down = False                        # _shutdown has run
         self.geom = Geometry.from_dict(cfg.geometry)
         self.alloc = Allocator.from_config(cfg)
         self.sup = Supervisor()
@@ -354,7 +359,11 @@ class Session:
             self._shutdown(None)
             return SessionResult(EXIT_SIGNAL.get(exc.signum, 1), Fault("interrupted", exc.text), None,
                                  messages=[f"interrupted: {exc.text}"])
+        except BaseException:
+            self._shutdown(None)   # whatever went wrong, the drives are not left enabled (no-op if done)
+            raise
         finally:
+            self._rt.close()       # the thread's scheduling policy back
             for sig, h in old.items():
                 signal.signal(sig, h)
 
@@ -392,6 +401,8 @@ class Session:
             hooks=list(self.hooks),
             progress=self.progress, stop_request=self._stop_request)
         self.runner.rt_priority = self.rt_priority
+        self.runner.safety.warm_up()   # compiled kernels loaded now, before any drive is cyclic
+        self.runner.lag.warm_up()
         gc.collect()
         self._origin = self.clock.now()    # the run's t = 0: just before the first frame
         self.runner.time_origin = self._origin
@@ -404,7 +415,8 @@ class Session:
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             self._check_signal("configure")
-            # 3. operational, CSP, enable, home
+            # 3. operational, CSP, enable, home: real-time from here until the drives are released
+            self.rt_status = self._rt.enter_context(fifo(self.rt_priority))
             m.start()
             m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
             self.sup.go(State.READY, "operational, CSP")
@@ -534,6 +546,9 @@ class Session:
     def _shutdown(self, stats: RunStats | None) -> None:
         """Hold the last targets, disable, pre-op, release the drives' heartbeat watch on the master,
         NMT-stop a faulty node that still answers."""
+        if self._down:
+            return
+        self._down = True
         m = self.master
         if m is None or not m.cyclic:
             if m is not None:   # start-up ended before the drives went cyclic: 0x1016 may be set already
@@ -580,7 +595,7 @@ class Session:
             failed = m.release_heartbeat_watch(nodes)
         except Exception as exc:  # noqa: BLE001 - best effort at shut-down: the drives' watch stays
             failed = {n: str(exc) for n in nodes}
-        failed.update({n: "no heartbeat" for n in m.nodes if n not in nodes})
+        failed.update({n: "no heartbeat" for n in sorted(m.watching) if n not in nodes and n not in failed})
         self.released = failed
         if failed:
             self.log(f"heartbeat watch not released on node(s) {sorted(failed)} (they will report the master's "

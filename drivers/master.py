@@ -111,6 +111,7 @@ class Master:
                                     deadline_s=settings.tpdo_deadline_s, missing_limit=settings.missing_tpdo_limit,
                                     on_cycle_end=self._service, clock=self.clock.now)
         self.cyclic = False            # True after start(): waits run SYNC cycles
+        self.watching: set[int] = set()   # drives whose 0x1016 entry for us `configure` wrote (not yet released)
         self.controlwords = [0] * len(self.nodes)
         self.hold = [0] * len(self.nodes)
         self._track = [True] * len(self.nodes)  # hold target follows the actual position
@@ -377,6 +378,7 @@ class Master:
         plans = {n: config_plan(self.settings, n) for n in self.nodes}
         downs = [(n, w.index, w.sub, w.data()) for n in self.nodes for w in plans[n]]
         trs = self.sdo_batch(downloads=downs)
+        self.watching |= {d[0] for d, t in zip(downs, trs) if d[1] == 0x1016 and t.error is None}
         self._raise_first(trs)
         checks: dict[tuple[int, int, int], ObjectWrite] = {}
         for n in self.nodes:
@@ -634,10 +636,12 @@ class Master:
         the drives read the silence after the master exits as a dead master (consumer timeout, EMCY
         0x8130). Call in pre-operational (after `stop()`), on the drives that still answer; `configure`
         writes the entry and restarts the heartbeat again.
+        Only drives in `watching` (written by this master's `configure`) are touched: a device refused by
+        the identity check, or never configured, gets no write.
         Returns {node: why} for drives whose entry could not be cleared (they will report the timeout)."""
         if self.cyclic:
             raise DriverError("release heartbeat watch: drives are started; call stop() first")
-        ns = list(self.nodes if nodes is None else nodes)
+        ns = [n for n in (self.nodes if nodes is None else nodes) if n in self.watching]
         trs = []
         for n in ns:
             sub = next(w.sub for w in config_plan(self.settings, n) if w.index == 0x1016)
@@ -648,6 +652,7 @@ class Master:
         except DriverError:
             self.sdo.cancel_all("cancelled: heartbeat watch release stalled")
         self.producer.enabled = False
+        self.watching -= {t.node for t in trs if t.error is None}
         return {t.node: str(t.error) for t in trs if t.error is not None}
 
     def close(self) -> None:

@@ -43,16 +43,16 @@ def set_fifo(priority: int) -> RtStatus:
     Never raises for a refusal: the status says what was granted and why not."""
     check_priority(priority)
     if priority == 0:
-        return RtStatus(0, "normal scheduling (real-time priority off)")
+        return RtStatus(0, "normal scheduling: real-time priority off")
     if not hasattr(os, "sched_setscheduler"):
-        return RtStatus(0, "normal scheduling (this OS has no SCHED_FIFO)")
+        return RtStatus(0, "normal scheduling: this OS has no SCHED_FIFO")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except PermissionError:
-        return RtStatus(0, f"normal scheduling (SCHED_FIFO {priority} not permitted: needs CAP_SYS_NICE or an "
+        return RtStatus(0, f"normal scheduling: SCHED_FIFO {priority} not permitted (needs CAP_SYS_NICE or an "
                            "rtprio limit)")
     except OSError as exc:
-        return RtStatus(0, f"normal scheduling (SCHED_FIFO {priority} refused: {exc.strerror})")
+        return RtStatus(0, f"normal scheduling: SCHED_FIFO {priority} refused ({exc.strerror})")
     return RtStatus(priority, f"SCHED_FIFO {priority}")
 
 

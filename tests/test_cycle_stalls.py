@@ -102,7 +102,10 @@ def test_host_stalls_are_missed_cycles_not_faults(stalled_run) -> None:
     window = float(np.min(result.cfg.drives["following_error_window_counts"] /
                           np.array([c.counts_per_mm for c in result.cfg.carriage_list])))
     assert s["following_max_mm"] < 0.05 * window, s
-    assert s["residual_comp_max_mm"] < 0.5 * result.cfg.fk["residual_alarm_mm"], s
+    # over every cycle, the stalled ones included (the summary's max leaves out cycles without all TPDOs)
+    comp = np.asarray(result.stats.record.residual_comp_mm)
+    assert float(np.nanmax(comp)) < 0.5 * result.cfg.fk["residual_alarm_mm"], s
+    assert s["residual_comp_max_mm"] <= float(np.nanmax(comp))
     assert result.stats.record.sent[-1] is False   # ended at rest, holding
 
 

@@ -9,6 +9,23 @@ import pytest
 from drivers import realtime
 from drivers.realtime import check_priority, fifo, set_fifo
 
+def fifo_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO, asked of the OS directly in a throwaway thread."""
+    box = {"ok": False}
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            box["ok"] = True
+        except (OSError, AttributeError):
+            pass
+
+    th = threading.Thread(target=probe)
+    th.start()
+    th.join(5)
+    return box["ok"]
+
+
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no sched_getscheduler on this OS")
 
 
@@ -67,8 +84,12 @@ def test_the_cycle_reports_its_scheduling(priority: int) -> None:
     result, _, _ = run_on_rig(cfg, demo_stride(cfg, 3.0, 0.01), handle_signals=False, rt_priority=priority)
     assert result.reason is None and result.stats is not None
     note = result.stats.rt_note
-    assert note == (set_fifo(0).note if priority == 0 else note)
-    assert note.startswith("SCHED_FIFO 5") or note.startswith("normal scheduling"), note
+    if priority == 0:
+        assert note == "normal scheduling: real-time priority off"
+    elif fifo_permitted():
+        assert note == "SCHED_FIFO 5"
+    else:
+        assert note.startswith("normal scheduling: SCHED_FIFO 5 not permitted"), note
     assert f"({note})" in format_summary(result.summary, None)
     if before is not None:
         assert os.sched_getscheduler(0) == before

@@ -149,3 +149,34 @@ def test_sigint_during_start_up_clears_the_watch(cfg, traj, monkeypatch) -> None
         assert not any(code == EMCY_HEARTBEAT for _, code in codes), codes
     finally:
         rig.close()
+
+
+def test_a_refused_identity_gets_no_heartbeat_watch_write(cfg, traj):
+    """Start-up refused by the identity check (before any configuration write): the shut-down writes no
+    0x1016 entry to the devices it refused, since this master never set one."""
+    import copy
+
+    from bridge.errors import UserError
+
+    bad = copy.deepcopy(cfg)
+    bad.drives["expect_identity"] = dict(bad.drives["expect_identity"], product_code=0x0BADC0DE)
+    rig = SimRig(cfg)
+    sent: list = []
+    inner_send = rig.bus.send
+
+    def spy(msg, timeout=None):
+        sent.append(msg)
+        return inner_send(msg, timeout)
+
+    rig.bus.send = spy  # type: ignore[method-assign]
+    try:
+        rig.start()
+        sess = Session(bad, rig.bus, period_s=T, clock=rig.clock, home_offsets=rig.home_offsets,
+                       handle_signals=False)
+        with pytest.raises(UserError, match="start-up failed"):
+            sess.run(traj)
+    finally:
+        rig.close()
+    writes_1016 = [m for m in sent if 0x601 <= m.arbitration_id <= 0x67F and bytes(m.data[1:3]) == b"\x16\x10"]
+    assert sess.master.watching == set()
+    assert writes_1016 == [], [(hex(m.arbitration_id), bytes(m.data).hex()) for m in writes_1016]

@@ -74,7 +74,8 @@ SIM_HEARTBEAT_MS = 100
 TPDO_DEADLINE_MS = 0.9 * PERIOD_MS
 CONFIG = ROOT / "config" / "skatebot.yaml"
 KEEP_DIR = ROOT / ".vcan" / "failed"   # gitignored; written from inside the guest too
-pytestmark = [pytest.mark.vcan, pytest.mark.timeout(240)]
+# above the sum of the run's, the replay's and the failure summary's own limits, so those fire first
+pytestmark = [pytest.mark.vcan, pytest.mark.timeout(int(RUN_TIMEOUT_S + 2 * REPLAY_TIMEOUT_S + 60))]
 
 
 @dataclass
@@ -187,7 +188,13 @@ def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = (
                "--trajectory", trajectory, "--sync-ms", f"{PERIOD_MS:g}",
                "--can-log", str(log), "--no-progress", *extra]
         t0 = time.monotonic()
-        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        try:
+            p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        except subprocess.TimeoutExpired as exc:   # keep what it printed before the limit
+            for ext, part in ((".stdout", exc.stdout), (".stderr", exc.stderr)):
+                text = part.decode(errors="replace") if isinstance(part, bytes) else (part or "")
+                (out / f"{name}{ext}").write_text(text)
+            raise
         wall = time.monotonic() - t0
     finally:
         sim_rc = stop_process(sim)
@@ -220,17 +227,20 @@ def replay_summary(config: Path, log: Path) -> str:
 
 @contextmanager
 def kept_on_failure(test: str, out: Path) -> Iterator[None]:
-    """On an AssertionError (or a timeout) inside the block: copy the files of `out` (CAN log, stdout,
-    stderr, config, CSV; not the .rrd) to KEEP_DIR/<test>-<time>/ and re-raise with that folder and the
-    log's replay summary appended, so a failure in the guest can be explained afterwards."""
+    """On any failure inside the block: copy the files of `out` (CAN log, stdout, stderr, config, CSV; not
+    the .rrd) to KEEP_DIR/<test>-<time>/; an AssertionError or a subprocess timeout is re-raised with that
+    folder and the log's replay summary appended, anything else as it was, so a failure in the guest can
+    be explained afterwards."""
     try:
         yield
-    except (AssertionError, subprocess.TimeoutExpired) as exc:
+    except BaseException as exc:  # noqa: BLE001 - pytest-timeout's Failed too; re-raised below
         dest = KEEP_DIR / f"{test}-{time.strftime('%Y%m%d-%H%M%S')}"
         dest.mkdir(parents=True, exist_ok=True)
         for f in out.iterdir():
             if f.is_file() and f.suffix in (".log", ".stdout", ".stderr", ".yaml", ".csv"):
                 shutil.copy2(f, dest / f.name)
+        if not isinstance(exc, (AssertionError, subprocess.TimeoutExpired)):
+            raise   # a test timeout or an interrupt: the files are kept, no time for a summary
         logs = sorted(dest.glob("*.log"))
         config = dest / "skatebot-vcan.yaml"
         summary = replay_summary(config if config.is_file() else CONFIG, logs[0]) if logs else "no CAN log written"

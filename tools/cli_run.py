@@ -59,8 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pd.set_defaults(func=_demo)
 
 
-def _rt_priority(value: int) -> int:
-    """--rt-priority checked: 0..98, else a one-line error (exit 2)."""
+def rt_priority_option(value: int) -> int:
+    """--rt-priority checked (cdpr run, demo, sim): 0..98, else a one-line error (exit 2)."""
     from bridge.errors import UserError
     from drivers.realtime import check_priority
 
@@ -151,7 +151,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     period = _period(args.sync_ms, 10.0)
     _duration(args.duration)
-    rt = _rt_priority(args.rt_priority)
+    rt = rt_priority_option(args.rt_priority)
     out = Path(args.out)
     if not out.is_dir():
         raise UserError(f"--out {args.out}: not an existing directory", 2)
@@ -190,7 +190,7 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     period = _period(args.sync_ms, float(cfg.bus["sync_period_ms"]))
     _duration(args.duration)
-    rt = _rt_priority(args.rt_priority)
+    rt = rt_priority_option(args.rt_priority)
     rrd = _out_file(args.rrd, "--rrd")
     can_log = _out_file(args.can_log, "--can-log")
     traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period,

@@ -7,7 +7,8 @@ import sys
 import time
 from typing import Any
 
-from drivers.realtime import DEFAULT_RT_PRIORITY, check_priority, fifo
+from drivers.realtime import DEFAULT_RT_PRIORITY, fifo
+from tools.cli_run import rt_priority_option
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -99,10 +100,7 @@ def run_sim(args: argparse.Namespace) -> int:
         if spec.node is not None and spec.node not in nodes:
             raise UserError(f"--fault {text!r}: node {spec.node} is not simulated (--nodes {nodes[0]}-{nodes[-1]})", 2)
         faults.append(spec)
-    try:
-        rt = check_priority(args.rt_priority, f"--rt-priority {args.rt_priority}")
-    except ValueError as exc:
-        raise UserError(str(exc), 2) from None
+    rt = rt_priority_option(args.rt_priority)
     if args.heartbeat_ms < 0 or args.heartbeat_ms > 0xFFFF:
         raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
     if args.duration is not None and not args.duration >= 0:
@@ -132,7 +130,7 @@ def run_sim(args: argparse.Namespace) -> int:
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         t_end = None if args.duration is None else time.monotonic() + args.duration
         with fifo(rt) as st:
-            if args.verbose:
+            if args.verbose or (rt and not st.granted):
                 print(f"cdpr sim: {st.note}", file=sys.stderr, flush=True)
             net.run(lambda: stop["flag"] or (t_end is not None and time.monotonic() >= t_end))
         s = net.stats

@@ -13,7 +13,9 @@ Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 from collections import deque
 import tempfile
@@ -30,9 +32,7 @@ from bridge.cycle import CycleRunner  # noqa: E402
 from bridge.demo import LockstepBus, SimRig, run_on_rig  # noqa: E402
 from bridge.session import demo_stride  # noqa: E402
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter  # noqa: E402
-from drivers.events import MonotonicClock  # noqa: E402
 from drivers.pdo import RPDO1, TPDO1  # noqa: E402
-from drivers.realtime import fifo  # noqa: E402
 
 
 class _DriveMeter:
@@ -174,48 +174,72 @@ def steal_s() -> float | None:
         return None
 
 
-def timer_floor(seconds: float, period_s: float, rt_priority: int) -> tuple[int, float, str]:
-    """The machine's own floor for part 2: a bare thread that only sleeps to each deadline t0 + k·T (the
-    cycle's clock and wait, no bus, no work), at the same priority. Returns (wake-ups later than T/2, the
-    cycle's `late` criterion; the latest wake-up in s; the scheduling note)."""
-    clock = MonotonicClock()
-    n = max(1, int(seconds / period_s))
-    late, worst = 0, 0.0
-    with fifo(rt_priority) as st:
-        t0 = clock.now()
-        for k in range(1, n + 1):
-            d = t0 + k * period_s
-            now = clock.now()
-            if now < d:
-                clock.sleep(d - now)
-                now = clock.now()
-            worst = max(worst, now - d)
-            if now - d > 0.5 * period_s:
-                late += 1
-                t0 += now - d  # re-based like the cycle: no catch-up burst
-    return late, worst, st.note
+FLOOR_CODE = """
+import json, os, sys, time
+seconds, T, prio = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+if prio:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError:
+        pass
+late, worst, t0, k = [], 0.0, time.perf_counter(), 0
+end = t0 + seconds
+while True:
+    k += 1
+    d = t0 + k * T
+    if d > end:
+        break
+    now = time.perf_counter()
+    if now < d:
+        time.sleep(d - now)
+        now = time.perf_counter()
+    worst = max(worst, now - d)
+    if now - d > 0.5 * T:
+        late.append([d, now - d])
+        t0 += now - d
+print(json.dumps({"late": late, "worst": worst}))
+"""
+
+
+def start_floor(seconds: float, period_s: float, rt_priority: int) -> subprocess.Popen[str]:
+    """The machine's own floor, run beside the cycle for the same time: a separate process whose one thread
+    only sleeps to each deadline t0 + k·T (the cycle's clock and wait; no bus, no work) at the same
+    priority, and reports each wake-up later than T/2 (the cycle's `late` criterion) on the shared
+    CLOCK_MONOTONIC (perf_counter), so the run's missed cycles can be matched against them."""
+    return subprocess.Popen([sys.executable, "-c", FLOOR_CODE, str(seconds), str(period_s), str(rt_priority)],
+                            stdout=subprocess.PIPE, text=True)
+
+
+def floor_result(proc: subprocess.Popen[str]) -> tuple[list[tuple[float, float]], float]:
+    """(late wake-ups as (deadline, lateness) in s, the latest wake-up in s) of a finished floor process."""
+    out, _ = proc.communicate(timeout=600)
+    data = json.loads(out.strip().splitlines()[-1])
+    return [(float(d), float(x)) for d, x in data["late"]], float(data["worst"])
+
+
+def missed_times(stats, period_s: float) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Clock times of the run's missed cycles (late SYNC, overrun or a missing TPDO1), s."""
+    r = stats.record.arrays()
+    bad = (r["sync_late_s"] > 0.5 * period_s) | (r["work_s"] > period_s) | ~r["all_in"].astype(bool)
+    return stats.origin_s + r["time_s"][bad]
 
 
 def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None:
-    """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles, each after the
-    machine's bare-timer floor over the same time (same-run baseline) and with the VM's steal time."""
+    """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles; beside each run the
+    machine's bare-timer floor in its own process (same time, same priority) and the VM's steal time."""
     cfg = load_config(None)
     for p_ms in periods_ms:
         T = p_ms / 1000.0
-        st0 = steal_s()
-        late, worst, note = timer_floor(seconds, T, rt_priority)
-        st1 = steal_s()
-        stolen = f", VM steal {st1 - st0:.2f} s" if st0 is not None and st1 is not None else ""
-        print(f"SYNC {p_ms:g} ms floor: a bare timer thread ({note}) woke > T/2 late {late} times in "
-              f"{seconds:g} s, latest by {worst * 1e3:.2f} ms{stolen}")
         # a slow stride (30 % of the speed limit) keeps the pre-flight happy at any period
         traj = demo_stride(cfg, seconds, T, target_fraction=0.3)
+        floor = start_floor(seconds + 8.0, T, rt_priority)   # + start-up and the ramps
         t0 = time.perf_counter()
         st0 = steal_s()
         try:
             result, rig, lines = run_on_rig(cfg, traj, mode="threaded", period_s=T, handle_signals=False,
                                             rt_priority=rt_priority)
         except Exception as exc:  # noqa: BLE001 - report and go on with the next period
+            floor.kill()
             print(f"SYNC {p_ms:g} ms: failed to run: {exc}")
             continue
         wall = time.perf_counter() - t0
@@ -223,13 +247,22 @@ def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None
         stolen = f", VM steal {st1 - st0:.2f} s" if st0 is not None and st1 is not None else ""
         s = result.summary
         if result.stats is None:
+            floor.kill()
             print(f"SYNC {p_ms:g} ms: no run ({result.reason})")
             continue
-        rt = result.stats.rt_note
-        print(f"SYNC {p_ms:g} ms ({1000 / p_ms:.0f} Hz){' ' + rt if rt else ''}: {s['cycles']} cycles in "
+        late, worst = floor_result(floor)
+        t_end = result.stats.origin_s + (result.stats.record.time_s[-1] if result.stats.record.time_s else 0.0)
+        late = [(d, x) for d, x in late if result.stats.origin_s <= d <= t_end]
+        missed = missed_times(result.stats, T)
+        # a missed cycle "coincides" with a late wake-up of the floor within 3 periods either side
+        near = sum(1 for tm in missed if any(abs(tm - d) <= 3 * T + x for d, x in late))
+        print(f"SYNC {p_ms:g} ms ({1000 / p_ms:.0f} Hz) {result.stats.rt_note}: {s['cycles']} cycles in "
               f"{wall:.1f} s, missed {s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
               f"missing TPDOs {s['missing_tpdo_cycles']}), work mean {s['work_mean_ms']:.2f} ms max "
               f"{s['work_max_ms']:.2f} ms{stolen}, result {'ok' if result.reason is None else result.reason}")
+        print(f"  floor beside it (a bare timer process, same priority, same {t_end - result.stats.origin_s:.1f} s): "
+              f"{len(late)} wake-ups > T/2 late, latest {worst * 1e3:.2f} ms; {near} of the run's {len(missed)} "
+              f"missed cycles fall within 3 periods of one")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rt-priority", type=int, default=20,
                     help="SCHED_FIFO priority of the cycle and simulator threads in part 2 (0 = off; default 20)")
     args = ap.parse_args(argv)
+    if not 0 <= args.rt_priority <= 98:
+        ap.error(f"--rt-priority {args.rt_priority}: must be 0 (off) to 98")
     if args.cycles > 0:
         cpu_cost(args.cycles)
     if args.seconds > 0 and args.periods.strip():

@@ -183,8 +183,8 @@ def fault_codes(m: Master, nodes: Sequence[int]) -> str:
 
 def leave(lk: Link) -> None:
     """Leave the drives safe when this program ends: disable (switch on disabled), NMT pre-operational,
-    then switch their master-heartbeat watch (0x1016:1) off so they do not fault when our heartbeat
-    stops. Only for commands that started the cycle; best effort (the bus may be gone)."""
+    then clear their master-heartbeat watch (0x1016, `Master.release_heartbeat_watch`) so they do not
+    fault when our heartbeat stops. Only for commands that started the cycle; best effort (the bus may be gone)."""
     m = lk.master
     if not m.cyclic:
         return
@@ -193,6 +193,9 @@ def leave(lk: Link) -> None:
         if enabled:
             m.disable_all(enabled, check=False, timeout_s=0.5)
         m.stop()
-        m.sdo_batch(downloads=[(n, 0x1016, 1, struct.pack("<I", 0)) for n in m.nodes])
+        failed = m.release_heartbeat_watch()
+        if failed:
+            print(f"cdpr commission: warning: heartbeat watch (0x1016) not cleared on node(s) {sorted(failed)}: "
+                  f"{next(iter(failed.values()))}", file=sys.stderr)
     except (DriverError, StateError, can.CanError) as exc:
         print(f"cdpr commission: warning: leaving the drives safe failed: {exc}", file=sys.stderr)

@@ -28,7 +28,7 @@ BUILD_DIR = VCAN_DIR / "build"
 INIT_SCRIPT = VCAN_DIR / "init.sh"
 UML_MODULES = Path("/usr/lib/uml/modules")
 UML_CANDIDATES = ("linux.uml", "linux", "vmlinux")
-GUEST_NICE = -10   # host scheduling of the guest (see _raise_priority)
+GUEST_NICE = -10   # host scheduling of the guest (see _niced)
 # Kernel lines printed on every boot of Debian's UML that say nothing about our job.
 BOOT_NOISE = (
     "SELinux:",
@@ -272,19 +272,19 @@ def run_in_uml(
         shutil.rmtree(jobdir, ignore_errors=True)
 
 
-def _raise_priority() -> None:
-    """In the guest's process before exec: nice GUEST_NICE if permitted (root), else unchanged. The guest
-    runs a 16-drive bus and a master at a 20 ms SYNC on one host CPU; at host load 2 without this its
+def _niced(argv: list[str]) -> list[str]:
+    """`argv` under `nice -n GUEST_NICE` where raising the priority is permitted (root), else as it is. The
+    guest runs a 16-drive bus and a master at a 20 ms SYNC on one host CPU; at host load 2 without this its
     cycles took 40-60 ms (measured) and the real-time tests failed on the host's load, not the code."""
-    with contextlib.suppress(OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, GUEST_NICE)
+    nice = shutil.which("nice")
+    return [nice, "-n", str(GUEST_NICE), *argv] if nice and os.geteuid() == 0 else argv
 
 
 def _stream(argv: list[str], env: Mapping[str, str], echo: bool) -> list[str]:
     """Run UML, echo its console (minus boot noise) line by line, return the kept lines."""
     kept: list[str] = []
-    with subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          env=dict(env), start_new_session=True, preexec_fn=_raise_priority) as proc:
+    with subprocess.Popen(_niced(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          env=dict(env), start_new_session=True) as proc:
         assert proc.stdout is not None
         try:
             for raw in proc.stdout:
