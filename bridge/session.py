@@ -9,7 +9,6 @@ stride (scaled to 80–95 % of the carriage speed limit), the paper's Table 1 po
 from __future__ import annotations
 
 import csv
-from contextlib import ExitStack
 import gc
 import math
 import signal
@@ -30,7 +29,7 @@ from bridge.homing import home_offsets_counts
 from bridge.residual import LagModel
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.supervisor import Fault, State, Supervisor
-from drivers.realtime import RtStatus, check_priority, fifo
+from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -314,9 +313,11 @@ class Session:
         self.progress = progress
         self.log = log or (lambda s: None)
         self.handle_signals = handle_signals
-        self.rt_priority = check_priority(rt_priority, "rt priority")   # SCHED_FIFO of the cycle thread
-        self.rt_status: RtStatus | None = None   # what this thread got while the drives were cyclic
-        self._rt = ExitStack()
+        # SCHED_FIFO of the cycle thread during the trajectory run (CycleRunner.run), not during start-up:
+        # there `_while_holding` runs work on a normal-priority helper thread that holds the interpreter
+        # lock, and a real-time holding thread behind it is a priority inversion (measured in UML: the
+        # master stalled 550 ms in homing/hold and every drive reported the master's heartbeat lost)
+        self.rt_priority = check_priority(rt_priority, "rt priority")
         self._down = False                        # _shutdown has run
         self.geom = Geometry.from_dict(cfg.geometry)
         self.alloc = Allocator.from_config(cfg)
@@ -363,7 +364,6 @@ class Session:
             self._shutdown(None)   # whatever went wrong, the drives are not left enabled (no-op if done)
             raise
         finally:
-            self._rt.close()       # the thread's scheduling policy back
             for sig, h in old.items():
                 signal.signal(sig, h)
 
@@ -415,8 +415,7 @@ class Session:
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             self._check_signal("configure")
-            # 3. operational, CSP, enable, home: real-time from here until the drives are released
-            self.rt_status = self._rt.enter_context(fifo(self.rt_priority))
+            # 3. operational, CSP, enable, home
             m.start()
             m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
             self.sup.go(State.READY, "operational, CSP")

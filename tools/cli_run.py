@@ -13,7 +13,7 @@ from typing import Any
 
 from drivers.realtime import DEFAULT_RT_PRIORITY
 
-RT_HELP = ("SCHED_FIFO priority of the cycle thread while the drives are cyclic, if permitted (CAP_SYS_NICE or an "
+RT_HELP = ("SCHED_FIFO priority of the cycle thread while the trajectory runs, if permitted (CAP_SYS_NICE or an "
            "rtprio limit; otherwise normal scheduling, as the summary's cycle-work row says). 0 = off; "
            "default %(default)s.")
 
