@@ -7,6 +7,8 @@
    the same rig, no bridge work, drives' share subtracted the same way). Target: ratio ≤ 2×.
 2. Sustained SYNC rate with 16 simulated drives on `virtual` (simulator on its own thread, real
    time): the shortest period with 0 missed cycles over `--seconds` (default 60; target ≥ 250 Hz).
+   Baseline in the same run: beside each run, a process with the rig's two threads and none of its
+   work (sleep to the deadline, a SYNC through a queue, 16 answers back) counts its own missed cycles.
 Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60] [--periods 4,3,2.5]
 (--cycles 0 or --seconds 0 skips that part)
 """
@@ -175,13 +177,27 @@ def steal_s() -> float | None:
 
 
 FLOOR_CODE = """
-import json, os, sys, time
+import json, os, queue, sys, threading, time
 seconds, T, prio = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-if prio:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except OSError:
-        pass
+sys.setswitchinterval(0.0005)                       # as the cycle sets it
+def fifo():
+    if prio:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except OSError:
+            pass
+sync, tpdo, stop = queue.Queue(), queue.Queue(), []
+def drives():                                       # the simulator thread's part: 16 answers per SYNC
+    fifo()
+    while not stop:
+        try:
+            k = sync.get(timeout=0.002)
+        except queue.Empty:
+            continue
+        for _ in range(16):
+            tpdo.put(k)
+threading.Thread(target=drives, daemon=True).start()
+fifo()
 late, worst, t0, k = [], 0.0, time.perf_counter(), 0
 end = t0 + seconds
 while True:
@@ -194,24 +210,37 @@ while True:
         time.sleep(d - now)
         now = time.perf_counter()
     worst = max(worst, now - d)
-    if now - d > 0.5 * T:
-        late.append([d, now - d])
+    bad = now - d > 0.5 * T
+    if bad:
         t0 += now - d
+    sync.put(k)
+    got, dl = 0, now + 0.8 * T
+    while got < 16:
+        try:
+            tpdo.get(timeout=max(0.0, dl - time.perf_counter()))
+            got += 1
+        except queue.Empty:
+            break
+    if bad or got < 16:
+        late.append([d, now - d])
+stop.append(1)
 print(json.dumps({"late": late, "worst": worst}))
 """
 
 
 def start_floor(seconds: float, period_s: float, rt_priority: int) -> subprocess.Popen[str]:
-    """The machine's own floor, run beside the cycle for the same time: a separate process whose one thread
-    only sleeps to each deadline t0 + k·T (the cycle's clock and wait; no bus, no work) at the same
-    priority, and reports each wake-up later than T/2 (the cycle's `late` criterion) on the shared
-    CLOCK_MONOTONIC (perf_counter), so the run's missed cycles can be matched against them."""
+    """The floor of this machine and interpreter, run beside the cycle for the same time: a separate process
+    with the rig's thread structure and none of its work. One thread sleeps to each deadline t0 + k·T (the
+    cycle's clock and wait) and sends a "SYNC" through a queue; a second thread (the simulator's place)
+    answers with 16 items, which the first waits for until 0.8 T (the TPDO deadline); both at the same
+    priority, the same GIL switch interval. It reports each cycle with a wake-up later than T/2 or an
+    answer missing, on the shared CLOCK_MONOTONIC, so the run's missed cycles can be matched to them."""
     return subprocess.Popen([sys.executable, "-c", FLOOR_CODE, str(seconds), str(period_s), str(rt_priority)],
                             stdout=subprocess.PIPE, text=True)
 
 
 def floor_result(proc: subprocess.Popen[str]) -> tuple[list[tuple[float, float]], float]:
-    """(late wake-ups as (deadline, lateness) in s, the latest wake-up in s) of a finished floor process."""
+    """(missed cycles as (deadline, lateness) in s, the latest wake-up in s) of a finished floor process."""
     out, _ = proc.communicate(timeout=600)
     data = json.loads(out.strip().splitlines()[-1])
     return [(float(d), float(x)) for d, x in data["late"]], float(data["worst"])
@@ -226,7 +255,7 @@ def missed_times(stats, period_s: float) -> np.ndarray:  # type: ignore[no-untyp
 
 def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None:
     """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles; beside each run the
-    machine's bare-timer floor in its own process (same time, same priority) and the VM's steal time."""
+    floor of the rig's thread structure in its own process (same time, same priority) and the VM's steal."""
     cfg = load_config(None)
     for p_ms in periods_ms:
         T = p_ms / 1000.0
@@ -260,9 +289,9 @@ def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None
               f"{wall:.1f} s, missed {s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
               f"missing TPDOs {s['missing_tpdo_cycles']}), work mean {s['work_mean_ms']:.2f} ms max "
               f"{s['work_max_ms']:.2f} ms{stolen}, result {'ok' if result.reason is None else result.reason}")
-        print(f"  floor beside it (a bare timer process, same priority, same {t_end - result.stats.origin_s:.1f} s): "
-              f"{len(late)} wake-ups > T/2 late, latest {worst * 1e3:.2f} ms; {near} of the run's {len(missed)} "
-              f"missed cycles fall within 3 periods of one")
+        print(f"  floor beside it (the rig's two threads, no work, same priority, same "
+              f"{t_end - result.stats.origin_s:.1f} s): {len(late)} missed cycles, latest wake-up {worst * 1e3:.2f} ms; "
+              f"{near} of the run's {len(missed)} missed cycles fall within 3 periods of one of those")
 
 
 def main(argv: list[str] | None = None) -> int:
