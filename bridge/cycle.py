@@ -35,7 +35,7 @@ from bridge.supervisor import Fault, State, Supervisor
 from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.errors import TargetError
-from drivers.realtime import RtStatus, fifo
+from drivers.realtime import fifo
 from kinematics.forward import forward_kinematics
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -135,6 +135,7 @@ class CycleRecord:
     work_s: list[float] = field(default_factory=list)
     sync_late_s: list[float] = field(default_factory=list)    # SYNC send time − its deadline
     all_in: list[bool] = field(default_factory=list)          # every TPDO1 fresh (none missing, late, stale)
+    missed: list[bool] = field(default_factory=list)          # counted in RunStats.missed_cycles
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every column as a numpy array."""
@@ -215,7 +216,6 @@ class CycleRunner:
         self.sync_stall_periods = SYNC_STALL_PERIODS
         self._prepared: tuple[Any, TargetTable] | None = None   # prepare()'s result for run()
         self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
-        self.rt_status: RtStatus | None = None   # what the last run was granted
         self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
 
     # -- helpers ------------------------------------------------------------------------------
@@ -294,18 +294,21 @@ class CycleRunner:
             self.telemetry.log_event(TEvent(time_s=t, cycle=self.sync_count, node=node, kind=kind, text=text))
 
     # -- the loop -----------------------------------------------------------------------------
-    def prepare(self, trajectory: Trajectory) -> TargetTable:
-        """The work of `run` before its first SYNC: the first block of targets, the compiled safety and
-        lag kernels loaded, telemetry classes imported. It can take longer than the drives' watchdogs
-        allow without SYNC on a slow host, so the session calls it while holding (SYNC and heartbeat
-        going) and `run` then starts with the first SYNC."""
-        table = TargetTable(trajectory, self.geom, self.alloc, self.T)
-        table.row(1)  # the first block before the first SYNC
+    def warm_up(self) -> None:
+        """Load what the first cycle would otherwise load: the compiled safety and lag kernels (their
+        first call costs milliseconds) and the telemetry classes. The session calls it before boot."""
         self.safety.warm_up()
         self.lag.warm_up()
         if self.telemetry is not None:  # imported before the cycle, not in it
             from bridge.telemetry import CycleSample, Event as TEvent
             self._sample_cls, self._event_cls = CycleSample, TEvent
+
+    def prepare(self, trajectory: Trajectory) -> TargetTable:
+        """The work of `run` before its first SYNC: the first block of targets. It can take longer than
+        the drives' watchdogs allow without SYNC on a slow host, so the session calls it while holding
+        (SYNC and heartbeat going) and `run` then starts with the first SYNC."""
+        table = TargetTable(trajectory, self.geom, self.alloc, self.T)
+        table.row(1)  # the first block before the first SYNC
         self._prepared = (trajectory, table)
         return table
 
@@ -325,6 +328,8 @@ class CycleRunner:
         self.last_counts = counts
         self.last_s = alloc.counts_to_mm(counts)
         self._q_star = q_prev.copy()
+        if self.telemetry is not None and self._sample_cls is None:
+            self.warm_up()   # not called by the owner: done here, before the first SYNC
         prepared = self._prepared
         table = prepared[1] if prepared is not None and prepared[0] is trajectory else self.prepare(trajectory)
         self._prepared = None
@@ -339,9 +344,9 @@ class CycleRunner:
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
         try:
-            with fifo(self.rt_priority) as self.rt_status:   # real-time only for the cyclic phase
+            with fifo(self.rt_priority) as rt:   # real-time only for the cyclic phase
                 stats = self._loop(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
-                stats.rt_note = self.rt_status.note
+                stats.rt_note = rt.note
                 stats.origin_s = self._origin
                 return stats
         finally:
@@ -586,7 +591,8 @@ class CycleRunner:
             work = clock.now() - t_start + pre_work
             if work > T:
                 overruns += 1
-            if work > T or not res.all_in or sync_late > 0.5 * T or drives_ahead:
+            is_missed = work > T or not res.all_in or sync_late > 0.5 * T or drives_ahead
+            if is_missed:
                 missed += 1
             if self.telemetry is not None:
                 self.sync_count = res.cycle
@@ -612,6 +618,7 @@ class CycleRunner:
             rec.work_s.append(work)
             rec.sync_late_s.append(sync_late)
             rec.all_in.append(bool(fresh.all()))
+            rec.missed.append(bool(is_missed))
             if self.progress is not None:
                 self.progress(k, pc.tau_s, duration, t_rel)
             k += 1

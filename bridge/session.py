@@ -401,8 +401,7 @@ class Session:
             hooks=list(self.hooks),
             progress=self.progress, stop_request=self._stop_request)
         self.runner.rt_priority = self.rt_priority
-        self.runner.safety.warm_up()   # compiled kernels loaded now, before any drive is cyclic
-        self.runner.lag.warm_up()
+        self.runner.warm_up()   # compiled kernels loaded now, before any drive is cyclic
         gc.collect()
         self._origin = self.clock.now()    # the run's t = 0: just before the first frame
         self.runner.time_origin = self._origin
@@ -468,7 +467,7 @@ class Session:
         runner = self.runner
         runner.set_split_blend(offset, ramp.duration)
         self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
-        self._while_holding(lambda: runner.prepare(chain))  # first target block, kernels: SYNC keeps going
+        self._while_holding(lambda: runner.prepare(chain))  # first target block: SYNC keeps going
         unsub()  # during the run the cycle logs the bus events with their cycle
         try:
             stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)

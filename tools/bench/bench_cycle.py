@@ -246,11 +246,11 @@ def floor_result(proc: subprocess.Popen[str]) -> tuple[list[tuple[float, float]]
     return [(float(d), float(x)) for d, x in data["late"]], float(data["worst"])
 
 
-def missed_times(stats, period_s: float) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Clock times of the run's missed cycles (late SYNC, overrun or a missing TPDO1), s."""
+def missed_times(stats) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Clock times of the run's missed cycles (the cycle's own flag: late SYNC, overrun, a TPDO1 missing,
+    drives found ahead), s."""
     r = stats.record.arrays()
-    bad = (r["sync_late_s"] > 0.5 * period_s) | (r["work_s"] > period_s) | ~r["all_in"].astype(bool)
-    return stats.origin_s + r["time_s"][bad]
+    return stats.origin_s + r["time_s"][r["missed"].astype(bool)]
 
 
 def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None:
@@ -282,7 +282,7 @@ def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None
         late, worst = floor_result(floor)
         t_end = result.stats.origin_s + (result.stats.record.time_s[-1] if result.stats.record.time_s else 0.0)
         late = [(d, x) for d, x in late if result.stats.origin_s <= d <= t_end]
-        missed = missed_times(result.stats, T)
+        missed = missed_times(result.stats)
         # a missed cycle "coincides" with a late wake-up of the floor within 3 periods either side
         near = sum(1 for tm in missed if any(abs(tm - d) <= 3 * T + x for d, x in late))
         print(f"SYNC {p_ms:g} ms ({1000 / p_ms:.0f} Hz) {result.stats.rt_note}: {s['cycles']} cycles in "
