@@ -107,12 +107,13 @@ def _err(text: str) -> None:
 
 def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -> tuple[Any, Any]:
     from bridge.canlog import CanLogWriter
-    from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
+    from bridge.telemetry import SceneGeometry, SinkSpec
+    from bridge.telemetry.process import TelemetryProcess
     from tools import __version__
 
     tel = None
-    if rrd is not None:
-        tel = TelemetryWriter(SceneGeometry.from_config(cfg), SinkSpec(rrd=rrd), node_ids=cfg.nodes,
+    if rrd is not None:   # written by a child process: no Rerun work under the cycle's interpreter lock
+        tel = TelemetryProcess(SceneGeometry.from_config(cfg), SinkSpec(rrd=rrd), node_ids=cfg.nodes,
                               meta={"config": str(cfg.path), "config_sha256": cfg.sha256,
                                     "program": f"cdpr-bridge {__version__}"},
                               tension_range_n=(cfg.tension["min_n"], cfg.tension["max_n"]),
@@ -124,10 +125,14 @@ def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -
 def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: str) -> int:
     from bridge.session import format_summary
 
+    lost = False
     if tel is not None:
         st = tel.close()
-        if st.cycles_dropped:
-            _err(f"telemetry: {st.cycles_dropped} cycles dropped (queue full)")
+        if st.rrd is None:   # asked for, not written (the writer process failed): say so, exit non-zero
+            lost = True
+            _err(f"telemetry: no recording written: {st.first_error or 'the writer did not finish'}")
+        elif st.cycles_dropped:
+            _err(f"telemetry: {st.cycles_dropped} cycles dropped ({st.first_error or 'queue full'})")
     if log is not None:
         log.close()
     if result is None:
@@ -140,7 +145,7 @@ def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: st
             _err(f"wrote {f}")
     if result.reason is not None:
         _err(f"stopped: {result.reason}")
-    return int(result.exit_code)
+    return int(result.exit_code) or (1 if lost else 0)
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -89,10 +89,11 @@ class OpenRecording:
             sinks.append(rr.GrpcSink(spec.connect))
         self.stream.set_sinks(*sinks, default_blueprint=blueprint)
 
-    def close(self) -> Path | None:
-        """Flush, finalise the file (footer), rename FILE.part → FILE; returns FILE (or None)."""
+    def close(self, finalise: bool = True) -> Path | None:
+        """Flush, finalise the file (footer), rename FILE.part → FILE; returns FILE (or None).
+        `finalise=False` (the run that fed it died) flushes but leaves FILE.part: it is not a whole run."""
         if self._closed:
-            return self.spec.rrd
+            return self.spec.rrd if finalise else None
         self._closed = True
         if not self.spec.enabled:
             return None
@@ -103,6 +104,8 @@ class OpenRecording:
         except Exception as exc:  # rerun raises on timeout; the file sink is finalised below anyway
             self.flush_error = f"telemetry flush to the viewer did not finish: {exc}"
         self.stream.disconnect()
+        if not finalise:
+            return None
         if self.spec.rrd is not None:
             part = self.spec.part_path
             assert part is not None

@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,23 @@ APPLICATION_ID = "cdpr-bridge"
 #: full scale of the length-error colours when no config is given: skatebot's normal lag bound,
 #: rope speed limit × (drive lag + SYNC period) = 1000 mm/s × (0.02 + 0.01) s
 DEFAULT_LENGTH_ERROR_SCALE_MM = 30.0
+
+
+def stack_samples(batch: Sequence[CycleSample], n_ropes: int, n_drives: int,
+                  reject: Callable[[str], None]) -> CycleColumns | None:
+    """`CycleColumns.from_samples`, except that each malformed sample goes to `reject(reason)` and is
+    left out (None if none is left): the live path must never stop on one bad sample."""
+    try:
+        return CycleColumns.from_samples(batch, n_ropes, n_drives)
+    except ValueError:
+        good: list[CycleSample] = []
+        for s in batch:
+            try:
+                CycleColumns.from_samples([s], n_ropes, n_drives)
+                good.append(s)
+            except ValueError as exc:
+                reject(str(exc))
+        return CycleColumns.from_samples(good, n_ropes, n_drives) if good else None
 
 
 def length_error_scale_mm(cfg: Any, period_s: float | None = None) -> float:
@@ -65,7 +82,7 @@ class TelemetryWriter:
                  tension_range_n: tuple[float, float] = (20.0, 2000.0),
                  length_error_full_scale_mm: float = DEFAULT_LENGTH_ERROR_SCALE_MM,
                  application_id: str = APPLICATION_ID,
-                 recording_id: str | None = None) -> None:
+                 recording_id: str | None = None, threaded: bool = True) -> None:
         if queue_size < 1:
             raise ValueError(f"TelemetryWriter: queue_size: expected >= 1, got {queue_size}")
         if flush_period_s <= 0:
@@ -96,7 +113,8 @@ class TelemetryWriter:
         self._closed = False
         self._drain_lock = threading.Lock()
         self._rrd: Path | None = None
-        self._start()  # now, so the first log_cycle does not pay for a thread start
+        if threaded:  # (the telemetry process writes with threaded=False: `write_drained` on its thread)
+            self._start()  # now, so the first log_cycle does not pay for a thread start
 
     @classmethod
     def for_config(cls, cfg: Any, sinks: SinkSpec | None = None, *, period_s: float | None = None,
@@ -146,39 +164,39 @@ class TelemetryWriter:
             self._drain_locked(final)
 
     def _drain_locked(self, final: bool = False) -> None:
-        """Cycles first (so their times are known), then the events; an event naming a cycle not
-        sent yet waits for the next drain (its sample may still be on its way), except at the end."""
-        events: list[Event] = self._pending
+        """Send what `take` gives (see `write_drained`)."""
+        cols, events = self.take()
+        self.write_drained(cols, events, final)
+
+    def take(self) -> tuple[CycleColumns | None, list[Event]]:
+        """Empty the live queues: (the queued cycles as columns, or None; the queued events). Events are
+        taken first, so every cycle an event names was queued before it: it is in these columns or
+        in an earlier batch."""
+        events: list[Event] = []
         while self._events:
             events.append(self._events.popleft())
         batch: list[CycleSample] = []
         while self._cycles:
             batch.append(self._cycles.popleft())
-        if batch:
-            self._send_samples(batch)
+        cols = stack_samples(batch, self.geometry.n_ropes, len(self.node_ids), self._reject) if batch else None
+        return cols, events
+
+    def write_drained(self, cols: CycleColumns | None, events: list[Event], final: bool = False) -> None:
+        """Cycles first (so their times are known), then the events; an event naming a cycle not
+        sent yet waits for the next drain (its sample may still be on its way), except at the end."""
+        if cols is not None and len(cols):
+            self.sender.send(cols)
+        events = self._pending + list(events)
         self._pending = [] if final else [e for e in events if self.sender.waits_for_its_cycle(e)]
         ready = events if final else [e for e in events if not self.sender.waits_for_its_cycle(e)]
         if ready:
             self.sender.send_events(ready)
 
-    def _send_samples(self, batch: list[CycleSample]) -> None:
-        """Send samples; a malformed one is rejected and counted, never kills the thread."""
-        try:
-            cols = CycleColumns.from_samples(batch, self.geometry.n_ropes, len(self.node_ids))
-        except ValueError:
-            good: list[CycleSample] = []
-            for s in batch:
-                try:
-                    CycleColumns.from_samples([s], self.geometry.n_ropes, len(self.node_ids))
-                    good.append(s)
-                except ValueError as exc:
-                    self._rejected += 1
-                    if self._first_error is None:
-                        self._first_error = str(exc)
-            if not good:
-                return
-            cols = CycleColumns.from_samples(good, self.geometry.n_ropes, len(self.node_ids))
-        self.sender.send(cols)
+    def _reject(self, text: str) -> None:
+        """Count a malformed sample (the first reason is kept for the stats)."""
+        self._rejected += 1
+        if self._first_error is None:
+            self._first_error = text
 
     # -- replay path ----------------------------------------------------------------------------
     def write_batch(self, samples: Sequence[CycleSample], events: Iterable[Event] = ()) -> None:
@@ -209,15 +227,16 @@ class TelemetryWriter:
                               scenes_sent=self.sender.scenes_sent, events_sent=self.sender.events_sent,
                               first_error=self._first_error, rrd=self._rrd)
 
-    def close(self) -> TelemetryStats:
-        """Send what is left, stop the thread, finalise the sinks (rename FILE.part → FILE)."""
+    def close(self, finalise: bool = True) -> TelemetryStats:
+        """Send what is left, stop the thread, finalise the sinks (rename FILE.part → FILE; with
+        `finalise=False`, because the run feeding it died, FILE.part stays and `rrd` is None)."""
         if not self._closed:
             self._closed = True
             self._stop.set()
             self._wake.set()
             if self._thread is not None:
                 self._thread.join()
-            self._rrd = self._rec.close()
+            self._rrd = self._rec.close(finalise)
         return self.stats()
 
     def __enter__(self) -> TelemetryWriter:

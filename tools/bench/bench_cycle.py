@@ -34,6 +34,7 @@ from bridge.cycle import CycleRunner  # noqa: E402
 from bridge.demo import LockstepBus, SimRig, run_on_rig  # noqa: E402
 from bridge.session import demo_stride  # noqa: E402
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter  # noqa: E402
+from bridge.telemetry.process import TelemetryProcess  # noqa: E402
 from drivers.pdo import RPDO1, TPDO1  # noqa: E402
 
 
@@ -104,10 +105,11 @@ class _EnqueueOnly:
         """Nothing to flush."""
 
 
-def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: bool = False) -> tuple[float, int, dict]:
+def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "") -> tuple[float, int, dict]:
     """Bridge CPU s per cycle of CycleRunner's loop on the lockstep rig (start-up and pre-flight
     excluded, drives' share taken out), the cycle count and the run's summary. Telemetry goes to
-    an enqueue-only sink, or (`writer`) to the real TelemetryWriter writing an .rrd on its thread."""
+    an enqueue-only sink, or to a real writer of an .rrd: `writer="thread"` the TelemetryWriter on
+    its own thread, `writer="process"` the TelemetryProcess that `cdpr run` and `cdpr demo` use."""
     box: dict[str, float] = {}
     orig = CycleRunner._loop
 
@@ -120,8 +122,9 @@ def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: bool = False) -> tuple[floa
 
     CycleRunner._loop = loop  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory() as tmp:
-        tel = (TelemetryWriter(SceneGeometry.from_config(cfg), SinkSpec(rrd=Path(tmp) / "bench.rrd"),
-                               node_ids=cfg.nodes, flush_period_s=0.1) if writer else _EnqueueOnly())
+        kind = {"thread": TelemetryWriter, "process": TelemetryProcess}.get(writer)
+        tel = (kind(SceneGeometry.from_config(cfg), SinkSpec(rrd=Path(tmp) / "bench.rrd"), node_ids=cfg.nodes,
+                    flush_period_s=0.1) if kind is not None else _EnqueueOnly())
         try:
             result, _, lines = run_on_rig(cfg, traj, handle_signals=False, telemetry=tel)
         finally:
@@ -145,7 +148,8 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
         # best of `repeats` for both sides: the machine is shared, the minimum is the cost
         runs = [_loop_cpu(cfg, traj, meter) for _ in range(repeats)]
         per_cycle, cyc = min(r[0] for r in runs), runs[0][1]
-        with_writer = min(_loop_cpu(cfg, traj, meter, writer=True)[0] for _ in range(repeats))
+        with_thread = min(_loop_cpu(cfg, traj, meter, writer="thread")[0] for _ in range(repeats))
+        with_process = min(_loop_cpu(cfg, traj, meter, writer="process")[0] for _ in range(repeats))
         with SimRig(cfg, mode="lockstep") as rig2:
             rig2.start()
             m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets), clock=rig2.clock)
@@ -161,8 +165,9 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
     print(f"cycle CPU (lockstep, {cyc} cycles, best of {repeats}, drives' share excluded): "
           f"bridge {per_cycle * 1e6:.0f} us/cycle")
     print(f"bare frame I/O floor: {floor * 1e6:.0f} us/cycle; ratio {ratio:.2f}x (target <= 2x)")
-    print(f"with the real TelemetryWriter draining to an .rrd on its own thread: {with_writer * 1e6:.0f} us/cycle "
-          f"in the cycle thread ({with_writer / floor:.2f}x; the difference is the writer thread's GIL/cache "
+    print(f"with a real .rrd writer, cycle thread CPU: in a child process (TelemetryProcess, as cdpr run/demo) "
+          f"{with_process * 1e6:.0f} us/cycle ({with_process / floor:.2f}x); on a thread of this process "
+          f"(TelemetryWriter) {with_thread * 1e6:.0f} us/cycle ({with_thread / floor:.2f}x: its GIL and cache "
           f"interference, not enqueue work)")
     return ratio
 
