@@ -4,6 +4,10 @@ It owns the bus while it runs (the only reader): frames that are not our TPDOs (
 SDO, someone else's SYNC/RPDO) go to the master's dispatcher in this same thread, without a copy.
 Targets are validated (integer counts within each node's software limits) and never clamped.
 
+A window ends at the deadline, but frames already received by then are still read, and a TPDO1 among
+them whose bus timestamp lies inside the window counts as in time: if this thread was held up (a host
+stall), the drives still answered in time. The first TPDO1 stamped after the deadline ends that drain.
+
 A TPDO1 that misses its deadline is owed: the next TPDO1 of that node is taken as that late answer
 (frames of one node keep their order; up to OWED_MAX SYNCs are remembered) and the one after all
 owed ones as this cycle's. If the window ends with only owed answers, the last is used but flagged
@@ -105,6 +109,7 @@ class CyclicExchange:
         self.send_failures = 0
         self.last_controlwords = [0] * n
         self._cycle_events: list[Event] | None = None
+        self._carry: can.Message | None = None   # a TPDO1 received after a window, stamped after it
         self._unsub = events.subscribe(self._collect)
 
     def _collect(self, ev: Event) -> None:
@@ -184,8 +189,12 @@ class CyclicExchange:
                 self._events.publish(ev)
             self._deferred = []
         owed = self._owed
+        carry, self._carry = self._carry, None   # a frame the last window's drain stopped at
         while True:
-            msg = recv(0.0)
+            if carry is not None:
+                msg, carry = carry, None
+            else:
+                msg = recv(0.0)
             if msg is None:
                 break
             aid = msg.arbitration_id
@@ -226,16 +235,24 @@ class CyclicExchange:
         owed = self._owed
         held: dict[int, tuple[int, int]] | None = None   # late TPDO1s seen this window
         remaining = self.n
+        in_time: tuple[float, float] | None = None   # set once the window is over: see _window_stamps
         while remaining:
-            t = deadline - time.perf_counter()
-            if t <= 0:
-                break
-            msg = recv(t)
-            if msg is None:
-                break
+            if in_time is None:
+                t = deadline - time.perf_counter()
+                msg = recv(t) if t > 0 else None
+                if msg is None:   # the window is over; what is already received may still count
+                    in_time = self._window_stamps(t0, deadline)
+                    continue
+            else:
+                msg = recv(0.0)
+                if msg is None:
+                    break
             aid = msg.arbitration_id
             i = tp1.get(aid)
             if i is not None and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
+                if in_time is not None and not in_time[0] <= msg.timestamp <= in_time[1]:
+                    self._carry = msg   # sent after the deadline: the next exchange takes it first, as late
+                    break
                 if len(msg.data) < 6:
                     c.malformed += 1
                 elif got[i]:
@@ -296,6 +313,16 @@ class CyclicExchange:
             torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
             states=list(self.states), events=events, rx_s=rx_s, sync_s=sync_s, sync_gap_s=gap,
             ambiguous_mask=amb)
+
+    @staticmethod
+    def _window_stamps(t0: float, deadline: float) -> tuple[float, float]:
+        """The window [SYNC sent, deadline] in bus timestamps (the wall clock python-can stamps frames with).
+
+        Checked only after the window, on frames already received: one stamped inside it was on the bus in
+        time, and only this thread came late to it (a master stall must not make a drive look silent).
+        2 ms of slack before the SYNC covers the two clocks' reads; a stamp of 0 (none) is never inside."""
+        offset = time.time() - time.perf_counter()
+        return t0 + offset - 0.002, deadline + offset
 
     def reclassify_stale(self, i: int, now: float, behind: int = 1) -> None:
         """The caller found slot i's ambiguous TPDO1 to answer the SYNC `behind` cycles before this

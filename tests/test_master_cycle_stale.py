@@ -3,6 +3,7 @@ answers are counted per node, a lone owed answer is flagged ambiguous and can be
 from __future__ import annotations
 
 import struct
+import time
 
 import can
 import numpy as np
@@ -104,3 +105,53 @@ def test_sync_time_and_gap_come_from_the_clock() -> None:
     r2 = _cycle(ex)
     assert r1.sync_s == 10.0 and r1.sync_gap_s == 0.0
     assert r2.sync_s == 10.025 and abs(r2.sync_gap_s - 0.025) < 1e-12
+
+
+class StalledBus(ScriptBus):
+    """As ScriptBus, but the master's thread is "held up" over the whole window: a blocking recv sleeps past
+    the deadline and returns nothing; the answers are then already received, bus-stamped `stamp_s` after
+    the SYNC (python-can stamps with the wall clock)."""
+
+    def __init__(self, stamp_s: float) -> None:
+        super().__init__()
+        self.stamp_s = stamp_s
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        super().send(msg, timeout)
+        if msg.arbitration_id == 0x080:
+            t = time.time() + self.stamp_s
+            for m in self._rx:
+                m.timestamp = t
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if timeout:
+            time.sleep(timeout + 0.002)
+            return None
+        return super().recv(timeout)
+
+
+def _stalled(stamp_s: float) -> tuple[CyclicExchange, StalledBus]:
+    bus = StalledBus(stamp_s)
+    ex = CyclicExchange(bus, NODES, {n: (0, 10**6) for n in NODES}, lambda m, t: None, EventStream(),
+                        deadline_s=0.005, missing_limit=3)
+    return ex, bus
+
+
+def test_answers_stamped_in_the_window_count_when_the_master_was_held_up() -> None:
+    ex, bus = _stalled(0.001)
+    bus.script = {1: _all(100), 2: _all(200)}
+    r1 = _cycle(ex)
+    assert r1.all_in and r1.positions.tolist() == [101, 102, 103, 104]
+    assert _cycle(ex).positions.tolist() == [201, 202, 203, 204]
+    assert ex.counters.missing == [0, 0, 0, 0] and ex.counters.late == [0, 0, 0, 0]
+
+
+def test_answers_stamped_after_the_deadline_stay_late_and_are_taken_next_cycle() -> None:
+    ex, bus = _stalled(0.050)                   # sent 50 ms after the SYNC: the drives were late
+    bus.script = {1: _all(100), 2: _all(200)}
+    r1 = _cycle(ex)
+    assert r1.missing_mask.all()                # the first late frame ends the drain, none is taken
+    bus.stamp_s = 0.001
+    r2 = _cycle(ex)                             # SYNC 1's answers are owed and skipped: SYNC 2's are taken
+    assert r2.all_in and r2.positions.tolist() == [201, 202, 203, 204]
+    assert ex.counters.late == [1, 1, 1, 1] and ex.counters.missing == [1, 1, 1, 1]

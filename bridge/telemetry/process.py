@@ -14,7 +14,6 @@ from __future__ import annotations
 import multiprocessing
 import signal
 import threading
-from collections import deque
 from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from typing import Any
@@ -22,9 +21,9 @@ from typing import Any
 from bridge.errors import UserError
 from drivers.realtime import register_helper
 
-from .records import CycleSample, Event, SceneGeometry
+from .records import SceneGeometry
 from .sinks import SinkSpec
-from .writer import TelemetryStats, TelemetryWriter, stack_samples
+from .writer import LiveQueue, TelemetryStats, TelemetryWriter
 
 READY_TIMEOUT_S = 120.0   # the child imports numpy, pyarrow and rerun before it is ready
 CLOSE_TIMEOUT_S = 120.0   # the child sends what is left and finalises the file
@@ -64,14 +63,13 @@ def child_main(conn: Connection, geometry: SceneGeometry, sinks: SinkSpec, kwarg
                 error = f"telemetry process: {type(exc).__name__}: {exc}"
 
 
-class TelemetryProcess:
+class TelemetryProcess(LiveQueue):
     """`log_cycle` / `log_event` / `set_meta` / `close` of TelemetryWriter, the writing done by a child process."""
 
     def __init__(self, geometry: SceneGeometry, sinks: SinkSpec | None = None, *,
                  node_ids: Sequence[int] = tuple(range(1, 17)), meta: Mapping[str, Any] | None = None,
                  flush_period_s: float = 0.1, queue_size: int = 10_000, **writer_kwargs: Any) -> None:
-        if queue_size < 1:
-            raise ValueError(f"TelemetryProcess: queue_size: expected >= 1, got {queue_size}")
+        super().__init__(queue_size, geometry.n_ropes, len(node_ids))
         if flush_period_s <= 0:
             raise ValueError(f"TelemetryProcess: flush_period_s: expected > 0, got {flush_period_s}")
         spec = sinks or SinkSpec()
@@ -80,13 +78,7 @@ class TelemetryProcess:
         self.geometry = geometry
         self.node_ids = tuple(int(n) for n in node_ids)
         self.flush_period_s = float(flush_period_s)
-        self.queue_size = int(queue_size)
-        self._cycles: deque[CycleSample] = deque()
-        self._events: deque[Event] = deque()
-        self._queued = self._dropped = self._rejected = 0
-        self._first_error: str | None = None
         self._failed: str | None = None     # why the child cannot take data (then data is dropped)
-        self._closed = False
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -112,19 +104,7 @@ class TelemetryProcess:
         """The child's process id."""
         return self._proc.pid
 
-    # -- live path (the cycle's thread) ---------------------------------------------------------
-    def log_cycle(self, sample: CycleSample) -> None:
-        """Enqueue one cycle; O(1), never blocks; counts a drop if the queue is full."""
-        if len(self._cycles) >= self.queue_size or self._closed:
-            self._dropped += 1
-            return
-        self._cycles.append(sample)
-        self._queued += 1
-
-    def log_event(self, event: Event) -> None:
-        """Enqueue one event for the `events` TextLog."""
-        self._events.append(event)
-
+    # -- live path (log_cycle, log_event: LiveQueue) ----------------------------------------------
     def set_meta(self, meta: Mapping[str, Any]) -> None:
         """(Re)write the static `meta` entity."""
         self._send(("meta", dict(meta)), 0)
@@ -151,14 +131,8 @@ class TelemetryProcess:
             self._fail(f"telemetry process could not start: {msg[1]}")
 
     def _drain(self) -> None:
-        """Events first, then cycles (as `TelemetryWriter.take`): stack, reject the malformed, send."""
-        events: list[Event] = []
-        while self._events:
-            events.append(self._events.popleft())
-        batch: list[CycleSample] = []
-        while self._cycles:
-            batch.append(self._cycles.popleft())
-        cols = stack_samples(batch, self.geometry.n_ropes, len(self.node_ids), self._reject) if batch else None
+        """What `take_stacked` gives, down the pipe."""
+        cols, events = self.take_stacked()
         if cols is None and not events:
             return
         self._send(("data", cols, events), 0 if cols is None else len(cols))
@@ -179,11 +153,6 @@ class TelemetryProcess:
             self._failed = why
             if self._first_error is None:
                 self._first_error = why
-
-    def _reject(self, text: str) -> None:
-        self._rejected += 1
-        if self._first_error is None:
-            self._first_error = text
 
     # -- end ------------------------------------------------------------------------------------
     def close(self, finalise: bool = True) -> TelemetryStats:

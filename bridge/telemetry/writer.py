@@ -70,7 +70,55 @@ class TelemetryStats:
     rrd: Path | None
 
 
-class TelemetryWriter:
+class LiveQueue:
+    """The cycle's side of live telemetry (TelemetryWriter, TelemetryProcess): O(1) enqueue of cycles and
+    events, drop and reject counters, and `take_stacked` for the thread that empties it."""
+
+    def __init__(self, queue_size: int, n_ropes: int, n_drives: int) -> None:
+        if queue_size < 1:
+            raise ValueError(f"{type(self).__name__}: queue_size: expected >= 1, got {queue_size}")
+        self.queue_size = int(queue_size)
+        self._shape = (int(n_ropes), int(n_drives))
+        self._cycles: deque[CycleSample] = deque()
+        self._events: deque[Event] = deque()
+        self._queued = 0
+        self._dropped = 0
+        self._rejected = 0
+        self._first_error: str | None = None
+        self._closed = False
+
+    def log_cycle(self, sample: CycleSample) -> None:
+        """Enqueue one cycle; O(1), never blocks; counts a drop if the queue is full."""
+        if len(self._cycles) >= self.queue_size or self._closed:
+            self._dropped += 1
+            return
+        self._cycles.append(sample)
+        self._queued += 1
+
+    def log_event(self, event: Event) -> None:
+        """Enqueue one event for the `events` TextLog (never dropped: events are rare)."""
+        self._events.append(event)
+
+    def take_stacked(self) -> tuple[CycleColumns | None, list[Event]]:
+        """Empty the queues: (the queued cycles as columns, malformed ones rejected and counted, or None;
+        the queued events). Events are taken first, so every cycle an event names was queued before it:
+        it is in these columns or in an earlier batch."""
+        events: list[Event] = []
+        while self._events:
+            events.append(self._events.popleft())
+        batch: list[CycleSample] = []
+        while self._cycles:
+            batch.append(self._cycles.popleft())
+        return (stack_samples(batch, *self._shape, self._reject) if batch else None), events
+
+    def _reject(self, text: str) -> None:
+        """Count a malformed sample (the first reason is kept for the stats)."""
+        self._rejected += 1
+        if self._first_error is None:
+            self._first_error = text
+
+
+class TelemetryWriter(LiveQueue):
     """Writes CycleSamples and Events as Rerun entities (DESIGN §9) to the sinks of a SinkSpec.
 
     Use as a context manager or call `close()`; geometry is given once (plain arrays).
@@ -83,8 +131,7 @@ class TelemetryWriter:
                  length_error_full_scale_mm: float = DEFAULT_LENGTH_ERROR_SCALE_MM,
                  application_id: str = APPLICATION_ID,
                  recording_id: str | None = None, threaded: bool = True) -> None:
-        if queue_size < 1:
-            raise ValueError(f"TelemetryWriter: queue_size: expected >= 1, got {queue_size}")
+        super().__init__(queue_size, geometry.n_ropes, len(node_ids))
         if flush_period_s <= 0:
             raise ValueError(f"TelemetryWriter: flush_period_s: expected > 0, got {flush_period_s}")
         self.geometry = geometry
@@ -99,18 +146,10 @@ class TelemetryWriter:
         if meta:
             self.sender.send_meta(meta)
         self.flush_period_s = float(flush_period_s)
-        self.queue_size = int(queue_size)
-        self._cycles: deque[CycleSample] = deque()
-        self._events: deque[Event] = deque()
         self._pending: list[Event] = []      # events whose cycle has not been sent yet
-        self._queued = 0
-        self._dropped = 0
-        self._rejected = 0
-        self._first_error: str | None = None
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
-        self._closed = False
         self._drain_lock = threading.Lock()
         self._rrd: Path | None = None
         if threaded:  # (the telemetry process writes with threaded=False: `write_drained` on its thread)
@@ -130,19 +169,7 @@ class TelemetryWriter:
         """The underlying RecordingStream (for extra, caller-specific entities)."""
         return self._rec.stream
 
-    # -- live path ------------------------------------------------------------------------------
-    def log_cycle(self, sample: CycleSample) -> None:
-        """Enqueue one cycle; O(1), never blocks; counts a drop if the queue is full."""
-        if len(self._cycles) >= self.queue_size or self._closed:
-            self._dropped += 1
-            return
-        self._cycles.append(sample)
-        self._queued += 1
-
-    def log_event(self, event: Event) -> None:
-        """Enqueue one event for the `events` TextLog (never dropped: events are rare)."""
-        self._events.append(event)
-
+    # -- live path (log_cycle, log_event: LiveQueue) ----------------------------------------------
     def set_meta(self, meta: Mapping[str, Any]) -> None:
         """(Re)write the static `meta` entity, e.g. once drive identities are known."""
         self.sender.send_meta(meta)
@@ -164,22 +191,9 @@ class TelemetryWriter:
             self._drain_locked(final)
 
     def _drain_locked(self, final: bool = False) -> None:
-        """Send what `take` gives (see `write_drained`)."""
-        cols, events = self.take()
+        """Send what `take_stacked` gives (see `write_drained`)."""
+        cols, events = self.take_stacked()
         self.write_drained(cols, events, final)
-
-    def take(self) -> tuple[CycleColumns | None, list[Event]]:
-        """Empty the live queues: (the queued cycles as columns, or None; the queued events). Events are
-        taken first, so every cycle an event names was queued before it: it is in these columns or
-        in an earlier batch."""
-        events: list[Event] = []
-        while self._events:
-            events.append(self._events.popleft())
-        batch: list[CycleSample] = []
-        while self._cycles:
-            batch.append(self._cycles.popleft())
-        cols = stack_samples(batch, self.geometry.n_ropes, len(self.node_ids), self._reject) if batch else None
-        return cols, events
 
     def write_drained(self, cols: CycleColumns | None, events: list[Event], final: bool = False) -> None:
         """Cycles first (so their times are known), then the events; an event naming a cycle not
@@ -191,12 +205,6 @@ class TelemetryWriter:
         ready = events if final else [e for e in events if not self.sender.waits_for_its_cycle(e)]
         if ready:
             self.sender.send_events(ready)
-
-    def _reject(self, text: str) -> None:
-        """Count a malformed sample (the first reason is kept for the stats)."""
-        self._rejected += 1
-        if self._first_error is None:
-            self._first_error = text
 
     # -- replay path ----------------------------------------------------------------------------
     def write_batch(self, samples: Sequence[CycleSample], events: Iterable[Event] = ()) -> None:
