@@ -29,7 +29,6 @@ from typing import IO, Any, NamedTuple
 import can
 
 from bridge.errors import UserError
-from drivers.realtime import register_helper
 
 CAN_ERR_FLAG = 0x20000000        # SocketCAN error-frame flag, as candump prints it in the id
 CAN_EFF_MASK = 0x1FFFFFFF
@@ -183,7 +182,6 @@ class CanLogWriter(can.Listener):
             raise UserError(f"{self.part_path}: cannot write CAN log: {exc.strerror}") from None
         self._thread = threading.Thread(target=self._run, name=f"canlog:{self.path.name}", daemon=True)
         self._thread.start()
-        register_helper(self._thread)   # real-time just below the cycle while it runs (drivers.realtime)
         _open_writers.add(self)
 
     # -- producers (any thread; never touch the disk)

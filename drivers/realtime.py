@@ -6,17 +6,10 @@ for) puts it ahead of all normal threads. It needs CAP_SYS_NICE or an rtprio lim
 (`/etc/security/limits.conf`: `@cdpr - rtprio 50`); without one the request is refused and the thread
 runs at normal priority, said in one line. The policy is per thread (Linux: pid 0 = calling thread)
 and `fifo()` restores the previous one, so only the cyclic phase runs real-time.
-
-Helper threads of the same process (log writers, the telemetry feed) take the interpreter lock the
-cycle needs. At normal priority another process can preempt one while it holds the lock, and the
-real-time cycle then waits for it (a priority inversion). `register_helper` names such threads;
-`fifo()` runs them one priority below the cycle for the same block.
 """
 from __future__ import annotations
 
 import os
-import threading
-import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -63,51 +56,18 @@ def set_fifo(priority: int) -> RtStatus:
     return RtStatus(priority, f"SCHED_FIFO {priority}")
 
 
-_helpers: weakref.WeakSet[threading.Thread] = weakref.WeakSet()
-
-
-def register_helper(thread: threading.Thread) -> None:
-    """A started thread of this process that takes the interpreter lock while the cycle runs: `fifo()`
-    runs it at SCHED_FIFO one below the cycle's priority (see the module doc). Forgotten when it ends."""
-    _helpers.add(thread)
-
-
-def _raise_helpers(priority: int) -> list[tuple[int, int, os.sched_param]]:
-    """SCHED_FIFO `priority` for every live registered helper; their (tid, policy, param) to restore."""
-    saved = []
-    for t in list(_helpers):
-        tid = t.native_id
-        if tid is None or not t.is_alive():
-            continue
-        try:
-            before = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-        except OSError:   # ended meanwhile, or refused: it keeps its policy
-            continue
-        saved.append((tid, *before))
-    return saved
-
-
 @contextmanager
 def fifo(priority: int) -> Iterator[RtStatus]:
-    """`set_fifo(priority)` for the duration of the block, registered helpers at `priority - 1`
-    (at least 1), then every thread's previous policy back."""
+    """`set_fifo(priority)` for the duration of the block, then the thread's previous policy back."""
     saved = None
     if priority and hasattr(os, "sched_getscheduler"):
         saved = (os.sched_getscheduler(0), os.sched_getparam(0))
     status = set_fifo(priority)
-    helpers = _raise_helpers(max(1, priority - 1)) if status.granted else []
     try:
         yield status
     finally:
-        for tid, policy, param in helpers:
-            try:
-                os.sched_setscheduler(tid, policy, param)
-            except OSError:
-                pass  # the thread has ended
         if status.granted and saved is not None:
             try:
                 os.sched_setscheduler(0, saved[0], saved[1])
             except OSError:
                 pass  # lowering one's own priority is always allowed; nothing sensible to do otherwise
-

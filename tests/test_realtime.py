@@ -94,39 +94,3 @@ def test_the_cycle_reports_its_scheduling(priority: int) -> None:
     if before is not None:
         assert os.sched_getscheduler(0) == before
 
-
-@linux_only
-def test_registered_helpers_run_one_below_the_cycle_inside_the_block() -> None:
-    """A registered helper thread is SCHED_FIFO priority-1 exactly while a granted `fifo` block runs (the
-    priority inversion guard), and back to its own policy after; an unregistered thread is left alone."""
-    stop = threading.Event()
-    helper = threading.Thread(target=stop.wait, daemon=True)
-    other = threading.Thread(target=stop.wait, daemon=True)
-    helper.start()
-    other.start()
-    realtime.register_helper(helper)
-    box: dict[str, object] = {}
-
-    def body() -> None:
-        with fifo(7) as st:
-            box["granted"] = st.granted
-            box["helper_in"] = (os.sched_getscheduler(helper.native_id), os.sched_getparam(helper.native_id).sched_priority)
-            box["other_in"] = os.sched_getscheduler(other.native_id)
-
-    try:
-        before = (os.sched_getscheduler(helper.native_id), os.sched_getparam(helper.native_id).sched_priority)
-        other_before = os.sched_getscheduler(other.native_id)
-        th = threading.Thread(target=body)
-        th.start()
-        th.join(5)
-        after = (os.sched_getscheduler(helper.native_id), os.sched_getparam(helper.native_id).sched_priority)
-    finally:
-        stop.set()
-    assert after == before
-    assert box["other_in"] == other_before
-    if box["granted"]:
-        assert box["helper_in"] == (os.SCHED_FIFO, 6)
-    else:
-        assert box["helper_in"] == before
-    print(f"SCHED_FIFO granted here: {box['granted']}")
-

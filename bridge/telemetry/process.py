@@ -19,7 +19,6 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from bridge.errors import UserError
-from drivers.realtime import register_helper
 
 from .records import SceneGeometry
 from .sinks import SinkSpec
@@ -97,7 +96,6 @@ class TelemetryProcess(LiveQueue):
         child.close()
         self._thread = threading.Thread(target=self._run, name="telemetry-feed", daemon=True)
         self._thread.start()
-        register_helper(self._thread)   # real-time just below the cycle while it runs (drivers.realtime)
 
     @property
     def pid(self) -> int | None:
