@@ -93,4 +93,3 @@ def test_the_cycle_reports_its_scheduling(priority: int) -> None:
     assert f"({note})" in format_summary(result.summary, None)
     if before is not None:
         assert os.sched_getscheduler(0) == before
-

@@ -18,8 +18,6 @@ from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from typing import Any
 
-from bridge.errors import UserError
-
 from .records import SceneGeometry
 from .sinks import SinkSpec
 from .writer import LiveQueue, TelemetryStats, TelemetryWriter
@@ -72,10 +70,7 @@ class TelemetryProcess(LiveQueue):
         if flush_period_s <= 0:
             raise ValueError(f"TelemetryProcess: flush_period_s: expected > 0, got {flush_period_s}")
         spec = sinks or SinkSpec()
-        if spec.rrd is not None and not spec.rrd.parent.is_dir():   # the child would say so too late
-            raise UserError(f"--rrd {spec.rrd}: directory {spec.rrd.parent} does not exist")
-        self.geometry = geometry
-        self.node_ids = tuple(int(n) for n in node_ids)
+        spec.check_rrd_dir()   # here: the child would say so too late
         self.flush_period_s = float(flush_period_s)
         self._failed: str | None = None     # why the child cannot take data (then data is dropped)
         self._send_lock = threading.Lock()
@@ -83,7 +78,7 @@ class TelemetryProcess(LiveQueue):
         self._wake = threading.Event()
         ctx = multiprocessing.get_context("spawn")   # never fork a process that has threads
         self._conn, child = ctx.Pipe()
-        kwargs = dict(writer_kwargs, node_ids=self.node_ids, meta=meta)
+        kwargs = dict(writer_kwargs, node_ids=tuple(int(n) for n in node_ids), meta=meta)
         self._proc = ctx.Process(target=child_main, args=(child, geometry, spec, kwargs),
                                  name="cdpr-telemetry", daemon=True)
         # blocked here, SIGINT/SIGTERM start blocked in the child (the mask survives exec), and one that
@@ -180,8 +175,6 @@ class TelemetryProcess(LiveQueue):
             self._proc.terminate()
             self._proc.join(5.0)
         self._conn.close()
-        if child is not None and child.first_error and self._first_error is None:
-            self._first_error = child.first_error
         self._stats = TelemetryStats(
             cycles_queued=self._queued, cycles_sent=child.cycles_sent if child else 0,
             cycles_dropped=self._dropped, cycles_rejected=self._rejected,

@@ -42,6 +42,11 @@ class SinkSpec:
         """The temporary file the .rrd is written to until close."""
         return None if self.rrd is None else self.rrd.with_name(self.rrd.name + ".part")
 
+    def check_rrd_dir(self) -> None:
+        """UserError (one line) if the .rrd's directory does not exist."""
+        if self.rrd is not None and not self.rrd.parent.is_dir():
+            raise UserError(f"--rrd {self.rrd}: directory {self.rrd.parent} does not exist")
+
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SinkSpec:
         """From the flags `add_sink_arguments` added."""
@@ -79,8 +84,7 @@ class OpenRecording:
         if spec.rrd is not None:
             part = spec.part_path
             assert part is not None
-            if not spec.rrd.parent.is_dir():
-                raise UserError(f"--rrd {spec.rrd}: directory {spec.rrd.parent} does not exist")
+            spec.check_rrd_dir()
             sinks.append(rr.FileSink(part))
         if spec.spawn:
             rr.spawn(connect=False, hide_welcome_screen=True)
