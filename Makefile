@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-fast vcan bench clean
+.PHONY: demo test test-fast vcan bench clean system-deps
 
 $(STAMP): pyproject.toml
 	bash tools/bootstrap.sh $(VENV)
@@ -14,7 +14,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/cdpr demo
 
-test: $(STAMP)
+# The Debian packages of the vcan tests (tools/system_deps.sh: installed as root; without root it
+# prints the apt-get line, and the vcan part says it did not run, which CI=true counts as a failure).
+system-deps:
+	@bash tools/system_deps.sh || echo "make test: without those packages the vcan tests will not run (CI=true: a failure)"
+
+test: system-deps $(STAMP)
 	$(PY) tools/run_tests.py
 
 test-fast: $(STAMP)

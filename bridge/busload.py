@@ -115,7 +115,7 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None) -> BusLoad:
         cycle_bits=total(per_cycle, 0), cycle_bits_worst=total(per_cycle, 1),
         heartbeat_bits=hb_per_cycle * fb["heartbeat"][0], heartbeat_bits_worst=hb_per_cycle * fb["heartbeat"][1],
         peak_cycle_bits=total(peak, 0), peak_cycle_bits_worst=total(peak, 1),
-        pdo_frame_bits=fb, virtual=str(cfg.bus["interface"]) == "virtual",
+        pdo_frame_bits=fb, virtual=str(cfg.bus.get("interface", "virtual")) == "virtual",
     )
 
 

@@ -19,7 +19,17 @@ from bridge.errors import ConfigError
 
 N_ROPES = 8
 NODE_ID_RANGE = (1, 127)          # CANopen node ids
-_CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def shipped_config_dir() -> Path:
+    """Where the shipped robot YAMLs are: `bridge/configs/` in an installed wheel (package data),
+    else the repository's `config/` (a checkout or an editable install)."""
+    installed = _PACKAGE_DIR / "configs"
+    return installed if installed.is_dir() else _PACKAGE_DIR.parent / "config"
+
+
+_CONFIG_DIR = shipped_config_dir()
 
 
 # --------------------------------------------------------------------------- typed views
@@ -87,13 +97,14 @@ class Config:
 # --------------------------------------------------------------------------- paths
 
 def default_config_path() -> Path:
-    """The repository's `config/skatebot.yaml`, found relative to this package (any CWD)."""
+    """The shipped `skatebot.yaml`, found relative to this package (any CWD, checkout or wheel)."""
     return _CONFIG_DIR / "skatebot.yaml"
 
 
 def resolve_config_path(user_path: str | Path | None) -> Path:
-    """Resolve a user-given `--config` value: None → default; a path (CWD, then the repo); a bare
-    name like `paper` → `config/paper.yaml`. Raises ConfigError if no file is found."""
+    """Resolve a user-given `--config` value: None → default; a path (CWD first); a bare name like
+    `paper` → the shipped `paper.yaml`; `config/NAME.yaml` → the shipped file from any folder.
+    Raises ConfigError if no file is found."""
     if user_path is None or str(user_path) == "":
         path = default_config_path()
         if not path.is_file():
@@ -102,7 +113,8 @@ def resolve_config_path(user_path: str | Path | None) -> Path:
     given = Path(str(user_path)).expanduser()
     candidates = [given]
     if not given.is_absolute():
-        candidates.append(_CONFIG_DIR.parent / given)
+        if len(given.parts) == 2 and given.parts[0] == "config":
+            candidates.append(_CONFIG_DIR / given.parts[1])
         if given.suffix == "" and len(given.parts) == 1:
             candidates.append(_CONFIG_DIR / f"{given}.yaml")
     for cand in candidates:
@@ -464,15 +476,20 @@ def _carriages(v: _V, c: Any) -> dict:
 
 def _bus(v: _V, b: Any) -> dict:
     p = "bus"
-    v.mapping(b, p, {"interface": True, "channel": True, "bitrate": True, "sync_period_ms": True,
+    v.mapping(b, p, {"interface": False, "channel": False, "bitrate": True, "sync_period_ms": True,
                      "master_node_id": False, "master_heartbeat_ms": True, "missing_tpdo_limit": False,
                      "tpdo_deadline_ms": False})
-    channel = b["channel"]
-    if isinstance(channel, int) and not isinstance(channel, bool):
-        channel = str(channel)
+    if "channel" in b and "interface" not in b:
+        raise v.fail(f"{p}.channel", "a channel needs bus.interface beside it")
+    link = {}
+    if "interface" in b:   # optional: a robot's own YAML may name its bus (bridge/canbus.py)
+        channel = b.get("channel", "")
+        if isinstance(channel, int) and not isinstance(channel, bool):
+            channel = str(channel)
+        link = {"interface": v.string(b["interface"], f"{p}.interface"),
+                **({"channel": v.string(channel, f"{p}.channel")} if "channel" in b else {})}
     return {
-        "interface": v.string(b["interface"], f"{p}.interface"),
-        "channel": v.string(channel, f"{p}.channel"),
+        **link,
         "bitrate": v.integer(b["bitrate"], f"{p}.bitrate", lo=10_000, hi=1_000_000),
         "sync_period_ms": v.number(b["sync_period_ms"], f"{p}.sync_period_ms", lo=0.0, lo_open=True,
                                    hi=1000.0),

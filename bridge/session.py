@@ -676,6 +676,8 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
                        + (f" ({s['rt_note']})" if s.get("rt_note") else "")),
         ("result", "ok" if reason is None else f"STOPPED: {reason}"),
     ]
+    if s.get("bus"):   # which bus, and which source (flag, YAML, environment) gave it
+        rows.insert(0, ("bus", str(s["bus"])))
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 

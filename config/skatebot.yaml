@@ -74,8 +74,8 @@ carriages:                            # rope i runs over carriages (nodes) 2i-1 
                  9: 5, 10: 5, 11: 6, 12: 6, 13: 7, 14: 7, 15: 8, 16: 8}
 
 bus:
-  interface: virtual                  # python-can interface: virtual, socketcan, ...
-  channel: cdpr
+  # No interface or channel here: a command is given its bus by --interface/--channel, by a
+  # robot's own YAML (bus.interface, bus.channel) or by CAN_INTERFACE/CAN_CHANNEL.
   bitrate: 1000000                    # bit/s
   sync_period_ms: 10
   master_node_id: 127                 # node id of the master's heartbeat producer

@@ -7,6 +7,14 @@ from collections.abc import Iterator
 import pytest
 
 # ---------------------------------------------------------------------------------------------
+# bus section: python-can's environment variables never reach a test (nor its subprocesses)
+# unless the test sets them itself; bridge/canbus.py ignores python-can's config files anyway.
+# ---------------------------------------------------------------------------------------------
+
+for _key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+    os.environ.pop(_key, None)
+
+# ---------------------------------------------------------------------------------------------
 # vcan section (tools/vcan owner): real SocketCAN on vcan0, natively or inside User-Mode Linux.
 # Tests marked `vcan` take the `vcan_channel` fixture.  Outside vcan0 they skip; in CI (CI=true)
 # a vcan test that does not run is a failure, not a skip (issue 3).

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import can
 import pytest
+from needs import need_tool
 
 from bridge.canlog import (CanLogWriter, CanRecord, detect_format, format_frame, format_line,
                            format_timestamp, load_log, read_log)
@@ -150,9 +151,7 @@ def test_writer_as_python_can_listener(tmp_path: Path) -> None:
 
 
 def test_log2asc_reads_written_log(tmp_path: Path) -> None:
-    log2asc = shutil.which("log2asc")
-    if log2asc is None:
-        pytest.skip("can-utils' log2asc is not installed (apt-get install can-utils)")
+    log2asc = need_tool("log2asc", "can-utils")
     path = tmp_path / "run.log"
     recs = sample_records(60)
     write_with_writer(path, recs)

@@ -120,7 +120,7 @@ def test_no_drive_answers_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFi
     cfg = patched_config(tmp_path, drives__timeouts_ms__boot=300)
     for sub, waited in (("scan", "boot-up"), ("check", "SDO upload of 0x1000")):
         code, out, err = run(capsys, sub, "--config", cfg, "--interface", "virtual", "--channel", channel)
-        assert code == 1 and out == ""
+        assert code == 1 and out.splitlines() == [out.splitlines()[0]] and out.startswith(f"bus: virtual:{channel}")
         lines = err.strip().splitlines()
         assert len(lines) == 1 and f"virtual:{channel}" in lines[0] and "no drive answers" in lines[0]
         assert waited in lines[0]

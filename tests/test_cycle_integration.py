@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from needs import need_tool
 
 from bridge.canlog import CanLogWriter, load_log
 from bridge.config import load_config
@@ -73,7 +74,8 @@ def test_can_log_has_every_frame_and_log2asc_reads_it(stride_run, tmp_path) -> N
     assert sum(1 for i in ids if 0x181 <= i <= 0x190) >= 16 * result.stats.cycles
     assert sum(1 for i in ids if 0x201 <= i <= 0x210) >= 16 * result.stats.cycles
     out = tmp_path / "stride.asc"
-    p = subprocess.run(["/usr/bin/log2asc", "-I", str(log_path), "-O", str(out), "vcan0"],
+    log2asc = need_tool("log2asc", "can-utils")
+    p = subprocess.run([log2asc, "-I", str(log_path), "-O", str(out), "vcan0"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     body = out.read_text().splitlines()

@@ -2,6 +2,7 @@
 writes demo.rrd and demo.log and prints the summary table."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,8 @@ def _one_line_error(capsys, argv, code, *needles):
     (["demo", "--sync-ms", "0"], ("--sync-ms 0",)),
     (["demo", "--duration", "-5"], ("--duration -5",)),
     (["demo", "--duration", "2"], ("at least 3 s",)),
-    (["demo", "--out", "/nonexistent/dir"], ("--out /nonexistent/dir",)),
+    (["demo", "--out", "/dev/null/dir"], ("--out /dev/null/dir", "cannot create the folder")),
+    (["demo", "--out", ""], ("--out ''",)),
     (["run", "--trajectory", "zigzag"], ("--trajectory 'zigzag'",)),
     (["run", "--trajectory", "missing.csv"], ("missing.csv", "not found")),
     (["run", "--config", "nosuch"], ("nosuch", "not found")),
@@ -57,9 +59,15 @@ def test_run_unopenable_bus_is_one_line(capsys) -> None:
 
 
 def test_demo_end_to_end_writes_both_files(tmp_path) -> None:
-    p = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--out", str(tmp_path), "--duration", "3",
-                        "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    """The demo into a folder that does not exist yet, with CAN_* pointing at a real bus: it stays on its
+    own in-process virtual bus, creates the folder and says which bus it used."""
+    out_dir = tmp_path / "new" / "out"
+    env = {**os.environ, "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": "can0", "CAN_BITRATE": "500000"}
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--out", str(out_dir), "--duration", "3",
+                        "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert p.returncode == 0, p.stderr
+    assert "bus" in p.stdout and "virtual:cdpr in-process" in p.stdout, p.stdout
+    tmp_path = out_dir
     assert (tmp_path / "demo.rrd").stat().st_size > 0 and (tmp_path / "demo.log").stat().st_size > 0
     assert not list(tmp_path.glob("*.part"))
     out = p.stdout

@@ -3,9 +3,9 @@ script, one UML boot, junit bookkeeping and the CI rule that a skipped vcan test
 from __future__ import annotations
 
 import ctypes
+import errno
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -15,9 +15,7 @@ import pytest
 from tools.vcan import harness, run
 
 ROOT = Path(__file__).resolve().parent.parent
-PTRACE_TRACEME, PTRACE_CONT, PTRACE_GETREGSET, PTRACE_SETREGSET = 0, 7, 0x4204, 0x4205
-NT_X86_XSTATE = 0x202
-UML_XSTATE_BYTES = 2696  # the fixed buffer Debian's UML 6.1 passes
+PTRACE_GETREGSET, PTRACE_SETREGSET = harness.PTRACE_GETREGSET, harness.PTRACE_SETREGSET
 
 
 def _need_uml() -> None:
@@ -83,48 +81,133 @@ def test_job_script_sets_env_cwd_and_quotes(tmp_path: Path) -> None:
         harness._job_script(["true"], tmp_path, {"A-B": "1"})
 
 
-def test_shim_builds_and_fixes_short_xstate_setregset(tmp_path: Path) -> None:
-    """The shim's ptrace() accepts UML's 2,696-byte XSTATE GET/SET on a stopped tracee and returns the same prefix as libc."""
+@pytest.fixture(scope="module")
+def shim_so(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shim built into a fresh folder (and found again there by its source hash)."""
     if shutil.which("gcc") is None:
         pytest.skip("gcc missing")
-    so = harness.build_shim(build_dir=tmp_path)
-    assert harness.build_shim(build_dir=tmp_path) == so  # cached by source hash
-    shim = ctypes.CDLL(str(so), use_errno=True)
-    libc = ctypes.CDLL(None, use_errno=True)
-    for f in (shim.ptrace, libc.ptrace):
-        f.restype = ctypes.c_long
-        f.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
+    build = tmp_path_factory.mktemp("shim")
+    so = harness.build_shim(build_dir=build)
+    assert harness.build_shim(build_dir=build) == so
+    return so
 
-    class IoVec(ctypes.Structure):
-        _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
 
-    pid = os.fork()
-    if pid == 0:  # tracee: ask to be traced, stop, wait to be killed
-        libc.ptrace(PTRACE_TRACEME, 0, None, None)
-        os.kill(os.getpid(), signal.SIGSTOP)
-        os._exit(0)
-    try:
-        _, status = os.waitpid(pid, os.WUNTRACED)
-        assert os.WIFSTOPPED(status)
-        via_shim = ctypes.create_string_buffer(UML_XSTATE_BYTES)
-        via_libc = ctypes.create_string_buffer(UML_XSTATE_BYTES)
-        iov_s = IoVec(ctypes.cast(via_shim, ctypes.c_void_p), UML_XSTATE_BYTES)
-        iov_l = IoVec(ctypes.cast(via_libc, ctypes.c_void_p), UML_XSTATE_BYTES)
-        assert shim.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_s)) == 0, os.strerror(ctypes.get_errno())
-        assert libc.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_l)) == 0
-        assert iov_s.len == UML_XSTATE_BYTES
-        assert via_shim.raw == via_libc.raw[:UML_XSTATE_BYTES]
-        rc = shim.ptrace(PTRACE_SETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_s))
-        assert rc == 0, f"SETREGSET through shim: {os.strerror(ctypes.get_errno())}"
-        big = ctypes.create_string_buffer(65536)
-        iov_b = IoVec(ctypes.cast(big, ctypes.c_void_p), 65536)
-        assert libc.ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_b)) == 0
-        if iov_b.len > UML_XSTATE_BYTES:  # this host has the mismatch: plain libc must fail, as UML saw
-            assert libc.ptrace(PTRACE_SETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov_l)) == -1
-            assert ctypes.get_errno() == 14  # EFAULT
-    finally:
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
+def _shim_ptrace(so: Path) -> harness.PtraceFn:
+    fn = ctypes.CDLL(str(so), use_errno=True).ptrace
+    fn.restype = ctypes.c_long
+    fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
+    return fn
+
+
+def _regset(fn: harness.PtraceFn, request: int, pid: int, buf: ctypes.Array[ctypes.c_char]) -> tuple[int, int, int]:
+    """(result, iov_len afterwards, errno) of GET/SETREGSET(NT_X86_XSTATE) with the whole of `buf`."""
+    iov = harness.IoVec(ctypes.cast(buf, ctypes.c_void_p), len(buf))
+    rc = fn(request, pid, harness.NT_X86_XSTATE, ctypes.byref(iov))
+    return rc, iov.len, ctypes.get_errno()
+
+
+@pytest.mark.parametrize(("host", "uml", "needed"), [
+    (832, 2696, False),    # AVX2-only host (AMD EPYC): the kernel truncates UML's iov_len
+    (2696, 2696, False),   # AVX-512 without AMX: sizes match
+    (11008, 2696, True),   # AVX-512 + AMX host: UML's SETREGSET would get EFAULT
+    (0, 2696, False),      # no XSAVE: no XSTATE regset at all
+])
+def test_needs_xstate_shim_only_when_the_host_regset_is_larger(host: int, uml: int, needed: bool) -> None:
+    """The decision from sizes alone, both ways, with injected sizes."""
+    assert harness.needs_xstate_shim(host, uml) is needed
+
+
+def test_shim_pads_a_prefix_shorter_than_the_measured_host_regset(shim_so: Path) -> None:
+    """Padding branch, on any AVX host: a 576-byte GET/SET (legacy area + xsave header) through the shim works
+    and keeps the tracee's state; libc alone gets EFAULT on the SET."""
+    host, short = harness.host_xstate_bytes(), 576
+    if host <= short:
+        pytest.skip(f"host XSTATE regset is {host} bytes: nothing beyond the legacy area to pad")
+    shim, libc = _shim_ptrace(shim_so), harness.libc_ptrace()
+    with harness.stopped_tracee() as pid:
+        full = ctypes.create_string_buffer(harness.XSTATE_PROBE_BYTES)
+        assert _regset(libc, PTRACE_GETREGSET, pid, full)[:2] == (0, host)  # the harness measured what libc sees
+        prefix = ctypes.create_string_buffer(short)
+        assert _regset(shim, PTRACE_GETREGSET, pid, prefix)[:2] == (0, short)
+        assert prefix.raw == full.raw[:short]
+        rc, _, err = _regset(libc, PTRACE_SETREGSET, pid, prefix)
+        assert (rc, err) == (-1, errno.EFAULT)  # what UML saw without the shim
+        rc, n, err = _regset(shim, PTRACE_SETREGSET, pid, prefix)
+        assert (rc, n) == (0, short), os.strerror(err)
+        after = ctypes.create_string_buffer(host)
+        assert _regset(libc, PTRACE_GETREGSET, pid, after)[:2] == (0, host)
+        assert after.raw == full.raw[:host]  # the part beyond the prefix came back from the shim's last GET
+
+
+@pytest.mark.parametrize("extra", [0, 64, None], ids=["host", "host+64", "64KiB"])
+def test_shim_passes_a_prefix_of_host_size_or_more_straight_through(shim_so: Path, extra: int | None) -> None:
+    """Pass-through branch: GET and SET with a prefix >= the measured host size behave exactly as libc's,
+    iov_len coming back as min(prefix, host)."""
+    host = harness.host_xstate_bytes()
+    size = harness.XSTATE_PROBE_BYTES if extra is None else host + extra
+    shim, libc = _shim_ptrace(shim_so), harness.libc_ptrace()
+    with harness.stopped_tracee() as pid:
+        via_shim, via_libc = ctypes.create_string_buffer(size), ctypes.create_string_buffer(size)
+        assert _regset(shim, PTRACE_GETREGSET, pid, via_shim)[:2] == (0, min(size, host))
+        assert _regset(libc, PTRACE_GETREGSET, pid, via_libc)[:2] == (0, min(size, host))
+        assert via_shim.raw == via_libc.raw
+        assert _regset(shim, PTRACE_SETREGSET, pid, via_shim)[:2] == (0, min(size, host))
+        assert _regset(libc, PTRACE_SETREGSET, pid, via_libc)[:2] == (0, min(size, host))
+
+
+def _fake_kernel(path: Path, xstate_len: int | None) -> Path:
+    """A stand-in for linux.uml: does one XSTATE GETREGSET of `xstate_len` bytes on a tracee (None: none)."""
+    body = "print('fake kernel: no ptrace call')\n" if xstate_len is None else (
+        "import ctypes\n"
+        "from tools.vcan import harness\n"
+        "fn = ctypes.CDLL(None, use_errno=True).ptrace  # resolves to the preloaded shim\n"
+        "fn.restype, fn.argtypes = ctypes.c_long, [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]\n"
+        f"buf = ctypes.create_string_buffer({xstate_len})\n"
+        "iov = harness.IoVec(ctypes.cast(buf, ctypes.c_void_p), len(buf))\n"
+        "with harness.stopped_tracee() as pid:\n"
+        "    fn(harness.PTRACE_GETREGSET, pid, harness.NT_X86_XSTATE, ctypes.byref(iov))\n"
+        "print('fake kernel: the shim did not stop me')\n")
+    path.write_text(f"#!{sys.executable}\nimport sys\nsys.path.insert(0, {str(ROOT)!r})\n{body}raise SystemExit(1)\n")
+    path.chmod(0o755)
+    return path
+
+
+def test_probe_measures_the_kernels_buffer_and_caches_it_per_binary(
+        shim_so: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The shim's probe mode records the first XSTATE iov_len; the cache is keyed by the binary; no call: fallback + warning."""
+    kernel = _fake_kernel(tmp_path / "linux.uml", 1234)
+    build = shim_so.parent
+    assert harness.probe_uml_xstate(kernel, build) == 1234
+    assert harness.uml_xstate_bytes(kernel, build) == 1234
+    cached = build / f"uml-xstate-{harness._kernel_key(kernel)}.txt"
+    cached.write_text("999\n")
+    assert harness.uml_xstate_bytes(kernel, build) == 999  # read back, not probed again
+    _fake_kernel(kernel, 43210)  # another binary at the same path: another key
+    assert harness.uml_xstate_bytes(kernel, build) == 43210
+    capsys.readouterr()
+    silent = _fake_kernel(tmp_path / "silent.uml", None)
+    assert harness.uml_xstate_bytes(silent, build) == harness.UML_XSTATE_FALLBACK
+    err = capsys.readouterr().err
+    assert "saw no NT_X86_XSTATE regset call" in err and "fake kernel: no ptrace call" in err and "not measured" in err
+    assert not (build / f"uml-xstate-{harness._kernel_key(silent)}.txt").exists()
+
+
+def test_shim_decision_for_this_machine_matches_the_measured_sizes(shim_so: Path) -> None:
+    """On this host: the measured sizes decide the preload, and a boot without the shim fails exactly when it is needed."""
+    _need_uml()
+    kernel = harness.find_uml()
+    assert kernel is not None
+    build = shim_so.parent
+    host, uml = harness.host_xstate_bytes(), harness.probe_uml_xstate(kernel, build)
+    assert uml >= 576  # legacy area + xsave header at least (newer UMLs ask with 2 MiB first)
+    assert harness.uml_xstate_bytes(kernel, build) == uml
+    preload = harness.xstate_preload(kernel, build_dir=build)
+    assert preload == ({"LD_PRELOAD": str(shim_so)} if host > uml else {})
+    if host > uml:
+        with pytest.raises(harness.HarnessError, match="guest gave no exit code"):
+            harness.run_in_uml(["true"], mem_mb=128, timeout_s=60, echo=False, shim=False)
+    else:
+        assert harness.run_in_uml(["true"], mem_mb=128, timeout_s=60, echo=False, shim=False).exit_code == 0
 
 
 def test_uml_boot_runs_command_with_vcan0_and_returns_its_exit_code() -> None:

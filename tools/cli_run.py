@@ -11,8 +11,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from bridge.canbus import add_bus_arguments
 from drivers.realtime import DEFAULT_RT_PRIORITY
 
+DEMO_CHANNEL = "cdpr"   # the demo's in-process python-can virtual channel (also the CAN log's channel name)
 RT_HELP = ("SCHED_FIFO priority of the cycle thread while the trajectory runs, if permitted (CAP_SYS_NICE or an "
            "rtprio limit; otherwise normal scheduling, as the summary's cycle-work row says). 0 = off; "
            "default %(default)s.")
@@ -24,8 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Execute a trajectory: pre-flight, boot, configure, home, enable, ramp, run, "
                                     "stop, disable. " + __doc__.splitlines()[2])
     pr.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name like 'paper')")
-    pr.add_argument("--interface", default=None, help="python-can interface (default: the config's bus.interface)")
-    pr.add_argument("--channel", default=None, help="CAN channel, e.g. can0 (default: the config's bus.channel)")
+    add_bus_arguments(pr)
     pr.add_argument("--trajectory", default="stride", metavar="stride|poses|FILE.csv",
                     help="stride (skating stride), poses (the paper's Table 1 with dwell) or a CSV with header "
                          "t,x,y,z,alpha,beta,gamma (default stride)")
@@ -49,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pd = sub.add_parser("demo", help="the main job on 16 simulated drives in-process (writes demo.rrd, demo.log)",
                         description="16 simulated CiA 402 drives on python-can virtual, homing method 35, a skating "
-                                    "stride at 80-95 %% of the carriage speed limit; writes demo.rrd and demo.log.")
+                                    "stride at 80-95 % of the carriage speed limit; writes demo.rrd and demo.log.")
     pd.add_argument("--out", default=".", metavar="DIR", help="folder for demo.rrd and demo.log (default: here)")
     pd.add_argument("--duration", type=float, default=20.0, metavar="S", help="stride length in s (default 20)")
     pd.add_argument("--sync-ms", type=float, default=10.0, metavar="MS", help="SYNC period (default 10)")
@@ -101,6 +102,22 @@ def _out_file(path: str | None, what: str) -> Path | None:
     return p
 
 
+def _out_dir(path: str) -> Path:
+    """--out DIR: created (with its parents) when it does not exist yet; one line when it cannot be."""
+    from bridge.errors import UserError
+
+    if not path.strip():
+        raise UserError("--out '': expected a folder name", 2)
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {path}: exists and is not a folder", 2)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot create the folder: {exc.strerror or exc}", 2) from None
+    return out
+
+
 def _err(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
@@ -122,7 +139,7 @@ def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -
     return tel, log
 
 
-def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: str) -> int:
+def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: str, bus_text: str) -> int:
     from bridge.session import format_summary
 
     lost = False
@@ -139,7 +156,7 @@ def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: st
         return 1
     if result.stats is not None:
         print(f"{title}:")
-        print(format_summary(result.summary, result.reason))
+        print(format_summary({**result.summary, "bus": bus_text}, result.reason))
     for f in files:
         if f is not None and f.exists():
             _err(f"wrote {f}")
@@ -157,16 +174,14 @@ def _demo(args: argparse.Namespace) -> int:
     period = _period(args.sync_ms, 10.0)
     _duration(args.duration)
     rt = rt_priority_option(args.rt_priority)
-    out = Path(args.out)
-    if not out.is_dir():
-        raise UserError(f"--out {args.out}: not an existing directory", 2)
+    out = _out_dir(args.out)
     cfg = load_config(None)
     traj = demo_stride(cfg, args.duration, period)
     rrd, can_log = out / "demo.rrd", out / "demo.log"
-    tel, log = _open_logs(cfg, rrd, can_log, str(cfg.bus["channel"]))
+    tel, log = _open_logs(cfg, rrd, can_log, DEMO_CHANNEL)
     progress = None if args.no_progress else Progress()
     result = None
-    rig = SimRig(cfg, mode="threaded", can_log=log)
+    rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL)
     try:
         rig.start(rt)
         _err(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
@@ -180,14 +195,14 @@ def _demo(args: argparse.Namespace) -> int:
         if progress is not None:
             progress.done()
         rig.close()
-        code = _finish(result, tel, log, [rrd, can_log], "cdpr demo summary")
+        code = _finish(result, tel, log, [rrd, can_log], "cdpr demo summary",
+                       f"virtual:{DEMO_CHANNEL} in-process (the demo's own bus; the environment does not count)")
     return code
 
 
 def _run(args: argparse.Namespace) -> int:
-    import can
-
     from bridge.buslog import LoggedBus
+    from bridge.canbus import open_bus, resolve_bus
     from bridge.config import load_config
     from bridge.errors import UserError
     from bridge.session import Progress, Session, build_trajectory
@@ -201,21 +216,14 @@ def _run(args: argparse.Namespace) -> int:
     traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period,
                                   dwell_s=args.dwell, speed_mm_s=args.speed, rate_rad_s=args.rate)
     stop_after = args.duration if args.trajectory != "stride" else None
-    interface = args.interface or cfg.bus["interface"]
-    channel = args.channel or cfg.bus["channel"]
-    kw: dict[str, Any] = {}
-    if interface not in ("virtual",) and cfg.bus.get("bitrate"):
-        kw["bitrate"] = cfg.bus["bitrate"]
-    try:
-        raw = can.Bus(interface=interface, channel=channel, **kw)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise UserError(f"--interface {interface} --channel {channel}: cannot open the CAN bus: {exc}", 2) from None
-    tel, log = _open_logs(cfg, rrd, can_log, str(channel))
+    cfg, bus = resolve_bus(cfg, args)
+    raw = open_bus(bus)
+    tel, log = _open_logs(cfg, rrd, can_log, bus.channel)
     progress = None if args.no_progress else Progress()
     result = None
     try:
-        _err(f"cdpr run: {desc} on {interface}:{channel}, SYNC {period * 1e3:g} ms")
-        sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=interface != "virtual",
+        _err(f"cdpr run: {desc} on {bus.describe()}, SYNC {period * 1e3:g} ms")
+        sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=not bus.virtual,
                        assume_homed=args.assume_homed, telemetry=tel, progress=progress,
                        log=lambda s: _err(f"  {s}"), rt_priority=rt)
         result = sess.run(traj, stop_after_s=stop_after)
@@ -223,5 +231,5 @@ def _run(args: argparse.Namespace) -> int:
         if progress is not None:
             progress.done()
         raw.shutdown()
-        code = _finish(result, tel, log, [rrd, can_log], "cdpr run summary")
+        code = _finish(result, tel, log, [rrd, can_log], "cdpr run summary", bus.describe())
     return code

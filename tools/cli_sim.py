@@ -7,6 +7,7 @@ import sys
 import time
 from typing import Any
 
+from bridge.canbus import add_bus_arguments
 from drivers.realtime import DEFAULT_RT_PRIORITY, fifo
 from tools.cli_run import rt_priority_option
 
@@ -17,8 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Simulated CiA 402 servo drives (one CANopen slave per node) on one bus; "
                                     "runs until SIGINT/SIGTERM.")
     ps.add_argument("--config", default=None, help="robot YAML (default: config/skatebot.yaml)")
-    ps.add_argument("--interface", default=None, help="python-can interface (default: the config's bus.interface)")
-    ps.add_argument("--channel", default=None, help="CAN channel, e.g. vcan0 (default: the config's bus.channel)")
+    add_bus_arguments(ps)
     ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
     ps.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable)")
@@ -77,8 +77,7 @@ def _params(cfg: Any, nodes: list[int], heartbeat_ms: int) -> dict:
 
 def run_sim(args: argparse.Namespace) -> int:
     """Open the bus, boot the drives, serve until a signal (or --duration), close cleanly."""
-    import can
-
+    from bridge.canbus import open_bus, resolve_bus
     from bridge.errors import UserError
     from drivers.sim import FaultSpec, SimNetwork
 
@@ -105,12 +104,8 @@ def run_sim(args: argparse.Namespace) -> int:
         raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
     if args.duration is not None and not args.duration >= 0:
         raise UserError(f"--duration {args.duration}: must be >= 0 seconds", 2)
-    interface = args.interface or cfg.bus.get("interface", "virtual")
-    channel = args.channel or cfg.bus.get("channel", "cdpr")
-    try:
-        bus = can.Bus(interface=interface, channel=channel)
-    except Exception as exc:  # python-can raises many types for a bad interface/channel
-        raise UserError(f"cannot open CAN bus {interface}:{channel}: {exc}", 1) from None
+    cfg, choice = resolve_bus(cfg, args)
+    bus = open_bus(choice)
 
     stop = {"flag": False}
 
@@ -126,7 +121,7 @@ def run_sim(args: argparse.Namespace) -> int:
         net = SimNetwork(bus, _params(cfg, nodes, args.heartbeat_ms), on_event=_print_event if args.verbose else None)
         for spec in faults:
             net.schedule(spec)
-        print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {interface}:{channel}; "
+        print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {choice.describe()}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         t_end = None if args.duration is None else time.monotonic() + args.duration
         with fifo(rt) as st:

@@ -6,6 +6,8 @@ import argparse
 from collections.abc import Callable
 from typing import Any
 
+from bridge.canbus import add_bus_arguments
+
 #: sub-command -> (module, function, starts the SYNC cycle, takes --nodes, help)
 COMMANDS: dict[str, tuple[str, str, bool, bool, str]] = {
     "scan": ("scan", "run_scan", False, True, "reset communication; who booted, identity and device type"),
@@ -30,8 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     for name, (_, _, _, has_nodes, text) in COMMANDS.items():
         p = cs.add_parser(name, help=text, description=text)
         p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
-        p.add_argument("--interface", default=None, help="python-can interface, e.g. socketcan (default bus.interface)")
-        p.add_argument("--channel", default=None, help="CAN channel, e.g. can0 (default: bus.channel)")
+        add_bus_arguments(p)
         if has_nodes:
             p.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
         _extra_args(name, p)
@@ -85,6 +86,7 @@ def _command(name: str) -> Callable[[argparse.Namespace], int]:
     def fn(args: argparse.Namespace) -> int:
         import importlib
 
+        from bridge.canbus import resolve_bus
         from bridge.config import load_config
         from tools.commission.connect import link
 
@@ -92,6 +94,8 @@ def _command(name: str) -> Callable[[argparse.Namespace], int]:
         run: Any = getattr(importlib.import_module(f"tools.commission.{module}"), func)
         cfg = load_config(args.config)
         nodes = select_nodes(getattr(args, "nodes", None), cfg.nodes)
-        with link(cfg, args.interface, args.channel, nodes, release=cyclic) as lk:
+        cfg, choice = resolve_bus(cfg, args)
+        print(f"bus: {choice.describe()}", flush=True)
+        with link(cfg, choice, nodes, release=cyclic) as lk:
             return int(run(args, lk, nodes))
     return fn

@@ -17,6 +17,7 @@ from typing import Any
 
 import can
 
+from bridge.canbus import BusChoice, open_bus
 from bridge.config import Config
 from bridge.errors import UserError
 from drivers.cia402 import Mode, State
@@ -103,30 +104,15 @@ def commission_settings(cfg: Config, nodes: Sequence[int], extra_nodes: Sequence
     return dataclasses.replace(s, nodes=tuple(nodes) + tuple(extra_nodes), soft_limits=limits)
 
 
-def open_bus(cfg: Config, interface: str | None, channel: str | None) -> tuple[Any, str, str]:
-    """python-can bus from --interface/--channel (default: the YAML's bus section); UserError exit 2."""
-    iface = interface or str(cfg.bus["interface"])
-    chan = channel or str(cfg.bus["channel"])
-    kw: dict[str, Any] = {}
-    if iface != "virtual" and cfg.bus.get("bitrate"):
-        kw["bitrate"] = int(cfg.bus["bitrate"])
-    try:
-        bus = can.Bus(interface=iface, channel=chan, **kw)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise UserError(f"--interface {iface} --channel {chan}: cannot open the CAN bus: {exc}", 2) from None
-    return bus, iface, chan
-
-
 @contextmanager
-def link(cfg: Config, interface: str | None, channel: str | None, nodes: Sequence[int],
+def link(cfg: Config, choice: BusChoice, nodes: Sequence[int],
          extra_nodes: Sequence[int] = (), release: bool = True) -> Iterator[Link]:
-    """Open the bus and a Master for `nodes`; on exit leave the drives safe (see `leave`) and close.
-    Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text)."""
-    raw, iface, chan = open_bus(cfg, interface, channel)
-    bus = WatchBus(raw)
+    """Open the bus of `choice` and a Master for `nodes`; on exit leave the drives safe (see `leave`)
+    and close. Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text)."""
+    bus = WatchBus(open_bus(choice))
     settings = commission_settings(cfg, nodes, extra_nodes)
     m = Master(bus, settings)
-    lk = Link(cfg, bus, m, iface, chan, settings.sync_period_s)
+    lk = Link(cfg, bus, m, choice.interface, choice.channel, settings.sync_period_s)
     try:
         try:
             yield lk

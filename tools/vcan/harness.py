@@ -1,13 +1,17 @@
 """Run a command on a real SocketCAN vcan0 inside User-Mode Linux (DESIGN.md section 11).
 
-Builds the ptrace shim, finds the UML kernel's module folder, picks a RAM-file directory, boots
-`linux.uml` with the host filesystem as a read-only root and the workspace writable, runs one
-command and returns its exit code.  Also answers whether the host kernel has vcan natively.
+Measures the host's and UML's XSTATE regset sizes and builds and preloads the ptrace shim where
+UML's buffer is the smaller, finds the UML kernel's module folder, picks a RAM-file directory,
+boots `linux.uml` with the host filesystem as a read-only root and the workspace writable, runs
+one command and returns its exit code.  Also answers whether the host kernel has vcan natively.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
+import errno
+import functools
 import hashlib
 import os
 import shlex
@@ -17,7 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +33,12 @@ INIT_SCRIPT = VCAN_DIR / "init.sh"
 UML_MODULES = Path("/usr/lib/uml/modules")
 UML_CANDIDATES = ("linux.uml", "linux", "vmlinux")
 GUEST_NICE = -10   # host scheduling of the guest (see _niced)
+PTRACE_TRACEME, PTRACE_GETREGSET, PTRACE_SETREGSET, NT_X86_XSTATE = 0, 0x4204, 0x4205, 0x202
+XSTATE_PROBE_BYTES = 64 * 1024  # larger than any x86 XSAVE area to date
+SHIM_PROBE_ENV = "UML_XSTATE_SHIM_PROBE"  # shim probe mode: record UML's first XSTATE iov_len, exit
+PROBE_MEM_MB = 32
+# Only used when UML's buffer could not be measured (a warning says so): Debian's UML 6.1 passes 2,696 bytes.
+UML_XSTATE_FALLBACK = 2696
 # Kernel lines printed on every boot of Debian's UML that say nothing about our job.
 BOOT_NOISE = (
     "SELinux:",
@@ -113,6 +123,149 @@ def build_shim(source: Path = SHIM_SOURCE, build_dir: Path = BUILD_DIR, cc: str 
         raise HarnessError(f"{source}: shim build failed ({compiler} exit {proc.returncode}): {first}")
     tmp.replace(out)
     return out
+
+
+class IoVec(ctypes.Structure):
+    """struct iovec, as PTRACE_GETREGSET/SETREGSET take it."""
+
+    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+
+PtraceFn = Callable[[int, int, int | None, object], int]
+
+
+def libc_ptrace() -> PtraceFn:
+    """glibc's own ptrace() (looked up in libc.so.6, so never a preloaded wrapper), errno kept."""
+    fn = ctypes.CDLL("libc.so.6", use_errno=True).ptrace
+    fn.restype = ctypes.c_long
+    fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
+    return fn
+
+
+@contextlib.contextmanager
+def stopped_tracee() -> Iterator[int]:
+    """A forked child that did PTRACE_TRACEME and stopped itself (SIGSTOP); killed on exit."""
+    ptrace = libc_ptrace()
+    pid = os.fork()
+    if pid == 0:  # child: be traced, stop, wait to be killed
+        if ptrace(PTRACE_TRACEME, 0, None, None) == 0:
+            os.kill(os.getpid(), signal.SIGSTOP)
+        os._exit(1)
+    try:
+        _, status = os.waitpid(pid, 0)
+        if not os.WIFSTOPPED(status):
+            raise HarnessError("PTRACE_TRACEME failed in a child: ptrace is not permitted here (UML needs it)")
+        yield pid
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, 0)
+
+
+@functools.cache
+def host_xstate_bytes() -> int:
+    """The host kernel's NT_X86_XSTATE regset size: iov_len of a 64 KiB GETREGSET on a stopped child.
+
+    0 on a CPU without XSAVE (no such regset; UML then uses the plain FP registers).  Cached per process.
+    """
+    ptrace = libc_ptrace()
+    buf = ctypes.create_string_buffer(XSTATE_PROBE_BYTES)
+    iov = IoVec(ctypes.cast(buf, ctypes.c_void_p), XSTATE_PROBE_BYTES)
+    with stopped_tracee() as pid:
+        if ptrace(PTRACE_GETREGSET, pid, NT_X86_XSTATE, ctypes.byref(iov)) == 0:
+            return int(iov.len)
+        err = ctypes.get_errno()
+    if err == errno.ENODEV:
+        return 0
+    raise HarnessError(f"PTRACE_GETREGSET(NT_X86_XSTATE) on a stopped child failed: {os.strerror(err)}")
+
+
+def needs_xstate_shim(host_bytes: int, uml_bytes: int) -> bool:
+    """True when the host's XSTATE regset is larger than UML's buffer (UML's SETREGSET would get EFAULT).
+
+    Where it is smaller or equal the kernel truncates UML's iov_len to its own size and all works.
+    """
+    return host_bytes > uml_bytes
+
+
+def _kernel_key(kernel: Path) -> str:
+    """Cache key of a UML binary on this host: real path, size, mtime and the host's XSTATE size
+    (newer UML kernels size their buffer from the host CPU, so the binary alone does not fix it)."""
+    real = kernel.resolve()
+    st = real.stat()
+    text = f"{real}|{st.st_size}|{st.st_mtime_ns}|host={host_xstate_bytes()}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def uml_xstate_bytes(kernel: Path, build_dir: Path = BUILD_DIR) -> int:
+    """Bytes of the XSTATE buffer `kernel` passes to ptrace: probed once, cached in `build_dir`.
+
+    If the probe measures nothing, warns on stderr and returns UML_XSTATE_FALLBACK (not cached).
+    """
+    cache = build_dir / f"uml-xstate-{_kernel_key(kernel)}.txt"
+    with contextlib.suppress(OSError, ValueError):
+        return int(cache.read_text())
+    try:
+        measured = probe_uml_xstate(kernel, build_dir)
+    except HarnessError as exc:
+        print(f"vcan harness: warning: {exc}; assuming UML's XSTATE buffer is {UML_XSTATE_FALLBACK} bytes "
+              "(Debian UML 6.1), not measured", file=sys.stderr)
+        return UML_XSTATE_FALLBACK
+    build_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(f"{measured}\n")
+    tmp.replace(cache)
+    return measured
+
+
+def probe_uml_xstate(kernel: Path, build_dir: Path = BUILD_DIR, timeout_s: float = 30.0) -> int:
+    """Start `kernel` with the shim in probe mode: the iov_len of its first XSTATE GET/SETREGSET.
+
+    UML makes that call in its start-up checks; the shim records it and ends UML there (no boot).
+    """
+    so = build_shim(build_dir=build_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="cdpr-xstate-", dir=pick_ram_dir(PROBE_MEM_MB)))
+    try:
+        if " " in str(tmp):
+            raise HarnessError(f"{tmp}: probe directory may not contain spaces (kernel command line)")
+        record = tmp / "xstate"
+        env = dict(os.environ, TMPDIR=str(tmp), LD_PRELOAD=str(so), **{SHIM_PROBE_ENV: str(record)})
+        argv = [str(kernel), f"mem={PROBE_MEM_MB}M", f"uml_dir={tmp}", "con=null", "con0=null,fd:1",
+                "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "ro", "quiet", "init=/bin/true"]
+        how = _run_probe(argv, env, timeout_s)
+        try:
+            return int(record.read_text())
+        except (OSError, ValueError):
+            raise HarnessError(f"{kernel}: the probe saw no NT_X86_XSTATE regset call ({how})") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _run_probe(argv: list[str], env: Mapping[str, str], timeout_s: float) -> str:
+    """Run a probe in its own session, kill the session afterwards; how it ended, with its last line."""
+    with subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          env=dict(env), start_new_session=True) as proc:
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+            how = f"exit {proc.returncode}"
+        except subprocess.TimeoutExpired:
+            out, how = b"", f"timed out after {timeout_s:.0f} s"
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+    lines = out.decode(errors="replace").strip().splitlines()
+    return f"{how}: {lines[-1] if lines else 'no output'}"
+
+
+def xstate_preload(kernel: Path, echo: bool = False, build_dir: Path = BUILD_DIR) -> dict[str, str]:
+    """{"LD_PRELOAD": shim} when `kernel` needs the ptrace shim on this host (host XSTATE > UML's), else {}."""
+    host, uml = host_xstate_bytes(), uml_xstate_bytes(kernel, build_dir)
+    needed = needs_xstate_shim(host, uml)
+    if echo:
+        verdict = "preloading the ptrace shim" if needed else "no ptrace shim needed"
+        print(f"vcan harness: XSTATE regset host {host} B, UML {uml} B: {verdict}", flush=True)
+    return {"LD_PRELOAD": str(build_shim(build_dir=build_dir))} if needed else {}
 
 
 def _mount_options(path: Path) -> tuple[str, set[str]]:
@@ -222,6 +375,7 @@ def run_in_uml(
 ) -> GuestResult:
     """Boot UML once, run `command` (argv) with vcan0 up, return its exit code and timings.
 
+    With `shim` the ptrace shim is preloaded where this host needs it (see xstate_preload).
     `rw_dirs` are mounted writable at the same path (the venv and project must live in one of
     them or be readable); everything else is the host's filesystem, read-only.
     """
@@ -243,8 +397,9 @@ def run_in_uml(
     try:
         (jobdir / "job.sh").write_text(_job_script(command, cwd, dict(env or {})))
         host_env = dict(os.environ, TMPDIR=str(ram_dir))
+        host_env.pop(SHIM_PROBE_ENV, None)  # probe mode would stop UML at its first XSTATE call
         if shim:
-            host_env["LD_PRELOAD"] = str(build_shim())
+            host_env.update(xstate_preload(kernel, echo))
         argv = [
             "timeout", "-k", "5", str(int(timeout_s)), str(kernel),
             f"mem={mem_mb}M", "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "ro", "quiet",

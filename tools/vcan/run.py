@@ -121,6 +121,7 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
     if not native and harness.find_uml() is None:
         msg = f"vcan: {len(expected)} vcan tests not run: host kernel has no vcan and linux.uml is missing (install Debian's user-mode-linux)"
         print(msg + (" -- CI: failure" if ci else " -- skipped"))
+        print(f"0 vcan tests passed, {len(expected)} did not run on {CHANNEL} (no user-mode linux)")
         return 1 if ci else 0
     scratch = ROOT / ".vcan"  # inside the workspace: writable in the guest too (gitignored)
     scratch.mkdir(exist_ok=True)

@@ -1,25 +1,46 @@
-/* uml_xstate_shim: LD_PRELOAD library for linux.uml on hosts whose XSTATE regset is larger than
- * the fixed buffer UML passes (AVX-512/AMX CPUs), which otherwise panic with
- * "ptrace set fp regs failed, errno = 14" (DESIGN.md section 11).
+/* uml_xstate_shim: LD_PRELOAD ptrace() wrapper for linux.uml.
  *
- * The host kernel rejects PTRACE_SETREGSET(NT_X86_XSTATE) whose iov_len differs from its regset
- * size with EFAULT.  We wrap ptrace(): for GET/SETREGSET of NT_X86_XSTATE with a short iovec we
- * use a full-size buffer kept per UML buffer address, copying UML's prefix in and out.  State
- * beyond UML's prefix (AMX tiles) is kept from the last GET on that address; a SET on an address
- * never read puts those components into their init state.  Where the sizes already match (or
- * the regset is not XSTATE) every call passes straight through.
+ * UML saves and restores a guest process's FPU state with PTRACE_GETREGSET/SETREGSET of
+ * NT_X86_XSTATE through a buffer of a size fixed when UML was built (2,696 bytes in Debian's
+ * UML 6.1: legacy area, AVX, AVX-512, PKRU).  What the host kernel does with it depends on the
+ * host CPU's XSTATE regset size:
+ *   - host size <= UML's (e.g. 832 bytes on an AVX2-only CPU): the kernel truncates iov_len to
+ *     its size and both calls work; no shim is needed, and the harness does not preload it;
+ *   - host size >  UML's (e.g. 11,008 bytes with AVX-512 and AMX): GET returns a prefix, but
+ *     SET rejects a short iovec with EFAULT and UML panics with "ptrace set fp regs failed,
+ *     errno = 14".  tools/vcan/harness.py preloads this shim only in this case.
+ *
+ * Padding: for GET/SETREGSET of NT_X86_XSTATE whose iovec is shorter than the host's size
+ * (measured once with a 64 KiB GET) and at least the legacy area + xsave header, the call is
+ * made with a host-sized buffer kept per UML buffer address, copying UML's prefix in and out
+ * (iov_len stays what UML asked for).  State beyond the prefix (AMX tiles) is kept from the last
+ * GET on that address; a SET on an address never read puts those components into their init
+ * state.  Every other call, including an iovec at least the host's size, passes straight
+ * through, so the kernel's own truncation applies.
+ *
+ * Probe mode: with UML_XSTATE_SHIM_PROBE=FILE in the environment the shim writes the iov_len of
+ * the first NT_X86_XSTATE GET/SETREGSET it sees to FILE (a decimal line), kills that tracee and
+ * ends the process with _exit(0) without making the call.  UML makes that call in its start-up
+ * checks, before the guest kernel boots, so the harness learns UML's buffer size in a fraction
+ * of a second on any host.  (Newer UMLs first ask with a 2 MiB buffer and then use the size the
+ * kernel reports; the harness reads that as "at least the host's size": no shim.)
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
 #include <errno.h>
+#include <fcntl.h>
 #include <pthread.h>
+#include <signal.h>
 #include <stdarg.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 #include <sys/ptrace.h>
 #include <sys/types.h>
 #include <sys/uio.h>
+#include <sys/wait.h>
 
 #ifndef NT_X86_XSTATE
 #define NT_X86_XSTATE 0x202
@@ -34,6 +55,7 @@
 #define PROBE_BYTES (64 * 1024)   /* larger than any x86 XSAVE area to date */
 #define XSTATE_BV_OFFSET 512      /* xsave header: first u64 is XSTATE_BV */
 #define LEGACY_AND_HEADER 576     /* FXSAVE area (512) + xsave header (64) */
+#define PROBE_ENV "UML_XSTATE_SHIM_PROBE"
 
 typedef long (*ptrace_fn)(int, pid_t, void *, void *);
 
@@ -75,6 +97,21 @@ static size_t probe_size(pid_t pid)
         host_size = iov.iov_len;
     free(tmp);
     return host_size;
+}
+
+/* Probe mode: record UML's iov_len in the file named by PROBE_ENV, kill the tracee, end here. */
+static void record_and_exit(const char *path, pid_t pid, size_t len)
+{
+    char line[32];
+    int fd, n;
+
+    n = snprintf(line, sizeof(line), "%zu\n", len);
+    fd = open(path, O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+    if (fd < 0 || write(fd, line, (size_t)n) != n || close(fd) != 0)
+        _exit(3);
+    if (pid > 0 && kill(pid, SIGKILL) == 0)
+        waitpid(pid, NULL, __WALL);
+    _exit(0);
 }
 
 static struct shadow *find_shadow(void *uml_buf)
@@ -170,6 +207,9 @@ long ptrace(enum __ptrace_request request, ...)
     if ((request == PTRACE_GETREGSET || request == PTRACE_SETREGSET) &&
         (uintptr_t)addr == NT_X86_XSTATE && data != NULL) {
         struct iovec *uml_iov = data;
+        const char *probe_file = getenv(PROBE_ENV);
+        if (probe_file && *probe_file)
+            record_and_exit(probe_file, pid, uml_iov->iov_len);
         pthread_mutex_lock(&lock);
         if (probe_size(pid) > uml_iov->iov_len && uml_iov->iov_len >= LEGACY_AND_HEADER) {
             rc = xstate_regset(request, pid, uml_iov);

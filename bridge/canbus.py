@@ -1,0 +1,199 @@
+"""Which CAN bus a command talks to, and opening it: the one way for `run`, `sim` and `commission`.
+
+Each of interface, channel and bitrate is taken from the first source that gives it:
+1. the command line (`--interface`, `--channel`, `--bitrate`);
+2. the robot YAML's `bus` section, where it names an interface (a robot's own YAML may; the
+   shipped ones do not, so that no default sends a command to hardware);
+3. python-can's environment variables `CAN_INTERFACE`, `CAN_CHANNEL`, `CAN_BITRATE`.
+The YAML's `bus.bitrate` is the robot's design bitrate and fills in last.
+
+python-can's configuration files (`~/.canrc`, `~/.can`, `/etc/can.conf`) never count: the bus is
+opened with `ignore_config=True`, so a stray file cannot send a command, or the test suite, to a
+real bus.  On socketcan the link's real bitrate is read back over netlink and compared with the
+effective one before anything is sent; vcan has no bitrate.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+from bridge.errors import UserError
+
+ENV_VARS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
+FLAGS = {"interface": "--interface", "channel": "--channel", "bitrate": "--bitrate"}
+DEFAULT_BITRATE = 1_000_000
+BITRATE_RANGE = (10_000, 1_000_000)
+NO_BUS = ("no CAN bus given: pass --interface and --channel, name bus.interface and bus.channel in the "
+          "robot YAML, or set CAN_INTERFACE and CAN_CHANNEL in the environment")
+
+
+@dataclass(frozen=True)
+class BusChoice:
+    """The effective bus of a command, with where each of its three values came from."""
+
+    interface: str
+    channel: str
+    bitrate: int
+    sources: tuple[tuple[str, str], ...]   # (field, source), e.g. ("channel", "CAN_CHANNEL")
+    link_note: str = ""                    # what the netlink check found (or why it was skipped)
+
+    @property
+    def virtual(self) -> bool:
+        """python-can's in-process bus: no wire, so no bitrate and no real drives."""
+        return self.interface == "virtual"
+
+    @property
+    def name(self) -> str:
+        """`interface:channel`, as progress lines and errors print it."""
+        return f"{self.interface}:{self.channel}"
+
+    def describe(self) -> str:
+        """One line: the bus, its bitrate, and which source gave each value."""
+        src = dict(self.sources)
+        if len(set(src.values())) == 1:
+            origin = f"all from {src['interface']}"
+        else:
+            origin = ", ".join(f"{k} from {v}" for k, v in self.sources)
+        note = f"; {self.link_note}" if self.link_note else ""
+        return f"{self.name} at {self.bitrate} bit/s ({origin}){note}"
+
+
+def _bitrate(text: Any, where: str) -> int:
+    """A bitrate from a flag or the environment, checked against CAN's range; UserError exit 2."""
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise UserError(f"{where} {text!r}: expected a bitrate in bit/s, e.g. 500000", 2) from None
+    lo, hi = BITRATE_RANGE
+    if not lo <= value <= hi:
+        raise UserError(f"{where} {value}: expected a bitrate from {lo} to {hi} bit/s", 2)
+    return value
+
+
+def _sources(cfg: Any, interface: str | None, channel: str | None, bitrate: int | None,
+             environ: Mapping[str, str]) -> list[dict[str, tuple[Any, str]]]:
+    """The candidate values, highest precedence first, each as {field: (value, source)}."""
+    flags = {k: (v, FLAGS[k]) for k, v in (("interface", interface), ("channel", channel),
+                                              ("bitrate", bitrate)) if v not in (None, "")}
+    yaml_name = f"bus.{{}} in {getattr(cfg.path, 'name', cfg.path)}"
+    bus = cfg.bus
+    yaml = {}
+    if bus.get("interface"):
+        yaml = {k: (bus[k], yaml_name.format(k)) for k in ("interface", "channel", "bitrate") if bus.get(k)}
+    env = {k: (environ[v], v) for k, v in ENV_VARS.items() if environ.get(v, "").strip()}
+    design = {"bitrate": (bus["bitrate"], yaml_name.format("bitrate"))} if bus.get("bitrate") else {}
+    return [flags, yaml, env, design, {"bitrate": (DEFAULT_BITRATE, "the CAN default")}]
+
+
+def choose_bus(cfg: Any, interface: str | None = None, channel: str | None = None, bitrate: int | None = None,
+               environ: Mapping[str, str] | None = None) -> BusChoice:
+    """The bus a command opens (see the module doc for the precedence); UserError exit 2 when no
+    source names an interface and a channel, or a bitrate is out of range."""
+    environ = os.environ if environ is None else environ
+    picked: dict[str, tuple[Any, str]] = {}
+    for layer in _sources(cfg, interface, channel, bitrate, environ):
+        for k, v in layer.items():
+            picked.setdefault(k, v)
+    if "interface" not in picked:
+        raise UserError(NO_BUS, 2)
+    if "channel" not in picked:
+        raise UserError(f"interface {picked['interface'][0]} (from {picked['interface'][1]}) has no channel: "
+                        f"pass --channel, name bus.channel in the robot YAML, or set CAN_CHANNEL", 2)
+    rate_value, rate_src = picked["bitrate"]
+    rate = _bitrate(rate_value, rate_src)
+    order = ("interface", "channel", "bitrate")
+    return BusChoice(interface=str(picked["interface"][0]).strip(), channel=str(picked["channel"][0]).strip(),
+                     bitrate=rate, sources=tuple((k, picked[k][1]) for k in order))
+
+
+# --------------------------------------------------------------------------- the link's bitrate
+
+def ip_link_details(channel: str) -> dict[str, Any]:
+    """`ip -details -json link show dev CHANNEL` as a dict; UserError when it cannot be read."""
+    try:
+        proc = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
+                              capture_output=True, text=True, timeout=5.0)
+    except FileNotFoundError:
+        raise UserError(f"socketcan:{channel}: cannot read the link's bitrate: `ip` (iproute2) is not installed", 2) from None
+    except subprocess.TimeoutExpired:
+        raise UserError(f"socketcan:{channel}: cannot read the link's bitrate: `ip link show` timed out", 2) from None
+    if proc.returncode != 0:
+        why = (proc.stderr.strip().splitlines() or ["no such device"])[-1]
+        raise UserError(f"socketcan:{channel}: cannot open the CAN bus: {why}", 2)
+    try:
+        data = json.loads(proc.stdout)
+        return dict(data[0])
+    except (ValueError, IndexError, KeyError, TypeError):
+        raise UserError(f"socketcan:{channel}: `ip -details -json link show` gave no readable answer", 2) from None
+
+
+def check_link_bitrate(choice: BusChoice,
+                       read_link: Callable[[str], dict[str, Any]] = ip_link_details) -> BusChoice:
+    """On socketcan, compare the link's bitrate (netlink) with the effective one: a mismatch, or a
+    CAN link that reports none, refuses with both values named (exit 2). vcan has no bitrate: the
+    check is skipped and the returned choice says so. Other interfaces are left to their driver,
+    which is opened with the bitrate."""
+    if choice.interface != "socketcan":
+        return choice
+    info = read_link(choice.channel).get("linkinfo") or {}
+    kind = info.get("info_kind", "")
+    if kind == "vcan":
+        return replace(choice, link_note="vcan link: no bitrate to check")
+    if kind != "can":
+        raise UserError(f"socketcan:{choice.channel}: not a CAN link (kind {kind or 'unknown'!r})", 2)
+    timing = (info.get("info_data") or {}).get("bittiming") or {}
+    actual = timing.get("bitrate")
+    if actual is None:
+        raise UserError(f"socketcan:{choice.channel}: the link reports no bitrate (is it configured and up?); "
+                        f"expected {choice.bitrate} bit/s", 2)
+    if int(actual) != choice.bitrate:
+        src = dict(choice.sources)["bitrate"]
+        raise UserError(f"socketcan:{choice.channel}: the link runs at {int(actual)} bit/s but {src} says "
+                        f"{choice.bitrate} bit/s; set the link (ip link set {choice.channel} type can bitrate "
+                        f"{choice.bitrate}) or pass --bitrate {int(actual)}", 2)
+    return replace(choice, link_note=f"link bitrate {int(actual)} bit/s confirmed over netlink")
+
+
+# --------------------------------------------------------------------------- opening
+
+def open_bus(choice: BusChoice, **kwargs: Any) -> Any:
+    """The python-can bus of `choice`, never reading python-can's configuration files; UserError
+    exit 2 naming the bus when it cannot be opened."""
+    import can
+
+    if not choice.virtual:
+        kwargs.setdefault("bitrate", choice.bitrate)
+    try:
+        return can.Bus(interface=choice.interface, channel=choice.channel, ignore_config=True, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as exc:
+        raise UserError(f"--interface {choice.interface} --channel {choice.channel}: cannot open the CAN bus: "
+                        f"{exc}", 2) from None
+
+
+def config_for_bus(cfg: Any, choice: BusChoice) -> Any:
+    """`cfg` with its bus section set to the effective bus (the bus-load gate and the logs read it)."""
+    bus = {**cfg.bus, "interface": choice.interface, "channel": choice.channel, "bitrate": choice.bitrate}
+    return replace(cfg, bus=bus)
+
+
+def add_bus_arguments(parser: Any) -> None:
+    """--interface/--channel/--bitrate, with the precedence in their help."""
+    parser.add_argument("--interface", default=None,
+                        help="python-can interface, e.g. socketcan (else bus.interface in the YAML, else CAN_INTERFACE)")
+    parser.add_argument("--channel", default=None,
+                        help="CAN channel, e.g. can0 (else bus.channel in the YAML, else CAN_CHANNEL)")
+    parser.add_argument("--bitrate", default=None, type=int, metavar="BIT_S",
+                        help="bit/s (else the YAML's bus.bitrate); on socketcan checked against the link")
+
+
+def resolve_bus(cfg: Any, args: Any, read_link: Callable[[str], dict[str, Any]] = ip_link_details,
+                environ: Mapping[str, str] | None = None) -> tuple[Any, BusChoice]:
+    """choose_bus from a command's arguments, then the link check; returns (cfg for that bus, choice)."""
+    choice = choose_bus(cfg, getattr(args, "interface", None), getattr(args, "channel", None),
+                        getattr(args, "bitrate", None), environ)
+    choice = check_link_bitrate(choice, read_link)
+    return config_for_bus(cfg, choice), choice
