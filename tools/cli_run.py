@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the `run` and `demo` sub-commands."""
     pr = sub.add_parser("run", help="execute a trajectory on the drives (SYNC cycle, safe stops, logs)",
                         description="Execute a trajectory: pre-flight, boot, configure, home, enable, ramp, run, "
-                                    "stop, disable. " + __doc__.splitlines()[2])
+                                    "stop, disable. " + " ".join(__doc__.split("\n\n")[1].split()))
     pr.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name like 'paper')")
     add_bus_arguments(pr)
     pr.add_argument("--trajectory", default="stride", metavar="stride|poses|FILE.csv",
