@@ -3,7 +3,8 @@
 The master owns the bus during the cycle and is the only reader, so wrapping its bus object puts
 every frame on the wire (ours and everyone else's) into the candump `-l` log (DESIGN §10) without
 a second reader. Logging only enqueues (CanLogWriter formats on its own thread): the cycle never
-waits for the disk.
+waits for the disk. A log that failed never fails a send or a receive: its frames are counted in
+`unlogged`, and the cycle, which polls `CanLogWriter.failure`, stops the run (`log_write_failed`).
 """
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ from bridge.canlog import CanLogWriter
 class LoggedBus:
     """Duck-typed python-can bus: `send`/`recv` go to `inner` and are copied to `log` (if any).
 
-    Counts what it saw (`sent`, `received`, `send_errors`) so tests and the summary can report it;
-    a failed send is logged nowhere (it never reached the wire) and re-raised to the caller.
+    Counts what it saw (`sent`, `received`, `send_errors`, `unlogged`: frames a failed log refused)
+    so tests and the summary can report it; a failed send is logged nowhere (it never reached the
+    wire) and re-raised to the caller.
     """
 
     def __init__(self, inner: can.BusABC, log: CanLogWriter | None = None) -> None:
@@ -28,6 +30,7 @@ class LoggedBus:
         self.sent = 0
         self.received = 0
         self.send_errors = 0
+        self.unlogged = 0
 
     @property
     def channel_info(self) -> str:
@@ -43,9 +46,7 @@ class LoggedBus:
             raise
         self.sent += 1
         if self.log is not None:
-            self.log.log(time.time(), msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id,
-                         is_rtr=msg.is_remote_frame, is_error=msg.is_error_frame,
-                         dlc=msg.dlc if msg.is_remote_frame else None)
+            self._copy(time.time(), msg)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """Receive from the wrapped bus; a frame is queued for the log with its receive timestamp."""
@@ -53,10 +54,18 @@ class LoggedBus:
         if msg is not None:
             self.received += 1
             if self.log is not None:
-                self.log.log(msg.timestamp or time.time(), msg.arbitration_id, bytes(msg.data),
-                             is_extended=msg.is_extended_id, is_rtr=msg.is_remote_frame,
-                             is_error=msg.is_error_frame, dlc=msg.dlc if msg.is_remote_frame else None)
+                self._copy(msg.timestamp or time.time(), msg)
         return msg
+
+    def _copy(self, timestamp: float, msg: can.Message) -> None:
+        """Queue the frame for the log; a log that failed or was closed refuses it (counted, not raised:
+        a sink's failure must not abort the cycle, whose `log_write_failed` check stops the run)."""
+        log: Any = self.log
+        try:
+            log.log(timestamp, msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id,
+                    is_rtr=msg.is_remote_frame, is_error=msg.is_error_frame, dlc=msg.dlc if msg.is_remote_frame else None)
+        except RuntimeError:
+            self.unlogged += 1
 
     def shutdown(self) -> None:
         """Shut the wrapped bus down (the log is closed by its owner)."""

@@ -132,11 +132,14 @@ def ip_link_details(channel: str) -> dict[str, Any]:
 
 
 def check_link_bitrate(choice: BusChoice,
-                       read_link: Callable[[str], dict[str, Any]] = ip_link_details) -> BusChoice:
+                       read_link: Callable[[str], dict[str, Any]] = ip_link_details,
+                       allow_auto_restart: bool = False) -> BusChoice:
     """On socketcan, compare the link's bitrate (netlink) with the effective one: a mismatch, or a
-    CAN link that reports none, refuses with both values named (exit 2). vcan has no bitrate: the
-    check is skipped and the returned choice says so. Other interfaces are left to their driver,
-    which is opened with the bitrate."""
+    CAN link that reports none, refuses with both values named (exit 2). A link that restarts
+    itself after bus-off (`restart-ms` > 0) is refused too, unless `bus.restart_after_bus_off`
+    allows it: after bus-off the master must find its drives stopped, not a bus that came back by
+    itself. vcan has no bitrate: the check is skipped and the returned choice says so. Other
+    interfaces are left to their driver, which is opened with the bitrate."""
     if choice.interface != "socketcan":
         return choice
     info = read_link(choice.channel).get("linkinfo") or {}
@@ -145,6 +148,11 @@ def check_link_bitrate(choice: BusChoice,
         return replace(choice, link_note="vcan link: no bitrate to check")
     if kind != "can":
         raise UserError(f"socketcan:{choice.channel}: not a CAN link (kind {kind or 'unknown'!r})", 2)
+    restart_ms = int((info.get("info_data") or {}).get("restart_ms") or 0)
+    if restart_ms and not allow_auto_restart:
+        raise UserError(f"socketcan:{choice.channel}: the link restarts itself {restart_ms} ms after bus-off "
+                        f"(restart-ms); set `ip link set {choice.channel} type can restart-ms 0` (needs "
+                        f"CAP_NET_ADMIN) or allow it with bus.restart_after_bus_off: true", 2)
     timing = (info.get("info_data") or {}).get("bittiming") or {}
     actual = timing.get("bitrate")
     if actual is None:
@@ -195,5 +203,27 @@ def resolve_bus(cfg: Any, args: Any, read_link: Callable[[str], dict[str, Any]] 
     """choose_bus from a command's arguments, then the link check; returns (cfg for that bus, choice)."""
     choice = choose_bus(cfg, getattr(args, "interface", None), getattr(args, "channel", None),
                         getattr(args, "bitrate", None), environ)
-    choice = check_link_bitrate(choice, read_link)
+    choice = check_link_bitrate(choice, read_link, bool(cfg.bus.get("restart_after_bus_off", False)))
     return config_for_bus(cfg, choice), choice
+
+
+def restart_link(choice: BusChoice, run: Callable[..., Any] = subprocess.run) -> str:
+    """Restart a CAN controller after bus-off, explicitly (nothing restarts by itself): on socketcan
+    `ip link set CHANNEL type can restart`, which needs CAP_NET_ADMIN. Returns what was done; UserError
+    (exit 2) where it cannot be done, naming why."""
+    if choice.virtual:
+        return f"{choice.name}: a virtual bus has no controller to restart"
+    if choice.interface != "socketcan":
+        raise UserError(f"{choice.name}: python-can has no restart for interface {choice.interface}: "
+                        f"restart the adapter with its vendor's tool or power-cycle it", 2)
+    try:
+        proc = run(["ip", "link", "set", "dev", choice.channel, "type", "can", "restart"],
+                   capture_output=True, text=True, timeout=5.0)
+    except FileNotFoundError:
+        raise UserError(f"{choice.name}: cannot restart: `ip` (iproute2) is not installed", 2) from None
+    if proc.returncode != 0:
+        why = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+        hint = " (restarting a CAN link needs CAP_NET_ADMIN: run as root or grant it)" \
+            if "not permitted" in why.lower() or "permission" in why.lower() else ""
+        raise UserError(f"{choice.name}: restart refused: {why}{hint}", 2)
+    return f"{choice.name}: controller restarted (ip link set {choice.channel} type can restart)"

@@ -2,9 +2,10 @@
 
 Writing: `CanLogWriter` formats exactly as can-utils' candump `-l` does
 (`(1797187280.799295) vcan0 201#0F00A0860100`), in a background thread fed by a queue, into
-`FILE.part`, renamed to `FILE` on `close()`. A run that is killed leaves `FILE.part` holding every
-line flushed so far (at most `flush_interval_s` old), possibly ending in one partial line, which
-the reader counts as `truncated` and skips.
+`FILE.part`, renamed to `FILE` on `close()` (`close(finalise=False)`, for a run that did not end
+normally, leaves FILE as it was and FILE.part beside it). A run that is killed leaves `FILE.part`
+holding every line flushed so far (at most `flush_interval_s` old), possibly ending in one partial
+line, which the reader counts as `truncated` and skips.
 
 Reading: `read_log(path)` → (iterator of `CanRecord`, `LogStats`). Text formats (candump `.log`,
 Vector `.asc`) use our own line parsers that skip and count bad lines; frames are yielded in file
@@ -29,12 +30,16 @@ from typing import IO, Any, NamedTuple
 import can
 
 from bridge.errors import UserError
+from bridge.outfiles import remove_stale
 
 CAN_ERR_FLAG = 0x20000000        # SocketCAN error-frame flag, as candump prints it in the id
 CAN_EFF_MASK = 0x1FFFFFFF
 CAN_SFF_MASK = 0x7FF
 FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 FIRST_BAD_KEPT = 5               # line numbers kept per bad-line reason
+#: frames queued and not yet written beyond which the writer cannot keep up (≈ 4 s of a 16-drive bus
+#: at a 10 ms SYNC, ≈ 5 MB): a run must not go on without its record
+MAX_BACKLOG_FRAMES = 20_000
 _HEX = "0123456789ABCDEFabcdef"
 
 
@@ -145,9 +150,11 @@ _open_writers: weakref.WeakSet[CanLogWriter] = weakref.WeakSet()
 
 @atexit.register
 def _close_open_writers() -> None:
+    """A writer still open at interpreter exit was not closed by its run (it raised): its frames are
+    written to FILE.part, and FILE is left as it was."""
     for w in list(_open_writers):
         try:
-            w.close()
+            w.close(finalise=False)
         except Exception:  # noqa: BLE001 - best effort at interpreter exit
             pass
 
@@ -157,7 +164,10 @@ class CanLogWriter(can.Listener):
     enqueue; a background thread formats and writes in batches into `FILE.part`, renamed on close.
 
     Also a python-can Listener (usable with `can.Notifier`). Thread-safe for many producers.
+    `failure` says when it stopped being a complete record (polled by the cycle: `log_write_failed`).
     """
+
+    max_backlog = MAX_BACKLOG_FRAMES
 
     def __init__(self, path: str | Path, channel: str = "can0", *, flush_interval_s: float = 0.2,
                  line_buffered: bool = False, batch: int = 4096) -> None:
@@ -175,11 +185,13 @@ class CanLogWriter(can.Listener):
         self.error: BaseException | None = None
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._closed = False
+        self._renamed = False
         self._close_lock = threading.Lock()
         try:
+            remove_stale(self.part_path)
             self._file: IO[str] = open(self.part_path, "w", encoding="ascii", newline="\n")  # noqa: SIM115
         except OSError as exc:
-            raise UserError(f"{self.part_path}: cannot write CAN log: {exc.strerror}") from None
+            raise UserError(f"{self.part_path}: cannot write CAN log: {exc.strerror or exc}") from None
         self._thread = threading.Thread(target=self._run, name=f"canlog:{self.path.name}", daemon=True)
         self._thread.start()
         _open_writers.add(self)
@@ -203,6 +215,19 @@ class CanLogWriter(can.Listener):
                          msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame,
                          msg.is_fd, fd_flags, msg.is_error_frame, msg.dlc if msg.is_remote_frame else None))
 
+    @property
+    def failure(self) -> str | None:
+        """Why this log is no longer a complete record, or None: the writer failed, it is closed, or it
+        cannot keep up (more than `max_backlog` frames queued). Cheap and never blocks: the cycle polls it."""
+        if self.error is not None:
+            return f"writing {self.part_path} failed: {self.error}"
+        if self._closed:
+            return f"{self.path} is closed"
+        backlog = self._queue.qsize()
+        if backlog > self.max_backlog:
+            return f"writing {self.part_path} cannot keep up: {backlog} frames queued (bound {self.max_backlog})"
+        return None
+
     def _refuse(self) -> None:
         if self.error is not None:
             raise RuntimeError(f"{self.part_path}: CAN log writer failed: {self.error}")
@@ -217,18 +242,23 @@ class CanLogWriter(can.Listener):
         self._queue.put(done)
         return done.wait(timeout)
 
-    def close(self) -> Path:
-        """Write what is queued, fsync, rename `FILE.part` → `FILE`; returns FILE. Idempotent."""
+    def close(self, finalise: bool = True) -> Path | None:
+        """Write what is queued, fsync, rename `FILE.part` → `FILE`; returns FILE. Idempotent.
+        `finalise=False` (the run did not end normally): FILE stays as it was, FILE.part holds the
+        frames, returns None. A failed write raises UserError and keeps FILE.part."""
         with self._close_lock:
             if self._closed:
-                return self.path
+                return self.path if self._renamed else None
             self._closed = True
             self._queue.put(_STOP)
             self._thread.join()
             _open_writers.discard(self)
         if self.error is not None:
             raise UserError(f"{self.part_path}: writing the CAN log failed: {self.error}")
+        if not finalise:
+            return None
         os.replace(self.part_path, self.path)
+        self._renamed = True
         return self.path
 
     def stop(self) -> None:

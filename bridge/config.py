@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 
 from bridge.errors import ConfigError
+from drivers.drive_model import DELAY_PERIODS_RANGE, INTERPOLATIONS, LAG_S_RANGE, DriveModel
 
 N_ROPES = 8
 NODE_ID_RANGE = (1, 127)          # CANopen node ids
@@ -47,6 +48,15 @@ class Carriage:
     max_speed_mm_s: float
     max_accel_mm_s2: float
     lag_s: float                    # first-order lag tau of the drive's position loop
+    delay_periods: int = 0          # SYNC periods before a latched target is interpolated
+    interpolation: str = "linear"   # of the target over its period: "linear" | "none"
+    velocity_feed_forward: bool = False
+
+    @property
+    def drive(self) -> DriveModel:
+        """The drive's CSP response structure (drivers/drive_model.py), as the lag model uses it."""
+        return DriveModel(lag_s=self.lag_s, delay_periods=self.delay_periods, interpolation=self.interpolation,
+                          velocity_feed_forward=self.velocity_feed_forward)
 
 
 @dataclass(frozen=True)
@@ -323,6 +333,8 @@ def _looks_numeric(s: str) -> bool:
 # --------------------------------------------------------------------------- sections
 
 _CARRIAGE_KEYS = ("travel_mm", "lead_mm", "counts_per_rev", "max_speed_mm_s", "max_accel_mm_s2", "lag_s")
+# the drive model beyond lag_s (drivers/drive_model.py): optional, these defaults when not given
+_DRIVE_MODEL_DEFAULTS: dict[str, Any] = {"delay_periods": 0, "interpolation": "linear", "velocity_feed_forward": False}
 _DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
 _LOAD_POINTS = ("top_face", "com")
 
@@ -333,7 +345,13 @@ def _carriage_field(v: _V, key: str, value: Any, path: str) -> Any:
     if key == "counts_per_rev":
         return v.integer(value, path, lo=1, hi=2**31 - 1)
     if key == "lag_s":
-        return v.number(value, path, lo=0.0, hi=10.0)
+        return v.number(value, path, lo=LAG_S_RANGE[0], hi=LAG_S_RANGE[1])
+    if key == "delay_periods":
+        return v.integer(value, path, lo=DELAY_PERIODS_RANGE[0], hi=DELAY_PERIODS_RANGE[1])
+    if key == "interpolation":
+        return v.string(value, path, INTERPOLATIONS)
+    if key == "velocity_feed_forward":
+        return v.boolean(value, path)
     return v.number(value, path, lo=0.0, lo_open=True)
 
 
@@ -436,8 +454,10 @@ def _node_key(v: _V, key: Any, path: str) -> int:
 def _carriages(v: _V, c: Any) -> dict:
     p = "carriages"
     v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True, "home_pose": False})
-    d = v.mapping(c["defaults"], f"{p}.defaults", {k: True for k in _CARRIAGE_KEYS})
-    defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in _CARRIAGE_KEYS}
+    d = v.mapping(c["defaults"], f"{p}.defaults", {**{k: True for k in _CARRIAGE_KEYS},
+                                                      **{k: False for k in _DRIVE_MODEL_DEFAULTS}})
+    d = {**_DRIVE_MODEL_DEFAULTS, **d}
+    defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in (*_CARRIAGE_KEYS, *_DRIVE_MODEL_DEFAULTS)}
 
     ron = c["rope_of_node"]
     if not isinstance(ron, dict):
@@ -467,7 +487,7 @@ def _carriages(v: _V, c: Any) -> dict:
             raise v.fail(op, f"node {node} is not in carriages.rope_of_node")
         if node in overrides:
             raise v.fail(op, f"duplicate node id {node}")
-        v.mapping(ov, op, {k: False for k in _CARRIAGE_KEYS})
+        v.mapping(ov, op, {k: False for k in (*_CARRIAGE_KEYS, *_DRIVE_MODEL_DEFAULTS)})
         overrides[node] = {k: _carriage_field(v, k, ov[k], f"{op}.{k}") for k in ov}
     home_pose = v.vector(c.get("home_pose", [0.0, 0.0, 1400.0, 0.0, 0.0, 0.0]), f"{p}.home_pose", 6)
     return {"defaults": defaults, "overrides": dict(sorted(overrides.items())), "rope_of_node": rope_of_node,
@@ -478,7 +498,7 @@ def _bus(v: _V, b: Any) -> dict:
     p = "bus"
     v.mapping(b, p, {"interface": False, "channel": False, "bitrate": True, "sync_period_ms": True,
                      "master_node_id": False, "master_heartbeat_ms": True, "missing_tpdo_limit": False,
-                     "tpdo_deadline_ms": False})
+                     "tpdo_deadline_ms": False, "error_passive_limit_ms": False, "restart_after_bus_off": False})
     if "channel" in b and "interface" not in b:
         raise v.fail(f"{p}.channel", "a channel needs bus.interface beside it")
     link = {}
@@ -499,6 +519,9 @@ def _bus(v: _V, b: Any) -> dict:
         "missing_tpdo_limit": v.integer(b.get("missing_tpdo_limit", 3), f"{p}.missing_tpdo_limit", lo=1),
         **({"tpdo_deadline_ms": v.number(b["tpdo_deadline_ms"], f"{p}.tpdo_deadline_ms", lo=0.0, lo_open=True,
                                          hi=1000.0)} if "tpdo_deadline_ms" in b else {}),
+        "error_passive_limit_ms": v.number(b.get("error_passive_limit_ms", 500.0), f"{p}.error_passive_limit_ms",
+                                           lo=0.0, hi=10_000.0),
+        "restart_after_bus_off": v.boolean(b.get("restart_after_bus_off", False), f"{p}.restart_after_bus_off"),
     }
 
 
@@ -561,7 +584,8 @@ def _carriage_views(c: dict) -> tuple[Carriage, ...]:
                             lead_mm=s["lead_mm"], counts_per_rev=s["counts_per_rev"],
                             counts_per_mm=s["counts_per_rev"] / s["lead_mm"],
                             max_speed_mm_s=s["max_speed_mm_s"], max_accel_mm_s2=s["max_accel_mm_s2"],
-                            lag_s=s["lag_s"]))
+                            lag_s=s["lag_s"], delay_periods=s["delay_periods"], interpolation=s["interpolation"],
+                            velocity_feed_forward=s["velocity_feed_forward"]))
     return tuple(out)
 
 

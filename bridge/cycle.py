@@ -9,6 +9,9 @@ of catch-up SYNCs). None of these is a fault by itself: the lag model re-identif
 the drives ran (`LagModel.step_after_gap`) and a TPDO that answers the previous SYNC is recognised.
 A SYNC gap the model cannot explain, or longer than SYNC_STALL_PERIODS while moving, is one fault of
 its own (`sync_stall`): the lag-model checks are off from then on, so the reason names the stall.
+A sink of the run's record (CAN log, telemetry) that failed or cannot keep up is one too
+(`log_write_failed`): the cycle polls its flag (`sink_failure`, never blocking) and a sink never raises into it.
+Nothing here writes to a stream: progress only queues a line for a display thread (bridge/display.py).
 On the first fault the path clock ramps the path rate to 0 (all 16 targets decelerate together along
 the path); a faulty carriage is pinned at its actual position and its partner takes the rest of it.
 Each cycle computes its targets first and then waits for its deadline, so the SYNC goes out on time
@@ -30,7 +33,7 @@ import numpy as np
 from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
-from bridge.safety import SafetyMonitor, faults_from_events, sync_stall_fault
+from bridge.safety import SafetyMonitor, faults_from_events, log_write_fault, sync_stall_fault
 from bridge.supervisor import Fault, State, Supervisor
 from drivers import cia402
 from drivers.cia402 import State as DriveState
@@ -45,7 +48,9 @@ if TYPE_CHECKING:
     from drivers.master import Master
 
 #: causes after which the master cannot command the drives: the drives' own quick stop is the fallback
-BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_error"})
+#: (after bus-off the master sends nothing at all: their heartbeat and SYNC watches stop them).
+#: `bus_error` (error-passive past its limit) is not one: frames still get through, so the ramp is driven.
+BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_off"})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
@@ -173,6 +178,7 @@ class CycleRunner:
                  hooks: list[Callable[[CycleRunner, int], None]] | None = None,
                  progress: Callable[[int, float, float, float], None] | None = None,
                  stop_request: Callable[[], Fault | None] | None = None,
+                 sink_failure: Callable[[], str | None] | None = None,
                  settle_s: float = 0.15, quick_stop_timeout_s: float = 2.0,
                  time_origin: float | None = None) -> None:
         self.master = master
@@ -189,6 +195,7 @@ class CycleRunner:
         self.hooks = list(hooks or [])
         self.progress = progress
         self.stop_request = stop_request
+        self.sink_failure = sink_failure  # polled every cycle: why the record is no longer whole, or None
         self.settle_cycles = max(2, int(math.ceil(settle_s / self.T)))
         self.qs_timeout_cycles = int(math.ceil(quick_stop_timeout_s / self.T))
         n = len(allocator.nodes)
@@ -372,17 +379,14 @@ class CycleRunner:
             s_pred = lag.step_after_gap(s_sent, min(int(gap / T) + 1, 50), s_meas, m)
             self._gap_dev = float(np.max(np.abs(s_meas - s_pred)[m])) if m.any() else 0.0
             return s_pred, bool(lag.extra_periods.any())
-        saved = (lag.demand, lag.velocity, lag.actual, lag.prev_actual, lag.target, list(lag._queue),
-                 list(lag.history))
+        saved = lag.snapshot()
         s_pred = lag.step(s_sent)
         if not m.any():
             return s_pred, False
         dev = np.abs(s_meas - s_pred)
         if float(np.max(dev[m])) <= FREE_RUN_TRIGGER_MM:
             return s_pred, False
-        lag.demand, lag.velocity, lag.actual, lag.prev_actual, lag.target, lag._queue, hist = saved
-        lag.history.clear()
-        lag.history.extend(hist)
+        lag.restore(saved)
         s_alt = lag.step_after_gap(s_sent, 4, s_meas, m, common=True, within_mm=FREE_RUN_TRIGGER_MM)
         return s_alt, bool(lag.extra_periods.any())
 
@@ -405,6 +409,7 @@ class CycleRunner:
         expect_all = np.ones(n, dtype=bool)
         missed = late = overruns = missing_cycles = ahead = stale = 0
         model_ok = True   # False once the master stalled: the lag model no longer describes the drives
+        sink_failed = False   # True once a record sink's failure was tripped (reported once)
         window_min = float(np.min(safety.limits.following_window_mm))
         trip_cycle: int | None = None
         ramp_start: int | None = None
@@ -568,6 +573,9 @@ class CycleRunner:
             faults = faults_from_events(res.events, k, t_rel) if res.events else []
             if stall is not None:
                 faults.insert(0, stall)
+            if self.sink_failure is not None and not sink_failed and (why := self.sink_failure()) is not None:
+                sink_failed = True
+                faults.append(log_write_fault(why, k, t_rel))
             if self.pinned or qs_mode:
                 expect = expect_all.copy()
                 for j in self.pinned:

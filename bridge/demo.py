@@ -9,6 +9,7 @@ one stepped clock drives both sides, so runs are deterministic and faster than r
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from typing import Any
 
 import can
@@ -18,8 +19,10 @@ from bridge.buslog import LoggedBus
 from bridge.canlog import CanLogWriter
 from bridge.config import Config
 from bridge.homing import home_offsets_counts, home_positions_mm
+from drivers.drive_model import DriveModel
 from drivers.events import MonotonicClock, SteppedClock
 from drivers.sim import SimNetwork, drive_params_from_mm
+from drivers.sim.dynamics import apply_dynamics
 
 _channels = itertools.count()
 
@@ -95,15 +98,24 @@ class FlakyBus:
         self.inner.shutdown()
 
 
+def _structure(model: DriveModel) -> dict[str, object]:
+    """A DriveModel as drive_params_from_mm override keys."""
+    return {"lag_s": model.lag_s, "delay_periods": model.delay_periods, "interpolation": model.interpolation,
+            "velocity_feed_forward": model.velocity_feed_forward}
+
+
 class SimRig:
     """16 simulated drives + the master's bus object on one fresh virtual channel (see module doc).
 
     `bus` is what the Master gets (logged into `can_log` if given); `clock` is the clock to give
-    the Master and the cycle; `home_offsets` (counts) are the config's (bridge.homing).
+    the Master and the cycle; `home_offsets` (counts) are the config's (bridge.homing). `dynamics`
+    gives the drives a CSP response other than the YAML's: a `cdpr sim --dynamics` SPEC or a
+    node → DriveModel map (drivers/sim/dynamics.py); `models` is what they got.
     """
 
     def __init__(self, cfg: Config, *, mode: str = "lockstep", channel: str | None = None,
-                 park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None) -> None:
+                 park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None,
+                 dynamics: str | Mapping[int, DriveModel] | None = None) -> None:
         if mode not in ("lockstep", "threaded"):
             raise ValueError(f"SimRig mode must be 'lockstep' or 'threaded', got {mode!r}")
 
@@ -116,8 +128,9 @@ class SimRig:
         self.park_mm = park
         self.home_offsets = home_offsets_counts(cfg)
         d = cfg.carriage_list[0]
+        self.models = apply_dynamics(dynamics, {c.node: c.drive for c in cfg.carriage_list})
         overrides = {c.node: {"travel_mm": c.travel_mm, "max_speed_mm_s": c.max_speed_mm_s,
-                              "max_accel_mm_s2": c.max_accel_mm_s2, "lag_s": c.lag_s,
+                              "max_accel_mm_s2": c.max_accel_mm_s2, **_structure(self.models[c.node]),
                               "counts_per_mm": c.counts_per_mm, "initial_mm": float(park[j])}
                      for j, c in enumerate(cfg.carriage_list)}
         ident = cfg.drives.get("expect_identity", {})
@@ -174,9 +187,11 @@ class SimRig:
 def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s: float = 0.01,
                hooks: list[Any] | None = None, rig_hooks: list[Any] | None = None,
                can_log: CanLogWriter | None = None, telemetry: Any = None, stop_after_s: float | None = None,
-               handle_signals: bool = True, rt_priority: int = 0) -> tuple[Any, SimRig, list[str]]:
+               handle_signals: bool = True, rt_priority: int = 0,
+               dynamics: str | Mapping[int, DriveModel] | None = None) -> tuple[Any, SimRig, list[str]]:
     """One Session on a fresh SimRig (tests, bench): returns (SessionResult, rig, log lines).
 
+    `dynamics`: the drives' CSP response, if not the YAML's (SimRig); the session models the YAML's.
     `rig_hooks` are called as hook(rig, runner, cycle) at the start of every cycle (fault injection).
     `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
     The rig is closed on return; its drives stay readable (`rig.net.drives`).
@@ -184,7 +199,7 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     from bridge.session import Session
 
     lines: list[str] = []
-    rig = SimRig(cfg, mode=mode, can_log=can_log)
+    rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics)
     all_hooks = list(hooks or [])
     for h in rig_hooks or []:
         all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))

@@ -20,6 +20,7 @@ import numpy as np
 from bridge.allocation import allocator_for
 from bridge.canlog import CanRecord, LogStats, read_log
 from bridge.config import Config
+from bridge.outfiles import refuse_clashes
 from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, statusword_state
 from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO2_MAP, frame_bits
 from drivers.protocol import (EMCY_BASE, HEARTBEAT_BASE, RPDO_BASES, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID,
@@ -86,6 +87,7 @@ class ReplayResult:
     cycles_before_positions: int = 0
     drives: dict[int, DriveStats] = field(default_factory=dict)
     rrd: Path | None = None
+    rrd_error: str | None = None      # an .rrd was asked for and not written: why (FILE.part kept)
     elapsed_s: float = 0.0
     log_duration_s: float = 0.0
 
@@ -561,8 +563,12 @@ def _progress_printer(stream: object) -> Callable[[int, int, float], None]:
 def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, t_from: float | None = None,
                t_to: float | None = None, progress: bool | None = None, write: bool = True,
                meta: dict[str, object] | None = None) -> ReplayResult:
-    """Replay a CAN log: decode, rebuild poses, write through `TelemetryWriter` (unless write=False)."""
+    """Replay a CAN log: decode, rebuild poses, write through `TelemetryWriter` (unless write=False).
+    An .rrd that would be the log or the config (any link to them) is refused before anything is read."""
     start = time.perf_counter()
+    if write and sinks is not None and sinks.rrd is not None:
+        refuse_clashes([("--rrd/-o", sinks.rrd)], [("LOG", Path(path)), ("--config", cfg.path)])
+        sinks.check_rrd_dir()
     records, log_stats = read_log(path)
     show = progress if progress is not None else sys.stderr.isatty()
     replayer = LogReplayer(cfg)
@@ -581,7 +587,8 @@ def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, 
         try:
             writer.write_columns(cols, events)
         finally:
-            res.rrd = writer.close().rrd
+            st = writer.close()
+            res.rrd, res.rrd_error = st.rrd, st.write_error
     res.elapsed_s = time.perf_counter() - start
     return res
 

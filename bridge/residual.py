@@ -1,10 +1,11 @@
 """Lag-compensated FK residual (DESIGN §5, §8): predict each carriage from its targets with the drive's
-first-order lag model, so a slip shows in the residual while the normal in-motion lag does not.
+response model, so a slip shows in the residual while the normal in-motion lag does not.
 
-In motion the drives' lag τ makes the 8 measured rope lengths slightly inconsistent (0.1–0.6 mm raw
-residual), while a 1 mm single-rope slip shows at only ≥ 0.15 of its size. The model here is the
-simulated drive's CSP loop (drivers/sim/motion.py, the same maths as a real drive's velocity- and
-acceleration-limited demand followed by a first-order lag, first-order hold over each SYNC period):
+In motion the drives' lag makes the 8 measured rope lengths slightly inconsistent (0.1–0.6 mm raw
+residual), while a 1 mm single-rope slip shows at only ≥ 0.15 of its size. The model here is each
+drive's CSP response as its TPDO reports it at SYNC (drivers/drive_model.py: processing delay in
+periods, linear or no interpolation, first-order lag τ, velocity feed-forward), behind the same
+velocity- and acceleration-limited demand as the simulated drive (drivers/sim/motion.py):
 `s_pred` is where each carriage should be; `corrected = s_meas + (s_cmd − s_pred)` are lengths that
 are consistent (≈ IK of the commanded pose) unless an encoder or rope deviates from the model.
 """
@@ -12,14 +13,19 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
+from typing import Any
 
 import numba
 import numpy as np
+from numpy.typing import ArrayLike
+
+from drivers.drive_model import DELAY_PERIODS_RANGE, INTERPOLATIONS, DriveModel, lag_factor
 
 
 @numba.njit(cache=True, nogil=True)
-def _csp_kernel(d0, v0, a0, tgt, dt, vmax, dv_max, amax, tau_dt, k):  # pragma: no cover - compiled
-    """The drive's CSP step for every carriage (see LagModel._csp): new (demand, velocity, actual)."""
+def _csp_kernel(d0, v0, a0, tgt, dt, vmax, dv_max, amax, tau_dt, k, linear, vff):  # pragma: no cover - compiled
+    """The drive's CSP period for every carriage (see LagModel._csp): new (demand, velocity, actual)."""
     n = d0.shape[0]
     d1 = np.empty(n)
     v1 = np.empty(n)
@@ -35,41 +41,82 @@ def _csp_kernel(d0, v0, a0, tgt, dt, vmax, dv_max, amax, tau_dt, k):  # pragma: 
             vv = v0[j] + min(max(w - v0[j], -dv_max[j]), dv_max[j])
             dd = d0[j] + vv * dt
         v_tau = (dd - d0[j]) * tau_dt[j]
-        a1[j] = dd - v_tau + (a0[j] - d0[j] + v_tau) * k[j]
+        e1 = dd
+        e0 = d0[j]
+        if vff[j]:                      # the loop follows demand + v·τ
+            e1 += v_tau
+            e0 += v_tau
+        if linear[j]:                   # demand ramps e0 → e1 over the period
+            a1[j] = e1 - v_tau + (a0[j] - e0 + v_tau) * k[j]
+        else:                           # demand is e1 from the start of the period
+            a1[j] = e1 + (a0[j] - e1) * k[j]
         d1[j] = dd
         v1[j] = vv
     return d1, v1, a1
 
 
-class LagModel:
-    """Per-carriage prediction of the actual position (mm) from the targets sent, one step per SYNC.
+def _per_carriage(value: Any, n: int, dtype: Any) -> np.ndarray:
+    return np.broadcast_to(np.asarray(value, dtype=dtype), (n,)).copy()
 
-    `delay_cycles` = 0 models drives whose TPDO reports the position after integrating the target
-    latched at the same SYNC (the simulator); 1 models drives that sample before applying it.
-    After a late SYNC (`step_after_gap`) the drives may have run interpolation periods of their own,
-    holding the last target; the model tries 0…n such periods and keeps, per carriage, the one the
-    measurement agrees with, so it stays exact (not merely re-anchored) through a host stall.
+
+class LagModel:
+    """Per-carriage prediction of the position each drive reports (mm) from the targets sent, one
+    step per SYNC, for any drive structure of drivers/drive_model.py (per carriage).
+
+    Targets latched at a SYNC wait `delay_periods` periods, then the (limited) demand goes to them
+    over one period; the prediction of a step is the position sampled at that SYNC, before the target
+    just sent acts. After a late SYNC (`step_after_gap`) the drives may have run interpolation periods
+    of their own, holding the last target; the model tries 0…n such periods and keeps, per carriage,
+    the one the measurement agrees with, so it stays exact (not merely re-anchored) through a host stall.
     """
 
-    def __init__(self, lag_s: np.ndarray, period_s: float, vmax_mm_s: np.ndarray, amax_mm_s2: np.ndarray,
-                 *, delay_cycles: int = 0) -> None:
+    def __init__(self, lag_s: ArrayLike, period_s: float, vmax_mm_s: ArrayLike, amax_mm_s2: ArrayLike, *,
+                 delay_periods: ArrayLike = 0, interpolation: str | Sequence[str] = "linear",
+                 velocity_feed_forward: ArrayLike = False) -> None:
         self.tau = np.asarray(lag_s, dtype=float)
+        n = len(self.tau)
         self.dt = float(period_s)
-        self.vmax = np.asarray(vmax_mm_s, dtype=float)
-        self.dv_max = np.asarray(amax_mm_s2, dtype=float) * self.dt
-        self.amax = np.asarray(amax_mm_s2, dtype=float)
-        with np.errstate(divide="ignore"):
-            self.k = np.where(self.tau > 0, np.exp(-self.dt / np.maximum(self.tau, 1e-12)), 0.0)
+        self.vmax = _per_carriage(vmax_mm_s, n, float)
+        self.amax = _per_carriage(amax_mm_s2, n, float)
+        self.dv_max = self.amax * self.dt
+        self.k = lag_factor(self.tau, self.dt)
         self._tau_dt = self.tau / self.dt
-        self.delay_cycles = int(delay_cycles)
+        self.delay = _per_carriage(delay_periods, n, int)
+        lo, hi = DELAY_PERIODS_RANGE
+        if (self.delay < lo).any() or (self.delay > hi).any():
+            raise ValueError(f"delay_periods must be {lo}..{hi}, got {self.delay.tolist()}")
+        interp = _per_carriage(interpolation, n, object)
+        if not all(i in INTERPOLATIONS for i in interp):
+            raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {interp.tolist()}")
+        self.linear = interp == "linear"
+        self.vff = _per_carriage(velocity_feed_forward, n, bool)
+        self._cols = np.arange(n)
         self.demand: np.ndarray | None = None
         self.velocity = np.zeros_like(self.tau)
         self.actual: np.ndarray | None = None
         self.prev_actual: np.ndarray | None = None   # the prediction for the previous SYNC
         self.history: deque[np.ndarray] = deque(maxlen=4)  # predictions for the SYNCs before (newest last)
-        self.target: np.ndarray | None = None        # the target the drives hold between SYNCs
-        self.extra_periods: np.ndarray = np.zeros(len(self.tau), dtype=int)  # chosen at the last gap
-        self._queue: list[np.ndarray] = []
+        # targets latched and not yet interpolated: row i was latched i SYNCs before the last one
+        self.latched: np.ndarray | None = None
+        self.extra_periods: np.ndarray = np.zeros(n, dtype=int)  # chosen at the last gap
+
+    @classmethod
+    def for_drives(cls, models: Sequence[DriveModel], period_s: float, vmax_mm_s: ArrayLike,
+                   amax_mm_s2: ArrayLike) -> LagModel:
+        """The model of drives with these structures (one per carriage, in carriage order)."""
+        return cls(np.array([m.lag_s for m in models]), period_s, vmax_mm_s, amax_mm_s2,
+                   delay_periods=[m.delay_periods for m in models], interpolation=[m.interpolation for m in models],
+                   velocity_feed_forward=[m.velocity_feed_forward for m in models])
+
+    @property
+    def target(self) -> np.ndarray | None:
+        """The target latched last: what the drives hold when no SYNC comes."""
+        return None if self.latched is None else self.latched[0]
+
+    @target.setter
+    def target(self, value: np.ndarray) -> None:
+        v = np.asarray(value, dtype=float)
+        self.latched = np.tile(v, (int(self.delay.max()) + 1, 1))
 
     def warm_up(self) -> None:
         """Load the compiled CSP kernel now (its first call costs milliseconds), not in a cycle."""
@@ -77,40 +124,52 @@ class LagModel:
         self._csp(z, z, z, z)
 
     def reset(self, positions_mm: np.ndarray) -> None:
-        """At rest at `positions_mm`: demand = actual = measured, velocity 0."""
+        """At rest at `positions_mm`: demand = actual = measured, velocity 0, every pending target there."""
         p = np.asarray(positions_mm, dtype=float).copy()
         self.demand = p.copy()
         self.actual = p.copy()
         self.prev_actual = p.copy()
         self.history = deque([p.copy()], maxlen=4)
-        self.target = p.copy()
+        self.target = p
         self.velocity = np.zeros_like(p)
-        self._queue = [p.copy() for _ in range(self.delay_cycles)]
 
-    def _latched(self, target_mm: np.ndarray) -> np.ndarray:
+    def snapshot(self) -> tuple:
+        """The model's state, for `restore` (a step tried and taken back)."""
+        return (self.demand, self.velocity, self.actual, self.prev_actual, self.latched, tuple(self.history),
+                self.extra_periods)
+
+    def restore(self, snap: tuple) -> None:
+        """Back to a `snapshot` (the arrays are never changed in place, so it holds them as they were)."""
+        self.demand, self.velocity, self.actual, self.prev_actual, self.latched, hist, self.extra_periods = snap
+        self.history.clear()
+        self.history.extend(hist)
+
+    def _targets(self, target_mm: np.ndarray) -> np.ndarray:
         tgt = np.asarray(target_mm, dtype=float)
         if tgt.shape != self.tau.shape:
             tgt = np.broadcast_to(tgt, self.tau.shape).copy()
-        if self.delay_cycles:
-            self._queue.append(tgt.copy())
-            tgt = self._queue.pop(0)
         return tgt
+
+    def _latch(self, latched: np.ndarray, tgt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the target of the period that ends at this SYNC, the pending targets after latching `tgt`)."""
+        seg = latched[self.delay, self._cols]
+        return seg, np.concatenate((tgt[None, :], latched[:-1]))
 
     def _csp(self, d0: np.ndarray, v0: np.ndarray, a0: np.ndarray,
              tgt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One interpolation period of the drive's CSP loop (velocity- and acceleration-limited
-        demand, brake-aware, then the first-order lag with first-order hold): (demand, velocity, actual)."""
-        return _csp_kernel(d0, v0, a0, tgt, self.dt, self.vmax, self.dv_max, self.amax, self._tau_dt, self.k)
+        """One interpolation period of the drive's CSP loop towards `tgt` (velocity- and acceleration-
+        limited demand, brake-aware, then the loop's lag): (demand, velocity, actual)."""
+        return _csp_kernel(d0, v0, a0, tgt, self.dt, self.vmax, self.dv_max, self.amax, self._tau_dt, self.k,
+                           self.linear, self.vff)
 
     def step(self, target_mm: np.ndarray) -> np.ndarray:
-        """Advance one SYNC period with the target just sent; returns the predicted actual (mm)."""
-        if self.demand is None or self.actual is None:
+        """Advance one SYNC period with the target just sent; returns the predicted reported position (mm)."""
+        if self.demand is None or self.actual is None or self.latched is None:
             raise RuntimeError("LagModel.step before reset()")
-        tgt = self._latched(target_mm)
+        seg, self.latched = self._latch(self.latched, self._targets(target_mm))
         self.prev_actual = self.actual
         self.history.append(self.actual)
-        self.demand, self.velocity, self.actual = self._csp(self.demand, self.velocity, self.actual, tgt)
-        self.target = tgt
+        self.demand, self.velocity, self.actual = self._csp(self.demand, self.velocity, self.actual, seg)
         return self.actual
 
     def step_after_gap(self, target_mm: np.ndarray, max_extra: int, measured_mm: np.ndarray,
@@ -120,16 +179,20 @@ class LagModel:
         count their `measured_mm` fits best, the rest the most common one. `common`: one count for
         all, the one that brings the most masked carriages within `within_mm` (and more than none
         does; else 0). Sets `extra_periods`; returns the predicted actual."""
-        if self.demand is None or self.actual is None or self.target is None:
+        if self.demand is None or self.actual is None or self.latched is None:
             raise RuntimeError("LagModel.step_after_gap before reset()")
-        tgt = self._latched(target_mm)
-        hold = self.target
+        tgt = self._targets(target_mm)
+        hold = self.latched[0]
         d, v, a = self.demand, self.velocity, self.actual
-        cands = []
+        lat = self.latched
+        cands, lats = [], []
         for n in range(max(0, int(max_extra)) + 1):
             if n:
-                d, v, a = self._csp(d, v, a, hold)
-            cands.append(self._csp(d, v, a, tgt))
+                seg, lat = self._latch(lat, hold)
+                d, v, a = self._csp(d, v, a, seg)
+            seg, after = self._latch(lat, tgt)
+            cands.append(self._csp(d, v, a, seg))
+            lats.append(after)
         actuals = np.stack([c[2] for c in cands])                     # (n+1, carriages)
         err = np.abs(actuals - np.asarray(measured_mm, dtype=float))
         m = np.asarray(mask, dtype=bool)
@@ -145,13 +208,13 @@ class LagModel:
             choice = np.argmin(err, axis=0)
             common_n = int(np.bincount(choice[m]).argmax()) if m.any() else 0
             choice = np.where(m, choice, common_n)
-        cols = np.arange(ncar)
+        cols = self._cols
         self.prev_actual = self.actual
         self.history.append(self.actual)
         self.demand = np.stack([c[0] for c in cands])[choice, cols]
         self.velocity = np.stack([c[1] for c in cands])[choice, cols]
         self.actual = actuals[choice, cols]
-        self.target = tgt
+        self.latched = np.stack(lats)[choice, :, cols].T
         self.extra_periods = choice
         return self.actual
 
@@ -176,14 +239,17 @@ class LagModel:
         self.velocity = np.where(m, velocity_mm_s, self.velocity)
 
     def freeze(self, positions_mm: np.ndarray, mask: np.ndarray) -> None:
-        """Carriages in `mask` stopped following targets (fault, power off): track their measurement."""
-        if self.demand is None or self.actual is None:
+        """Carriages in `mask` stopped following targets (fault, power off): track their measurement
+        (when they follow again, their queue of pending targets starts there)."""
+        if self.demand is None or self.actual is None or self.latched is None:
             return
         m = np.asarray(mask, dtype=bool)
         self.demand = self.demand.copy()
         self.actual = self.actual.copy()
+        self.latched = self.latched.copy()
         self.demand[m] = positions_mm[m]
         self.actual[m] = positions_mm[m]
+        self.latched[:, m] = positions_mm[m]
         self.velocity = np.where(m, 0.0, self.velocity)
 
 

@@ -1,5 +1,6 @@
-"""Per-cycle safety checks (DESIGN §8): bus events, statuswords, following error, FK residual and
-limits turned into supervisor Faults, each naming cause, node, cycle and time.
+"""Per-cycle safety checks (DESIGN §8): bus events, statuswords, following error, FK residual,
+limits and the run's record (CAN log, telemetry) turned into supervisor Faults, each naming cause,
+node, cycle and time.
 
 Only cheap checks run here (array compares, no solver): the cycle calls `from_events`,
 `check_targets` before sending and `check_feedback` after the TPDOs are in. The target checks run
@@ -8,6 +9,7 @@ as one numba kernel (≈ 1 µs instead of ≈ 25 µs of small numpy calls); mess
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import math
 
@@ -28,7 +30,8 @@ _EVENT_CAUSE = {
     EventKind.DRIVE_FAULT: "drive_fault",
     EventKind.TPDO_MISSING: "tpdo_missing",
     EventKind.CAN_SEND_FAILED: "can_send_failed",
-    EventKind.BUS_ERROR: "bus_error",
+    EventKind.BUS_ERROR: "bus_error",          # error-passive past bus.error_passive_limit_ms
+    EventKind.BUS_OFF: "bus_off",
     EventKind.SECOND_MASTER: "second_master",
 }
 
@@ -68,6 +71,47 @@ def sync_stall_fault(gap_s: float, period_s: float, cycle: int, time_s: float, w
     following-error and residual checks are meaningless after it). `why` says which bound it broke."""
     return Fault("sync_stall", f"no SYNC for {gap_s * 1e3:.1f} ms ({gap_s / period_s:.1f} periods) — the master "
                                f"stalled ({why})", cycle=cycle, time_s=time_s)
+
+
+def log_write_fault(why: str, cycle: int, time_s: float) -> Fault:
+    """A sink of the run's record failed or cannot keep up (`why` says which and how): the run stops on
+    the synchronised ramp rather than go on without its record."""
+    return Fault("log_write_failed", f"{why} — the run stops rather than go on without its record",
+                 cycle=cycle, time_s=time_s)
+
+
+def telemetry_failure(tel: Any) -> str | None:
+    """Why a live telemetry queue (TelemetryProcess, TelemetryWriter) no longer makes a whole recording,
+    or None: its writer failed (child process gone), its thread ended, or it dropped cycles on a full
+    queue (it cannot keep up). Reads the LiveQueue's own flags and counters: nothing that blocks."""
+    failed = getattr(tel, "_failed", None)
+    if failed:
+        return f"telemetry: {failed}"
+    dropped = getattr(tel, "_dropped", 0)
+    if dropped:
+        return f"telemetry cannot keep up: its queue of {tel.queue_size} cycles is full ({dropped} dropped)"
+    thread = getattr(tel, "_thread", None)
+    if thread is not None and not thread.is_alive() and not getattr(tel, "_closed", False):
+        return "telemetry: its writer thread ended"
+    return None
+
+
+class RecordWatch:
+    """The sinks of the run's record, polled by the cycle every SYNC: a CAN log (`CanLogWriter.failure`)
+    and live telemetry (`telemetry_failure`). A sink never raises into the cycle; it sets a flag that
+    this reads, and the cycle turns the first one into `log_write_failed`."""
+
+    def __init__(self, can_log: Any = None, telemetry: Any = None) -> None:
+        self.can_log = can_log
+        self.telemetry = telemetry
+
+    def failure(self) -> str | None:
+        """What failed, as one line, or None while every sink keeps the record whole."""
+        if self.can_log is not None and (why := self.can_log.failure) is not None:
+            return f"CAN log: {why}"
+        if self.telemetry is not None:
+            return telemetry_failure(self.telemetry)
+        return None
 
 
 _OK, _NAN, _ROPE_SPEED, _TRAVEL, _CARRIAGE_SPEED, _CARRIAGE_ACCEL = range(6)

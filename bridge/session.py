@@ -24,6 +24,7 @@ import numpy as np
 from bridge.allocation import Allocator
 from bridge.config import Config
 from bridge.cycle import CycleRunner, RunStats
+from bridge.display import CLOSE_TIMEOUT_S, Display
 from bridge.errors import UserError
 from bridge.homing import home_offsets_counts
 from bridge.residual import LagModel
@@ -390,8 +391,8 @@ class Session:
         settings = master_settings(cfg, T, self.home_offsets)
         self.master = m = Master(self.bus, settings, clock=self.clock)
         cl = cfg.carriage_list
-        lag = LagModel(np.array([c.lag_s for c in cl]), T, np.array([c.max_speed_mm_s for c in cl]),
-                       np.array([c.max_accel_mm_s2 for c in cl]))
+        lag = LagModel.for_drives([c.drive for c in cl], T, np.array([c.max_speed_mm_s for c in cl]),
+                                  np.array([c.max_accel_mm_s2 for c in cl]))
         sets = load_sets(self.geom, cfg.loads)
         tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
         self.runner = CycleRunner(
@@ -399,7 +400,7 @@ class Session:
             safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T), lag=lag, tension=tension, period_s=T,
             clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
             hooks=list(self.hooks),
-            progress=self.progress, stop_request=self._stop_request)
+            progress=self.progress, stop_request=self._stop_request, sink_failure=self._record_watch())
         self.runner.rt_priority = self.rt_priority
         self.runner.warm_up()   # compiled kernels loaded now, before any drive is cyclic
         gc.collect()
@@ -485,6 +486,17 @@ class Session:
         else:
             code = EXIT_FAULT
         return SessionResult(code, reason, stats, summary, pre, ramp.duration, cfg=cfg)
+
+    def _record_watch(self) -> Callable[[], str | None] | None:
+        """What the cycle polls for a failed record sink (`log_write_failed`): the CAN log of a LoggedBus
+        and the telemetry, if there are any."""
+        from bridge.buslog import LoggedBus
+        from bridge.safety import RecordWatch
+
+        can_log = self.bus.log if isinstance(self.bus, LoggedBus) else None
+        if can_log is None and self.telemetry is None:
+            return None
+        return RecordWatch(can_log, self.telemetry).failure
 
     def _to_telemetry(self, ev: Any) -> None:
         """A bus event outside the run (boot-ups, NMT, 402 transitions, homing): to the telemetry
@@ -612,6 +624,8 @@ class Session:
         da = np.linalg.norm(pose[:, 3:] - tgt[:, 3:], axis=1) * 1e3
         vmax, wmax = pose_speed_peaks(traj, self.T)
         tau = max(c.lag_s for c in self.cfg.carriage_list)
+        # lag behind the target at constant speed: τ + (d + 1)·T at most (drivers/drive_model.py ramp_lag_s)
+        lag = max(c.lag_s + (c.delay_periods + 1) * self.T for c in self.cfg.carriage_list)
         tens = r["tension_n"]
         tens = tens[np.isfinite(tens).all(axis=1)] if len(tens) else np.zeros((0, 2))
         # FK residuals only of cycles with every TPDO1 fresh: in the others a model estimate stood in
@@ -624,7 +638,7 @@ class Session:
             "drives_ahead_cycles": stats.drives_ahead_cycles, "stale_tpdos": stats.stale_tpdos,
             "track_max_mm": float(dp.max()), "track_rms_mm": float(np.sqrt(np.mean(dp ** 2))),
             "track_max_mrad": float(da.max()), "track_rms_mrad": float(np.sqrt(np.mean(da ** 2))),
-            "bound_mm": (tau + self.T) * vmax, "bound_mrad": (tau + self.T) * wmax * 1e3,
+            "bound_mm": lag * vmax, "bound_mrad": lag * wmax * 1e3,
             "v_pose_max_mm_s": vmax, "w_pose_max_rad_s": wmax, "tau_s": tau,
             "residual_max_mm": float(np.max(raw)) if raw.size else math.nan,
             "residual_comp_max_mm": float(np.max(comp)) if comp.size else math.nan,
@@ -659,9 +673,9 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
                                       f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
         ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
-                                          f"(bound (τ+T)·v = {s['bound_mm']:.3f} mm)"),
+                                          f"(bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "
-                                          f"(bound (τ+T)·ω = {s['bound_mrad']:.3f} mrad)"),
+                                          f"(bound (τ+(d+1)·T)·ω = {s['bound_mrad']:.3f} mrad)"),
         ("FK residual (raw)", (f"max {s['residual_max_mm']:.4f} mm" if math.isfinite(s['residual_max_mm'])
                                else "none: no cycle with all TPDOs") + excluded),
         ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"
@@ -683,11 +697,18 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
 
 
 class Progress:
-    """Progress on stderr: one line rewritten ≤ 4×/s on a terminal, else a line every `every_s`."""
+    """Progress for a person: one line rewritten ≤ 4×/s on a terminal, else a line every `every_s`.
 
-    def __init__(self, stream: Any = None, every_s: float = 5.0, tty: bool | None = None) -> None:
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty() if tty is None else tty
+    Called from the cycle thread, it only queues the line: a `Display` thread writes it (bridge/display.py),
+    so a stderr nobody reads or a stopped terminal never holds SYNC back. Give `display` to share one with
+    the session's log lines (its owner closes it), else it writes to `stream` (default stderr)."""
+
+    def __init__(self, stream: Any = None, every_s: float = 5.0, tty: bool | None = None,
+                 display: Display | None = None) -> None:
+        self._own = display is None
+        self.display = display if display is not None else Display(stream or sys.stderr)
+        self.stream = self.display.stream
+        self.tty = self.display.isatty() if tty is None else tty
         self.every = 0.25 if self.tty else every_s
         self._last = -math.inf
         self._t0 = time.monotonic()
@@ -698,14 +719,11 @@ class Progress:
             return
         self._last = now
         text = f"cycle {k:6d}  path {tau:6.2f}/{duration:.2f} s  ({100 * tau / max(duration, 1e-9):3.0f} %)"
-        if self.tty:
-            self.stream.write("\r" + text)
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
+        self.display.put("\r" + text if self.tty else text + "\n")
 
-    def done(self) -> None:
-        """End the rewritten line."""
+    def done(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """End the rewritten line; close the display if it is this one's (≤ `timeout_s` for a blocked stream)."""
         if self.tty and self._last > -math.inf:
-            self.stream.write("\n")
-            self.stream.flush()
+            self.display.put("\n")
+        if self._own:
+            self.display.close(timeout_s)

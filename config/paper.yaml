@@ -64,7 +64,9 @@ carriages:                            # rope i runs over carriages (nodes) 2i-1 
     counts_per_rev: 131072            # encoder counts per revolution
     max_speed_mm_s: 250.0
     max_accel_mm_s2: 5000.0
-    lag_s: 0.02                       # first-order lag tau of the drive's position loop
+    lag_s: 0.02                       # first-order lag tau of the drive's position loop; the rest of the
+                                      # drive model (delay_periods, interpolation, velocity_feed_forward)
+                                      # keeps its defaults 0, linear, false (config/skatebot.yaml, docs/drive-model.md)
   overrides: {}                       # per node, e.g. {3: {travel_mm: [0, 350]}}
   # The platform pose (x y z mm, alpha beta gamma rad) at which the carriages are homed: the platform
   # sits in its jig there when homing method 35 (current position = home) runs, and each carriage's

@@ -64,8 +64,14 @@ carriages:                            # rope i runs over carriages (nodes) 2i-1 
     counts_per_rev: 131072            # encoder counts per revolution
     max_speed_mm_s: 250.0
     max_accel_mm_s2: 5000.0
-    lag_s: 0.02                       # first-order lag tau of the drive's position loop
-  overrides: {}                       # per node, e.g. {3: {travel_mm: [0, 350]}}
+    # The drive model: how each drive's TPDO position, sampled at a SYNC, follows the targets latched
+    # at SYNC (docs/drive-model.md). The lag model behind the following-error check and the
+    # lag-compensated FK residual predicts exactly this; a drive that differs trips them.
+    lag_s: 0.02                       # s, 0..0.1: first-order lag tau of the position loop (0 = pure delay)
+    delay_periods: 0                  # SYNC periods, 0..2: a target latched at SYNC k shows first at SYNC k+1+this
+    interpolation: linear             # linear | none: the target is reached over its period, or at once (0x60C0)
+    velocity_feed_forward: false      # true: the loop also gets the demand velocity (a ramp then has no lag)
+  overrides: {}                       # per node, e.g. {3: {travel_mm: [0, 350]}, 9: {lag_s: 0.012, delay_periods: 1}}
   # The platform pose (x y z mm, alpha beta gamma rad) at which the carriages are homed: the platform
   # sits in its jig there when homing method 35 (current position = home) runs, and each carriage's
   # home position is its allocated position at that pose (mid-travel split).
@@ -96,7 +102,7 @@ drives:
     method: 35                        # 35: current position is home
     offset_mm: 0.0                    # added to every carriage's home position (carriages.home_pose)
   # allowed deviation from the drive's lag model, counts (13107 = 1 mm of carriage): the master
-  # checks actual against its own first-order-lag model with this window; each drive's 0x6065
+  # checks actual against its drive model (carriages above) with this window; each drive's 0x6065
   # gets this plus the nominal lag at full speed, v_max * lag_s (250 mm/s * 0.02 s = 5 mm).
   following_error_window_counts: 13107
   following_error_timeout_ms: 20

@@ -107,6 +107,7 @@ class CyclicExchange:
         self.counters = TpdoCounters([0] * n, [0] * n, [0] * n, [0] * n)
         self.cycle = 0
         self.send_failures = 0
+        self.silent = False              # bus-off: nothing is sent (drivers/canerror.py), frames still read
         self.last_controlwords = [0] * n
         self._cycle_events: list[Event] | None = None
         self._carry: can.Message | None = None   # a TPDO1 received after a window, stamped after it
@@ -151,6 +152,8 @@ class CyclicExchange:
 
     # -- the cycle ---------------------------------------------------------------------------
     def _send(self, msg: can.Message, now: float) -> bool:
+        if self.silent:
+            return False
         try:
             self.bus.send(msg)
             return True
@@ -211,7 +214,7 @@ class CyclicExchange:
                 dispatch(msg, now)
         pack = RPDO1.pack_into
         failed = False
-        for m, cw, tg in zip(self._rpdo_msgs, cws, tgs):
+        for m, cw, tg in zip(self._rpdo_msgs, cws, tgs) if not self.silent else ():
             pack(m.data, 0, cw, tg)
             try:
                 bus.send(m)

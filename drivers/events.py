@@ -95,7 +95,9 @@ class EventKind(str, enum.Enum):
     DRIVE_FAULT = "drive_fault"        # statusword entered fault / fault reaction
     TPDO_MISSING = "tpdo_missing"      # N TPDOs in a row missing
     CAN_SEND_FAILED = "can_send_failed"
-    BUS_ERROR = "bus_error"            # error frame: bus-off, error-passive, ...
+    BUS_STATE = "bus_state"            # CAN error tier changed, or a bus error: counted, not a stop
+    BUS_ERROR = "bus_error"            # error-passive lasted past its limit (drivers/canerror.py)
+    BUS_OFF = "bus_off"                # the controller went bus-off: the master sends nothing more
     SECOND_MASTER = "second_master"    # someone else sends on our NMT/SYNC/RPDO/SDO-client ids
     SDO_ERROR = "sdo_error"
     INFO = "info"
@@ -103,7 +105,7 @@ class EventKind(str, enum.Enum):
 
 FAULT_KINDS = frozenset({
     EventKind.HEARTBEAT_LOST, EventKind.EMCY, EventKind.DRIVE_FAULT, EventKind.TPDO_MISSING,
-    EventKind.CAN_SEND_FAILED, EventKind.BUS_ERROR, EventKind.SECOND_MASTER,
+    EventKind.CAN_SEND_FAILED, EventKind.BUS_ERROR, EventKind.BUS_OFF, EventKind.SECOND_MASTER,
 })
 
 

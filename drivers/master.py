@@ -20,6 +20,7 @@ import numpy as np
 from drivers import cia402
 from drivers.cia402 import Mode, State
 from drivers.cycle import CycleResult, CyclicExchange
+from drivers.canerror import BusErrorState, TierChange
 from drivers.emcy import EmcyConsumer
 from drivers.errors import BootError, ConfigMismatchError, DriverError, IdentityError, StateError
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
@@ -32,21 +33,7 @@ from drivers.settings import MasterSettings
 
 _U32 = struct.Struct("<I")
 _OE = State.OPERATION_ENABLED
-_ERR_CLASS = {0x001: "TX timeout", 0x002: "lost arbitration", 0x004: "controller problem",
-              0x008: "protocol violation", 0x010: "transceiver status", 0x020: "no ACK on transmission",
-              0x040: "bus-off", 0x080: "bus error", 0x100: "controller restarted"}
-_CTRL = {0x01: "RX buffer overflow", 0x02: "TX buffer overflow", 0x04: "RX error warning",
-         0x08: "TX error warning", 0x10: "RX error-passive", 0x20: "TX error-passive",
-         0x40: "back to error-active"}
 
-
-def describe_error_frame(msg: can.Message) -> str:
-    """Text of a SocketCAN error frame: its error classes and, for controller problems, the detail."""
-    cls = msg.arbitration_id & 0x1FFFFFFF
-    parts = [t for bit, t in _ERR_CLASS.items() if cls & bit]
-    if cls & 0x004 and len(msg.data) > 1:
-        parts += [t for bit, t in _CTRL.items() if msg.data[1] & bit]
-    return ", ".join(parts) or f"error frame 0x{cls:X}"
 
 
 @dataclass
@@ -120,9 +107,18 @@ class Master:
         self.last_result: CycleResult | None = None
         self._lo = [settings.soft_limits[n][0] for n in self.nodes]
         self._hi = [settings.soft_limits[n][1] for n in self.nodes]
+        self.errors = BusErrorState(settings.error_passive_limit_s, socketcan=settings.socketcan_errors)
+        self._next_state_poll = -float("inf")
 
     # -- sending and dispatch ------------------------------------------------------------------
+    @property
+    def silent(self) -> bool:
+        """True after bus-off: the master sends nothing on this bus until `resume_after_restart`."""
+        return self.cycle.silent
+
     def _send_raw(self, cob_id: int, data: bytes) -> bool:
+        if self.cycle.silent:
+            return False
         try:
             self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
             return True
@@ -151,8 +147,7 @@ class Master:
         if msg.is_error_frame:
             st.error_frames += 1
             st.by_kind["error"] += 1
-            self.events.publish(Event(now, None, EventKind.BUS_ERROR, describe_error_frame(msg),
-                                      {"class": msg.arbitration_id}))
+            self._tier_changes(self.errors.on_error_frame(msg, now), now, msg.arbitration_id)
             return
         if msg.is_extended_id or msg.is_remote_frame:
             st.other += 1
@@ -190,11 +185,48 @@ class Master:
         elif not ours:
             st.foreign += 1
 
+    def _tier_changes(self, changes: list[TierChange], now: float, err_class: int | None = None) -> None:
+        """Publish the error-tier changes: BUS_STATE (counted), BUS_ERROR / BUS_OFF (faults). On
+        bus-off the exchange goes silent: nothing more is sent on this bus."""
+        kinds = {None: EventKind.BUS_STATE, "bus_error": EventKind.BUS_ERROR, "bus_off": EventKind.BUS_OFF}
+        for ch in changes:
+            if ch.fault == "bus_off":
+                self.cycle.silent = True
+            h = self.errors.health
+            data: dict = {"tier": ch.tier.name.lower(), "error_frames": h.error_frames, "warnings": h.warnings,
+                          "passive": h.passive, "bus_off": h.bus_off}
+            if err_class is not None:
+                data["class"] = err_class
+            text = f"{ch.text} [tier {ch.tier.name.lower()}; {h.brief()}]"
+            self.events.publish(Event(now, None, kinds[ch.fault], text, data))
+
+    def _poll_bus_state(self, now: float) -> None:
+        """python-can's `bus.state`, 10 times a second, where the interface reports one."""
+        if now < self._next_state_poll:
+            return
+        self._next_state_poll = now + 0.1
+        try:
+            state = getattr(self.bus, "state", None)
+        except (can.CanError, OSError, NotImplementedError):
+            return
+        if state is not None:
+            self._tier_changes(self.errors.on_bus_state(state, now), now)
+
+    def resume_after_restart(self) -> None:
+        """After an explicit restart of the link (`cdpr commission bus-restart`): the tier is
+        error-active again and the master may send. Nothing restarts by itself."""
+        self.cycle.silent = False
+        now = self.clock.now()
+        self._tier_changes(self.errors.restarted("link restarted by command", now), now)
+
     def _service(self, now: float) -> None:
-        """Timers: heartbeat consumer, SDO timeouts, our heartbeat producer."""
+        """Timers: heartbeat consumer, SDO timeouts, our heartbeat producer, the CAN error tier."""
         self.heartbeat.check(now)
         self.sdo.service(now)
         self.producer.service(now)
+        self._poll_bus_state(now)
+        if self.errors.passive_since is not None:
+            self._tier_changes(self.errors.check(now), now)
 
     # -- waiting ---------------------------------------------------------------------------------
     def pump(self, timeout_s: float) -> int:

@@ -70,6 +70,8 @@ class MasterSettings:
     following_error_window: int = 13107
     following_error_timeout_ms: int = 20
     quick_stop_option: int = 6
+    error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
+    socketcan_errors: bool = True         # error frames carry SocketCAN's meanings (socketcan, virtual)
 
     @classmethod
     def from_sections(cls, bus: Mapping[str, Any], drives: Mapping[str, Any], nodes: Sequence[int],
@@ -134,6 +136,8 @@ class MasterSettings:
             following_error_timeout_ms=_num(drives, "drives", "following_error_timeout_ms", 20, integer=True, lo=0,
                                             hi=65535),
             quick_stop_option=_num(drives, "drives", "quick_stop_option", 6, integer=True, lo=-32768, hi=32767),
+            error_passive_limit_s=_num(bus, "bus", "error_passive_limit_ms", 500, lo=0, hi=10_000) / 1000.0,
+            socketcan_errors=str(_get(bus, "interface", "virtual")) in ("socketcan", "virtual"),
         )
 
     def interpolation_period(self) -> tuple[int, int]:

@@ -167,3 +167,45 @@ def test_ip_link_json_shape_of_a_can_link_is_what_we_read() -> None:
                         '"restart_ms":0,"bittiming":{"bitrate":500000,"sample_point":"0.875","tq":125}}}}]')
     c = choose_bus(with_bus(interface="socketcan", channel="can0", bitrate=500000), environ={})
     assert "confirmed" in check_link_bitrate(c, lambda ch: sample[0]).link_note
+
+
+def test_a_link_that_restarts_itself_after_bus_off_is_refused_unless_allowed() -> None:
+    c = choose_bus(with_bus(interface="socketcan", channel="can0"), environ={})
+    auto = _link("can", 1_000_000)
+    auto["linkinfo"]["info_data"]["restart_ms"] = 100
+    with pytest.raises(UserError) as e:
+        check_link_bitrate(c, lambda ch: auto)
+    assert "restarts itself 100 ms after bus-off" in str(e.value) and "CAP_NET_ADMIN" in str(e.value)
+    assert "confirmed" in check_link_bitrate(c, lambda ch: auto, allow_auto_restart=True).link_note
+    cfg = with_bus(interface="socketcan", channel="can0", restart_after_bus_off=True)
+    _, ok = resolve_bus(cfg, SimpleNamespace(interface=None, channel=None, bitrate=None), read_link=lambda ch: auto,
+                        environ={})
+    assert ok.channel == "can0"
+
+
+def test_restart_link_runs_ip_and_names_a_missing_capability() -> None:
+    from bridge.canbus import restart_link
+
+    c = choose_bus(with_bus(interface="socketcan", channel="can0"), environ={})
+    calls = []
+
+    def ok(argv, **kw):
+        calls.append(argv)
+        return SimpleNamespace(returncode=0, stderr="")
+
+    assert "restarted" in restart_link(c, run=ok) and calls == [["ip", "link", "set", "dev", "can0", "type", "can",
+                                                                   "restart"]]
+
+    def eperm(argv, **kw):
+        return SimpleNamespace(returncode=2, stderr="RTNETLINK answers: Operation not permitted\n")
+
+    with pytest.raises(UserError, match="Operation not permitted.*CAP_NET_ADMIN"):
+        restart_link(c, run=eperm)
+    assert "no controller" in restart_link(choose_bus(SHIPPED, "virtual", "v", environ={}))
+    with pytest.raises(UserError, match="no restart for interface pcan"):
+        restart_link(choose_bus(SHIPPED, "pcan", "PCAN_USBBUS1", environ={}))
+
+
+def test_commission_bus_restart_command(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["commission", "bus-restart", "--interface", "virtual", "--channel", "v"]) == 0
+    assert "virtual bus has no controller" in capsys.readouterr().out

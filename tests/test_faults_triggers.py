@@ -71,10 +71,11 @@ def _check_stop(result, k_inject, detect_cycles, cause, node=None):
 def _check_consistent_stop(result, rec, k_trip, healthy_cols, rig=None, skip_ropes=()):
     st = result.stats
     stop = slice(k_trip, st.rest_cycle)
-    # ropes consistent while stopping: raw residual within 1 mm (a drive that stops on its own ramp
-    # leaves its rope off until the partner has caught up, a few cycles), tensions feasible, and at
-    # rest every rope within 0.05 mm of the IK of the last commanded pose
-    assert np.max(rec["residual_mm"][stop]) < 1.0
+    # ropes consistent while stopping: raw residual within 1.1 mm (a drive that stops on its own ramp
+    # leaves its rope off until the partner, reporting a period after each target, has caught up, a
+    # few cycles), tensions feasible, and at rest every rope within 0.05 mm of the IK of the last
+    # commanded pose
+    assert np.max(rec["residual_mm"][stop]) < 1.1
     assert np.nanmin(rec["margin_n"][stop]) > 0.0
     # healthy carriages: target speed decelerates to zero along the path
     s = rec["targets_mm"][:, healthy_cols]

@@ -180,15 +180,19 @@ def test_heartbeat_lost_emcy_and_bootup_mid_run(rig) -> None:
         other.shutdown()
 
 
-def test_error_frames_become_bus_errors(rig) -> None:
+def test_error_frames_become_tiered_bus_events(rig) -> None:
+    """Error-passive is counted (its limit not yet passed), then bus-off is the fault (tiers: test_can_error_tiers)."""
     m, _, bus, clk = rig
     other = can.Bus(interface="virtual", channel=bus.channel_id)
     try:
-        other.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
         other.send(can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes((0, 0x20, 0, 0, 0, 0, 0, 0))))
+        other.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
         res = _cycle(m, clk, np.full(16, 5000, dtype=np.int32))
-        details = [e.detail for e in res.events if e.kind is EventKind.BUS_ERROR]
-        assert details == ["bus-off", "controller problem, TX error-passive"]
+        got = [(e.kind, e.detail.split(" [")[0]) for e in res.events if e.kind in (EventKind.BUS_STATE, EventKind.BUS_OFF)]
+        assert got == [(EventKind.BUS_STATE, "controller problem, TX error-passive"), (EventKind.BUS_OFF, "bus-off")]
+        assert "2 error frames, 0 warning, 1 passive, 1 bus-off" in res.events[-1].detail or any(
+            "1 bus-off" in e.detail for e in res.events)
+        assert m.silent
     finally:
         other.shutdown()
 

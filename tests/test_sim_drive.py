@@ -183,8 +183,9 @@ def test_csp_follows_1000_cycles_within_tau_vmax_on_16_drives(rig: Rig) -> None:
             sw, pos = replies[n]
             assert c.decode_statusword(sw) is State.OPERATION_ENABLED
             worst = max(worst, abs(targets[n] - pos))
-    assert worst <= TAU * VMAX + 1
-    assert worst > 0.5 * TAU * VMAX  # it really lags, it is not a pass-through
+    # the position sampled at a SYNC lags the target latched there by one period plus τ (ramp_lag_s)
+    assert worst <= default_params([1])[1].model.ramp_lag_s(0.01) * VMAX + 1
+    assert worst > 0.5 * (TAU + 0.01) * VMAX  # it really lags, it is not a pass-through
 
 
 def test_velocity_limit_and_following_error_fault(rig: Rig) -> None:

@@ -46,14 +46,16 @@ class _Capture:
         return None
 
 
-def _trace(seed: int, cycles: int, fast: bool, monkeypatch: pytest.MonkeyPatch) -> tuple[str, int]:
-    """(digest of frames and states, CSP operation-enabled drive-SYNCs) of one random scenario."""
+def _trace(seed: int, cycles: int, fast: bool, monkeypatch: pytest.MonkeyPatch,
+           dynamics: str | None = None) -> tuple[str, int]:
+    """(digest of frames and states, CSP operation-enabled drive-SYNCs) of one random scenario on
+    drives with the CSP response `dynamics` (a `cdpr sim --dynamics` SPEC; None: the default)."""
     monkeypatch.setattr(SimDrive, "fast_sync", fast)
     rnd = random.Random(seed)
     bus = can.Bus(interface="virtual", channel=f"fast-path-{seed}-{fast}")
     cap = _Capture()
     clock = SteppedClock()
-    net = SimNetwork(bus, default_params(range(1, 17)), clock=clock)
+    net = SimNetwork(bus, default_params(range(1, 17), dynamics=dynamics), clock=clock)
     net._send = cap.send  # type: ignore[method-assign]
     for d in net.drives.values():
         d.send = cap.send
@@ -97,14 +99,15 @@ def _trace(seed: int, cycles: int, fast: bool, monkeypatch: pytest.MonkeyPatch) 
         h.update(repr(cap.sent).encode())
         cap.sent.clear()
         h.update(repr([(d.state.name, *(getattr(d, a) for a in ATTRS), d.axis.demand, d.axis.actual,
-                        d.axis.velocity, d.axis.accel) for d in net.drives.values()]).encode())
+                        d.axis.velocity, d.axis.accel, d.axis.pending) for d in net.drives.values()]).encode())
     bus.shutdown()
     return h.hexdigest(), csp_oe
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
-def test_fast_sync_path_is_bit_identical(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    fast, n_fast = _trace(seed, 600, True, monkeypatch)
-    slow, n_slow = _trace(seed, 600, False, monkeypatch)
+@pytest.mark.parametrize("seed,dynamics", [(1, None), (2, None), (3, None),
+                                           (4, "1-8:tau_ms=0..25,delay=2,interp=none,vff=on;9-16:delay=1,vff=on")])
+def test_fast_sync_path_is_bit_identical(seed: int, dynamics: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    fast, n_fast = _trace(seed, 600, True, monkeypatch, dynamics)
+    slow, n_slow = _trace(seed, 600, False, monkeypatch, dynamics)
     assert n_fast == n_slow and n_fast > 1000      # the scenario spends most drive-SYNCs in CSP, enabled
     assert fast == slow

@@ -1,7 +1,8 @@
 """`cdpr replay LOG`: any recorded CAN log into the same Rerun view as a live run, poses rebuilt by FK.
 
 Exit 0 when something was decoded (skipped lines/frames are counted on stderr), 1 when nothing
-could be decoded, 2 for bad arguments or config.
+could be decoded or the recording could not be written whole (its FILE.part is kept), 2 for bad
+arguments or config (an output that is the input log or the config, through any link, among them).
 """
 from __future__ import annotations
 
@@ -49,5 +50,8 @@ def _replay(args: argparse.Namespace) -> int:
         print(f"wrote {res.rrd} (open it with: rerun {res.rrd})", file=sys.stderr)
     if res.decoded == 0:
         print(f"cdpr replay: error: nothing could be decoded from {args.log}", file=sys.stderr)
+        return 1
+    if res.rrd_error is not None:
+        print(f"cdpr replay: error: no recording written: {res.rrd_error}; kept {sinks.part_path}", file=sys.stderr)
         return 1
     return 0

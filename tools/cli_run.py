@@ -2,6 +2,10 @@
 
 Both end with a summary table; the exit code is 0 for a completed run, 3 when a safety fault
 stopped it, 130/143 on SIGINT/SIGTERM (controlled stop), 1–2 for refusals and bad arguments.
+A completed run whose recording or CAN log could not be written whole exits 1 (its FILE.part kept).
+
+Outputs: FILE.part renamed onto FILE only after a run that moved (see `_close_outputs`); a run that
+never moved leaves an existing FILE as it was (docs/telemetry.md, "Output files").
 """
 from __future__ import annotations
 
@@ -90,16 +94,19 @@ def _duration(d: float | None) -> None:
 
 
 def _out_file(path: str | None, what: str) -> Path | None:
-    from bridge.errors import UserError
+    """--rrd / --can-log: a file name in a folder that can take it (one line, exit 2, otherwise)."""
+    from bridge.outfiles import check_creatable
 
-    if path is None:
-        return None
-    p = Path(path)
-    if p.is_dir():
-        raise UserError(f"{what} {path}: is a directory, expected a file name", 2)
-    if not p.parent.exists():
-        raise UserError(f"{what} {path}: directory {p.parent} does not exist", 2)
-    return p
+    return None if path is None else check_creatable(what, path)
+
+
+def _refuse_clashes(args: argparse.Namespace, cfg: Any, rrd: Path | None, can_log: Path | None) -> None:
+    """No output may be an input (the config, a CSV trajectory) or the other output."""
+    from bridge.outfiles import refuse_clashes
+
+    csv = Path(args.trajectory) if args.trajectory.lower().endswith(".csv") else None
+    refuse_clashes([("--rrd", rrd), ("--can-log", can_log)],
+                   [("--config", getattr(cfg, "path", None)), ("--trajectory", csv)])
 
 
 def _out_dir(path: str) -> Path:
@@ -118,48 +125,119 @@ def _out_dir(path: str) -> Path:
     return out
 
 
+ERR_WAIT_S = 1.0   # how long a line on stderr may wait for a blocked stream (a pipe nobody reads)
+_err_wait = {"s": ERR_WAIT_S}
+
+
 def _err(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+    """A line on stderr that waits at most ERR_WAIT_S, and after one timeout never again: the end of a
+    run must not hang on a stderr nobody reads (the line is dropped). Not for the cycle thread: a
+    `Display` takes its lines (see `_demo`)."""
+    from bridge.display import write_within
+
+    if not write_within(sys.stderr, text + "\n", _err_wait["s"]):
+        _err_wait["s"] = 0.0
 
 
 def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -> tuple[Any, Any]:
+    """The CAN log writer and the telemetry process, each writing FILE.part; if the second cannot be
+    started, the first is closed again and its empty FILE.part removed."""
     from bridge.canlog import CanLogWriter
+
+    log = CanLogWriter(can_log, channel=channel) if can_log is not None else None
+    try:
+        tel = _telemetry(cfg, rrd) if rrd is not None else None
+    except BaseException:
+        if log is not None:
+            _close_unused(log)
+        raise
+    return tel, log
+
+
+def _telemetry(cfg: Any, rrd: Path) -> Any:
+    """The .rrd writer in a child process: no Rerun work under the cycle's interpreter lock."""
     from bridge.telemetry import SceneGeometry, SinkSpec
     from bridge.telemetry.process import TelemetryProcess
     from tools import __version__
 
-    tel = None
-    if rrd is not None:   # written by a child process: no Rerun work under the cycle's interpreter lock
-        tel = TelemetryProcess(SceneGeometry.from_config(cfg), SinkSpec(rrd=rrd), node_ids=cfg.nodes,
-                              meta={"config": str(cfg.path), "config_sha256": cfg.sha256,
-                                    "program": f"cdpr-bridge {__version__}"},
-                              tension_range_n=(cfg.tension["min_n"], cfg.tension["max_n"]),
-                              flush_period_s=0.1)
-    log = CanLogWriter(can_log, channel=channel) if can_log is not None else None
-    return tel, log
+    return TelemetryProcess(SceneGeometry.from_config(cfg), SinkSpec(rrd=rrd), node_ids=cfg.nodes,
+                            meta={"config": str(cfg.path), "config_sha256": cfg.sha256,
+                                  "program": f"cdpr-bridge {__version__}"},
+                            tension_range_n=(cfg.tension["min_n"], cfg.tension["max_n"]),
+                            flush_period_s=0.1)
 
 
-def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: str, bus_text: str) -> int:
-    from bridge.session import format_summary
+def _close_unused(log: Any) -> str | None:
+    """A CAN log of a run that did not end normally: FILE untouched; FILE.part removed if no frame was
+    written, else kept (the line saying so is returned)."""
+    from bridge.errors import UserError
+    from bridge.outfiles import settle_unused
 
+    try:
+        log.close(finalise=False)
+    except UserError as exc:
+        return str(exc)
+    return settle_unused(log.path, log.part_path, log.frames_written > 0)
+
+
+def _close_outputs(tel: Any, log: Any, moved: bool) -> tuple[list[str], bool]:
+    """Close both writers; FILE.part → FILE only after a run that moved (a normal end or a controlled
+    stop). Returns the lines to print and whether an output that should have been written was not."""
+    lines: list[str] = []
     lost = False
     if tel is not None:
-        st = tel.close()
-        if st.rrd is None:   # asked for, not written (the writer process failed): say so, exit non-zero
-            lost = True
-            _err(f"telemetry: no recording written: {st.first_error or 'the writer did not finish'}")
-        elif st.cycles_dropped:
-            _err(f"telemetry: {st.cycles_dropped} cycles dropped ({st.first_error or 'queue full'})")
+        lines, lost = _close_telemetry(tel, moved)
     if log is not None:
-        log.close()
-    if result is None:
-        return 1
-    if result.stats is not None:
+        if moved:
+            written, why = _close_log(log)
+            lost = lost or written is None
+            lines.append(f"wrote {written}" if written is not None else why)
+        elif (note := _close_unused(log)) is not None:
+            lines.append(note)
+    return lines, lost
+
+
+def _close_telemetry(tel: Any, moved: bool) -> tuple[list[str], bool]:
+    """Close the telemetry process (bounded); (lines to print, whether the recording was lost)."""
+    from bridge.outfiles import settle_unused
+
+    st = tel.close(finalise=moved)
+    part = tel.sinks.part_path
+    if not moved:
+        note = settle_unused(tel.sinks.rrd, part, st.cycles_sent + st.events_sent > 0)
+        return ([note] if note else []), False
+    if st.rrd is None:   # asked for, not written: say why, keep FILE.part, exit non-zero
+        kept = f"; kept {part}" if part.exists() else ""
+        why = st.write_error or st.first_error or "the writer did not finish"
+        return [f"telemetry: no recording written: {why}{kept}"], True
+    lines = [f"telemetry: {st.cycles_dropped} cycles dropped ({st.first_error or 'queue full'})"] if st.cycles_dropped else []
+    return lines + [f"wrote {st.rrd}"], False
+
+
+def _close_log(log: Any) -> tuple[Path | None, str]:
+    """Finish the CAN log of a run that moved: (FILE, '') or (None, why, FILE.part kept)."""
+    from bridge.errors import UserError
+
+    try:
+        return log.close(), ""
+    except UserError as exc:
+        return None, f"{exc}; kept {log.part_path}"
+
+
+def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str) -> int:
+    """Close the outputs (see `_close_outputs`), print the summary and what was written; the exit code.
+    A recording or log that should have been written and was not makes a completed run exit 1."""
+    from bridge.session import format_summary
+
+    moved = result is not None and result.stats is not None
+    lines, lost = _close_outputs(tel, log, moved)
+    if result is not None and result.stats is not None:
         print(f"{title}:")
         print(format_summary({**result.summary, "bus": bus_text}, result.reason))
-    for f in files:
-        if f is not None and f.exists():
-            _err(f"wrote {f}")
+    for line in lines:
+        _err(line)
+    if result is None:
+        return 1
     if result.reason is not None:
         _err(f"stopped: {result.reason}")
     return int(result.exit_code) or (1 if lost else 0)
@@ -168,6 +246,7 @@ def _finish(result: Any, tel: Any, log: Any, files: list[Path | None], title: st
 def _demo(args: argparse.Namespace) -> int:
     from bridge.config import load_config
     from bridge.demo import SimRig
+    from bridge.display import Display
     from bridge.errors import UserError
     from bridge.session import Progress, Session, demo_stride
 
@@ -179,23 +258,25 @@ def _demo(args: argparse.Namespace) -> int:
     traj = demo_stride(cfg, args.duration, period)
     rrd, can_log = out / "demo.rrd", out / "demo.log"
     tel, log = _open_logs(cfg, rrd, can_log, DEMO_CHANNEL)
-    progress = None if args.no_progress else Progress()
+    display = Display(sys.stderr)   # the session's lines and the progress: never written by the cycle thread
+    progress = None if args.no_progress else Progress(display=display)
     result = None
     rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL)
     try:
         rig.start(rt)
-        _err(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
-             f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm")
+        display.put(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
+                    f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm\n")
         if rig.net.rt_status is not None:
-            _err(f"  simulator thread: {rig.net.rt_status.note}")
+            display.put(f"  simulator thread: {rig.net.rt_status.note}\n")
         sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
-                       telemetry=tel, progress=progress, log=lambda s: _err(f"  {s}"), rt_priority=rt)
+                       telemetry=tel, progress=progress, log=lambda s: display.put(f"  {s}\n"), rt_priority=rt)
         result = sess.run(traj)
     finally:
         if progress is not None:
             progress.done()
+        display.close()
         rig.close()
-        code = _finish(result, tel, log, [rrd, can_log], "cdpr demo summary",
+        code = _finish(result, tel, log, "cdpr demo summary",
                        f"virtual:{DEMO_CHANNEL} in-process (the demo's own bus; the environment does not count)")
     return code
 
@@ -204,6 +285,7 @@ def _run(args: argparse.Namespace) -> int:
     from bridge.buslog import LoggedBus
     from bridge.canbus import open_bus, resolve_bus
     from bridge.config import load_config
+    from bridge.display import Display
     from bridge.errors import UserError
     from bridge.session import Progress, Session, build_trajectory
 
@@ -216,20 +298,27 @@ def _run(args: argparse.Namespace) -> int:
     traj, desc = build_trajectory(args.trajectory, cfg, args.duration if args.trajectory == "stride" else None, period,
                                   dwell_s=args.dwell, speed_mm_s=args.speed, rate_rad_s=args.rate)
     stop_after = args.duration if args.trajectory != "stride" else None
+    _refuse_clashes(args, cfg, rrd, can_log)
     cfg, bus = resolve_bus(cfg, args)
     raw = open_bus(bus)
-    tel, log = _open_logs(cfg, rrd, can_log, bus.channel)
-    progress = None if args.no_progress else Progress()
+    try:
+        tel, log = _open_logs(cfg, rrd, can_log, bus.channel)
+    except BaseException:
+        raw.shutdown()   # e.g. a --can-log that cannot be opened after all: the bus is not left open
+        raise
+    display = Display(sys.stderr)   # the session's lines and the progress: never written by the cycle thread
+    progress = None if args.no_progress else Progress(display=display)
     result = None
     try:
-        _err(f"cdpr run: {desc} on {bus.describe()}, SYNC {period * 1e3:g} ms")
+        display.put(f"cdpr run: {desc} on {bus.describe()}, SYNC {period * 1e3:g} ms\n")
         sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=not bus.virtual,
                        assume_homed=args.assume_homed, telemetry=tel, progress=progress,
-                       log=lambda s: _err(f"  {s}"), rt_priority=rt)
+                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt)
         result = sess.run(traj, stop_after_s=stop_after)
     finally:
         if progress is not None:
             progress.done()
+        display.close()
         raw.shutdown()
-        code = _finish(result, tel, log, [rrd, can_log], "cdpr run summary", bus.describe())
+        code = _finish(result, tel, log, "cdpr run summary", bus.describe())
     return code

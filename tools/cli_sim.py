@@ -22,6 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
     ps.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable)")
+    ps.add_argument("--dynamics", default=None, metavar="SPEC",
+                    help="CSP response of the drives instead of the YAML's drive model: ';'-separated groups "
+                         "[NODES:]KEY=VALUE,... with NODES = N or N-M (default: all) and tau_ms=X or X..Y (0..100, "
+                         "X..Y spread over the group's nodes), delay=0|1|2 (SYNC periods), interp=none|linear, "
+                         "vff=on|off; later groups win, e.g. 'tau_ms=8..25,delay=1;3:interp=none' (docs/drive-model.md)")
     ps.add_argument("--heartbeat-ms", type=int, default=0, help="producer heartbeat after boot (0x1017; default 0)")
     ps.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until signalled)")
     ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
@@ -56,17 +61,22 @@ def _load(path: str | None) -> Any:
     return load_config(path)
 
 
-def _params(cfg: Any, nodes: list[int], heartbeat_ms: int) -> dict:
+def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None) -> dict:
     from bridge.homing import home_positions_mm
     from drivers.sim import drive_params_from_mm
+    from drivers.sim.dynamics import apply_dynamics
 
     ident = cfg.drives.get("expect_identity", {})
     home = dict(zip(cfg.nodes, home_positions_mm(cfg).tolist()))   # the platform powers up at the home pose
+    models = apply_dynamics(dynamics, {n: cfg.carriage(n).drive for n in nodes})
     out = {}
     for node in nodes:
         car = cfg.carriage(node)
+        m = models[node]
         prm = drive_params_from_mm([node], counts_per_mm=car.counts_per_mm, max_speed_mm_s=car.max_speed_mm_s,
-                                   max_accel_mm_s2=car.max_accel_mm_s2, lag_s=car.lag_s,
+                                   max_accel_mm_s2=car.max_accel_mm_s2, lag_s=m.lag_s,
+                                   delay_periods=m.delay_periods, interpolation=m.interpolation,
+                                   velocity_feed_forward=m.velocity_feed_forward,
                                    travel_mm=tuple(car.travel_mm), initial_mm=home.get(node),
                                    vendor_id=int(ident.get("vendor_id", 0x00000CDA)),
                                    product_code=int(ident.get("product_code", 0x00402016)))[node]
@@ -99,6 +109,14 @@ def run_sim(args: argparse.Namespace) -> int:
         if spec.node is not None and spec.node not in nodes:
             raise UserError(f"--fault {text!r}: node {spec.node} is not simulated (--nodes {nodes[0]}-{nodes[-1]})", 2)
         faults.append(spec)
+    dynamics = None
+    if args.dynamics is not None:
+        from drivers.sim.dynamics import DynamicsSpec
+        try:
+            dynamics = DynamicsSpec.parse(args.dynamics)
+            dynamics.check_nodes(nodes)
+        except ValueError as exc:
+            raise UserError(f"--dynamics {args.dynamics!r}: {exc}", 2) from None
     rt = rt_priority_option(args.rt_priority)
     if args.heartbeat_ms < 0 or args.heartbeat_ms > 0xFFFF:
         raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
@@ -118,11 +136,14 @@ def run_sim(args: argparse.Namespace) -> int:
         print(f"[node {node:3d}] {kind}: {text}", file=sys.stderr, flush=True)
 
     try:
-        net = SimNetwork(bus, _params(cfg, nodes, args.heartbeat_ms), on_event=_print_event if args.verbose else None)
+        params = _params(cfg, nodes, args.heartbeat_ms, dynamics)
+        net = SimNetwork(bus, params, on_event=_print_event if args.verbose else None)
         for spec in faults:
             net.schedule(spec)
         print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {choice.describe()}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
+        if dynamics is not None or args.verbose:
+            print(f"cdpr sim: drive model {_models_text(params)}", file=sys.stderr, flush=True)
         t_end = None if args.duration is None else time.monotonic() + args.duration
         with fifo(rt) as st:
             if args.verbose or (rt and not st.granted):
@@ -148,3 +169,15 @@ def _ranges(nodes: list[int]) -> str:
         if n is not None:
             start = prev = n
     return ",".join(out)
+
+
+def _models_text(params: dict) -> str:
+    """The drives' CSP structures, runs of equal ones together: '1-8 τ 20 ms, delay 0, linear, vff off; …'."""
+    runs: list[tuple[list[int], str]] = []
+    for node in sorted(params):
+        text = params[node].model.describe()
+        if runs and runs[-1][1] == text and runs[-1][0][-1] == node - 1:
+            runs[-1][0].append(node)
+        else:
+            runs.append(([node], text))
+    return "; ".join(f"{_ranges(ns)} {t}" for ns, t in runs)

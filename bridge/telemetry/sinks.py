@@ -1,7 +1,9 @@
 """Where a recording goes: an .rrd file (written atomically), a spawned viewer, a gRPC URL.
 
-The .rrd is written to `FILE.part` and renamed to `FILE` on close, so a crash never leaves a
-half-written FILE behind. The CLI flags `--rrd/-o`, `--spawn`, `--connect` map onto `SinkSpec`.
+The .rrd is written to `FILE.part` and renamed to `FILE` on close, only when Rerun's footer check
+says the file is whole (`rrdfile`), so neither a crash nor a failed write (a full disk) ever leaves
+a half-written FILE behind or replaces an earlier FILE with one. The CLI flags `--rrd/-o`,
+`--spawn`, `--connect` map onto `SinkSpec`.
 """
 from __future__ import annotations
 
@@ -14,8 +16,15 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from bridge.errors import UserError
+from bridge.outfiles import check_creatable, remove_stale
+
+from .rrdfile import incomplete_reason
 
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
+#: bound on the wait for the file sink at close: finite, because Rerun 0.41's wait without a bound
+#: never returns once its file writer has failed (a full disk); with one it reports the failure
+FILE_FLUSH_TIMEOUT_S = 60.0
+NETWORK_FLUSH_TIMEOUT_S = 3.0   # a viewer that is gone must not hold up the end of a run
 _URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
@@ -43,14 +52,16 @@ class SinkSpec:
         return None if self.rrd is None else self.rrd.with_name(self.rrd.name + ".part")
 
     def check_rrd_dir(self) -> None:
-        """UserError (one line) if the .rrd's directory does not exist."""
-        if self.rrd is not None and not self.rrd.parent.is_dir():
-            raise UserError(f"--rrd {self.rrd}: directory {self.rrd.parent} does not exist")
+        """UserError (one line, exit 2) unless the .rrd's directory exists and can take a new file."""
+        if self.rrd is not None:
+            check_creatable("--rrd", self.rrd)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SinkSpec:
-        """From the flags `add_sink_arguments` added."""
+        """From the flags `add_sink_arguments` added; `--rrd ''` is refused (one line, exit 2)."""
         rrd = getattr(args, "rrd", None)
+        if rrd is not None and not rrd.strip():
+            raise UserError("--rrd/-o '': expected a file name", 2)
         return cls(rrd=Path(rrd) if rrd else None, spawn=bool(getattr(args, "spawn", False)),
                    connect=getattr(args, "connect", None))
 
@@ -76,42 +87,56 @@ class OpenRecording:
         self.stream.set_log_tick_enabled(False)
         self.stream.set_log_time_enabled(False)
         self._closed = False
-        self.flush_timeout_s = 3.0
-        self.flush_error: str | None = None
+        network = spec.spawn or spec.connect is not None
+        self.flush_timeout_s = NETWORK_FLUSH_TIMEOUT_S if network else FILE_FLUSH_TIMEOUT_S
+        self.flush_error: str | None = None    # the flush did not finish (a viewer gone, a failed file write)
+        self.error: str | None = None          # why FILE was not written (FILE.part kept)
         if not spec.enabled:
             return
         sinks: list[rr.FileSink | rr.GrpcSink] = []
         if spec.rrd is not None:
-            part = spec.part_path
-            assert part is not None
-            spec.check_rrd_dir()
-            sinks.append(rr.FileSink(part))
+            sinks.append(self._file_sink())
         if spec.spawn:
             rr.spawn(connect=False, hide_welcome_screen=True)
             sinks.append(rr.GrpcSink(DEFAULT_GRPC_URL))
         if spec.connect is not None and not (spec.spawn and spec.connect == DEFAULT_GRPC_URL):
             sinks.append(rr.GrpcSink(spec.connect))
-        self.stream.set_sinks(*sinks, default_blueprint=blueprint)
+        try:
+            self.stream.set_sinks(*sinks, default_blueprint=blueprint)
+        except RuntimeError as exc:   # Rerun opens the file here: e.g. a read-only disk
+            raise UserError(f"--rrd {spec.rrd}: cannot write the recording: {exc}") from None
+
+    def _file_sink(self) -> rr.FileSink:
+        """The sink writing FILE.part (a stale FILE.part from an earlier run is removed first)."""
+        part = self.spec.part_path
+        assert part is not None and self.spec.rrd is not None
+        self.spec.check_rrd_dir()
+        try:
+            remove_stale(part)
+        except OSError as exc:   # e.g. FILE.part is a folder
+            raise UserError(f"--rrd {self.spec.rrd}: cannot replace {part}: {exc.strerror or exc}", 2) from None
+        return rr.FileSink(part)
 
     def close(self, finalise: bool = True) -> Path | None:
-        """Flush, finalise the file (footer), rename FILE.part → FILE; returns FILE (or None).
-        `finalise=False` (the run that fed it died) flushes but leaves FILE.part: it is not a whole run."""
+        """Flush, finalise the file (footer), rename FILE.part → FILE if it is whole; returns FILE, or
+        None with `error` saying why (FILE.part kept). `finalise=False` (the run that fed it did not
+        end normally) flushes but leaves FILE.part: it is not a whole run."""
         if self._closed:
-            return self.spec.rrd if finalise else None
+            return self.spec.rrd if finalise and self.error is None else None
         self._closed = True
         if not self.spec.enabled:
             return None
-        # A viewer that is gone must not hang the end of a run: bounded wait for network sinks.
-        network = self.spec.spawn or self.spec.connect is not None
         try:
-            self.stream.flush(timeout_sec=self.flush_timeout_s if network else 1e38)
-        except Exception as exc:  # rerun raises on timeout; the file sink is finalised below anyway
-            self.flush_error = f"telemetry flush to the viewer did not finish: {exc}"
+            self.stream.flush(timeout_sec=self.flush_timeout_s)
+        except Exception as exc:  # rerun raises on a timeout or a failed writer; the file is checked below
+            self.flush_error = f"telemetry flush did not finish: {exc}"
         self.stream.disconnect()
-        if not finalise:
+        if not finalise or self.spec.rrd is None:
             return None
-        if self.spec.rrd is not None:
-            part = self.spec.part_path
-            assert part is not None
-            os.replace(part, self.spec.rrd)
+        part = self.spec.part_path
+        assert part is not None
+        self.error = incomplete_reason(part, self.flush_error)
+        if self.error is not None:
+            return None
+        os.replace(part, self.spec.rrd)
         return self.spec.rrd

@@ -58,7 +58,8 @@ def length_error_scale_mm(cfg: Any, period_s: float | None = None) -> float:
 
 @dataclass(frozen=True)
 class TelemetryStats:
-    """What the writer did: cycles sent, dropped on a full queue, rejected as malformed."""
+    """What the writer did: cycles sent, dropped on a full queue, rejected as malformed; the .rrd
+    written (None if none was) and, when one was asked for and not written, why (`write_error`)."""
 
     cycles_queued: int
     cycles_sent: int
@@ -68,6 +69,7 @@ class TelemetryStats:
     events_sent: int
     first_error: str | None
     rrd: Path | None
+    write_error: str | None = None
 
 
 class LiveQueue:
@@ -233,11 +235,12 @@ class TelemetryWriter(LiveQueue):
         return TelemetryStats(cycles_queued=self._queued, cycles_sent=self.sender.rows_sent,
                               cycles_dropped=self._dropped, cycles_rejected=self._rejected,
                               scenes_sent=self.sender.scenes_sent, events_sent=self.sender.events_sent,
-                              first_error=self._first_error, rrd=self._rrd)
+                              first_error=self._first_error, rrd=self._rrd, write_error=self._rec.error)
 
     def close(self, finalise: bool = True) -> TelemetryStats:
-        """Send what is left, stop the thread, finalise the sinks (rename FILE.part → FILE; with
-        `finalise=False`, because the run feeding it died, FILE.part stays and `rrd` is None)."""
+        """Send what is left, stop the thread, finalise the sinks (rename FILE.part → FILE when the file
+        is whole, else `rrd` is None and `write_error` says why; with `finalise=False`, because the run
+        feeding it did not end normally, FILE.part stays and `rrd` is None)."""
         if not self._closed:
             self._closed = True
             self._stop.set()

@@ -10,6 +10,7 @@ from operator import attrgetter
 from drivers import cia402 as c
 from drivers import protocol as p
 from drivers.cia402 import State
+from drivers.drive_model import DriveModel
 from drivers.sim import objects as ob
 from drivers.sim.motion import Axis, AxisLimits
 from drivers.sim.sdo_server import SdoServer
@@ -39,11 +40,15 @@ _OE_STATUSWORD: dict[int, int] = {}  # extra bits -> encode_statusword(OPERATION
 @dataclass
 class SimDriveParams:
     """Per-drive physics and identity in counts and seconds (no ropes): what the bridge fills
-    from the YAML `carriages:` section via `drive_params_from_mm`."""
+    from the YAML `carriages:` section via `drive_params_from_mm`. The CSP response structure
+    (lag_s, delay_periods, interpolation, velocity_feed_forward) is drivers/drive_model.py's."""
 
     vmax: float  # counts/s
     amax: float  # counts/s²
     lag_s: float = 0.02
+    delay_periods: int = 0              # SYNC periods before a latched target is interpolated
+    interpolation: str = "linear"       # "linear" | "none"
+    velocity_feed_forward: bool = False
     initial_position: int = 0  # counts, raw encoder (physical) frame
     travel: tuple[int, int] | None = None  # counts; limit switches sit just outside it by default
     neg_switch: int | None = None  # physical position of the negative limit switch, counts
@@ -55,17 +60,32 @@ class SimDriveParams:
     heartbeat_ms: int = 0  # 0x1017 after boot (the master normally configures it)
     extra_defaults: dict[tuple[int, int], int] = field(default_factory=dict)  # other OD values after boot
 
+    def __post_init__(self) -> None:
+        self.model  # noqa: B018 - validates the structure (ValueError)
+
+    @property
+    def model(self) -> DriveModel:
+        """The CSP response structure of this drive."""
+        return DriveModel(lag_s=self.lag_s, delay_periods=self.delay_periods, interpolation=self.interpolation,
+                          velocity_feed_forward=self.velocity_feed_forward)
+
+    def with_model(self, model: DriveModel) -> None:
+        """Take the structure of `model` (lag_s, delay_periods, interpolation, velocity_feed_forward)."""
+        self.lag_s, self.delay_periods = model.lag_s, model.delay_periods
+        self.interpolation, self.velocity_feed_forward = model.interpolation, model.velocity_feed_forward
+
 
 def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_speed_mm_s: float,
                          max_accel_mm_s2: float, lag_s: float, travel_mm: tuple[float, float] = (0.0, 400.0),
                          initial_mm: float | None = None, switch_margin_mm: float = 2.0,
                          vendor_id: int = 0x00000CDA, product_code: int = 0x00402016,
+                         delay_periods: int = 0, interpolation: str = "linear", velocity_feed_forward: bool = False,
                          overrides: dict[int, dict[str, object]] | None = None) -> dict[int, SimDriveParams]:
     """Build SimDriveParams for `nodes` from carriage numbers in mm (the YAML's units).
 
     The carriage starts at `initial_mm` (default: mid-travel); limit switches sit `switch_margin_mm`
     outside the travel. `overrides[node]` may replace travel_mm, max_speed_mm_s, max_accel_mm_s2,
-    lag_s, initial_mm or counts_per_mm for one node.
+    lag_s, delay_periods, interpolation, velocity_feed_forward, initial_mm or counts_per_mm for one node.
     """
     out: dict[int, SimDriveParams] = {}
     for node in nodes:
@@ -78,12 +98,15 @@ def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_
         vmax = float(o.pop("max_speed_mm_s", max_speed_mm_s)) * cpm  # type: ignore[arg-type]
         amax = float(o.pop("max_accel_mm_s2", max_accel_mm_s2)) * cpm  # type: ignore[arg-type]
         lag = float(o.pop("lag_s", lag_s))  # type: ignore[arg-type]
+        structure = {"delay_periods": int(o.pop("delay_periods", delay_periods)),  # type: ignore[call-overload]
+                     "interpolation": str(o.pop("interpolation", interpolation)),
+                     "velocity_feed_forward": bool(o.pop("velocity_feed_forward", velocity_feed_forward))}
         if o:
             raise ValueError(f"drive params override for node {node}: unknown keys {sorted(o)}")
         if not lo < hi:
             raise ValueError(f"node {node}: travel_mm {travel} must be [min, max] with min < max")
         out[node] = SimDriveParams(
-            vmax=vmax, amax=amax, lag_s=lag, initial_position=round(init_mm * cpm),
+            vmax=vmax, amax=amax, lag_s=lag, **structure, initial_position=round(init_mm * cpm),
             travel=(round(lo * cpm), round(hi * cpm)),
             neg_switch=round((lo - switch_margin_mm) * cpm), pos_switch=round((hi + switch_margin_mm) * cpm),
             vendor_id=vendor_id, product_code=product_code)
@@ -139,7 +162,9 @@ class SimDrive:
         self.clock = clock
         self.on_event = on_event
         self.on_reroute = on_reroute
-        self.axis = Axis(AxisLimits(params.vmax, params.amax, params.lag_s), params.initial_position)
+        self.axis = Axis(AxisLimits(params.vmax, params.amax, params.lag_s), params.initial_position,
+                         delay_periods=params.delay_periods, linear=params.interpolation == "linear",
+                         vff=params.velocity_feed_forward)
         self.encoder_offset = 0  # position actual = physical + offset (homing, glitches)
         self.stored: dict[tuple[int, int], int | str] | None = None  # 0x1010 "save"
         self.sdo = SdoServer(self)
@@ -149,6 +174,11 @@ class SimDrive:
         self.sdo_delay_s = 0.0
         self.powered = True
         self._boot_defaults()
+
+    def set_model(self, model: DriveModel) -> None:
+        """Change the CSP response structure now (the queue of pending targets starts afresh)."""
+        self.params.with_model(model)
+        self.axis.set_structure(model.lag_s, model.delay_periods, model.linear, model.velocity_feed_forward)
 
     # --- boot and reset ------------------------------------------------------------------------
     def _boot_defaults(self, comm_only: bool = False) -> None:

@@ -8,6 +8,7 @@ from collections.abc import Iterable, Mapping
 import can
 
 from drivers import protocol as p
+from drivers.sim.dynamics import DynamicsSpec
 from drivers.sim.network import SimNetwork, SteppedClock
 from drivers.sim.slave import SimDriveParams, drive_params_from_mm
 
@@ -17,12 +18,19 @@ _channel_ids = itertools.count()
 COUNTS_PER_MM = 131072 / 10.0
 
 
-def default_params(nodes: Iterable[int] = range(1, 17), **kw: object) -> dict[int, SimDriveParams]:
-    """Drive params of the skatebot carriages (lead 10 mm, 131072 counts/rev, 250 mm/s, 5000 mm/s², τ 20 ms)."""
+def default_params(nodes: Iterable[int] = range(1, 17), *, dynamics: str | None = None,
+                   **kw: object) -> dict[int, SimDriveParams]:
+    """Drive params of the skatebot carriages (lead 10 mm, 131072 counts/rev, 250 mm/s, 5000 mm/s², τ 20 ms,
+    delay 0, linear, no feed-forward); `dynamics` a `cdpr sim --dynamics` SPEC (drivers/sim/dynamics.py)."""
     args: dict[str, object] = dict(counts_per_mm=COUNTS_PER_MM, max_speed_mm_s=250.0, max_accel_mm_s2=5000.0,
                                    lag_s=0.02)
     args.update(kw)
-    return drive_params_from_mm(list(nodes), **args)  # type: ignore[arg-type]
+    params = drive_params_from_mm(list(nodes), **args)  # type: ignore[arg-type]
+    if dynamics is not None:
+        models = DynamicsSpec.parse(dynamics).apply({n: prm.model for n, prm in params.items()})
+        for n, prm in params.items():
+            prm.with_model(models[n])
+    return params
 
 
 class Rig:

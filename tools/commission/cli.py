@@ -37,6 +37,24 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
         _extra_args(name, p)
         p.set_defaults(func=_command(name))
+    p = cs.add_parser("bus-restart", help=BUS_RESTART_HELP, description=BUS_RESTART_HELP)
+    p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
+    add_bus_arguments(p)
+    p.set_defaults(func=_bus_restart)
+
+
+BUS_RESTART_HELP = ("restart the CAN controller after bus-off (socketcan: ip link … restart, needs CAP_NET_ADMIN); "
+                    "nothing restarts by itself")
+
+
+def _bus_restart(args: argparse.Namespace) -> int:
+    """`cdpr commission bus-restart`: the explicit restart after bus-off."""
+    from bridge.canbus import choose_bus, restart_link
+    from bridge.config import load_config
+
+    cfg = load_config(args.config)
+    print(restart_link(choose_bus(cfg, args.interface, args.channel, args.bitrate)))
+    return 0
 
 
 def _extra_args(name: str, p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,216 @@
+"""Nothing the SYNC thread does waits for a stream: progress and the session's lines go through a
+bounded queue to a display thread (bridge/display.py). A stderr nobody reads, a stopped terminal or a
+write() that never returns cost the cycle nothing: the run completes (`result ok`, drives disabled,
+the summary printed) and the end of the run waits for such a stream about a second at most."""
+from __future__ import annotations
+
+import fcntl
+import io
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.config import load_config
+from bridge.session import Progress, Session, demo_stride, format_summary
+
+ROOT = Path(__file__).resolve().parents[1]
+T = 0.01
+
+
+class BlockedStream:
+    """A text stream whose write() waits until `release` is set (a stopped terminal, as a test double)."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.calls = 0
+        self.text: list[str] = []
+
+    def write(self, s: str) -> int:
+        self.calls += 1
+        self.release.wait()
+        self.text.append(s)
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return False
+
+
+def _full_pipe() -> tuple[int, int]:
+    """(read end, write end) of a pipe nobody reads, filled to the brim; the write end blocks again."""
+    r, w = os.pipe()
+    flags = fcntl.fcntl(w, fcntl.F_GETFL)
+    fcntl.fcntl(w, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+    for size in (4096, 1):
+        try:
+            while True:
+                os.write(w, b"x" * size)
+        except BlockingIOError:
+            pass
+    fcntl.fcntl(w, fcntl.F_SETFL, flags)
+    return r, w
+
+
+def _within(fn, timeout_s: float):
+    """fn() on a helper thread; (finished in time, its value)."""
+    box: dict[str, object] = {}
+    th = threading.Thread(target=lambda: box.setdefault("v", fn()), daemon=True)
+    th.start()
+    th.join(timeout_s)
+    return not th.is_alive(), box.get("v")
+
+
+# ------------------------------------------------------------------------------- the display queue
+
+def test_put_never_waits_and_a_full_queue_drops_and_counts() -> None:
+    from bridge.display import Display
+
+    stream = BlockedStream()
+    d = Display(stream, queue_size=4)
+    assert d.put("first\n")
+    deadline = time.monotonic() + 5
+    while stream.calls == 0 and time.monotonic() < deadline:   # the display thread now waits in write()
+        time.sleep(0.001)
+    t0 = time.monotonic()
+    ok = [d.put(f"line {i}\n") for i in range(10)]
+    assert time.monotonic() - t0 < 0.05
+    assert ok == [True] * 4 + [False] * 6 and d.dropped == 6
+    t0 = time.monotonic()
+    assert d.close(timeout_s=0.3) is False           # bounded: gives up on the blocked stream
+    assert time.monotonic() - t0 < 0.8
+    assert d.lost == 5                               # the text in write() and the 4 queued
+    assert not d.put("after close\n") and d.dropped == 7
+    stream.release.set()
+
+
+def test_the_display_thread_writes_everything_in_order() -> None:
+    from bridge.display import Display
+
+    out = io.StringIO()
+    d = Display(out)
+    lines = [f"line {i}\n" for i in range(40)]
+    for line in lines:
+        assert d.put(line)
+    assert d.close() is True
+    assert out.getvalue() == "".join(lines) and d.written == 40 and d.dropped == d.lost == 0
+
+
+def test_a_full_pipe_costs_the_display_thread_at_most_its_write_timeout() -> None:
+    from bridge.display import Display, write_within
+
+    r, w = _full_pipe()
+    f = os.fdopen(w, "w")
+    try:
+        t0 = time.monotonic()
+        assert write_within(f, "x\n", 0.2) is False
+        assert 0.15 < time.monotonic() - t0 < 0.6
+        d = Display(f, write_timeout_s=0.05)
+        for i in range(5):
+            assert d.put(f"line {i}\n")
+        t0 = time.monotonic()
+        d.close(timeout_s=1.0)
+        assert time.monotonic() - t0 < 1.3 and d.lost == 5 and d.written == 0
+        os.read(r, 65536)                            # someone reads again: writes go through
+        assert write_within(f, "y\n", 0.2) is True
+    finally:
+        f.close()
+        os.close(r)
+
+
+def test_progress_on_a_blocked_stream_never_holds_the_caller() -> None:
+    stream = BlockedStream()
+    progress = Progress(stream, every_s=0.0, tty=False)
+
+    def cycles() -> float:
+        t0 = time.monotonic()
+        for k in range(500):
+            progress(k, k * T, 5.0, k * T)
+        return time.monotonic() - t0
+    try:
+        done, spent = _within(cycles, 10.0)
+        assert done, "Progress waited for the stream on the caller's (the cycle's) thread"
+        assert spent < 0.5
+        finished, _ = _within(progress.done, 3.0)
+        assert finished
+        assert progress.display.dropped > 400     # the queue took a few, the rest were counted
+    finally:
+        stream.release.set()
+
+
+# -------------------------------------------------------------------------------- a whole session
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(None)
+
+
+def test_a_session_with_a_blocked_stderr_completes(cfg) -> None:
+    """Lockstep rig, progress every cycle into a write() that never returns: the same run as without."""
+    from bridge.demo import SimRig
+
+    traj = demo_stride(cfg, 3.0, T)
+    stream = BlockedStream()
+    progress = Progress(stream, every_s=0.0, tty=False)
+    rig = SimRig(cfg)
+    try:
+        rig.start()
+        sess = Session(cfg, rig.bus, period_s=T, clock=rig.clock, home_offsets=rig.home_offsets,
+                       progress=progress, handle_signals=False)
+        finished, result = _within(lambda: sess.run(traj), 120.0)
+        if not finished:
+            stream.release.set()
+            pytest.fail("the session waited for a blocked progress stream")
+        t0 = time.monotonic()
+        progress.done()
+        assert time.monotonic() - t0 < 1.5
+    finally:
+        stream.release.set()
+        rig.close()
+    assert result.exit_code == 0 and result.reason is None
+    assert result.stats.missed_cycles == 0 and result.stats.cycles > 400
+    assert re.search(r"result\s+ok", format_summary(result.summary, result.reason))
+    for d in rig.net.drives.values():
+        assert d.state.value == "switch on disabled"
+    assert progress.display.dropped > 0
+
+
+def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
+    """`cdpr demo` with stderr a full pipe that is never read: it ends, `result ok`, drives disabled."""
+    from bridge.canlog import load_log
+
+    r, w = _full_pipe()
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--duration", "3", "--out",
+                                 str(tmp_path)], stdout=subprocess.PIPE, stderr=w, cwd=ROOT)
+        os.close(w)
+        try:
+            out, _ = proc.communicate(timeout=150)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            pytest.fail("cdpr demo did not end with a stderr nobody reads")
+    finally:
+        os.close(r)
+    text = out.decode()
+    assert proc.returncode == 0, text
+    assert re.search(r"result\s+ok", text), text
+    missed = int(re.search(r"missed cycles\s+(\d+)", text).group(1))
+    cycles = int(re.search(r"cycles\s+(\d+)", text).group(1))
+    assert cycles > 400 and missed <= 10, text           # a normal 3 s demo here: 0-1 missed
+    records, _ = load_log(tmp_path / "demo.log")
+    last_sw = {rec.arbitration_id - 0x180: int.from_bytes(rec.data[:2], "little") for rec in records
+               if 0x181 <= rec.arbitration_id <= 0x190 and len(rec.data) >= 2}
+    assert sorted(last_sw) == list(range(1, 17))
+    assert all(sw & 0x4F == 0x40 for sw in last_sw.values()), {n: hex(v) for n, v in last_sw.items()}
+    preop = max(i for i, rec in enumerate(records) if rec.arbitration_id == 0 and rec.data == b"\x80\x00")
+    acks = {rec.arbitration_id - 0x580 for rec in records[preop:]
+            if 0x581 <= rec.arbitration_id <= 0x590 and rec.data[:4] == b"\x60\x16\x10\x01"}
+    assert acks == set(range(1, 17))                     # then 0x1016:1 cleared on every drive
