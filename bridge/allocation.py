@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bridge.errors import UserError
+from bridge.errors import UserError, num
 
 if TYPE_CHECKING:
     from bridge.config import Config
@@ -131,8 +131,8 @@ class Allocator:
         if not np.isfinite(req):
             msg = f"{where}rope {i + 1}: target length is {req}, not a number"
         else:
-            msg = (f"{where}rope {i + 1}: required length {req:.3f} mm is outside the feasible range "
-                   f"[{rng[0]:.3f}, {rng[1]:.3f}] mm of carriages {nodes[0]} and {nodes[1]}")
+            msg = (f"{where}rope {i + 1}: required length {num(req, 3)} mm is outside the feasible range "
+                   f"[{num(rng[0], 3)}, {num(rng[1], 3)}] mm of carriages {nodes[0]} and {nodes[1]}")
         raise AllocationError(msg, rope=i + 1, required_mm=req, feasible_mm=(float(rng[0]), float(rng[1])),
                               sample=None if single else k)
 
@@ -165,7 +165,7 @@ class Allocator:
             elif not (INT32_MIN <= x[idx] <= INT32_MAX):
                 why = f"{val:.6g} mm = {x[idx]:.6g} counts does not fit a 32-bit target"
             else:
-                why = f"{val:.6f} mm is outside travel [{self.lo[col]:g}, {self.hi[col]:g}] mm"
+                why = f"{num(val, 6)} mm is outside travel [{num(self.lo[col])}, {num(self.hi[col])}] mm"
             raise ScalingError(f"node {node}: target {why}", node=node, value=val)
         return np.rint(x).astype(np.int64)
 

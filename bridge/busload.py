@@ -1,7 +1,9 @@
 """CAN bus budget of one SYNC cycle (DESIGN §7): bits per cycle from the PDO maps, load at the bitrate.
 
 Standard 11-bit frames take 47 + 8·n bits (n data bytes), plus up to ⌊(34 + 8·n − 1)/4⌋ stuff bits in
-the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus.
+the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus, naming where
+the SYNC period and the bitrate came from; on python-can `virtual` (no wire) only reported, with a
+one-line warning above 100 % (benchmarks run there on purpose).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ if TYPE_CHECKING:
     from bridge.config import Config
 
 MAX_LOAD_REAL_BUS = 0.80          # worst-case fraction refused above on a real bus
+WARN_LOAD_VIRTUAL = 1.0           # worst-case fraction a virtual bus warns above (a real one would refuse)
 HEARTBEAT_BYTES = 1               # NMT state byte
 SYNC_BYTES = 0                    # SYNC without counter
 
@@ -119,16 +122,24 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None) -> BusLoad:
     )
 
 
-def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None = None) -> BusLoad:
-    """`bus_load`, refused with UserError on a real bus above 80 % worst case, or when the busiest
-    cycle (every TPDO due) does not fit in one SYNC period; on a virtual bus it is only reported."""
+def load_warning(load: BusLoad, period_from: str = "--sync-ms", bitrate_from: str = "bus.bitrate") -> str | None:
+    """The one-line warning of a virtual bus whose worst-case load is above 100 % (None otherwise):
+    it goes on, but a real bus would refuse the same traffic."""
+    if not load.virtual or load.fraction_worst <= WARN_LOAD_VIRTUAL:
+        return None
+    return (f"warning: bus load {100 * load.fraction_worst:.0f} % (worst case; {100 * load.fraction:.0f} % nominal) "
+            f"at a {load.sync_period_s * 1e3:g} ms SYNC ({period_from}) and {load.bitrate} bit/s ({bitrate_from}) "
+            f"is above 100 %: a real bus would refuse it; going on, the bus is virtual")
+
+
+def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None = None,
+                   period_from: str = "--sync-ms", bitrate_from: str = "bus.bitrate") -> BusLoad:
+    """`bus_load`, refused with UserError (exit 2) on a real bus above 80 % worst case, or when the
+    busiest cycle (every TPDO due) does not fit in one SYNC period; on a virtual bus it is only
+    reported (`load_warning`). `period_from`, `bitrate_from`: where the two came from, for the message."""
     load = replace(bus_load(cfg, sync_period_s=sync_period_s), virtual=not real_bus)
     if not real_bus:
         return load
-    # shortest SYNC period that keeps the worst case within the limit (the heartbeats scale with it too)
-    hb_rate = load.heartbeat_bits_worst / load.sync_period_s
-    min_for_load = load.cycle_bits_worst / (MAX_LOAD_REAL_BUS * load.bitrate - hb_rate)
-    min_period = max(min_for_load, load.peak_cycle_time_worst_s)
     if load.fraction_worst > MAX_LOAD_REAL_BUS or load.peak_cycle_time_worst_s > load.sync_period_s:
         why = (f"bus load {100 * load.fraction_worst:.0f} % (worst case; {100 * load.fraction:.0f} % nominal) "
                f"is above the {100 * MAX_LOAD_REAL_BUS:.0f} % limit"
@@ -136,7 +147,19 @@ def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None =
                f"the busiest cycle (all TPDOs due) needs {load.peak_cycle_time_worst_s * 1e3:.2f} ms of bus time "
                f"(worst case), more than the period")
         raise UserError(
-            f"{why} at a {load.sync_period_s * 1e3:g} ms SYNC for {load.nodes} drives at "
-            f"{load.bitrate / 1e6:g} Mbit/s: use a SYNC period of at least "
-            f"{math.ceil(min_period * 1e4) / 10:g} ms (--sync-ms) or split the drives over more buses", 2)
+            f"{why} at a {load.sync_period_s * 1e3:g} ms SYNC ({period_from}) for {load.nodes} drives at "
+            f"{load.bitrate / 1e6:g} Mbit/s ({bitrate_from}): {_remedy(load)}", 2)
     return load
+
+
+def _remedy(load: BusLoad) -> str:
+    """What would fit: the shortest SYNC period that keeps the worst case within the limit (the heartbeats
+    do not scale with it), or a higher bitrate where the heartbeats alone are past the limit."""
+    hb_rate = load.heartbeat_bits_worst / load.sync_period_s
+    room = MAX_LOAD_REAL_BUS * load.bitrate - hb_rate
+    if room <= 0:
+        return (f"the heartbeats alone need {100 * hb_rate / load.bitrate:.0f} % of it: use a higher bitrate "
+                f"or split the drives over more buses")
+    min_period = max(load.cycle_bits_worst / room, load.peak_cycle_time_worst_s)
+    return (f"use a SYNC period of at least {math.ceil(min_period * 1e4) / 10:g} ms (--sync-ms), a higher bitrate "
+            f"or split the drives over more buses")

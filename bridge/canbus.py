@@ -21,7 +21,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
-from bridge.errors import UserError
+from bridge.errors import UserError, num
+from bridge.errors import text as echo
 
 ENV_VARS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
 FLAGS = {"interface": "--interface", "channel": "--channel", "bitrate": "--bitrate"}
@@ -67,10 +68,10 @@ def _bitrate(text: Any, where: str) -> int:
     try:
         value = int(str(text).strip())
     except ValueError:
-        raise UserError(f"{where} {text!r}: expected a bitrate in bit/s, e.g. 500000", 2) from None
+        raise UserError(f"{where} {echo(text)}: expected a bitrate in bit/s, e.g. 500000", 2) from None
     lo, hi = BITRATE_RANGE
     if not lo <= value <= hi:
-        raise UserError(f"{where} {value}: expected a bitrate from {lo} to {hi} bit/s", 2)
+        raise UserError(f"{where} {num(value)}: expected a bitrate from {lo} to {hi} bit/s", 2)
     return value
 
 

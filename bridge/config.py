@@ -1,25 +1,40 @@
 """Load and validate one robot YAML (DESIGN §4) once, and hand each layer its part.
 
 Every problem raises `ConfigError` with one line: `FILE: key.path[i]: problem (line N)`.
-List indices in key paths are 0-based (`frame_anchors[3]` is the 4th anchor).
+List indices in key paths are 0-based (`frame_anchors[3]` is the 4th anchor). The document is bounded
+before it is built (`MAX_FILE_BYTES`, `MAX_YAML_NODES` with aliases expanded, `MAX_YAML_DEPTH`,
+`MAX_SCALAR_CHARS`); values that drives store in 32 bits are ranged so that what is written fits;
+the home pose must lie in the workspace and be reachable; safety keys must lie in their plausible
+ranges (bridge/safety_ranges.py) unless the top-level `overrides_safety` lists them. Every key:
+docs/config.md.
 """
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import hashlib
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
-from bridge.errors import ConfigError
+from bridge.errors import ConfigError, num, text
+from bridge.safety_ranges import check_safety, parse_overrides
 from drivers.drive_model import DELAY_PERIODS_RANGE, INTERPOLATIONS, LAG_S_RANGE, DriveModel
 
 N_ROPES = 8
 NODE_ID_RANGE = (1, 127)          # CANopen node ids
+INT32 = (-(2**31), 2**31 - 1)     # drive positions, targets, soft limits, home offset (0x607A/D, 0x607C)
+U32_MAX = 0xFFFFFFFF              # following-error window 0x6065
+# the size of a robot YAML, bounded before it is built (a shipped one: 6 kB, ~350 nodes, 6 levels)
+MAX_FILE_BYTES = 1 << 20
+MAX_YAML_NODES = 20_000           # scalars, lists and mappings, every alias counted as what it repeats
+MAX_YAML_DEPTH = 20
+MAX_SCALAR_CHARS = 1000
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
 
@@ -77,6 +92,9 @@ class Config:
     drives: dict[str, Any]
     fk: dict[str, Any]
     carriage_list: tuple[Carriage, ...] = field(default=())
+    overrides_safety: tuple[str, ...] = ()        # safety keys allowed outside their range (bridge/safety_ranges.py)
+    overrides_safety_notes: tuple[str, ...] = ()  # each as `key = value (outside range …)`, for the run summary
+    identification: dict[str, Any] = field(default_factory=dict)  # what `cdpr commission identify` measured
 
     @property
     def nodes(self) -> list[int]:
@@ -101,7 +119,7 @@ class Config:
         """The validated YAML sections as one plain dict (defaults filled in)."""
         keys = ("name", "geometry", "workspace", "tension", "loads", "clearance_mm", "ropes",
                 "carriages", "bus", "drives", "fk")
-        return {k: getattr(self, k) for k in keys}
+        return {**{k: getattr(self, k) for k in keys}, "overrides_safety": list(self.overrides_safety)}
 
 
 # --------------------------------------------------------------------------- paths
@@ -160,6 +178,56 @@ def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: b
 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+class _TooBig(Exception):
+    """A document past one of the size bounds, at its 1-based `line`."""
+
+    def __init__(self, problem: str, line: int) -> None:
+        super().__init__(problem, line)
+        self.problem, self.line = problem, line
+
+
+class _BoundedLoader(_UniqueKeyLoader):
+    """The config loader, bounded while it composes: nesting depth, node count with every alias
+    counted as the nodes it repeats (a billion-laughs file stops at the limit, not after minutes),
+    scalar length, and no alias inside its own anchor (a recursive document)."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+        self._expanded: dict[int, int] = {}   # id of each finished node → nodes in it, aliases expanded
+
+    def _count(self, n: int, mark: Any) -> None:
+        self._nodes += n
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooBig(f"document too large: more than {MAX_YAML_NODES} YAML nodes (aliases expanded)",
+                          mark.line + 1)
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            node = super().compose_node(parent, index)
+            if id(node) not in self._expanded:   # its anchor is still open: the alias is inside it
+                raise _TooBig(f"alias *{event.anchor} inside its own anchor (a recursive document)",
+                              event.start_mark.line + 1)
+            self._count(self._expanded[id(node)], event.start_mark)
+            return node
+        if self._depth >= MAX_YAML_DEPTH:
+            raise _TooBig(f"nested deeper than {MAX_YAML_DEPTH} levels", event.start_mark.line + 1)
+        if isinstance(event, yaml.ScalarEvent) and len(event.value) > MAX_SCALAR_CHARS:
+            raise _TooBig(f"a value of {len(event.value)} characters, more than {MAX_SCALAR_CHARS}",
+                          event.start_mark.line + 1)
+        self._count(1, event.start_mark)
+        start = self._nodes
+        self._depth += 1
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        self._expanded[id(node)] = 1 + self._nodes - start
+        return node
 
 
 class _DuplicateKey(Exception):
@@ -305,7 +373,8 @@ def _join(path: str, key: Any) -> str:
 
 
 def _fmt(x: float) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
+    """A number in a message, bounded in width (bridge.errors.num)."""
+    return num(x)
 
 
 def _kind(value: Any) -> str:
@@ -319,7 +388,9 @@ def _kind(value: Any) -> str:
         return "a mapping"
     if isinstance(value, (list, tuple)):
         return f"a list of {len(value)}"
-    return f"{type(value).__name__} {value!r}"
+    if isinstance(value, (int, float)):
+        return f"{type(value).__name__} {num(value)}"
+    return f"{type(value).__name__} {text(value)}"
 
 
 def _looks_numeric(s: str) -> bool:
@@ -525,11 +596,44 @@ def _bus(v: _V, b: Any) -> dict:
     }
 
 
-def _drives(v: _V, d: Any) -> dict:
+#: keys of one `drives.nodes.N` entry (→ required): what differs per drive
+_DRIVE_NODE_KEYS: dict[str, bool] = {"eds": False}
+
+
+def _eds_path(v: _V, value: Any, path: str, base: Path) -> str:
+    """An EDS/DCF path of the YAML, relative to the YAML's folder, as an absolute path that exists."""
+    f = (base / v.string(value, path)).expanduser()
+    if not f.is_file():
+        raise v.fail(path, f"EDS file not found: {f}")
+    return str(f.resolve())
+
+
+def _drive_files(v: _V, d: dict, base: Path, nodes: Iterable[int]) -> dict:
+    """`drives.eds` (every drive's EDS) and `drives.nodes: {N: {eds: FILE}}` (per node), validated."""
+    out: dict[str, Any] = {}
+    if "eds" in d:
+        out["eds"] = _eds_path(v, d["eds"], "drives.eds", base)
+    if "nodes" in d:
+        known = set(nodes)
+        per: dict[int, dict] = {}
+        if not isinstance(d["nodes"], dict):
+            raise v.fail("drives.nodes", f"expected a mapping node id → settings, got {_kind(d['nodes'])}")
+        for n, entry in d["nodes"].items():
+            key = _join("drives.nodes", n)
+            if isinstance(n, bool) or not isinstance(n, int) or n not in known:
+                raise v.fail(key, f"not a drive node of carriages.rope_of_node ({sorted(known)[0]}-{sorted(known)[-1]})")
+            e = v.mapping(entry, key, _DRIVE_NODE_KEYS)
+            per[n] = {"eds": _eds_path(v, e["eds"], f"{key}.eds", base)} if "eds" in e else {}
+        out["nodes"] = per
+    return out
+
+
+def _drives(v: _V, d: Any, base: Path = Path("."), nodes: Iterable[int] = ()) -> dict:
     p = "drives"
     v.mapping(d, p, {"expect_identity": True, "heartbeat_ms": True, "timeouts_ms": True, "homing": True,
                      "following_error_window_counts": True, "following_error_timeout_ms": False,
-                     "quick_stop_option": False, "sdo_retries": False, "master_consumer_ms": False})
+                     "quick_stop_option": False, "sdo_retries": False, "master_consumer_ms": False,
+                     "eds": False, "nodes": False})
     u32 = {"lo": 0, "hi": 0xFFFFFFFF}
     ident_keys = ("vendor_id", "product_code", "revision_number", "serial_number")
     ei = v.mapping(d["expect_identity"], f"{p}.expect_identity",
@@ -558,6 +662,7 @@ def _drives(v: _V, d: Any) -> dict:
         **({"sdo_retries": v.integer(d["sdo_retries"], f"{p}.sdo_retries", lo=0, hi=10)} if "sdo_retries" in d else {}),
         **({"master_consumer_ms": v.integer(d["master_consumer_ms"], f"{p}.master_consumer_ms", lo=1, hi=65535)}
            if "master_consumer_ms" in d else {}),
+        **_drive_files(v, d, base, nodes),
     }
 
 
@@ -573,7 +678,126 @@ def _fk(v: _V, f: Any) -> dict:
 
 _TOP: dict[str, bool] = {"name": False, "geometry": True, "workspace": True, "tension": True, "loads": True,
                          "clearance_mm": True, "ropes": True, "carriages": True, "bus": True,
-                         "drives": True, "fk": False}
+                         "drives": True, "fk": False, "overrides_safety": False, "identification": False}
+
+
+def _identification(v: _V, s: Any, nodes: Mapping[int, int]) -> dict:
+    """The optional record `cdpr commission identify` writes: the SYNC period it measured at and, per
+    identified node, the drive's serial number (0x1018:4) and the fit's rms and worst-at-speed errors."""
+    p = "identification"
+    if s is None:
+        return {}
+    v.mapping(s, p, {"sync_period_ms": True, "serial_numbers": False, "fit_rms_mm": False,
+                     "worst_at_speed_mm": False})
+    out: dict[str, Any] = {"sync_period_ms": v.number(s["sync_period_ms"], f"{p}.sync_period_ms", lo=0.0,
+                                                      lo_open=True, hi=1000.0)}
+    for key, hi in (("serial_numbers", None), ("fit_rms_mm", 1.0), ("worst_at_speed_mm", 10.0)):
+        per = s.get(key) or {}
+        if not isinstance(per, dict):
+            raise v.fail(f"{p}.{key}", f"expected a mapping node → value, got {_kind(per)}")
+        got: dict[int, Any] = {}
+        for k, x in per.items():
+            kp = f"{p}.{key}.{k}"
+            node = _node_key(v, k, kp)
+            if node not in nodes:
+                raise v.fail(kp, f"node {node} is not in carriages.rope_of_node")
+            got[node] = (v.integer(x, kp, lo=0, hi=U32_MAX) if hi is None else v.number(x, kp, lo=0.0, hi=hi))
+        out[key] = dict(sorted(got.items()))
+    return out
+
+
+# --------------------------------------------------------------------------- across sections
+
+def _carriage_key(c: dict, node: int, keys: tuple[str, ...], default: str) -> str:
+    """The key path that sets a carriage's value: the first of `keys` its override gives, else
+    `carriages.defaults.<default>`."""
+    ov = c["overrides"].get(node, {})
+    for k in keys:
+        if k in ov:
+            return f"carriages.overrides.{node}.{k}"
+    return f"carriages.defaults.{default}"
+
+
+def _check_counts(v: _V, c: dict, cl: tuple[Carriage, ...]) -> None:
+    """Each carriage's travel in counts must fit int32 (targets, positions, soft limits 0x607D). The key
+    named is the one the carriage's override sets, else counts_per_rev if it is past a 24-bit encoder's
+    16777216, else lead_mm; the message gives the range that key must lie in."""
+    for car in cl:
+        lo, hi = car.travel_mm
+        if INT32[0] <= lo * car.counts_per_mm and hi * car.counts_per_mm <= INT32[1]:
+            continue
+        # the largest counts/mm that keeps both ends of the travel within int32
+        cpm_max = min(INT32[1] / hi if hi > 0 else math.inf, INT32[0] / lo if lo < 0 else math.inf)
+        travel = f"travel [{_fmt(lo)}, {_fmt(hi)}] mm"
+        blame = "counts_per_rev" if car.counts_per_rev > 2**24 else "lead_mm"
+        key = _carriage_key(c, car.node, ("counts_per_rev", "lead_mm", "travel_mm"), blame)
+        if key.endswith("counts_per_rev"):
+            raise v.fail(key, f"must be <= {math.floor(cpm_max * car.lead_mm)} so that {travel} at lead_mm "
+                              f"{_fmt(car.lead_mm)} fits int32 counts, got {_fmt(car.counts_per_rev)}")
+        if key.endswith("lead_mm"):
+            raise v.fail(key, f"must be >= {_fmt(car.counts_per_rev / cpm_max)} so that {travel} at counts_per_rev "
+                              f"{car.counts_per_rev} fits int32 counts, got {_fmt(car.lead_mm)}")
+        raise v.fail(key, f"must lie within [{_fmt(INT32[0] / car.counts_per_mm)}, {_fmt(INT32[1] / car.counts_per_mm)}] "
+                          f"mm so that it fits int32 counts at {_fmt(car.counts_per_mm)} counts/mm, got "
+                          f"[{_fmt(lo)}, {_fmt(hi)}]")
+
+
+def _check_window(v: _V, drives: dict, cl: tuple[Carriage, ...]) -> None:
+    """Each drive's 0x6065 (u32) gets the YAML window plus the lag allowance v_max·lag_s in counts
+    (bridge/session.py master_settings): the sum must fit."""
+    lag = math.ceil(max(car.max_speed_mm_s * car.lag_s * car.counts_per_mm for car in cl))
+    key = "drives.following_error_window_counts"
+    window = drives["following_error_window_counts"]
+    if window + lag <= U32_MAX:
+        return
+    if lag >= U32_MAX:
+        raise v.fail(key, f"the lag allowance v_max·lag_s alone is {_fmt(lag)} counts, more than the drives' "
+                          f"u32 0x6065 holds: lower carriages max_speed_mm_s or lag_s")
+    raise v.fail(key, f"must be <= {U32_MAX - lag} (the drives' u32 0x6065 gets it plus the lag allowance "
+                      f"v_max·lag_s = {lag} counts), got {_fmt(window)}")
+
+
+_POSE_KEYS = (("x", "x_mm"), ("y", "y_mm"), ("z", "z_mm"), ("alpha", "angle_rad"), ("beta", "angle_rad"),
+              ("gamma", "angle_rad"))
+
+
+def _check_home(v: _V, cfg: Config) -> None:
+    """The home pose lies in the workspace; each rope reaches it within its carriages' travel (else
+    `ropes.l0_mm[i]`, with the range it must lie in); `drives.homing.offset_mm` keeps every carriage's
+    home position in its travel (so the home offsets 0x607C fit int32 as the travel does)."""
+    from bridge.allocation import Allocator
+    from kinematics.geometry import Geometry
+    from kinematics.inverse import inverse_kinematics
+
+    q = cfg.carriages["home_pose"]
+    ws = cfg.workspace
+    for j, (name, key) in enumerate(_POSE_KEYS):
+        lo, hi = (ws[key][0], ws[key][1]) if j < 3 else (-ws[key], ws[key])
+        if not lo - 1e-9 <= q[j] <= hi + 1e-9:
+            unit = "mm" if j < 3 else "rad"
+            raise v.fail(f"carriages.home_pose[{j}]", f"{name} must lie in the workspace [{_fmt(lo)}, {_fmt(hi)}] "
+                                                      f"{unit} (workspace.{key}), got {_fmt(q[j])}")
+    try:
+        geom = Geometry.from_dict(cfg.geometry)
+    except ValueError as exc:
+        raise v.fail("geometry", str(exc)) from None
+    alloc = Allocator.from_config(cfg)
+    length = inverse_kinematics(geom, np.asarray(q, dtype=float))
+    feas = alloc.feasible_lengths_mm()
+    l0 = np.asarray(cfg.ropes["l0_mm"])
+    for i in range(N_ROPES):
+        if not feas[i, 0] - 1e-9 <= length[i] <= feas[i, 1] + 1e-9:
+            a, b = cfg.nodes_of_rope(i + 1)
+            lo, hi = length[i] + l0[i] - feas[i, 1], length[i] + l0[i] - feas[i, 0]
+            raise v.fail(f"ropes.l0_mm[{i}]", f"must lie in [{num(lo, 1)}, {num(hi, 1)}] mm for rope {i + 1} to reach "
+                                              f"carriages.home_pose ({num(length[i], 1)} mm there) within the travel "
+                                              f"of carriages {a} and {b}, got {_fmt(l0[i])}")
+    s = alloc.allocate(length)
+    off = float(cfg.drives["homing"]["offset_mm"])
+    lo, hi = float(np.max(alloc.lo - s)), float(np.min(alloc.hi - s))
+    if not lo - 1e-9 <= off <= hi + 1e-9:
+        raise v.fail("drives.homing.offset_mm", f"must lie in [{num(lo, 3)}, {num(hi, 3)}] mm so that every carriage's "
+                                                f"home position (at carriages.home_pose) stays in its travel, got {_fmt(off)}")
 
 
 def _carriage_views(c: dict) -> tuple[Carriage, ...]:
@@ -589,25 +813,41 @@ def _carriage_views(c: dict) -> tuple[Carriage, ...]:
     return tuple(out)
 
 
-def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = None) -> Config:
-    """Validate YAML text (as `load_config` does for a file); `file` names it in messages."""
-    raw = text.encode() if isinstance(text, str) else text
+def _read_yaml(src: str, file: str) -> tuple[dict[str, int], Any]:
+    """(key path → line, document) of YAML text, composed once by the bounded loader; ConfigError
+    (one line) for invalid YAML, a duplicate key or a document past the size bounds."""
+    loader = _BoundedLoader(src)
     try:
-        src = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{file}: not UTF-8 text (byte {exc.start})") from None
-    try:
-        lines = _line_map(yaml.compose(src, Loader=yaml.SafeLoader))
-        doc = yaml.load(src, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+        node = loader.get_single_node()
+        lines = _line_map(node)
+        doc = loader.construct_document(node) if node is not None else None
+    except _TooBig as big:
+        raise ConfigError(f"{file}: <top>: {big.problem} (line {big.line})") from None
     except _DuplicateKey as dup:
         raise ConfigError(f"{file}: {dup.path}: duplicate key, given twice (line {dup.line})") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
         problem = " ".join(str(x) for x in (exc.context, exc.problem) if x)
-        raise ConfigError(f"{file}: invalid YAML: {where}{problem}") from None
+        raise ConfigError(f"{file}: invalid YAML: {where}{problem[:200]}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{file}: invalid YAML: {str(exc).splitlines()[0]}") from None
+        raise ConfigError(f"{file}: invalid YAML: {str(exc).splitlines()[0][:200]}") from None
+    finally:
+        loader.dispose()
+    return lines, doc
+
+
+def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = None) -> Config:
+    """Validate YAML text (as `load_config` does for a file); `file` names it in messages."""
+    raw = text.encode() if isinstance(text, str) else text
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"{file}: <top>: file too large: more than {MAX_FILE_BYTES} bytes (a robot YAML "
+                          f"is a few kB)")
+    try:
+        src = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{file}: not UTF-8 text (byte {exc.start})") from None
+    lines, doc = _read_yaml(src, file)
     v = _V(file, lines)
     if doc is None:
         raise v.fail("", "file is empty, expected a robot configuration")
@@ -617,7 +857,8 @@ def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = 
     bus = _bus(v, doc["bus"])
     if bus["master_node_id"] in carriages["rope_of_node"]:
         raise v.fail("bus.master_node_id", f"node {bus['master_node_id']} is also a drive in carriages.rope_of_node")
-    return Config(
+    overrides = parse_overrides(v, doc.get("overrides_safety"), list(carriages["overrides"]))
+    cfg = Config(
         path=path if path is not None else Path(file),
         name=v.string(doc.get("name", stem), "name"),
         sha256=hashlib.sha256(raw).hexdigest(),
@@ -629,10 +870,18 @@ def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = 
         ropes=_ropes(v, doc["ropes"]),
         carriages=carriages,
         bus=bus,
-        drives=_drives(v, doc["drives"]),
+        drives=_drives(v, doc["drives"], (path or Path(file)).parent, carriages["rope_of_node"]),
         fk=_fk(v, doc.get("fk")),
         carriage_list=_carriage_views(carriages),
+        overrides_safety=overrides,
+        identification=_identification(v, doc.get("identification"), carriages["rope_of_node"]),
     )
+    # across sections: what the drives store in 32 bits, the home pose; then the safety ranges
+    _check_counts(v, carriages, cfg.carriage_list)
+    _check_window(v, cfg.drives, cfg.carriage_list)
+    _check_home(v, cfg)
+    notes = check_safety(v.fail, {**cfg.as_dict(), "carriage_list": cfg.carriage_list}, overrides)
+    return dataclasses.replace(cfg, overrides_safety_notes=notes)
 
 
 def load_config(path: str | Path | None = None) -> Config:
@@ -640,7 +889,8 @@ def load_config(path: str | Path | None = None) -> Config:
     p = resolve_config_path(path)
     file = str(path) if path is not None else str(p)
     try:
-        raw = p.read_bytes()
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)   # no more than one byte past the bound is read
     except FileNotFoundError:
         raise ConfigError(f"{file}: config file not found") from None
     except IsADirectoryError:

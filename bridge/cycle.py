@@ -31,10 +31,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
+from bridge.feedforward import FeedForward
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
 from bridge.safety import SafetyMonitor, faults_from_events, log_write_fault, sync_stall_fault
 from bridge.supervisor import Fault, State, Supervisor
+from bridge.windows import MIN_EXPLAINED, TimingCheck, Windows, mismatch_line
 from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.errors import TargetError
@@ -47,6 +49,9 @@ from kinematics.tension import TensionCheck
 if TYPE_CHECKING:
     from drivers.master import Master
 
+#: causes whose node is not pinned: a target refused before it went out, or a drive that follows another
+#: response than its model (healthy: it stops on the path like the others)
+NO_PIN_CAUSES = frozenset({"carriage_speed", "carriage_accel", "travel", "scaling", "model_mismatch"})
 #: causes after which the master cannot command the drives: the drives' own quick stop is the fallback
 #: (after bus-off the master sends nothing at all: their heartbeat and SYNC watches stop them).
 #: `bus_error` (error-passive past its limit) is not one: frames still get through, so the ramp is driven.
@@ -108,6 +113,47 @@ class TargetTable:
                 return None
             j = i - 1 - self._start
         return float(self.tau[j]), self.q[j], self.l[j], self.s[j]
+
+
+class PathRows:
+    """Nominal (q*, l*, s*) at the path times one cycle needs: its own SYNC's and those its fed-forward
+    targets aim at (up to 3 SYNCs ahead). Rows on the path clock's grid come from the TargetTable (asked
+    in order: one new row a cycle); others (during a stop) are computed; recent rows are kept by path
+    time, so each is computed once."""
+
+    def __init__(self, table: TargetTable, trajectory: Trajectory, geom: Geometry, alloc: Allocator) -> None:
+        self.table = table
+        self.traj = trajectory
+        self.geom = geom
+        self.alloc = alloc
+        self._rows: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def rows(self, taus: list[float], grid_i: int | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(q*, l*, s*) at each path time; taus[m] is grid row grid_i + m when grid_i is given.
+        AllocationError (or ScalingError) when a row cannot be allocated: no target from it."""
+        rows = self._rows
+        out: list[Any] = [None] * len(taus)
+        missing = []
+        for m, t in enumerate(taus):
+            r = rows.get(t)
+            if r is None and grid_i is not None:
+                row = self.table.row(grid_i + m)
+                if row is not None and row[0] == t:
+                    r = rows[t] = row[1:]
+            if r is None:
+                missing.append(m)
+            else:
+                out[m] = r
+        if missing:
+            q = self.traj.sample(np.array([taus[m] for m in missing]))
+            l = inverse_kinematics(self.geom, q)
+            s = self.alloc.allocate(l)
+            for i, m in enumerate(missing):
+                out[m] = rows[taus[m]] = (q[i], l[i], s[i])
+        if len(rows) > 2 * len(taus) + 2:
+            for t in [t for t in rows if t < taus[0]]:
+                del rows[t]
+        return out
 
 
 class Trajectory(Protocol):
@@ -180,7 +226,8 @@ class CycleRunner:
                  stop_request: Callable[[], Fault | None] | None = None,
                  sink_failure: Callable[[], str | None] | None = None,
                  settle_s: float = 0.15, quick_stop_timeout_s: float = 2.0,
-                 time_origin: float | None = None) -> None:
+                 time_origin: float | None = None, feed_forward: FeedForward | None = None,
+                 windows: Windows | None = None) -> None:
         self.master = master
         self.geom = geom
         self.alloc = allocator
@@ -196,6 +243,14 @@ class CycleRunner:
         self.progress = progress
         self.stop_request = stop_request
         self.sink_failure = sink_failure  # polled every cycle: why the record is no longer whole, or None
+        self.ff = feed_forward            # targets sent ahead by each drive's response (None: the path as is)
+        self.windows = windows            # the model checks' windows (None: the SafetyLimits' fixed ones)
+        # the ramp-in from the measured pose: until this path time the drives are compared with their model
+        # (TimingCheck) and a mismatch stops the run before the trajectory; peak speeds for the verdict
+        self.ramp_in_until_s = 0.0
+        self.ramp_in_speed_mm_s: np.ndarray | None = None
+        self.ramp_in_offsets_s: np.ndarray | None = None   # the verdict's timing offsets (s, + later)
+        self._timing: TimingCheck | None = None
         self.settle_cycles = max(2, int(math.ceil(settle_s / self.T)))
         self.qs_timeout_cycles = int(math.ceil(quick_stop_timeout_s / self.T))
         n = len(allocator.nodes)
@@ -306,6 +361,10 @@ class CycleRunner:
         first call costs milliseconds) and the telemetry classes. The session calls it before boot."""
         self.safety.warm_up()
         self.lag.warm_up()
+        if self.ff is not None:
+            self.ff.warm_up()
+        if self.windows is not None:
+            self.windows.following_mm(self.lag.tau)
         if self.telemetry is not None:  # imported before the cycle, not in it
             from bridge.telemetry import CycleSample, Event as TEvent
             self._sample_cls, self._event_cls = CycleSample, TEvent
@@ -330,6 +389,10 @@ class CycleRunner:
             raise RuntimeError("CycleRunner.run: the master has not run a cycle yet (start and enable first)")
         s_meas = alloc.counts_to_mm(res0.positions.astype(np.int64))
         self.lag.reset(s_meas)
+        if self.ff is not None:
+            self.ff.reset(s_meas)
+        self._timing = TimingCheck(self.n, self.T) if self.windows is not None and self.ramp_in_until_s > 0 else None
+        self.ramp_in_offsets_s = None
         q_prev = np.asarray(q_start, dtype=float).copy()
         counts = np.rint(s_meas * alloc.counts_per_mm).astype(np.int64)
         self.last_counts = counts
@@ -411,6 +474,14 @@ class CycleRunner:
         model_ok = True   # False once the master stalled: the lag model no longer describes the drives
         sink_failed = False   # True once a record sink's failure was tripped (reported once)
         window_min = float(np.min(safety.limits.following_window_mm))
+        ff, windows = self.ff, self.windows
+        rows_at = PathRows(table, trajectory, geom, alloc).rows
+        ahead_max = int(ff.ahead.max()) if ff is not None else 0
+        one_ahead = int(ff.ahead[0]) if ff is not None and (ff.ahead == ff.ahead[0]).all() else None
+        cols = np.arange(n)
+        s_ref = s_meas.copy()   # the path's carriage positions at this SYNC (what the residual corrects to)
+        alarm = windows.residual_mm if windows is not None else None
+        cap_window = np.full(n, windows.caps.following_mm) if windows is not None else None
         trip_cycle: int | None = None
         ramp_start: int | None = None
         rest_cycle: int | None = None
@@ -444,34 +515,45 @@ class CycleRunner:
                 cw = np.full(n, cia402.CW_QUICK_STOP, dtype=np.int64)
                 tau = pc.tau_s
             elif hold_left is None:
-                row = None
+                grid_i = None
                 if not pc.at_rest:
                     if not pc.stopping:
                         path_i += 1
-                        row = table.row(path_i)
+                        grid_i = path_i
                     tau = pc.advance()
                 else:
                     tau = pc.tau_s
                 tau = min(tau, duration)
                 q_star = self._q_star
                 try:
-                    if row is not None and row[0] == tau:
-                        _, q_star, l_star, s_star = row
+                    # this SYNC's path row and, fed forward, the rows d + 1 SYNCs ahead (the path clock's
+                    # own future: during a stop the lead follows the slowing path)
+                    taus = [tau] + [min(t, duration) for t in pc.peek(ahead_max)] if ahead_max else [tau]
+                    rows = rows_at(taus, grid_i)
+                    q_star, l_star, s_nom = rows[0]
+                    s_nom = self._blend(s_nom, tau)
+                    if ff is not None:
+                        if one_ahead is not None:
+                            aims = self._blend(rows[one_ahead][2], taus[one_ahead])
+                        else:
+                            aims = np.stack([self._blend(r[2], t) for r, t in zip(rows, taus)])[ff.ahead, cols]
+                        if self.pinned:   # the pair's rope as fed forward, less the pinned one's actual
+                            s_star = self._apply_pins(ff.step(aims), s_meas, fresh, s_prev, s_prev2)
+                            s_star = ff.limit(s_star, s_prev, s_prev2)
+                            l_star = l0 + gain * (s_star[ca] + s_star[cb])   # the sent targets are checked
+                        else:
+                            s_star, l_star = ff.step_limited(aims, s_prev, s_prev2, l0, ca, cb, gain)
                     else:
-                        q_star = trajectory.sample(tau)[0]
-                        l_star = inverse_kinematics(geom, q_star)
-                        s_star = alloc.allocate(l_star)
-                    s_star = self._blend(s_star, tau)
-                    if self.pinned:
-                        s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
-                        skip = list(self.pinned) + [int(self.partner[j]) for j in self.pinned]
-                    else:
-                        skip = None
+                        s_star = s_nom
+                        if self.pinned:
+                            s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
+                    skip = list(self.pinned) + [int(self.partner[j]) for j in self.pinned] if self.pinned else None
                     fault = safety.check_targets(l_star, l_prev, s_star, s_prev, s_prev2, k, t_rel, skip=skip)
                     if fault is None:
                         # check_targets has verified finite values within travel: the encode is exact
                         counts = np.rint(s_star * cpm).astype(np.int64)
                         new_targets = True
+                        s_ref = s_nom   # pinned or not: only the ropes (sums of a pair) enter the FK
                     else:
                         self._trip(fault, s_meas, pc, s_prev)
                         trip_cycle = k if trip_cycle is None else trip_cycle
@@ -549,7 +631,14 @@ class CycleRunner:
             l_meas = l0 + gain * (s_meas[ca] + s_meas[cb])     # l = l0 + K·s
             fk = forward_kinematics(geom, l_meas, q_prev)
             q_act = fk.pose if math.isfinite(float(fk.pose.sum())) else q_prev
-            comp = s_sent - s_pred
+            # lengths corrected by the lag model: the path's carriage positions at this SYNC (consistent: one
+            # pose) plus each drive's deviation from its model. s_pred is the model's, never the drive's own
+            # demand or following error (0x6062, 0x60F4): s_meas + (s_cmd − s_drive) is consistent by
+            # construction and blind to the encoder (tests/test_windows.py)
+            comp = s_ref - s_pred
+            if self.pinned:   # a pinned pair no longer follows the path: its ropes enter as the model has them
+                comp = comp.copy()
+                comp[[*self.pinned, *(int(self.partner[j]) for j in self.pinned)]] = 0.0
             if following is not None:
                 comp = np.where(following, comp, 0.0)
             sc = s_meas + comp
@@ -584,8 +673,21 @@ class CycleRunner:
                     expect[:] = False
             else:
                 expect = expect_all
-            faults += safety.check_feedback(states, res.statuswords, fresh, s_meas, s_pred,
-                                            fkc.residual_mm, expect, k, t_rel, model_checks=model_ok)
+            faults += safety.check_drives(states, res.statuswords, fresh, expect, k, t_rel)
+            if model_ok:
+                win = None
+                if windows is not None:
+                    if self._timing is not None:   # the ramp-in: up to the cap, the timing check judges
+                        win = cap_window
+                    else:
+                        off_t = min(abs(res.sync_gap_s - T), 0.5 * T) if k > 0 else 0.0   # this SYNC's timing
+                        win = windows.following_mm(lag.velocity, off_t)
+                mf = safety.check_model(fresh, expect, s_meas, s_pred, fkc.residual_mm, k, t_rel,
+                                        window_mm=win, alarm_mm=alarm)
+                if self._timing is not None:
+                    mask = fresh & expect if following is None else fresh & expect & following
+                    mf = self._ramp_in(mf, s_meas - s_pred, mask, tau, k, t_rel)
+                faults += mf
             for f in faults:
                 first = self._trip(f, s_meas, pc, s_prev)
                 if first:
@@ -642,9 +744,10 @@ class CycleRunner:
                 if stop_at_s is not None and tau >= stop_at_s and not pc.stopping:
                     pc.stop(stop_time_s(max(self._speed_now(), 1e-3), self.amin))
                 path_done = (pc.at_rest and pc.stopping) or (not pc.stopping and tau >= duration)
-                # pinned partners may still be catching up (rate-limited): rest once targets stop changing
-                settled = not self.pinned or (self._prev_sent is not None
-                                              and float(np.max(np.abs(s_sent - self._prev_sent))) < 1e-6)
+                # pinned partners may still be catching up (rate-limited): rest once targets stop changing;
+                # fed-forward targets once they have reached their standing aim
+                settled = (self._prev_sent is not None and float(np.max(np.abs(s_sent - self._prev_sent))) < 1e-6
+                           if self.pinned or ff is not None else True) and (ff is None or ff.settled)
                 if path_done and settled:
                     hold_left = self.settle_cycles
                     rest_cycle = k
@@ -660,13 +763,44 @@ class CycleRunner:
                         pinned_nodes=[alloc.nodes[j] for j in sorted(self.pinned)],
                         drives_ahead_cycles=ahead, stale_tpdos=stale)
 
+    def _ramp_in(self, faults: list[Fault], dev: np.ndarray, mask: np.ndarray, tau: float, k: int,
+                 t_rel: float) -> list[Fault]:
+        """The ramp-in's comparison of the drives with their model: the timing check takes this SYNC's
+        deviations; a model fault now, or the verdict once the ramp's motion is over, whose carriage
+        follows its model later (or earlier) than its window allows at the trajectory's peak speed, becomes
+        one `model_mismatch` naming the node and the time (a fault the timing does not explain stays)."""
+        tc = self._timing
+        lag = self.lag
+        tc.add(dev, (lag.actual - lag.prev_actual) / self.T, mask)
+        verdict = tau >= self.ramp_in_until_s
+        if not faults and not verdict:
+            return faults
+        off = tc.offsets_s()
+        v = self.ramp_in_speed_mm_s if self.ramp_in_speed_mm_s is not None else self.safety.limits.carriage_vmax_mm_s
+        # a timing offset only where it explains the deviation (a slip or an encoder jump does not)
+        timing = np.isfinite(off) & (tc.explained() >= MIN_EXPLAINED)
+        ratio = np.where(timing, np.abs(off) / self.windows.timing_allowance_s(v), 0.0)
+        nodes = self.alloc.nodes
+        if faults:
+            node = faults[0].node
+            j = self.col_of_node[node] if node in self.col_of_node else int(np.argmax(ratio))
+            if ratio[j] <= 1.0:
+                return faults
+        else:
+            self._timing = None   # judged: the trajectory's own windows from the next SYNC on
+            self.ramp_in_offsets_s = off
+            j = int(np.argmax(ratio))
+            if ratio[j] <= 1.0:
+                return []
+        return [Fault("model_mismatch", mismatch_line(nodes[j], float(off[j])), node=nodes[j], cycle=k, time_s=t_rel)]
+
     def _trip(self, fault: Fault, s_meas: np.ndarray, pc: PathClock, s_prev: np.ndarray | None) -> bool:
         """Record a fault; on the first one start the synchronised ramp-down; pin a faulty node."""
         first = self.sup.trip(fault)
         self._event("FAULT", str(fault), fault.node, fault.time_s)
         # pin the faulty carriage; a residual alarm names a node only as the first fault (later ones are
         # consequences of the stop itself, e.g. a drive that stopped on its own ramp)
-        pin = fault.cause not in ("carriage_speed", "carriage_accel", "travel", "scaling")
+        pin = fault.cause not in NO_PIN_CAUSES
         if fault.cause == "fk_residual" and not first:
             pin = False
         if fault.node is not None and pin:

@@ -110,12 +110,14 @@ class SimRig:
     `bus` is what the Master gets (logged into `can_log` if given); `clock` is the clock to give
     the Master and the cycle; `home_offsets` (counts) are the config's (bridge.homing). `dynamics`
     gives the drives a CSP response other than the YAML's: a `cdpr sim --dynamics` SPEC or a
-    node → DriveModel map (drivers/sim/dynamics.py); `models` is what they got.
+    node → DriveModel map (drivers/sim/dynamics.py); `models` is what they got. `vendor` = the drive
+    type (`cdpr sim --vendor`): 'cdpr' takes the YAML's identity, 'other' is a second vendor's drive
+    with its own identity and fixed PDO maps (its EDS: tests/data/other_vendor.eds).
     """
 
     def __init__(self, cfg: Config, *, mode: str = "lockstep", channel: str | None = None,
                  park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None,
-                 dynamics: str | Mapping[int, DriveModel] | None = None) -> None:
+                 dynamics: str | Mapping[int, DriveModel] | None = None, vendor: str = "cdpr") -> None:
         if mode not in ("lockstep", "threaded"):
             raise ValueError(f"SimRig mode must be 'lockstep' or 'threaded', got {mode!r}")
 
@@ -133,11 +135,11 @@ class SimRig:
                               "max_accel_mm_s2": c.max_accel_mm_s2, **_structure(self.models[c.node]),
                               "counts_per_mm": c.counts_per_mm, "initial_mm": float(park[j])}
                      for j, c in enumerate(cfg.carriage_list)}
-        ident = cfg.drives.get("expect_identity", {})
+        ident = cfg.drives.get("expect_identity", {}) if vendor == "cdpr" else {}
         params = drive_params_from_mm(cfg.nodes, counts_per_mm=d.counts_per_mm, max_speed_mm_s=d.max_speed_mm_s,
                                       max_accel_mm_s2=d.max_accel_mm_s2, lag_s=d.lag_s, overrides=overrides,
-                                      vendor_id=ident.get("vendor_id", 0x00000CDA),
-                                      product_code=ident.get("product_code", 0x00402016))
+                                      vendor_id=ident.get("vendor_id"), product_code=ident.get("product_code"),
+                                      vendor=vendor)
         if mode == "threaded":
             # the simulator shares the host's CPUs with everything else: its SYNC-loss watchdog (0x2000)
             # allows 10 periods instead of 3, so a host stall does not read as a dead master
@@ -188,10 +190,12 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
                hooks: list[Any] | None = None, rig_hooks: list[Any] | None = None,
                can_log: CanLogWriter | None = None, telemetry: Any = None, stop_after_s: float | None = None,
                handle_signals: bool = True, rt_priority: int = 0,
-               dynamics: str | Mapping[int, DriveModel] | None = None) -> tuple[Any, SimRig, list[str]]:
+               dynamics: str | Mapping[int, DriveModel] | None = None,
+               vendor: str = "cdpr", feed_forward: bool = True) -> tuple[Any, SimRig, list[str]]:
     """One Session on a fresh SimRig (tests, bench): returns (SessionResult, rig, log lines).
 
     `dynamics`: the drives' CSP response, if not the YAML's (SimRig); the session models the YAML's.
+    `vendor`: the simulated drive type (SimRig). `feed_forward` False sends the path as is (Session).
     `rig_hooks` are called as hook(rig, runner, cycle) at the start of every cycle (fault injection).
     `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
     The rig is closed on return; its drives stay readable (`rig.net.drives`).
@@ -199,7 +203,7 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     from bridge.session import Session
 
     lines: list[str] = []
-    rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics)
+    rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics, vendor=vendor)
     all_hooks = list(hooks or [])
     for h in rig_hooks or []:
         all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))
@@ -207,7 +211,7 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
         rig.start(rt_priority)
         sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets,
                        telemetry=telemetry, hooks=all_hooks, log=lines.append, handle_signals=handle_signals,
-                       rt_priority=rt_priority)
+                       rt_priority=rt_priority, feed_forward=feed_forward)
         result = sess.run(trajectory, stop_after_s=stop_after_s)
         lines.extend(result.messages)
         if result.reason is not None:

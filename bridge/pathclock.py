@@ -48,15 +48,27 @@ class PathClock:
         """True when the rate has reached 0 (the path no longer advances)."""
         return self.rate == 0.0
 
+    def _next(self, tau: float, rate: float, elapsed: float | None) -> tuple[float, float, float | None]:
+        """(τ, rate, stop time elapsed) one SYNC period after the given state."""
+        if elapsed is None:
+            return tau + self.period_s, rate, None
+        # trapezoid integration of the cosine rate over the period keeps τ smooth
+        elapsed += self.period_s
+        x = min(elapsed / self.stop_duration_s, 1.0)
+        r1 = 0.0 if x >= 1.0 else 0.5 * (1.0 + math.cos(math.pi * x))
+        return tau + 0.5 * (rate + r1) * self.period_s, r1, elapsed
+
     def advance(self) -> float:
         """Advance by one SYNC period and return the new path time."""
-        if self._stop_elapsed_s is None:
-            self.tau_s += self.period_s
-            return self.tau_s
-        # trapezoid integration of the cosine rate over the period keeps τ smooth
-        r0 = self.rate
-        self._stop_elapsed_s += self.period_s
-        x = min(self._stop_elapsed_s / self.stop_duration_s, 1.0)
-        self.rate = 0.0 if x >= 1.0 else 0.5 * (1.0 + math.cos(math.pi * x))
-        self.tau_s += 0.5 * (r0 + self.rate) * self.period_s
+        self.tau_s, self.rate, self._stop_elapsed_s = self._next(self.tau_s, self.rate, self._stop_elapsed_s)
         return self.tau_s
+
+    def peek(self, periods: int) -> list[float]:
+        """The path times of the next `periods` advances as they stand now (the same sums as `advance`,
+        nothing changed): what the feed-forward aims at while the path slows down."""
+        out = []
+        state = (self.tau_s, self.rate, self._stop_elapsed_s)
+        for _ in range(periods):
+            state = self._next(*state)
+            out.append(state[0])
+        return out

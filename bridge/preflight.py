@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.allocation import Allocator
-from bridge.errors import UserError
+from bridge.errors import UserError, num
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.jacobian import length_jacobian
@@ -30,6 +30,12 @@ if TYPE_CHECKING:
 REL_TOL = 1e-6                 # a limit is exceeded only beyond limit·(1 + REL_TOL) (+ the count rounding)
 EXACT_EVERY_S = 0.05           # exact linprog feasibility at least this often
 EXACT_BELOW_N = 1.0            # ... and at every sample whose fast margin is below this
+SENT_TAIL = 4                  # samples before a cut-off whose fed-forward targets aim past it (delay 2 + 2)
+BLOCK_SAMPLES = 1024           # samples per block of the per-sample temporaries (`_in_blocks`)
+# The pass holds the whole path at the SYNC period: ~1.2 kB a sample at its peak (measured: 33 MB for
+# 20,401 samples, 12 MB for 2,401; 10 kB a sample before the blocks). A path of more samples than this
+# is refused before anything is sampled (5.6 h at 10 ms, ~2.4 GB)
+MAX_PATH_SAMPLES = 2_000_000
 _POSE_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 # check names in the order that breaks ties at the same first failing sample
 CHECKS = ("pose", "workspace", "ik", "travel", "rope_speed", "carriage_speed", "carriage_accel", "tension",
@@ -110,11 +116,11 @@ class PreflightReport:
         if self.samples_checked == 0:
             return "\n".join(lines)
         lines += [
-            f"  rope speed     peak {self.peak_rope_speed_mm_s:7.1f} mm/s (rope {self.peak_rope_speed_rope}, "
+            f"  rope speed     peak {num(self.peak_rope_speed_mm_s, 1):>7} mm/s (rope {self.peak_rope_speed_rope}, "
             f"t={self.peak_rope_speed_t:.3f} s), limit {self.rope_speed_limit_mm_s:g} mm/s",
-            f"  carriage speed peak {self.peak_carriage_speed_mm_s:7.1f} mm/s (node {self.peak_carriage_speed_node}), "
+            f"  carriage speed peak {num(self.peak_carriage_speed_mm_s, 1):>7} mm/s (node {self.peak_carriage_speed_node}), "
             f"{100 * self.peak_carriage_speed_fraction:.0f} % of its limit",
-            f"  carriage accel peak {self.peak_carriage_accel_mm_s2:7.0f} mm/s² (node {self.peak_carriage_accel_node}), "
+            f"  carriage accel peak {num(self.peak_carriage_accel_mm_s2, 0):>7} mm/s² (node {self.peak_carriage_accel_node}), "
             f"{100 * self.peak_carriage_accel_fraction:.0f} % of its limit",
             "  tension margin " + ", ".join(
                 f"{k} {v:.1f} N{'' if k in self.gated_sets else ' (info)'}" for k, v in self.min_margin_n.items())
@@ -127,6 +133,17 @@ class PreflightReport:
 
 # --------------------------------------------------------------------------- helpers
 
+def max_path_s(period_s: float) -> float:
+    """The longest path (s) the pre-flight holds at this SYNC period: MAX_PATH_SAMPLES samples."""
+    return (MAX_PATH_SAMPLES - 1) * float(period_s)
+
+
+def path_limit_text(period_s: float) -> str:
+    """Where the limit is, for a refusal: `the pre-flight holds at most 2,000,000 samples: 20000 s at 10 ms`."""
+    return (f"the pre-flight holds at most {MAX_PATH_SAMPLES:,} SYNC samples of a path in memory: "
+            f"{max_path_s(period_s):.0f} s at {period_s * 1e3:g} ms")
+
+
 def _times(trajectory: Trajectory, period_s: float, t0: float) -> NDArray[np.float64]:
     """SYNC sample times t0, t0+T, … up to the first one at or past the end (clamped to duration)."""
     duration = float(trajectory.duration)
@@ -136,13 +153,22 @@ def _times(trajectory: Trajectory, period_s: float, t0: float) -> NDArray[np.flo
     return np.minimum(t0 + period_s * np.arange(n), duration)
 
 
+def _in_blocks(fn: Callable[[slice], NDArray[np.float64]], n: int, width: int) -> NDArray[np.float64]:
+    """fn over samples [0, n) in blocks of BLOCK_SAMPLES, stacked to (n, width): the temporaries of the
+    clearances (~8 kB a sample) and the Jacobian (~2 kB) stay one block's size, not the path's."""
+    out = np.empty((n, width))
+    for a in range(0, n, BLOCK_SAMPLES):
+        out[a:a + BLOCK_SAMPLES] = fn(slice(a, min(n, a + BLOCK_SAMPLES)))
+    return out
+
+
 def _first(mask: NDArray[np.bool_]) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
 
 
 def _fmt_interval(lo: float, hi: float) -> str:
-    return f"[{lo:g}, {hi:g}]"
+    return f"[{num(lo)}, {num(hi)}]"
 
 
 class _Verdicts:
@@ -187,11 +213,14 @@ def _carriage_velocity_analytic(alloc: Allocator, s: NDArray[np.float64], l_dot:
 # --------------------------------------------------------------------------- the pass
 
 def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geometry | None = None,
-              t0: float = 0.0, from_rest: bool = True, exact_every_s: float = EXACT_EVERY_S) -> PreflightReport:
+              t0: float = 0.0, from_rest: bool = True, exact_every_s: float = EXACT_EVERY_S,
+              sent: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None) -> PreflightReport:
     """Check `trajectory` at every SYNC sample t0 + k·period_s up to its end; the report says `.ok`,
     the first failing `(time_s, reason)` and the figures. `from_rest`: the platform is at rest before
     t0 and after the end (the start-up ramp ends at rest, the run ends with a stop), so the first and
-    last steps count for the carriage acceleration."""
+    last steps count for the carriage acceleration. `sent`: the carriage targets the cycle sends for
+    the allocated positions (the feed-forward, bridge/feedforward.py): their travel, speed and
+    acceleration are the ones checked."""
     started = time.perf_counter()
     period_s = float(period_s)
     if not (math.isfinite(period_s) and period_s > 0):
@@ -199,6 +228,8 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
     duration = float(getattr(trajectory, "duration", float("nan")))
     if not (math.isfinite(duration) and duration >= 0):
         raise UserError(f"pre-flight: trajectory duration must be a finite number of seconds >= 0, got {duration!r}", 2)
+    if duration > max_path_s(period_s):
+        raise UserError(f"pre-flight: a trajectory of {num(duration)} s is too long: {path_limit_text(period_s)}", 2)
     t0 = float(t0)
     if not (math.isfinite(t0) and 0.0 <= t0 <= duration):
         raise UserError(f"pre-flight: t0 = {t0!r} s is outside the trajectory [0, {duration:g}] s", 2)
@@ -209,8 +240,9 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
     n = len(times)
     v = _Verdicts(times)
 
-    q = np.asarray(trajectory.sample(times), dtype=float).reshape(n, 6)
-    q_dot = np.asarray(trajectory.sample_velocity(times), dtype=float).reshape(n, 6)
+    with np.errstate(over="ignore", invalid="ignore"):   # an absurd pose is the refusal below, not a warning
+        q = np.asarray(trajectory.sample(times), dtype=float).reshape(n, 6)
+        q_dot = np.asarray(trajectory.sample_velocity(times), dtype=float).reshape(n, 6)
 
     # 1. pose finite, 2. inside the workspace box
     bad = ~np.isfinite(q).all(axis=1) | ~np.isfinite(q_dot).all(axis=1)
@@ -225,14 +257,14 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
         j = int(np.flatnonzero(out[k])[0])
         if j < 3:
             key = ("x_mm", "y_mm", "z_mm")[j]
-            return f"pose {_POSE_NAMES[j]}={q[k, j]:.1f} mm outside workspace {key} {_fmt_interval(*ws[key])}"
-        return (f"pose {_POSE_NAMES[j]}={q[k, j]:.3f} rad outside workspace angle_rad "
+            return f"pose {_POSE_NAMES[j]}={num(q[k, j], 1)} mm outside workspace {key} {_fmt_interval(*ws[key])}"
+        return (f"pose {_POSE_NAMES[j]}={num(q[k, j], 3)} rad outside workspace angle_rad "
                 f"[{-ws['angle_rad']:g}, {ws['angle_rad']:g}]")
     v.add("workspace", _first(out.any(axis=1)), ws_reason)
 
     # 3. IK finite, 4. lengths within the carriages' travel
     m = v.limit
-    lengths = inverse_kinematics(geom, q[:m]) if m else np.empty((0, 8))
+    lengths = _in_blocks(lambda b: inverse_kinematics(geom, q[b]), m, 8)
     bad = ~np.isfinite(lengths) | (lengths <= 0)
     v.add("ik", _first(bad.any(axis=1)),
           lambda k: f"IK gave rope {int(np.flatnonzero(bad[k])[0]) + 1} length {lengths[k, np.flatnonzero(bad[k])[0]]}")
@@ -244,14 +276,14 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
     def travel_reason(k: int) -> str:
         i = int(np.flatnonzero(off[k])[0])
         a, b = nodes[alloc.col_a[i]], nodes[alloc.col_b[i]]
-        return (f"rope {i + 1} length {lengths[k, i]:.1f} mm outside the range {_fmt_interval(*np.round(feas[i], 1))} mm "
+        return (f"rope {i + 1} length {num(lengths[k, i], 1)} mm outside the range {_fmt_interval(*np.round(feas[i], 1))} mm "
                 f"that the travel of carriages {a} and {b} allows")
     v.add("travel", _first(off.any(axis=1)), travel_reason)
 
     # 5. rope speed: analytic J·q̇ at each sample and the finite difference the cycle will command
     m = v.limit
     L, Qd = lengths[:m], q_dot[:m]
-    l_dot = np.einsum("nij,nj->ni", length_jacobian(geom, q[:m]), Qd) if m else np.empty((0, 8))
+    l_dot = _in_blocks(lambda b: np.einsum("nij,nj->ni", length_jacobian(geom, q[b]), Qd[b]), m, 8)
     l_fd = np.zeros_like(L)
     if m > 1:
         l_fd[1:] = np.diff(L, axis=0) / period_s
@@ -261,12 +293,19 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
 
     def rope_reason(k: int) -> str:
         i = int(np.flatnonzero(fast[k])[0])
-        return f"rope {i + 1} speed {rope_speed[k, i]:.1f} mm/s > {rope_limit:g} mm/s"
+        return f"rope {i + 1} speed {num(rope_speed[k, i], 1)} mm/s > {rope_limit:g} mm/s"
     v.add("rope_speed", _first(fast.any(axis=1)), rope_reason)
 
     # 6./7. carriage speed and acceleration: finite differences of the allocated targets at the SYNC period
     m = v.limit
-    s = alloc.allocate(L[:m]) if m else np.empty((0, len(nodes)))
+    s = s_nominal = alloc.allocate(L[:m]) if m else np.empty((0, len(nodes)))
+    if sent is not None and m:
+        s = sent(s_nominal)
+        off_travel = (s < alloc.lo - tol_mm) | (s > alloc.hi + tol_mm)
+        off_travel[max(0, m - SENT_TAIL) if m < n else m:] = False   # aimed past a cut-off (below)
+        v.add("travel", _first(off_travel.any(axis=1)), lambda k: (
+            f"carriage node {nodes[int(np.flatnonzero(off_travel[k])[0])]} target "
+            f"{num(float(s[k, np.flatnonzero(off_travel[k])[0]]), 3)} mm (fed forward) outside its travel"))
     cl = cfg.carriage_list
     v_lim = np.array([c.max_speed_mm_s for c in cl])
     a_lim = np.array([c.max_accel_mm_s2 for c in cl])
@@ -285,19 +324,23 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
     a_tol = a_lim * REL_TOL + 2 * count_mm / period_s ** 2
     too_fast = np.abs(vel) > v_lim + v_tol
     too_hard = np.abs(acc) > a_lim + a_tol
+    if sent is not None and m < n:   # cut off at a failure: the last fed-forward targets aim past the cut
+        too_fast[max(0, m - SENT_TAIL):] = False
+        too_hard[max(0, m - SENT_TAIL):] = False
 
     def speed_reason(k: int) -> str:
         j = int(np.flatnonzero(too_fast[k])[0])
-        return f"carriage node {nodes[j]} speed {abs(vel[k, j]):.1f} mm/s > {v_lim[j]:g} mm/s"
+        return f"carriage node {nodes[j]} speed {num(abs(vel[k, j]), 1)} mm/s > {v_lim[j]:g} mm/s"
 
     def accel_reason(k: int) -> str:
         j = int(np.flatnonzero(too_hard[k])[0])
-        return f"carriage node {nodes[j]} accel {abs(acc[k, j]):.0f} mm/s² > {a_lim[j]:g} mm/s²"
+        return f"carriage node {nodes[j]} accel {num(abs(acc[k, j]), 0)} mm/s² > {a_lim[j]:g} mm/s²"
     v.add("carriage_speed", _first(too_fast.any(axis=1)), speed_reason)
     v.add("carriage_accel", _first(too_hard.any(axis=1)), accel_reason)
     # cross-check: the step k-1 → k against the mean analytic speed at its two ends
-    s_dot = _carriage_velocity_analytic(alloc, s, l_dot[:m]) if m else s
-    fd_gap = float(np.max(np.abs(vel[1:] - 0.5 * (s_dot[1:] + s_dot[:-1])), initial=0.0)) if m > 1 else 0.0
+    s_dot = _carriage_velocity_analytic(alloc, s_nominal, l_dot[:m]) if m else s
+    vel_nominal = vel if s is s_nominal else np.diff(s_nominal, axis=0, prepend=s_nominal[:1]) / period_s
+    fd_gap = float(np.max(np.abs(vel_nominal[1:] - 0.5 * (s_dot[1:] + s_dot[:-1])), initial=0.0)) if m > 1 else 0.0
 
     # 8. wrench feasibility: fast exact margins every sample, linprog on a subsample and near zero
     m = v.limit
@@ -333,19 +376,19 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
 
     def tension_reason(k: int) -> str:
         worst = min(gated, key=lambda g: margins[g][k] if math.isfinite(margins[g][k]) else -math.inf)
-        return (f"load set {worst} not wrench-feasible: tension margin {gate[k]:.2f} N "
+        return (f"load set {worst} not wrench-feasible: tension margin {num(gate[k], 2)} N "
                 f"(tensions {limits.min_n:g}-{limits.max_n:g} N)")
     v.add("tension", _first(infeasible), tension_reason)
 
     # 9. rope-rope clearance
     m = v.limit
-    clr = rope_clearances(geom, q[:m]) if m else np.empty((0, len(PAIRS)))
+    clr = _in_blocks(lambda b: rope_clearances(geom, q[b]), m, len(PAIRS))
     clear_lim = float(cfg.clearance_mm)
     close = clr < clear_lim
 
     def clear_reason(k: int) -> str:
         p = int(np.flatnonzero(close[k])[0])
-        return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {clr[k, p]:.1f} mm apart "
+        return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {num(clr[k, p], 1)} mm apart "
                 f"< clearance_mm {clear_lim:g} mm")
     v.add("clearance", _first(close.any(axis=1)), clear_reason)
 

@@ -1,9 +1,10 @@
 """Replay a CAN log into the same Rerun recording a live run makes (DESIGN §9, §10).
 
 Frames are decoded in file order (NMT, SYNC, PDOs by the current PDO mapping — DESIGN §7
-defaults, updated by SDO remap writes seen in the log — EMCY, heartbeat, SDO). Each SYNC closes a
-cycle: carriage counts → mm (`bridge.allocation`) → rope lengths l = l0 + K·s → pose by batched,
-warm-started FK. Undecodable frames are skipped and counted by reason.
+defaults, or a fixed-map drive's own maps from its EDS, updated by SDO remap writes and by the
+upload responses of map read-backs seen in the log, with the types of each node's EDS — EMCY,
+heartbeat, SDO). Each SYNC closes a cycle: carriage counts → mm (`bridge.allocation`) → rope lengths
+l = l0 + K·s → pose by batched, warm-started FK. Undecodable frames are skipped and counted by reason.
 """
 from __future__ import annotations
 
@@ -20,9 +21,13 @@ import numpy as np
 from bridge.allocation import allocator_for
 from bridge.canlog import CanRecord, LogStats, read_log
 from bridge.config import Config
+from bridge.errors import UserError
 from bridge.outfiles import refuse_clashes
 from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, statusword_state
-from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO2_MAP, frame_bits
+from drivers.errors import EdsError
+from drivers.od import DriveOd, load_od
+from drivers.pdo import CIA_SIGNED, default_maps, frame_bits
+from drivers.settings import eds_files
 from drivers.protocol import (EMCY_BASE, HEARTBEAT_BASE, RPDO_BASES, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID,
                               TPDO_BASES, abort_text, emcy_text)
 from kinematics.forward import forward_kinematics_batch, forward_kinematics_cold
@@ -31,8 +36,8 @@ from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load
 
 OBJ_CONTROLWORD, OBJ_STATUSWORD, OBJ_POSITION = 0x6040, 0x6041, 0x6064
 OBJ_TARGET, OBJ_FOLLOWING_ERROR, OBJ_TORQUE = 0x607A, 0x60F4, 0x6077
-SIGNED_OBJECTS = frozenset({OBJ_POSITION, OBJ_TARGET, OBJ_FOLLOWING_ERROR, OBJ_TORQUE, 0x6062, 0x606C,
-                            0x6071, 0x60FF, 0x607C})
+#: objects decoded signed where a node's EDS does not say (CiA 402 types)
+SIGNED_OBJECTS = CIA_SIGNED
 NMT_STATES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81: "reset node",
                 0x82: "reset communication"}
@@ -117,24 +122,46 @@ class ReplayResult:
 
 
 class _Layout:
-    """The PDO mapping per (node, PDO), default DESIGN §7, updated by SDO writes to 0x1400–0x1A03."""
+    """The PDO mapping per (node, PDO): at the start each node's own maps where its EDS gives them as
+    read-only (a fixed-map drive), else DESIGN §7; then what the log shows: SDO writes to 0x1400–0x1A03
+    (undone when the drive aborts them) and upload responses of 0x1600–0x1A03 (a master reading the
+    maps back). `signed(node, index, sub)` says how a mapped object decodes (from the node's EDS)."""
 
-    def __init__(self, nodes: list[int]) -> None:
+    def __init__(self, nodes: list[int], ods: dict[int, DriveOd] | None = None) -> None:
         self.maps: dict[tuple[int, str, int], tuple[tuple[int, int, int], ...]] = {}
         self.cob: dict[tuple[int, str, int], int] = {}
         self.pending: dict[tuple[int, str, int], dict[int, int]] = {}
+        self.counts: dict[tuple[int, str, int], int] = {}     # sub0 read back, entries to come
+        self.ods = ods or {}
+        self._undo: dict[int, tuple[int, int, tuple]] = {}   # node → (index, sub, state before its last write)
         for node in nodes:
-            self.maps[(node, "rpdo", 1)] = RPDO1_MAP
-            self.maps[(node, "tpdo", 1)] = TPDO1_MAP
-            self.maps[(node, "tpdo", 2)] = TPDO2_MAP
+            od = self.ods.get(node)
+            own = od.default_maps() if od is not None and od.maps_fixed else default_maps()
+            for (rx, n), entries in own.items():
+                self.maps[(node, "rpdo" if rx else "tpdo", n)] = entries
             for k in range(4):
                 self.cob[(node, "rpdo", k + 1)] = RPDO_BASES[k] + node
                 self.cob[(node, "tpdo", k + 1)] = TPDO_BASES[k] + node
 
+    def signed(self, node: int, index: int, sub: int) -> bool:
+        """How a mapped object decodes: the node's EDS type, else the CiA 402 one."""
+        od = self.ods.get(node)
+        s = od.signed(index, sub) if od is not None else None
+        return index in SIGNED_OBJECTS if s is None else s
+
+    @staticmethod
+    def _key(node: int, index: int) -> tuple[int, str, int]:
+        rx = 0x1400 <= index <= 0x1403 or 0x1600 <= index <= 0x1603
+        return node, "rpdo" if rx else "tpdo", (index & 0x3) + 1
+
+    def _snapshot(self, key: tuple[int, str, int]) -> tuple:
+        return (key, self.maps.get(key), self.cob.get(key), dict(self.pending.get(key, {})))
+
     def sdo_write(self, node: int, index: int, sub: int, value: int) -> bool:
         """Apply one expedited SDO download; True if it changed a mapping or COB-ID."""
         if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
-            key = (node, "rpdo" if index < 0x1A00 else "tpdo", (index & 0x3) + 1)
+            key = self._key(node, index)
+            self._undo[node] = (index, sub, self._snapshot(key))
             entries = self.pending.setdefault(key, {})
             if sub == 0:
                 if value == 0:
@@ -147,13 +174,49 @@ class _Layout:
             entries[sub] = value
             return False
         if (0x1400 <= index <= 0x1403 or 0x1800 <= index <= 0x1803) and sub == 1:
-            key = (node, "rpdo" if index < 0x1800 else "tpdo", (index & 0x3) + 1)
+            key = self._key(node, index)
+            self._undo[node] = (index, sub, self._snapshot(key))
             if value & 0x80000000:
                 self.cob.pop(key, None)
             else:
                 self.cob[key] = value & 0x7FF
             return True
         return False
+
+    def refused(self, node: int, index: int, sub: int) -> bool:
+        """The drive aborted a write: undo it if it was the node's last one; True if a map or COB-ID changed."""
+        last = self._undo.pop(node, None)
+        if last is None or last[:2] != (index, sub):
+            return False
+        key, maps, cob, pending = last[2]
+        changed = self.maps.get(key) != maps or self.cob.get(key) != cob
+        for d, v in ((self.maps, maps), (self.cob, cob)):
+            if v is None:
+                d.pop(key, None)
+            else:
+                d[key] = v
+        self.pending[key] = pending
+        return changed
+
+    def sdo_read(self, node: int, index: int, sub: int, value: int) -> bool:
+        """An upload response of a mapping object (the master reading the maps back): the map is set
+        once sub0 and its entries are in; True if it changed."""
+        if not (0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03):
+            return False
+        key = self._key(node, index)
+        got = self.pending.setdefault(key, {})
+        if sub == 0:
+            self.counts[key] = value & 0xFF
+        else:
+            got[sub] = value
+        count = self.counts.get(key)
+        if count is None or any(i not in got for i in range(1, count + 1)):
+            return False
+        new = tuple(((got[i] >> 16) & 0xFFFF, (got[i] >> 8) & 0xFF, got[i] & 0xFF) for i in range(1, count + 1))
+        del self.counts[key]
+        changed = self.maps.get(key) != new
+        self.maps[key] = new
+        return changed
 
 
 class LogReplayer:
@@ -167,7 +230,11 @@ class LogReplayer:
         self.col = {n: j for j, n in enumerate(self.nodes)}
         self.alloc = allocator_for(cfg)
         self.first_cycle = first_cycle
-        self.layout = _Layout(self.nodes)
+        try:
+            ods = {n: load_od(path) for n, path in eds_files(cfg.drives, self.nodes).items()}
+        except EdsError as exc:
+            raise UserError(str(exc), 1) from None
+        self.layout = _Layout(self.nodes, ods)
         self.bitrate = float(cfg.bus.get("bitrate") or 1_000_000)
         self._build_table()
 
@@ -186,11 +253,13 @@ class LogReplayer:
             if not mapping:
                 continue
             node = key[0]
-            fmt = "<" + "".join(_FMT.get((bits, idx in SIGNED_OBJECTS), "") for idx, _, bits in mapping)
+            fmt = "<" + "".join(_FMT.get((bits, self.layout.signed(node, idx, sub)), "") for idx, sub, bits in mapping)
             if len(fmt) != len(mapping) + 1:
                 continue   # a mapping with odd sizes: left undecodable, counted
             fields = tuple(_FIELD_OF.get(idx, _F_NONE) for idx, _, _ in mapping)
-            label = "rpdo" if key[1] == "rpdo" else ("tpdo1" if key[2] == 1 else "tpdo2")
+            # the cycle's TPDO (TPDO1 of DESIGN §7) is the one with position actual, in any field order
+            label = "rpdo" if key[1] == "rpdo" else (
+                "tpdo1" if any(idx == OBJ_POSITION for idx, _, _ in mapping) else "tpdo2")
             table[cob] = (_K_PDO, node, (struct.Struct(fmt), fields, self.col.get(node), label))
         table[0x100] = (_K_OTHER, 0, None)   # TIME
         table[0x7E4] = (_K_OTHER, 0, None)   # LSS
@@ -431,23 +500,29 @@ class LogReplayer:
                 missing[k] += 1
 
     def _sdo(self, kind: int, node: int, data: bytes, t: float, cycle: int, events: list[Event]) -> bool:
-        """Expedited writes become events (and may remap PDOs: returns True); aborts become warnings."""
+        """Expedited writes become events and may remap PDOs, upload responses of the maps set them
+        (both return True when the PDO decoding changed); aborts become warnings, and a drive's abort
+        of a write undoes it."""
         cs = data[0] >> 5
         index = data[1] | data[2] << 8
         sub = data[3]
+        size = 4 - ((data[0] >> 2) & 0x3) if data[0] & 0x01 else 4
+        changed = False
         if kind == _K_SDO_RX and cs == 1 and data[0] & 0x02:   # expedited download request
-            size = 4 - ((data[0] >> 2) & 0x3) if data[0] & 0x01 else 4
             value = int.from_bytes(data[4:4 + size], "little")
             events.append(Event(t, cycle, node, "SDO", f"write 0x{index:04X}:{sub} = {value} (0x{value:X})"))
-            if self.layout.sdo_write(node, index, sub, value):
-                self._build_table()
-                return True
+            changed = self.layout.sdo_write(node, index, sub, value)
+        elif kind == _K_SDO_TX and cs == 2 and data[0] & 0x02:   # expedited upload response
+            changed = self.layout.sdo_read(node, index, sub, int.from_bytes(data[4:4 + size], "little"))
         elif cs == 4:
             code = int.from_bytes(data[4:8], "little")
             who = "master" if kind == _K_SDO_RX else "drive"
             events.append(Event(t, cycle, node, "WARN",
                                 f"SDO abort by {who} on 0x{index:04X}:{sub}: 0x{code:08X} {abort_text(code)}"))
-        return False
+            changed = kind == _K_SDO_TX and self.layout.refused(node, index, sub)
+        if changed:
+            self._build_table()
+        return changed
 
     def _columns(self, cyc_t: list[float], cyc_pos: list[list[int]], cyc_tgt: list[list[int]], cyc_sw: list[list[int]],
                  cyc_ferr: list[list[int] | None], cyc_bits: list[int], t_from: float | None, t_to: float | None,

@@ -172,8 +172,10 @@ def _target_kernel(l_star, l_prev, has_l_prev, s_star, s_prev, has_prev, s_prev2
 class SafetyMonitor:
     """The cheap per-cycle checks; `nodes` gives the column order of every per-carriage array."""
 
-    def __init__(self, nodes: list[int], limits: SafetyLimits, period_s: float) -> None:
+    def __init__(self, nodes: list[int], limits: SafetyLimits, period_s: float,
+                 ropes: list[int] | None = None) -> None:
         self.nodes = list(nodes)
+        self.ropes = list(ropes) if ropes is not None else None   # rope of each column, for the messages
         self.limits = limits
         self.period_s = period_s
         self.max_rope_speed = 0.0
@@ -234,12 +236,22 @@ class SafetyMonitor:
 
     def check_feedback(self, states: list[State], statuswords: np.ndarray, fresh: np.ndarray,
                        s_meas: np.ndarray, s_pred: np.ndarray, residual_comp_mm: float, expect_enabled: np.ndarray,
-                       cycle: int, time_s: float, *, model_checks: bool = True) -> list[Fault]:
-        """After the TPDOs: drive states and statusword bit 13, the master's following-error check
-        (actual vs lag model), and the lag-compensated FK residual. `fresh` marks TPDO1s received
-        this cycle; `expect_enabled` the drives that should be in operation enabled. `model_checks`
-        False skips the two lag-model checks (after a master stall the model no longer applies)."""
-        lim = self.limits
+                       cycle: int, time_s: float, *, model_checks: bool = True, window_mm: np.ndarray | None = None,
+                       alarm_mm: float | None = None) -> list[Fault]:
+        """After the TPDOs: drive states and statusword bit 13 (`check_drives`), then the master's
+        following-error check (actual vs lag model) and the lag-compensated FK residual (`check_model`).
+        `fresh` marks TPDO1s received this cycle; `expect_enabled` the drives that should be in operation
+        enabled. `model_checks` False skips the two lag-model checks (after a master stall the model no
+        longer applies). `window_mm`/`alarm_mm`: this cycle's windows (bridge/windows.py), else the limits'."""
+        out = self.check_drives(states, statuswords, fresh, expect_enabled, cycle, time_s)
+        if model_checks:
+            out += self.check_model(fresh, expect_enabled, s_meas, s_pred, residual_comp_mm, cycle, time_s,
+                                    window_mm=window_mm, alarm_mm=alarm_mm)
+        return out
+
+    def check_drives(self, states: list[State], statuswords: np.ndarray, fresh: np.ndarray,
+                     expect_enabled: np.ndarray, cycle: int, time_s: float) -> list[Fault]:
+        """The drives' own reports: a state other than operation enabled, statusword bit 13."""
         out: list[Fault] = []
         sw_all = statuswords
         # fast path: every drive in operation enabled (0x6F → 0x27) without bit 13 needs no loop
@@ -255,21 +267,38 @@ class SafetyMonitor:
             elif st is State.OPERATION_ENABLED and sw & SW_CSP_FOLLOWING_ERROR:
                 out.append(Fault("following_error", f"statusword 0x{sw:04X}: drive reports following error (bit 13)",
                                  node=node, cycle=cycle, time_s=time_s))
-        if not model_checks:
-            return out
+        return out
+
+    def _where(self, j: int) -> str:
+        """'node 7, rope 4' (the rope when known)."""
+        return f"node {self.nodes[j]}" + (f", rope {self.ropes[j]}" if self.ropes is not None else "")
+
+    def check_model(self, fresh: np.ndarray, expect_enabled: np.ndarray, s_meas: np.ndarray, s_pred: np.ndarray,
+                    residual_comp_mm: float, cycle: int, time_s: float, *, window_mm: np.ndarray | None = None,
+                    alarm_mm: float | None = None) -> list[Fault]:
+        """The two checks against the lag model: the lag-compensated FK residual above the alarm, and a
+        carriage further from the model's prediction than its window. `s_pred` is the lag model's, never a
+        figure the drive reports (its demand 0x6062 or following error 0x60F4): corrected lengths built
+        from the drive's own view of itself are consistent whatever the encoder does. When both trip in
+        one cycle the residual comes first (it says what the deviation does to the ropes)."""
+        lim = self.limits
+        window = self._window if window_mm is None else window_mm
+        alarm = lim.residual_alarm_mm if alarm_mm is None else float(alarm_mm)
+        out: list[Fault] = []
         dev = np.abs(s_meas - s_pred)
-        over = dev > self._window
-        if over.any() and (bad := fresh & expect_enabled & over).any():
-            j = int(np.argmax(np.where(bad, dev, -1.0)))
-            out.append(Fault("following_error", f"actual {s_meas[j]:.3f} mm is {dev[j]:.3f} mm from the lag model's "
-                                                f"{s_pred[j]:.3f} mm (window {lim.following_window_mm[j]:.3f} mm)",
-                             node=self.nodes[j], cycle=cycle, time_s=time_s))
-        if residual_comp_mm > lim.residual_alarm_mm:
+        if residual_comp_mm > alarm:
             j = int(np.argmax(np.where(fresh & expect_enabled, dev, -1.0)))
             # a node is named only when its own deviation from the model explains the residual
-            node = self.nodes[j] if dev[j] > lim.residual_alarm_mm else None
-            where = f"largest deviation: node {self.nodes[j]}, {dev[j]:.3f} mm" if node else "no single carriage"
+            node = self.nodes[j] if dev[j] > alarm else None
+            where = f"largest deviation: {self._where(j)}, {dev[j]:.3f} mm" if node else "no single carriage"
             out.append(Fault("fk_residual", f"lag-compensated FK residual {residual_comp_mm:.4f} mm > alarm "
-                                            f"{lim.residual_alarm_mm:g} mm ({where}): rope slip or encoder fault",
+                                            f"{alarm:.4g} mm ({where}): rope slip or encoder fault",
                              node=node, cycle=cycle, time_s=time_s))
+        over = dev > window
+        if over.any() and (bad := fresh & expect_enabled & over).any():
+            j = int(np.argmax(np.where(bad, dev, -1.0)))
+            rope = f"rope {self.ropes[j]}: " if self.ropes is not None else ""
+            out.append(Fault("following_error", f"{rope}actual {s_meas[j]:.3f} mm is {dev[j]:.3f} mm from the lag "
+                                                f"model's {s_pred[j]:.3f} mm (window {window[j]:.4f} mm)",
+                             node=self.nodes[j], cycle=cycle, time_s=time_s))
         return out

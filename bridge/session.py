@@ -25,11 +25,17 @@ from bridge.allocation import Allocator
 from bridge.config import Config
 from bridge.cycle import CycleRunner, RunStats
 from bridge.display import CLOSE_TIMEOUT_S, Display
-from bridge.errors import UserError
+from bridge.errors import UserError, num
+from bridge.errors import text as echo
+from bridge.feedforward import FeedForward
 from bridge.homing import home_offsets_counts
+from bridge.preflight import MAX_PATH_SAMPLES, max_path_s, path_limit_text
 from bridge.residual import LagModel
+from bridge.safety_ranges import describe_overrides
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.supervisor import Fault, State, Supervisor
+from bridge.windows import (WindowError, Windows, check_identified_drives, check_identified_period, check_lead_spread,
+                            derive_windows, identification_of, path_caps, tighter)
 from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
@@ -47,6 +53,7 @@ CSV_HEADER = ("t", "x", "y", "z", "alpha", "beta", "gamma")
 STRIDE_SPEED_FRACTION = (0.80, 0.95)
 RAMP_SPEED_MM_S = 150.0   # pose speed of the start-up ramp
 RAMP_RATE_RAD_S = 0.3
+RAMP_DWELL_S = (0.2, 0.1)  # at the measured pose and at the start (the latter + the largest feed-forward lead)
 POSES_DWELL_S = 1.0       # `--trajectory poses` defaults: dwell at each Table 1 pose,
 POSES_SPEED_MM_S = 200.0  # peak pose speed of a leg
 POSES_RATE_RAD_S = 0.3    # and peak rate of a leg
@@ -139,6 +146,9 @@ def demo_stride(cfg: Config, duration_s: float = 20.0, period_s: float = 0.01,
     """A skating stride of about `duration_s` whose peak carriage speed is ≈ target_fraction of the limit."""
     if not (math.isfinite(duration_s) and duration_s >= 3.0):
         raise UserError(f"--duration {duration_s:g}: a stride needs at least 3 s (one stride plus ramps)", 2)
+    if duration_s > max_path_s(period_s):
+        raise UserError(f"--duration {duration_s:g}: a stride that long is past the longest path: "
+                        f"{path_limit_text(period_s)}", 2)
     period = 2.0
     strides = max(1, int(round(duration_s / period)) - 2)
     period = duration_s / (strides + 2)
@@ -154,11 +164,13 @@ def demo_stride(cfg: Config, duration_s: float = 20.0, period_s: float = 0.01,
     return traj
 
 
-def load_csv_path(path: str | Path) -> TimedPath:
-    """A TimedPath from a CSV with header t,x,y,z,alpha,beta,gamma; errors name file, row and column."""
+def load_csv_path(path: str | Path, max_t_s: float | None = None) -> TimedPath:
+    """A TimedPath from a CSV with header t,x,y,z,alpha,beta,gamma (a UTF-8 byte-order mark before it is
+    fine); errors name file, row and column. `max_t_s`: the latest time a row may have (the longest path
+    the pre-flight holds)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise UserError(f"{p}: trajectory file not found", 2) from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -168,7 +180,7 @@ def load_csv_path(path: str | Path) -> TimedPath:
         raise UserError(f"{p}: empty trajectory file (expected header {','.join(CSV_HEADER)})", 2)
     header = tuple(h.strip() for h in rows[0])
     if header != CSV_HEADER:
-        raise UserError(f"{p}: row 1: header must be {','.join(CSV_HEADER)}, got {','.join(header)}", 2)
+        raise UserError(f"{p}: row 1: header must be {','.join(CSV_HEADER)}, got {echo(','.join(header), 80)}", 2)
     data = []
     for r, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
@@ -180,15 +192,18 @@ def load_csv_path(path: str | Path) -> TimedPath:
             try:
                 v = float(cell)
             except ValueError:
-                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {cell.strip()!r} is not a number", 2) from None
+                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not a number", 2) from None
             if not math.isfinite(v):
-                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {cell.strip()!r} is not finite", 2)
+                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not finite", 2)
             vals.append(v)
         if data and vals[0] <= data[-1][0]:
-            raise UserError(f"{p}: row {r}, column t: {vals[0]:g} s is not after the previous row's "
-                            f"{data[-1][0]:g} s", 2)
+            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is not after the previous row's "
+                            f"{num(data[-1][0])} s", 2)
         if not data and vals[0] < 0:
-            raise UserError(f"{p}: row {r}, column t: {vals[0]:g} s is negative", 2)
+            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is negative", 2)
+        if max_t_s is not None and vals[0] > max_t_s:
+            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is past the longest path, {num(max_t_s)} s "
+                            f"(the pre-flight holds the whole path in memory, at most {MAX_PATH_SAMPLES:,} SYNC samples)", 2)
         data.append(vals)
     if not data:
         raise UserError(f"{p}: no poses after the header", 2)
@@ -225,8 +240,8 @@ def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s:
         return traj, (f"the paper's Table 1 poses, {dwell:g} s dwell each, legs at ≤ {speed:g} mm/s and "
                       f"≤ {rate:g} rad/s ({traj.duration:.1f} s)")
     if kind.lower().endswith(".csv"):
-        return load_csv_path(kind), f"poses from {kind}"
-    raise UserError(f"--trajectory {kind!r}: expected stride, poses or a FILE.csv", 2)
+        return load_csv_path(kind, max_path_s(period_s)), f"poses from {kind}"
+    raise UserError(f"--trajectory {echo(kind)}: expected stride, poses or a FILE.csv", 2)
 
 
 def _pose_option(name: str, value: float, unit: str, zero_ok: bool = False) -> float:
@@ -299,7 +314,7 @@ class Session:
                  hooks: list[Callable[[CycleRunner, int], None]] | None = None,
                  progress: Callable[[int, float, float, float], None] | None = None,
                  log: Callable[[str], None] | None = None, handle_signals: bool = True,
-                 rt_priority: int = 0) -> None:
+                 rt_priority: int = 0, feed_forward: bool = True) -> None:
         from drivers.events import MonotonicClock
 
         self.cfg = cfg
@@ -329,9 +344,19 @@ class Session:
         self.load: Any = None
         self._origin = 0.0
         self.released: dict[int, str] | None = None   # after shut-down: nodes whose 0x1016 stayed set
+        self.feed_forward = feed_forward              # targets sent ahead by each drive's model (bridge/feedforward.py)
+        self.ff: FeedForward | None = None
+        self.windows: Windows | None = None           # the model checks' windows and caps (bridge/windows.py)
+        self.peak_speeds: np.ndarray | None = None    # per carriage, of the targets sent (pre-flight)
+        self.lead_spread_mm = 0.0
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
+        self._signal = signum
+
+    def request_stop(self, signum: int) -> None:
+        """A controlled stop asked by the caller's own SIGINT/SIGTERM handler (`handle_signals=False`):
+        the same as that signal arriving during `run`; before it, start-up ends at its next check."""
         self._signal = signum
 
     def _stop_request(self) -> Fault | None:
@@ -379,8 +404,16 @@ class Session:
         # 1. bus load and pre-flight of the trajectory: refused before any frame is sent
         self.load = check_bus_load(cfg, real_bus=self.real_bus, sync_period_s=T)
         self.log(f"bus load: {self.load.describe()}")
-        pre = preflight(cfg, trajectory, T, geom=self.geom)
+        check_identified_period(cfg, T)
+        cl = cfg.carriage_list
+        models = [c.drive for c in cl]
+        if self.feed_forward:
+            self.ff = FeedForward(models, T, [c.travel_mm[0] for c in cl], [c.travel_mm[1] for c in cl],
+                                  [c.max_speed_mm_s for c in cl], [c.max_accel_mm_s2 for c in cl])
+        sent = self.ff.apply if self.ff is not None else None
+        pre = preflight(cfg, trajectory, T, geom=self.geom, sent=sent)
         pre.raise_if_failed()
+        self._check_windows(models, pre, trajectory)
         self.log(f"pre-flight passed: peak carriage speed {pre.peak_carriage_speed_mm_s:.0f} mm/s "
                  f"({100 * pre.peak_carriage_speed_fraction:.0f} % of the limit), min tension margin "
                  f"{pre.min_gate_margin_n:.0f} N, min rope clearance {pre.min_clearance_mm:.0f} mm")
@@ -390,17 +423,16 @@ class Session:
         # are cyclic, nothing may stall the bus thread for more than a SYNC period or two)
         settings = master_settings(cfg, T, self.home_offsets)
         self.master = m = Master(self.bus, settings, clock=self.clock)
-        cl = cfg.carriage_list
         lag = LagModel.for_drives([c.drive for c in cl], T, np.array([c.max_speed_mm_s for c in cl]),
                                   np.array([c.max_accel_mm_s2 for c in cl]))
         sets = load_sets(self.geom, cfg.loads)
         tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
         self.runner = CycleRunner(
             m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
-            safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T), lag=lag, tension=tension, period_s=T,
-            clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
-            hooks=list(self.hooks),
-            progress=self.progress, stop_request=self._stop_request, sink_failure=self._record_watch())
+            safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T, ropes=[c.rope for c in cl]), lag=lag,
+            tension=tension, period_s=T, clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
+            hooks=list(self.hooks), progress=self.progress, stop_request=self._stop_request,
+            sink_failure=self._record_watch(), feed_forward=self.ff, windows=self.windows)
         self.runner.rt_priority = self.rt_priority
         self.runner.warm_up()   # compiled kernels loaded now, before any drive is cyclic
         gc.collect()
@@ -412,6 +444,7 @@ class Session:
             self._check_signal("boot")
             self.sup.go(State.PREOP, "drives booted")
             rep = m.configure()
+            self._check_serials(rep.identities)
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             self._check_signal("configure")
@@ -450,19 +483,30 @@ class Session:
         q_now = fk.pose
         q_start = trajectory.sample(0.0)[0]
         offset = s_now - self.alloc.allocate(inverse_kinematics(self.geom, q_now))
-        ramp = PosePath(np.stack([q_now, q_start]), dwell_s=[0.2, 0.1], max_speed_mm_s=RAMP_SPEED_MM_S,
+        # the end dwell covers the feed-forward's lead: the ramp's last targets aim inside it
+        dwell = (RAMP_DWELL_S[0], RAMP_DWELL_S[1] + (float(np.max(self.ff.leads_s)) if self.ff is not None else 0.0))
+        ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
                         max_rate_rad_s=RAMP_RATE_RAD_S)
         vmin = min(c.max_speed_mm_s for c in cfg.carriage_list)
         split_s = 1.875 * float(np.max(np.abs(offset))) / (0.4 * vmin)
-        if split_s > ramp.duration - 0.3:
-            ramp = PosePath(np.stack([q_now, q_start]), dwell_s=[0.2, 0.1], max_speed_mm_s=RAMP_SPEED_MM_S,
+        if split_s > ramp.duration - sum(dwell):
+            ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
                             max_rate_rad_s=RAMP_RATE_RAD_S, min_leg_s=split_s)
         chain = ChainedPath(ramp, trajectory)
-        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom))
+        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=sent))
         if not pre_ramp.ok:
             self.sup.trip(Fault("preflight", f"start-up ramp refused: {pre_ramp.failure}"))
             self._shutdown(None)
             pre_ramp.raise_if_failed()
+        try:   # the caps hold over the ramp too (its margin and ropes), before it moves
+            self._check_windows(models, pre, trajectory, pre_ramp, ramp)
+        except WindowError as exc:
+            self.sup.trip(Fault("windows", str(exc), node=exc.node))
+            self._shutdown(None)
+            raise
+        self.runner.windows = self.windows
+        self.runner.ramp_in_until_s = ramp.duration - dwell[1]   # the ramp's motion is over: the verdict
+        self.runner.ramp_in_speed_mm_s = self.peak_speeds
         self.log(f"pose from encoders {np.array2string(q_now, precision=3)}; ramp to the start {ramp.duration:.2f} s")
         # 5. run
         runner = self.runner
@@ -486,6 +530,35 @@ class Session:
         else:
             code = EXIT_FAULT
         return SessionResult(code, reason, stats, summary, pre, ramp.duration, cfg=cfg)
+
+    def _check_windows(self, models: list[Any], pre: Any, trajectory: Any, pre_ramp: Any = None,
+                       ramp: Any = None) -> None:
+        """The model checks' windows of this run (bridge/windows.py): derived from the identification (or
+        the prior) at the peak speeds of the targets sent, held against the caps of the path (and of the
+        start-up ramp, once it is known); with feed-forward the spread of the leads too. WindowError (one
+        line) when one exceeds its cap: refused before motion."""
+        cfg, T = self.cfg, self.T
+        speeds = np.array([pre.carriage_speed_by_node[n] for n in cfg.nodes])
+        caps = path_caps(self.geom, trajectory, T, pre.min_gate_margin_n)
+        if pre_ramp is not None:
+            speeds = np.maximum(speeds, [pre_ramp.carriage_speed_by_node[n] for n in cfg.nodes])
+            caps = tighter(caps, path_caps(self.geom, ramp, T, pre_ramp.min_gate_margin_n))
+        self.windows = derive_windows(cfg, models, identification_of(cfg), caps=caps, speed_mm_s=speeds)
+        self.peak_speeds = speeds
+        if self.ff is not None:
+            self.lead_spread_mm = check_lead_spread(models, cfg.nodes, T, speeds, caps)
+        if pre_ramp is None:
+            self.log(f"model check window {self.windows.describe_following(speeds)}; FK residual alarm "
+                     f"{self.windows.describe_residual()}")
+
+    def _check_serials(self, identities: dict[int, tuple[int, int, int, int]]) -> None:
+        """Refuse drives other than the identified ones (0x1018:4 serial numbers read at boot)."""
+        try:
+            check_identified_drives(self.cfg, {n: ident[3] for n, ident in identities.items()})
+        except WindowError as exc:
+            self.sup.trip(Fault("model_mismatch", str(exc), node=exc.node))
+            self._shutdown(None)
+            raise
 
     def _record_watch(self) -> Callable[[], str | None] | None:
         """What the cycle polls for a failed record sink (`log_write_failed`): the CAN log of a LoggedBus
@@ -652,7 +725,31 @@ class Session:
             "peak_carriage_fraction": float(pre.peak_carriage_speed_fraction),
             "work_max_ms": float(np.max(r["work_s"]) * 1e3), "work_mean_ms": float(np.mean(r["work_s"]) * 1e3),
             "rt_note": stats.rt_note,
+            "safety_overrides": describe_overrides(self.cfg.overrides_safety_notes),
+            "bus_errors": self.master.errors.health.text() if self.master is not None else "",
+            **self._model_rows(),
         }
+
+    def _model_rows(self) -> dict[str, Any]:
+        """The summary's rows of the model checks' windows, their caps, the ramp-in's verdict and the
+        feed-forward (bridge/windows.py, bridge/feedforward.py)."""
+        w, v = self.windows, self.peak_speeds
+        if w is None or v is None:
+            return {}
+        rows: dict[str, Any] = {"feed_forward": self.ff is not None,
+                                "window_following": w.describe_following(v), "window_residual": w.describe_residual()}
+        if self.ff is not None:
+            rows["feed_forward_text"] = (f"exact inverse of each drive model, leads {1e3 * float(np.min(self.ff.leads_s)):.1f}"
+                                         f"–{1e3 * float(np.max(self.ff.leads_s)):.1f} ms; held targets "
+                                         f"{self.lead_spread_mm:.4f} mm from one pose on a master loss "
+                                         f"(cap {w.caps.following_mm:.4f} mm)")
+        off = None if self.runner is None else self.runner.ramp_in_offsets_s
+        if off is not None and np.isfinite(off).any():
+            j = int(np.nanargmax(np.abs(off)))
+            allow = w.timing_allowance_s(v)
+            rows["ramp_in"] = (f"largest {1e3 * abs(float(off[j])):.3f} ms {'later' if off[j] >= 0 else 'earlier'} "
+                               f"(node {self.cfg.nodes[j]}), allowed {1e3 * float(allow[j]):.3f} ms")
+        return rows
 
 
 class _Interrupted(Exception):
@@ -666,6 +763,7 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
     """The end-of-run table (cdpr run / demo)."""
     nx = int(s.get("residual_excluded_cycles", 0))
     excluded = f" ({nx} cycle{'s' if nx != 1 else ''} without all TPDOs excluded)" if nx else ""
+    bound = "no-feed-forward " if s.get("feed_forward") else ""   # the error is against the path, unshifted
     rows = [
         ("cycles", f"{s['cycles']}"),
         ("missed cycles", f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
@@ -673,21 +771,27 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
                                       f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
         ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
-                                          f"(bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
+                                          f"({bound}bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "
-                                          f"(bound (τ+(d+1)·T)·ω = {s['bound_mrad']:.3f} mrad)"),
+                                          f"({bound}bound (τ+(d+1)·T)·ω = {s['bound_mrad']:.3f} mrad)"),
         ("FK residual (raw)", (f"max {s['residual_max_mm']:.4f} mm" if math.isfinite(s['residual_max_mm'])
                                else "none: no cycle with all TPDOs") + excluded),
         ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"
                                            if math.isfinite(s['residual_comp_max_mm'])
                                            else "none: no cycle with all TPDOs") + excluded),
         ("following error vs lag model", f"max {s['following_max_mm']:.4f} mm"),
+        *[(label, s[key]) for label, key in (("model check window", "window_following"),
+                                             ("FK residual alarm", "window_residual"),
+                                             ("drive timing vs model (ramp-in)", "ramp_in"),
+                                             ("feed-forward", "feed_forward_text")) if s.get(key)],
         ("rope tension (max-margin model)", f"min {s['tension_min_n']:.1f} N, max {s['tension_max_n']:.1f} N; "
                                             f"min margin {s['margin_min_n']:.1f} N"),
         ("bus load", f"{100 * s['bus_load']:.1f} %"),
+        ("bus errors", s.get("bus_errors") or "0 error frames"),
         ("peak carriage speed", f"{100 * s['peak_carriage_fraction']:.0f} % of the limit"),
         ("cycle work", f"mean {s['work_mean_ms']:.2f} ms, max {s['work_max_ms']:.2f} ms"
                        + (f" ({s['rt_note']})" if s.get("rt_note") else "")),
+        ("safety overrides", s.get("safety_overrides") or "none"),   # overrides_safety of the YAML
         ("result", "ok" if reason is None else f"STOPPED: {reason}"),
     ]
     if s.get("bus"):   # which bus, and which source (flag, YAML, environment) gave it

@@ -101,13 +101,13 @@ drives:
   homing:
     method: 35                        # 35: current position is home
     offset_mm: 0.0                    # added to every carriage's home position (carriages.home_pose)
-  # allowed deviation from the drive's lag model, counts (13107 = 1 mm of carriage): the master
-  # checks actual against its drive model (carriages above) with this window; each drive's 0x6065
-  # gets this plus the nominal lag at full speed, v_max * lag_s (250 mm/s * 0.02 s = 5 mm).
+  # the drives' own window, counts (13107 = 1 mm of carriage): each drive's 0x6065 gets this plus the
+  # nominal lag at full speed, v_max * lag_s (250 mm/s * 0.02 s = 5 mm). The master's own check against
+  # its drive model uses a window derived from the identification and the speed (docs/windows.md).
   following_error_window_counts: 13107
   following_error_timeout_ms: 20
   quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
 
 fk:
   residual_converged_mm: 0.01         # FK reports converged only below this rms residual
-  residual_alarm_mm: 0.03             # lag-compensated FK residual alarm; in motion <= 0.0002 mm, 0.5 mm slip >= 0.066 (docs/supervisor.md)
+  residual_alarm_mm: 0.03             # floor of the lag-compensated FK residual alarm; in motion <= 0.0002 mm, 0.5 mm slip >= 0.066 (docs/windows.md)

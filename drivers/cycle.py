@@ -14,12 +14,16 @@ owed ones as this cycle's. If the window ends with only owed answers, the last i
 `ambiguous` (a frame may have been lost instead); the caller, which can predict the positions of
 this and the previous SYNCs, may `reclassify_stale` it. The SYNC's own send time (the master's clock) and its gap to the previous
 SYNC are reported, so a late SYNC (host stall) is seen where it happened.
+
+"RPDO1", "TPDO1" and "TPDO2" name the roles of DESIGN §7 (controlword + target; statusword + position
+actual; following error + torque); on a drive with fixed maps they are whichever PDOs carry those
+objects, in the drive's field order (`use_layouts`, drivers/pdo.py `NodeLayout`).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import can
 import numpy as np
@@ -27,10 +31,14 @@ import numpy as np
 from drivers.cia402 import State, decode_statusword
 from drivers.events import Event, EventKind, EventStream
 from drivers.errors import TargetError
-from drivers.pdo import RPDO1, TPDO1, TPDO2
-from drivers.protocol import RPDO_BASES, SYNC_COB_ID, TPDO_BASES
+from drivers.pdo import NodeLayout, default_layout
+from drivers.protocol import SYNC_COB_ID
 
 _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+
+
+def _packed(buf: bytearray, offset: int, x: int, y: int) -> None:
+    """The pack step of RPDOs packed already (mixed layouts: `CyclicExchange._pack_each`)."""
 OWED_MAX = 4   # unanswered SYNCs remembered per node (older answers are taken as lost)
 
 
@@ -94,11 +102,8 @@ class CyclicExchange:
         self._no_amb = np.zeros(n, dtype=bool)
         self.lo = np.array([soft_limits[x][0] for x in self.nodes], dtype=np.int64)
         self.hi = np.array([soft_limits[x][1] for x in self.nodes], dtype=np.int64)
-        self._rpdo_msgs = [can.Message(arbitration_id=RPDO_BASES[0] + x, data=bytes(6), is_extended_id=False)
-                           for x in self.nodes]
         self._sync_msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
-        self._tp1 = {TPDO_BASES[0] + x: i for i, x in enumerate(self.nodes)}
-        self._tp2 = {TPDO_BASES[1] + x: i for i, x in enumerate(self.nodes)}
+        self.use_layouts({x: default_layout(x) for x in self.nodes})
         self.statuswords = [0] * n
         self.positions = [0] * n
         self.following_errors = [0] * n
@@ -112,6 +117,40 @@ class CyclicExchange:
         self._cycle_events: list[Event] | None = None
         self._carry: can.Message | None = None   # a TPDO1 received after a window, stamped after it
         self._unsub = events.subscribe(self._collect)
+
+    def use_layouts(self, layouts: Mapping[int, NodeLayout]) -> None:
+        """Encode and decode each node's PDOs by its layout (drivers/pdo.py), built here once: the
+        cycle only looks them up. When every node has the same layout (one vendor) the cycle runs one
+        codec with a fixed field order, as for the DESIGN §7 layout; mixed layouts go node by node."""
+        self.layouts = {x: layouts[x] for x in self.nodes}
+        lays = [self.layouts[x] for x in self.nodes]
+        self._rpdo_msgs = [can.Message(arbitration_id=lay.rpdo.cob_id, data=bytes(lay.rpdo_codec[0].size),
+                                       is_extended_id=False) for lay in lays]
+        self._rpdo_codecs = [(lay.rpdo_codec[0].pack_into, lay.rpdo_codec[1]) for lay in lays]
+        self._tp1 = {lay.tpdo.cob_id: i for i, lay in enumerate(lays)}                 # cob_id → slot
+        self._tp1_sizes = [lay.tpdo_codec[0].size for lay in lays]
+        self._tp1_codecs = [(lay.tpdo_codec[0].unpack_from, lay.tpdo_codec[1]) for lay in lays]
+        self._tp2 = {lay.aux.cob_id: (i, lay.aux_codec[0].unpack_from, lay.aux_codec[0].size) + lay.aux_codec[1:]
+                     for i, lay in enumerate(lays) if lay.aux is not None and lay.aux_codec is not None}
+        same_r = len({(lay.rpdo_codec[0].format, lay.rpdo_codec[1]) for lay in lays}) == 1
+        same_t = len({(lay.tpdo_codec[0].format, lay.tpdo_codec[1]) for lay in lays}) == 1
+        # (pack_into, controlword first) / (unpack_from, position first) shared by all nodes, or None
+        self._rpdo_uniform = (lays[0].rpdo_codec[0].pack_into, lays[0].rpdo_codec[1]) if same_r and lays else None
+        self._tp1_uniform = (lays[0].tpdo_codec[0].unpack_from, lays[0].tpdo_codec[1] == 1) if same_t and lays else None
+
+    def _pack_each(self, cws: list[int], tgs: list[int]) -> None:
+        """RPDOs of nodes with different layouts: each packed by its own codec."""
+        for m, (pack, cw_first), cw, tg in zip(self._rpdo_msgs, self._rpdo_codecs, cws, tgs):
+            if cw_first:
+                pack(m.data, 0, cw, tg)
+            else:
+                pack(m.data, 0, tg, cw)
+
+    def _decode1(self, i: int, data: bytearray) -> tuple[int, int]:
+        """(statusword, position actual) of slot i's TPDO1 by its own codec."""
+        unpack, isw = self._tp1_codecs[i]
+        v = unpack(data)
+        return v[isw], v[1 - isw]
 
     def _collect(self, ev: Event) -> None:
         if self._cycle_events is not None:
@@ -181,11 +220,11 @@ class CyclicExchange:
         dispatch = self._dispatch
         tp1 = self._tp1
         tp2 = self._tp2
+        sizes1 = self._tp1_sizes
+        unpack1, pos_first = self._tp1_uniform or (None, False)
         sw = self.statuswords
         pos = self.positions
         c = self.counters
-        unpack1 = TPDO1.unpack_from
-        unpack2 = TPDO2.unpack_from
         # frames that came in since the last cycle: late TPDO1s, TPDO2s, everything else
         if self._deferred:
             for ev in self._deferred:
@@ -212,10 +251,16 @@ class CyclicExchange:
                 self._tpdo2(tp2[aid], msg.data)
             else:
                 dispatch(msg, now)
-        pack = RPDO1.pack_into
+        uni = self._rpdo_uniform
+        if uni is not None:
+            pack, cw_first = uni
+            first, second = (cws, tgs) if cw_first else (tgs, cws)
+        else:   # layouts differ between nodes: packed one by one, sent as they are
+            self._pack_each(cws, tgs)
+            pack, first, second = _packed, cws, tgs
         failed = False
-        for m, cw, tg in zip(self._rpdo_msgs, cws, tgs) if not self.silent else ():
-            pack(m.data, 0, cw, tg)
+        for m, x, y in zip(self._rpdo_msgs, first, second) if not self.silent else ():
+            pack(m.data, 0, x, y)
             try:
                 bus.send(m)
             except can.CanError as e:
@@ -256,7 +301,7 @@ class CyclicExchange:
                 if in_time is not None and not in_time[0] <= msg.timestamp <= in_time[1]:
                     self._carry = msg   # sent after the deadline: the next exchange takes it first, as late
                     break
-                if len(msg.data) < 6:
+                if len(msg.data) < sizes1[i]:
                     c.malformed += 1
                 elif got[i]:
                     c.duplicates[i] += 1
@@ -265,11 +310,16 @@ class CyclicExchange:
                     c.late[i] += 1
                     if held is None:
                         held = {}
-                    held[i] = unpack1(msg.data)
+                    held[i] = self._decode1(i, msg.data)
                 else:
                     got[i] = True
                     remaining -= 1
-                    sw[i], pos[i] = unpack1(msg.data)
+                    if unpack1 is None:
+                        sw[i], pos[i] = self._decode1(i, msg.data)
+                    elif pos_first:
+                        pos[i], sw[i] = unpack1(msg.data)
+                    else:
+                        sw[i], pos[i] = unpack1(msg.data)
                 continue
             if aid in tp2 and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
                 self._tpdo2(tp2[aid], msg.data)
@@ -340,11 +390,16 @@ class CyclicExchange:
                                         f"{self.missing_limit} TPDO1 in a row missing (one answered the "
                                         f"previous SYNC)", {"in_a_row": self.missing_limit}))
 
-    def _tpdo2(self, i: int, data: bytearray) -> None:
-        if len(data) < 6:
+    def _tpdo2(self, ent: tuple[int, Callable[[bytes], tuple], int, int, int], data: bytearray) -> None:
+        i, unpack, size, ife, itq = ent
+        if len(data) < size:
             self.counters.malformed += 1
             return
-        self.following_errors[i], self.torques[i] = TPDO2.unpack_from(data)
+        v = unpack(data)
+        if ife >= 0:
+            self.following_errors[i] = v[ife]
+        if itq >= 0:
+            self.torques[i] = v[itq]
 
     def _state_changed(self, i: int, s: State, now: float) -> None:
         prev = self.states[i]

@@ -69,6 +69,17 @@ class ConfigMismatchError(DriverError):
         self.mismatches = mismatches
 
 
+class EdsError(DriverError):
+    """A drive's EDS cannot be loaded, or refuses the configuration before anything is written: an
+    object missing, typed or accessible otherwise than the master needs, not mappable, or PDO maps
+    without the cycle's objects. `problems` are one line each (node, object, EDS, need)."""
+
+    def __init__(self, problems: list[str], head: str = "refused before any write") -> None:
+        shown = "; ".join(problems[:4]) + (f"; … {len(problems) - 4} more" if len(problems) > 4 else "")
+        super().__init__(f"EDS check {head}: {shown}")
+        self.problems = problems
+
+
 class TargetError(DriverError, ValueError):
     """A commanded target or controlword is not a valid integer in range (never clamped silently)."""
 

@@ -18,15 +18,16 @@ import can
 import numpy as np
 
 from drivers import cia402
+from drivers import od as odlib
 from drivers.cia402 import Mode, State
 from drivers.cycle import CycleResult, CyclicExchange
 from drivers.canerror import BusErrorState, TierChange
 from drivers.emcy import EmcyConsumer
-from drivers.errors import BootError, ConfigMismatchError, DriverError, IdentityError, StateError
+from drivers.errors import BootError, ConfigMismatchError, DriverError, IdentityError, SdoAbortError, StateError
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
 from drivers.nmt import NmtCommand, NmtState, nmt_frame
-from drivers.pdo import STORE_SIGNATURE, ObjectWrite, config_plan
+from drivers.pdo import STORE_SIGNATURE, Entries, NodePlan, ObjectWrite, config_plan
 from drivers.protocol import Kind, classify
 from drivers.sdo import SdoEngine, SdoTransfer
 from drivers.settings import MasterSettings
@@ -57,6 +58,7 @@ class ConfigureReport:
     reads: int
     duration_s: float
     stored: bool
+    fixed: dict[int, str] = field(default_factory=dict)   # nodes on their own PDO maps → why
 
 
 @dataclass
@@ -109,6 +111,7 @@ class Master:
         self._hi = [settings.soft_limits[n][1] for n in self.nodes]
         self.errors = BusErrorState(settings.error_passive_limit_s, socketcan=settings.socketcan_errors)
         self._next_state_poll = -float("inf")
+        self.plans: dict[int, NodePlan] = {}     # what the last `configure` wrote, per node
 
     # -- sending and dispatch ------------------------------------------------------------------
     @property
@@ -398,8 +401,86 @@ class Master:
             raise IdentityError("identity check failed: " + "; ".join(problems))
         return ids
 
+    def read_maps(self, nodes: Sequence[int]) -> dict[int, dict[tuple[bool, int], Entries]]:
+        """The PDO maps of `nodes` read back by SDO (0x1600–0x1603, 0x1A00–0x1A03: sub0, then the
+        entries): node → {(rx, n): entries}; a map the drive does not have counts as empty."""
+        maps = [(n, rx, k, (0x1600 if rx else 0x1A00) + k - 1) for n in nodes for rx in (True, False)
+                for k in range(1, 5)]
+        counts: dict[tuple[int, bool, int, int], int] = {}
+        for m, t in zip(maps, self.sdo_batch(uploads=[(n, i, 0) for n, _, _, i in maps])):
+            if t.error is None and t.payload:
+                counts[m] = t.payload[0]
+            elif not isinstance(t.error, SdoAbortError):
+                self._raise_first([t])
+        trs = self.sdo_batch(uploads=[(n, i, e) for (n, _, _, i), c in counts.items() for e in range(1, c + 1)])
+        self._raise_first(trs)
+        got = {(t.node, t.index, t.sub): _U32.unpack(t.payload.ljust(4, b"\0")[:4])[0] for t in trs}
+        out: dict[int, dict[tuple[bool, int], Entries]] = {n: {} for n in nodes}
+        for (n, rx, k, i), c in counts.items():
+            if c:
+                out[n][(rx, k)] = tuple(((v >> 16) & 0xFFFF, (v >> 8) & 0xFF, v & 0xFF)
+                                        for v in (got[(n, i, e)] for e in range(1, c + 1)))
+        return out
+
+    def plan(self, nodes: Sequence[int] | None = None, *, store: bool = False,
+             identities: dict[int, tuple[int, int, int, int]] | None = None) -> dict[int, NodePlan]:
+        """The configuration of each node checked against its EDS before anything is written: every
+        object written exists, its type holds the value and its access allows the write; every mapped
+        object exists, is PDO-mappable and of the map's length; the maps hold what the cycle needs.
+        A node whose EDS gives the mapping objects as read-only runs on its own maps (read back here).
+        EdsError names node, object, what the EDS says and what is needed (nodes sharing it together)."""
+        ns = list(self.nodes if nodes is None else nodes)
+        ods = {n: odlib.load_od(self.settings.eds_file(n)) for n in ns}
+        problems: list[tuple[int, str]] = []
+        for n, ident in (identities or {}).items():
+            if n in ods:
+                problems += odlib.check_identity(ods[n], n, ident[0], ident[1])
+        odlib.raise_problems(problems)
+        fixed = [n for n in ns if ods[n].maps_fixed]
+        maps = self.read_maps(fixed) if fixed else {}
+        plans: dict[int, NodePlan] = {}
+        for n in ns:
+            p, probs = odlib.plan_node(self.settings, n, ods[n], maps.get(n), store=store)
+            problems += probs
+            if p is not None:
+                plans[n] = p
+        odlib.raise_problems(problems)
+        return plans
+
+    def _remap_refused(self, plans: dict[int, NodePlan], trs: Sequence[SdoTransfer]) -> dict[int, str]:
+        """node → why, for nodes that refused a write to a mapping object with an abort meaning its maps
+        are fixed (read only, cannot be mapped, too long); those nodes' other mapping aborts are theirs."""
+        out: dict[int, str] = {}
+        for t in trs:
+            e = t.error
+            if (isinstance(e, SdoAbortError) and e.code in odlib.REMAP_REFUSALS and t.node not in out
+                    and _is_map(t.index) and not plans[t.node].fixed):
+                out[t.node] = f"0x{t.index:04X}:{t.sub} aborted with 0x{e.code:08X} {e.text}"
+        return out
+
+    def _own_maps(self, refused: dict[int, str], plans: dict[int, NodePlan], store: bool) -> int:
+        """Nodes that refused the remap: read their maps back, plan them on those (EdsError if the maps
+        lack what the cycle needs) and switch their PDOs on; returns the writes sent."""
+        maps = self.read_maps(sorted(refused))
+        problems: list[tuple[int, str]] = []
+        for n in sorted(refused):
+            p, probs = odlib.plan_node(self.settings, n, odlib.load_od(self.settings.eds_file(n)), maps[n], store=store)
+            problems += probs
+            if p is not None:
+                plans[n] = p
+            self.events.publish(Event(self.clock.now(), n, EventKind.INFO,
+                                      f"PDO remap refused ({refused[n]}): running on the drive's own maps",
+                                      {"fixed_maps": True}))
+        odlib.raise_problems(problems, "refused the drives' own PDO maps (their remap was refused)")
+        again = [(n, w.index, w.sub, w.data()) for n in sorted(refused) for w in plans[n].writes
+                 if not _is_map(w.index)]
+        self._raise_first(self.sdo_batch(downloads=again))
+        return len(again)
+
     def configure(self, store: bool = False) -> ConfigureReport:
-        """Pre-op all, check identity, write PDO maps and parameters, read back and diff; store only if asked."""
+        """Pre-op all, check identity, check the plan against each node's EDS (nothing written if it
+        fails), write PDO maps and parameters, read back and diff; store only if asked. A drive that
+        refuses the remap (0x06010002, 0x06040041, 0x06040042) runs on its own maps, read back."""
         if self.cyclic:
             raise DriverError("configure: drives are started; call stop() first")
         t0 = time.perf_counter()
@@ -407,14 +488,20 @@ class Master:
         self.producer.state = NmtState.PREOPERATIONAL
         self.producer.enabled = self.producer.period_s > 0   # again after a release_heartbeat_watch
         ids = self.check_identity()
-        plans = {n: config_plan(self.settings, n) for n in self.nodes}
-        downs = [(n, w.index, w.sub, w.data()) for n in self.nodes for w in plans[n]]
+        plans = self.plan(store=store, identities=ids)
+        fixed = {n: "read-only PDO maps in its EDS " + p.eds for n, p in plans.items() if p.fixed}
+        downs = [(n, w.index, w.sub, w.data()) for n in self.nodes for w in plans[n].writes]
         trs = self.sdo_batch(downloads=downs)
         self.watching |= {d[0] for d, t in zip(downs, trs) if d[1] == 0x1016 and t.error is None}
-        self._raise_first(trs)
+        refused = self._remap_refused(plans, trs)
+        self._raise_first([t for t in trs if t.error is not None and not (t.node in refused and _is_map(t.index))])
+        writes = len(downs)
+        if refused:
+            writes += self._own_maps(refused, plans, store)
+            fixed.update({n: f"the remap was refused ({why})" for n, why in refused.items()})
         checks: dict[tuple[int, int, int], ObjectWrite] = {}
         for n in self.nodes:
-            for w in plans[n]:
+            for w in plans[n].writes:
                 if w.verify:
                     checks[(n, w.index, w.sub)] = w
         keys = list(checks)
@@ -435,8 +522,10 @@ class Master:
         if store:
             self._raise_first(self.sdo_batch(downloads=[(n, 0x1010, 1, _U32.pack(STORE_SIGNATURE))
                                                         for n in self.nodes]))
-        return ConfigureReport(ids, len(downs) + (len(self.nodes) if store else 0),
-                               len(keys) + 5 * len(self.nodes), time.perf_counter() - t0, store)
+        self.plans = plans
+        self.cycle.use_layouts({n: p.layout for n, p in plans.items()})
+        return ConfigureReport(ids, writes + (len(self.nodes) if store else 0),
+                               len(keys) + 5 * len(self.nodes), time.perf_counter() - t0, store, fixed)
 
     # -- going operational and the cycle -----------------------------------------------------------
     def start(self) -> None:
@@ -692,6 +781,11 @@ class Master:
         self.cyclic = False
         self.sdo.cancel_all("cancelled: master closed")
         self.cycle.close()
+
+
+def _is_map(index: int) -> bool:
+    """True for a PDO mapping object (0x1600–0x1603, 0x1A00–0x1A03)."""
+    return 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03
 
 
 def _fmt(v: int, fmt: str) -> str:

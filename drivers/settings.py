@@ -4,7 +4,8 @@
 from any caller gives one line naming the key (`drives.timeouts_ms.sdo: expected a number > 0`).
 Optional keys added here (defaults in brackets): `drives.sdo_retries` [2],
 `drives.homing.speeds_counts_s` [[131072, 26214]], `drives.master_consumer_ms` [2.5 × bus.master_heartbeat_ms],
-`bus.tpdo_deadline_ms` [0.8 × sync_period_ms].
+`bus.tpdo_deadline_ms` [0.8 × sync_period_ms], `drives.eds` and `drives.nodes.N.eds` [the simulated
+drive's EDS] (paths; bridge/config resolves them against the YAML's folder).
 """
 from __future__ import annotations
 
@@ -41,6 +42,22 @@ def _num(section: Mapping[str, Any], name: str, key: str, default: Any = ..., *,
     return int(v) if integer else float(v)
 
 
+def eds_files(drives: Mapping[str, Any], nodes: Sequence[int]) -> dict[int, str]:
+    """node → EDS path: `drives.nodes.N.eds`, else `drives.eds`, else '' (the default)."""
+    default = _get(drives, "eds", "") or ""
+    per = _get(drives, "nodes", {}) or {}
+    if not isinstance(default, str) or not isinstance(per, Mapping):
+        raise SettingsError(f"drives.eds / drives.nodes: expected a path and a mapping, got {default!r}, {per!r}")
+    out = {}
+    for n in nodes:
+        entry = per.get(n, per.get(str(n))) or {}
+        path = entry.get("eds", default) if isinstance(entry, Mapping) else default
+        if not isinstance(path, str):
+            raise SettingsError(f"drives.nodes.{n}.eds: expected a path, got {path!r}")
+        out[n] = path
+    return out
+
+
 @dataclass(frozen=True)
 class MasterSettings:
     """Everything the master needs, in seconds and counts; build with `from_sections`."""
@@ -72,6 +89,7 @@ class MasterSettings:
     quick_stop_option: int = 6
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
     socketcan_errors: bool = True         # error frames carry SocketCAN's meanings (socketcan, virtual)
+    eds: dict[int, str] = field(default_factory=dict)   # node → EDS/DCF path ('' or absent: drivers/od.DEFAULT_EDS)
 
     @classmethod
     def from_sections(cls, bus: Mapping[str, Any], drives: Mapping[str, Any], nodes: Sequence[int],
@@ -138,7 +156,12 @@ class MasterSettings:
             quick_stop_option=_num(drives, "drives", "quick_stop_option", 6, integer=True, lo=-32768, hi=32767),
             error_passive_limit_s=_num(bus, "bus", "error_passive_limit_ms", 500, lo=0, hi=10_000) / 1000.0,
             socketcan_errors=str(_get(bus, "interface", "virtual")) in ("socketcan", "virtual"),
+            eds=eds_files(drives, ns),
         )
+
+    def eds_file(self, node: int) -> str:
+        """The EDS/DCF of `node` ('' = the simulated drive's)."""
+        return self.eds.get(node, "")
 
     def interpolation_period(self) -> tuple[int, int]:
         """0x60C2 (value u8, exponent i8) with value·10^exponent s = the SYNC period."""

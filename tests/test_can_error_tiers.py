@@ -156,3 +156,83 @@ def test_master_sends_nothing_after_bus_off_until_restarted(rig) -> None:
     assert not m.silent and m.errors.tier is Tier.ACTIVE and m.errors.health.restarts == 1
     _cycles(m, clk, 2)
     assert 0x080 in _sent_by_master(sniffer, tpdo_ids)
+
+
+# --------------------------------------------------------------------------- a whole run (lockstep rig)
+
+def _stride_with(frames_at: dict[float, list[can.Message]], limit_ms: float | None = None):
+    """A 3 s stride on the lockstep rig with error frames injected at path times (s after the start-up
+    ramp), from a second bus object on the rig's channel (as a CAN controller would report them)."""
+    import dataclasses
+
+    from bridge.config import load_config
+    from bridge.demo import run_on_rig
+    from bridge.session import demo_stride
+
+    cfg = load_config(None)
+    if limit_ms is not None:
+        cfg = dataclasses.replace(cfg, bus={**cfg.bus, "error_passive_limit_ms": limit_ms})
+    traj = demo_stride(cfg, 3.0, 0.01)
+    pending = sorted(frames_at.items())
+    state: dict = {"bus": None, "k": {}, "after": []}
+
+    def hook(rig, runner, k):
+        if state["bus"] is None:
+            state["bus"] = rig.other_bus()
+        while (msg := state["bus"].recv(0.0)) is not None:   # what went on the wire since the last cycle
+            if state["k"]:
+                state["after"].append(msg.arbitration_id)
+        while pending and k > 0 and runner.tau_s >= pending[0][0] + runner.null_offset_until_s:
+            t, msgs = pending.pop(0)
+            state["k"][t] = k
+            for msg in msgs:
+                state["bus"].send(msg)
+
+    try:
+        result, rig, lines = run_on_rig(cfg, traj, rig_hooks=[hook])
+        while state["bus"] is not None and (msg := state["bus"].recv(0.0)) is not None:
+            state["after"].append(msg.arbitration_id)     # the session's shutdown too
+    finally:
+        if state["bus"] is not None:
+            state["bus"].shutdown()
+    return result, rig, lines, state["k"], state["after"]
+
+
+MASTER_IDS = (0x000, 0x080, *range(0x201, 0x211), *range(0x601, 0x611), 0x77F)   # NMT, SYNC, RPDO1, SDO, heartbeat
+
+
+def test_error_warning_mid_stride_runs_on_to_result_ok_and_is_counted() -> None:
+    from bridge.session import format_summary
+
+    result, _, _, ks, _ = _stride_with({1.3: [err(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING)],
+                                     1.6: [err(CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE)]})
+    assert len(ks) == 2 and result.reason is None and result.exit_code == 0
+    text = format_summary(result.summary, result.reason)
+    assert "1 warning" in text and "1 back to active" in text and "result" in text and "ok" in text.splitlines()[-1]
+
+
+def test_error_passive_past_its_limit_stops_on_the_synchronised_ramp() -> None:
+    result, _, _, ks, after = _stride_with({1.3: [err(CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE)]}, limit_ms=50)
+    st = result.stats
+    assert result.reason is not None and result.reason.cause == "bus_error", result.reason
+    k0 = ks[1.3]
+    assert k0 + 4 <= st.trip_cycle <= k0 + 7, (k0, st.trip_cycle)     # 50 ms = 5 SYNCs after it arrived
+    rate = st.record.arrays()["rate"]
+    assert rate[st.trip_cycle + 2] < 1.0 and rate[-1] == 0.0 and not st.quick_stop_fallback
+
+
+def test_bus_off_stops_and_the_master_sends_nothing_more_the_drives_stop_themselves() -> None:
+    result, rig, _, ks, after = _stride_with({1.3: [err(CAN_ERR_BUSOFF)]})
+    st = result.stats
+    assert result.reason is not None and result.reason.cause == "bus_off" and st.quick_stop_fallback
+    assert result.exit_code == 3
+    # after bus-off not one frame of the master's is on the wire (cycle and shutdown), while the drives
+    # still send theirs; each stopped itself on its own watch (heartbeat consumer 0x1016 / SYNC loss)
+    from drivers.cia402 import State as S
+
+    assert after, "the sniffer saw nothing after bus-off at all"
+    assert [a for a in after if a in MASTER_IDS] == []
+    assert any(0x701 <= a <= 0x710 or 0x081 <= a <= 0x090 for a in after)   # drives' heartbeats / EMCY
+    states = {n: d.state for n, d in rig.net.drives.items()}
+    assert all(s in (S.QUICK_STOP_ACTIVE, S.FAULT, S.FAULT_REACTION_ACTIVE, S.SWITCH_ON_DISABLED)
+               for s in states.values()), states

@@ -42,9 +42,11 @@ def test_stride_runs_clean_within_the_lag_bound(stride_run) -> None:
     assert s["peak_carriage_fraction"] >= 0.80
     assert 0 < s["track_max_mm"] <= s["bound_mm"]
     assert 0 < s["track_max_mrad"] <= s["bound_mrad"]
-    # the lag-compensated residual stays far below the alarm threshold while the raw one does not
+    # the lag-compensated residual stays far below the alarm threshold; with the drives' lag fed forward
+    # the measured ropes are consistent too (the raw residual was 0.14 mm without: tests/test_windows.py)
     assert s["residual_comp_max_mm"] < 0.1 * load_config(None).fk["residual_alarm_mm"]
-    assert s["residual_max_mm"] > 10 * s["residual_comp_max_mm"]
+    assert s["residual_max_mm"] < 0.1 * load_config(None).fk["residual_alarm_mm"]
+    assert s["track_max_mm"] <= 2.0
     assert s["tension_min_n"] >= 20.0 and s["tension_max_n"] <= 2000.0
 
 

@@ -2,7 +2,8 @@
 every structure (interpolation none/linear × delay 0/1/2 × τ 0/5/20 ms, with and without velocity
 feed-forward, at 10 and 40 ms SYNC) matches an independent closed form; the lag model with the same
 structure predicts what the simulator reports along a stride; a stride on drives unlike the shipped
-model runs clean when the YAML describes them and trips when it does not; the YAML keys, the
+model runs clean when the YAML describes them (without feed-forward: their leads are too far apart for
+it) and is stopped in the ramp-in when it does not; the YAML keys, the
 `--dynamics` SPEC and their errors."""
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from bridge.demo import run_on_rig
 from bridge.errors import ConfigError
 from bridge.residual import LagModel
 from bridge.session import demo_stride
+from bridge.windows import WindowError
 import drivers.sim.objects as ob
 from drivers import cia402 as c
 from drivers import protocol as p
@@ -248,7 +250,10 @@ def test_stride_on_other_drives_runs_clean_with_their_model_and_trips_without(tm
     assert all(rig_models[c.node] == c.drive for c in right.carriage_list)
     assert any(rig_models[c.node] != c.drive for c in shipped.carriage_list)
 
-    res, rig, lines = run_on_rig(right, demo_stride(right, 3.0, T), period_s=T, dynamics=SPEC)
+    # with feed-forward their held targets would be mm apart on a master loss: refused before motion
+    with pytest.raises(WindowError, match=r"^nodes \d+ and \d+: feed-forward leads differ by [\d.]+ ms"):
+        run_on_rig(right, demo_stride(right, 3.0, T), period_s=T, dynamics=SPEC)
+    res, rig, lines = run_on_rig(right, demo_stride(right, 3.0, T), period_s=T, dynamics=SPEC, feed_forward=False)
     s = res.summary
     assert res.exit_code == 0 and res.reason is None, lines[-3:]
     assert s["peak_carriage_fraction"] >= 0.8
@@ -258,7 +263,11 @@ def test_stride_on_other_drives_runs_clean_with_their_model_and_trips_without(tm
 
     res, rig, lines = run_on_rig(shipped, demo_stride(shipped, 3.0, T), period_s=T, dynamics=SPEC)
     assert res.exit_code != 0 and res.reason is not None
-    assert res.reason.cause in ("following_error", "fk_residual"), str(res.reason)
+    assert res.reason.cause == "model_mismatch" and "later than its model" in res.reason.detail, str(res.reason)
+    assert max(res.stats.record.tau_s) < res.ramp_s      # stopped in the ramp-in, before the trajectory
+    res, rig, lines = run_on_rig(shipped, demo_stride(shipped, 3.0, T), period_s=T, dynamics=SPEC, feed_forward=False)
+    assert res.exit_code != 0 and res.reason is not None
+    assert res.reason.cause in ("following_error", "fk_residual", "model_mismatch"), str(res.reason)
     print(f"shipped model: {res.reason}")
 
 

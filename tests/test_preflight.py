@@ -273,8 +273,10 @@ def test_heavy_athlete_is_infeasible(tmp_path: Path, geom: Geometry, stride: Ska
 
 
 def test_huge_tilt_is_infeasible(tmp_path: Path, geom: Geometry) -> None:
-    """With the angle limit opened up, a 0.9 rad pitch fails on tensions, not on the workspace box."""
-    cfg2 = config_with(tmp_path, lambda d: d["workspace"].update(angle_rad=1.2))
+    """With the angle limit opened up (past its safety range: a deliberate override), a 0.9 rad pitch
+    fails on tensions, not on the workspace box."""
+    cfg2 = config_with(tmp_path, lambda d: (d["workspace"].update(angle_rad=1.2),
+                                            d.update(overrides_safety=["workspace.angle_rad"])))
     path = PosePath([CENTRE, (0, 0, 1500.0, 0, 0.9, 0)], dwell_s=0.2, max_rate_rad_s=0.5)
     period = 0.02
     expected = _first_infeasible(cfg2, geom, path, period)
@@ -307,8 +309,10 @@ def test_earliest_failure_wins(tmp_path: Path, stride: SkatingStride) -> None:
     later = max(r.first_failures.values(), key=lambda tv: tv[0])
     if later[0] > first[0]:
         limits = {"max_speed_mm_s": 150.0, "max_accel_mm_s2": 500.0}
-        limits["max_speed_mm_s" if " speed " in first[1] else "max_accel_mm_s2"] = 1e6
-        cfg3 = config_with(tmp_path, lambda d: d["carriages"]["defaults"].update(**limits))
+        key = "max_speed_mm_s" if " speed " in first[1] else "max_accel_mm_s2"
+        limits[key] = 1e6   # no limit at all: past the safety range, so a deliberate override
+        cfg3 = config_with(tmp_path, lambda d: (d["carriages"]["defaults"].update(**limits),
+                                                d.update(overrides_safety=[f"carriages.defaults.{key}"])))
         only = preflight(cfg3, stride, T)
         assert only.failure == later
 

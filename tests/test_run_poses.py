@@ -29,6 +29,8 @@ def _config_with_rope_limit(tmp_path: Path, mm_s: float) -> Path:
     text = (ROOT / "config" / "skatebot.yaml").read_text()
     new, n = re.subn(r"(?m)^(  max_speed_mm_s:\s*)1000\.0", rf"\g<1>{mm_s}", text)
     assert n == 1, "ropes.max_speed_mm_s not found in skatebot.yaml"
+    if mm_s > 2000.0:   # past the key's safety range: the test means it, and says so
+        new += "\noverrides_safety: [ropes.max_speed_mm_s]\n"
     p = tmp_path / "fast_ropes.yaml"
     p.write_text(new)
     return p

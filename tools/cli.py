@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = (
     "tools.cli_run",      # run, demo
     "tools.cli_replay",   # replay
     "tools.commission.cli",  # commission
+    "tools.cli_faults",   # faults (campaign, fuzz, soak)
 )
 
 
@@ -59,9 +60,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as exc:
         print(f"cdpr {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:   # 143 for a SIGTERM that `cdpr run`/`demo` turned into one
         print(f"cdpr {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return int(getattr(exc, "exit_code", 130))
     except BrokenPipeError:
         return 1
 

@@ -116,9 +116,10 @@ def read_csv(path: str, columns: Sequence[str]) -> Any:
     import numpy as np
 
     from bridge.errors import UserError
+    from bridge.errors import text as echo
 
     try:
-        fh = open(path, newline="")
+        fh = open(path, newline="", encoding="utf-8-sig")   # a byte-order mark before the header is fine
     except OSError as exc:
         raise UserError(f"{path}: cannot read: {exc.strerror}", 1) from None
     with fh:
@@ -143,9 +144,9 @@ def read_csv(path: str, columns: Sequence[str]) -> Any:
                 try:
                     v = float(cell)
                 except ValueError:
-                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a number, got {cell!r}", 1) from None
+                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a number, got {echo(cell)}", 1) from None
                 if not math.isfinite(v):
-                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a finite number, got {cell!r}", 1)
+                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a finite number, got {echo(cell)}", 1)
                 values.append(v)
             rows.append(values)
     if not rows:
@@ -185,19 +186,32 @@ def cmd_ik(args: argparse.Namespace) -> int:
     """Inverse kinematics of one pose or a CSV of poses."""
     from kinematics.inverse import inverse_kinematics
 
+    import numpy as np
+
+    from bridge.errors import UserError, num
+
     batch = _batch_or_single(args, "--pose")
     _, geom = load_robot(args.config)
     if batch:
         poses = read_csv(args.input, POSE_COLUMNS)
-        lengths = inverse_kinematics(geom, poses)
+        with np.errstate(over="ignore", invalid="ignore"):
+            lengths = inverse_kinematics(geom, poses)
+        bad = np.flatnonzero(~np.isfinite(lengths).all(axis=1))
+        if len(bad):
+            raise UserError(f"{args.input}: row {bad[0] + 1}: rope lengths overflow (not finite) at pose "
+                            f"{' '.join(num(v) for v in poses[bad[0]])}", 1)
         write_csv_atomic(args.output, LENGTH_COLUMNS, [[_fmt(v) for v in row] for row in lengths])
         print(f"cdpr ik: {len(poses)} rows -> {args.output}", file=sys.stderr)
         return 0
-    lengths = inverse_kinematics(geom, _finite(args.pose, "--pose"))
+    pose = _finite(args.pose, "--pose")
+    with np.errstate(over="ignore", invalid="ignore"):
+        lengths = inverse_kinematics(geom, pose)
+    if not np.isfinite(lengths).all():
+        raise UserError(f"--pose {' '.join(num(v) for v in pose)}: rope lengths overflow (not finite)", 2)
     if args.json:
         print(json.dumps({"lengths_mm": [float(v) for v in lengths]}))
     else:
-        print("lengths_mm: " + " ".join(f"{v:.6f}" for v in lengths))
+        print("lengths_mm: " + " ".join(num(v, 6) for v in lengths))
     return 0
 
 
@@ -216,12 +230,14 @@ def cmd_fk(args: argparse.Namespace) -> int:
         lengths = _finite(args.lengths, "--lengths")
         if min(lengths) <= 0:
             raise UserError(f"--lengths: value {lengths.index(min(lengths)) + 1} is {min(lengths)}, expected a positive length in mm", 2)
-        if seed is None:
-            res = forward_kinematics_cold(geom, np.array(lengths), workspace=cfg.workspace, residual_tol_mm=gate)
-        else:
-            res = forward_kinematics(geom, np.array(lengths), seed, residual_tol_mm=gate)
-            if not res.converged:   # a poor warm start must not make a valid input fail
+        with np.errstate(over="ignore", invalid="ignore"):   # absurd lengths: the refusal below, not a warning
+            if seed is None:
                 res = forward_kinematics_cold(geom, np.array(lengths), workspace=cfg.workspace, residual_tol_mm=gate)
+            else:
+                res = forward_kinematics(geom, np.array(lengths), seed, residual_tol_mm=gate)
+                if not res.converged:   # a poor warm start must not make a valid input fail
+                    res = forward_kinematics_cold(geom, np.array(lengths), workspace=cfg.workspace,
+                                                  residual_tol_mm=gate)
         if not res.converged:
             raise UserError(f"no pose fits these lengths: rms residual {res.residual_mm:.4g} mm after {res.iterations} iterations "
                             f"(converged needs <= {gate:g} mm)", 1)
@@ -262,11 +278,11 @@ def cmd_fk(args: argparse.Namespace) -> int:
 
 def cmd_workspace(args: argparse.Namespace) -> int:
     """Print the workspace analysis of the configured robot."""
-    from bridge.errors import ConfigError, UserError
+    from bridge.errors import ConfigError, UserError, num
     from kinematics.workspace import analyse_workspace, format_report
 
     if args.samples < 1:
-        raise UserError(f"--samples: expected >= 1, got {args.samples}", 2)
+        raise UserError(f"--samples: expected >= 1, got {num(args.samples)}", 2)
     cfg, geom = load_robot(args.config)
     try:
         rep = analyse_workspace(geom, cfg.workspace, cfg.loads, cfg.tension, samples=args.samples, seed=args.seed,

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,20 @@ from bridge.canbus import add_bus_arguments
 from drivers.realtime import DEFAULT_RT_PRIORITY
 
 DEMO_CHANNEL = "cdpr"   # the demo's in-process python-can virtual channel (also the CAN log's channel name)
+# the demo's simulated drives are not the YAML's guess (τ 20 ms, no delay, linear): one period of delay,
+# odd nodes linear with τ DEMO_LAG_S, even ones (each rope's second carriage) without interpolation with
+# the τ of the same steady lag (drives
+# whose feed-forward leads differ by more than about a millisecond at stride speed are refused:
+# bridge/windows.py); `cdpr commission identify` measures them before the stride
+DEMO_LAG_S = 0.02
+
+
+def demo_dynamics(period_s: float) -> str:
+    """The demo drives as a `--dynamics` SPEC (drivers/sim/dynamics.py) at this SYNC period: the τ of the
+    drives without interpolation solves k·T/(1 − k) = DEMO_LAG_S (k = exp(−T/τ), DriveModel.ramp_lag_s)."""
+    tau_none = -period_s / math.log(DEMO_LAG_S / (DEMO_LAG_S + period_s))
+    return ";".join([f"tau_ms={DEMO_LAG_S * 1e3:g},delay=1,interp=linear,vff=off"] +
+                    [f"{n}:interp=none,tau_ms={tau_none * 1e3:.4f}" for n in range(2, 17, 2)])
 RT_HELP = ("SCHED_FIFO priority of the cycle thread while the trajectory runs, if permitted (CAP_SYS_NICE or an "
            "rtprio limit; otherwise normal scheduling, as the summary's cycle-work row says). 0 = off; "
            "default %(default)s.")
@@ -66,9 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def rt_priority_option(value: int) -> int:
     """--rt-priority checked (cdpr run, demo, sim): 0..98, else a one-line error (exit 2)."""
-    from bridge.errors import UserError
-    from drivers.realtime import check_priority
+    from bridge.errors import UserError, num
+    from drivers.realtime import MAX_PRIORITY, check_priority
 
+    if abs(value) >= 10**6:   # the drivers' message would echo every digit
+        raise UserError(f"--rt-priority {num(value)}: must be an integer 0 (off) to {MAX_PRIORITY}", 2)
     try:
         return check_priority(value, f"--rt-priority {value}")
     except ValueError as exc:
@@ -123,6 +141,83 @@ def _out_dir(path: str) -> Path:
     except OSError as exc:
         raise UserError(f"--out {path}: cannot create the folder: {exc.strerror or exc}", 2) from None
     return out
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM before the session could take it: `tools.cli` exits with `exit_code` (130/143)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.exit_code = 130 if signum == signal.SIGINT else 143
+
+
+class StopSignals:
+    """SIGINT/SIGTERM over the whole of `cdpr run`/`demo`. Before the session exists the first one
+    interrupts (`Interrupted`: the outputs are closed on the way out); once `hold(session)` is called
+    each one is a controlled stop request to it (`Session.request_stop`), and every later one is only
+    counted: a second Ctrl-C never skips the ramp, the disable, the closing of the outputs or the
+    summary, and the exit code stays 130 (143 for SIGTERM)."""
+
+    def __init__(self) -> None:
+        self.first: int | None = None       # the first signal received, if any
+        self.count = 0
+        self._to: Callable[[int], None] | None = None
+        self._held = False
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._on_signal)
+            except ValueError:   # not the main thread: nothing to take over
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+    def hold(self, session: Any = None) -> None:
+        """From now on a signal no longer interrupts: it asks `session` (if given) for a controlled stop,
+        else it is only counted (the way out of a command that is closing its outputs)."""
+        if session is not None:
+            self._to = session.request_stop
+        self._held = True
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.count += 1
+        if self.first is None:
+            self.first = signum
+        if self._to is not None:
+            self._to(self.first)
+        elif not self._held:
+            self._held = True    # the clean-up on the way out is not interrupted again
+            raise Interrupted(signum)
+
+    def exit_code(self, code: int) -> int:
+        """The command's exit code: a run that completed while a signal came in exits 130/143 too."""
+        if self.first is None or code != 0:
+            return code
+        return 130 if self.first == signal.SIGINT else 143
+
+
+def _bus_load_gate(cfg: Any, period_s: float, real_bus: bool, period_from: str, bitrate_from: str) -> str | None:
+    """The bus load before anything is opened: refused on a real bus above 80 % (one line naming where the
+    SYNC period and the bitrate came from, exit 2); on `virtual` the warning line above 100 %, or None."""
+    from bridge.busload import check_bus_load, load_warning
+
+    load = check_bus_load(cfg, real_bus=real_bus, sync_period_s=period_s, period_from=period_from,
+                          bitrate_from=bitrate_from)
+    return load_warning(load, period_from, bitrate_from)
+
+
+def _overrides_line(cfg: Any, command: str) -> str | None:
+    """The line that says, at the start of a run, which safety keys the YAML takes outside their range."""
+    from bridge.safety_ranges import describe_overrides
+
+    if not cfg.overrides_safety:
+        return None
+    return f"cdpr {command}: safety overrides in {cfg.path}: {describe_overrides(cfg.overrides_safety_notes)}"
 
 
 ERR_WAIT_S = 1.0   # how long a line on stderr may wait for a blocked stream (a pipe nobody reads)
@@ -243,11 +338,29 @@ def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str) -> int:
     return int(result.exit_code) or (1 if lost else 0)
 
 
+def _demo_identify(cfg: Any, rig: Any, period: float, display: Any, rt: int) -> Any:
+    """The demo's bring-up before the stride: boot, home and `cdpr commission identify` on the rig (its
+    frames stay out of demo.log, which holds the run); prints the table, returns the identified config."""
+    from tools.commission.identify import describe_excitation, format_identification, identify_in_process
+
+    display.put(f"  identify: drives {demo_dynamics(period).split(';')[0]}, even nodes interp=none (the YAML "
+                f"guesses τ 20 ms, delay 0, linear)\n")
+    run_cfg, ident = identify_in_process(cfg, rig.bus.inner, rig.clock, period, rt_priority=rt)
+    pairs = [cfg.nodes_of_rope(r) for r in range(1, 9)]
+    print("\n".join(describe_excitation(ident.excitation, cfg.nodes, pairs)))
+    print(format_identification(ident), flush=True)
+    return run_cfg
+
+
 def _demo(args: argparse.Namespace) -> int:
+    with StopSignals() as signals:
+        return signals.exit_code(_demo_in(args, signals))
+
+
+def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     from bridge.config import load_config
     from bridge.demo import SimRig
     from bridge.display import Display
-    from bridge.errors import UserError
     from bridge.session import Progress, Session, demo_stride
 
     period = _period(args.sync_ms, 10.0)
@@ -255,23 +368,30 @@ def _demo(args: argparse.Namespace) -> int:
     rt = rt_priority_option(args.rt_priority)
     out = _out_dir(args.out)
     cfg = load_config(None)
+    warning = _bus_load_gate(cfg, period, False, "--sync-ms", "bus.bitrate of the demo's robot")
     traj = demo_stride(cfg, args.duration, period)
     rrd, can_log = out / "demo.rrd", out / "demo.log"
     tel, log = _open_logs(cfg, rrd, can_log, DEMO_CHANNEL)
     display = Display(sys.stderr)   # the session's lines and the progress: never written by the cycle thread
     progress = None if args.no_progress else Progress(display=display)
     result = None
-    rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL)
+    rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL, dynamics=demo_dynamics(period))
     try:
         rig.start(rt)
         display.put(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
                     f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm\n")
+        if warning:
+            display.put(f"cdpr demo: {warning}\n")
         if rig.net.rt_status is not None:
             display.put(f"  simulator thread: {rig.net.rt_status.note}\n")
+        cfg = _demo_identify(cfg, rig, period, display, rt)
         sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
-                       telemetry=tel, progress=progress, log=lambda s: display.put(f"  {s}\n"), rt_priority=rt)
+                       telemetry=tel, progress=progress, log=lambda s: display.put(f"  {s}\n"), rt_priority=rt,
+                       handle_signals=False)
+        signals.hold(sess)
         result = sess.run(traj)
     finally:
+        signals.hold()
         if progress is not None:
             progress.done()
         display.close()
@@ -282,11 +402,15 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    with StopSignals() as signals:
+        return signals.exit_code(_run_in(args, signals))
+
+
+def _run_in(args: argparse.Namespace, signals: StopSignals) -> int:
     from bridge.buslog import LoggedBus
     from bridge.canbus import open_bus, resolve_bus
     from bridge.config import load_config
     from bridge.display import Display
-    from bridge.errors import UserError
     from bridge.session import Progress, Session, build_trajectory
 
     cfg = load_config(args.config)
@@ -300,6 +424,8 @@ def _run(args: argparse.Namespace) -> int:
     stop_after = args.duration if args.trajectory != "stride" else None
     _refuse_clashes(args, cfg, rrd, can_log)
     cfg, bus = resolve_bus(cfg, args)
+    period_from = "--sync-ms" if args.sync_ms is not None else f"bus.sync_period_ms in {cfg.path.name}"
+    warning = _bus_load_gate(cfg, period, not bus.virtual, period_from, dict(bus.sources)["bitrate"])
     raw = open_bus(bus)
     try:
         tel, log = _open_logs(cfg, rrd, can_log, bus.channel)
@@ -311,11 +437,16 @@ def _run(args: argparse.Namespace) -> int:
     result = None
     try:
         display.put(f"cdpr run: {desc} on {bus.describe()}, SYNC {period * 1e3:g} ms\n")
+        for line in (_overrides_line(cfg, "run"), warning and f"cdpr run: {warning}"):
+            if line:
+                display.put(line + "\n")
         sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=not bus.virtual,
                        assume_homed=args.assume_homed, telemetry=tel, progress=progress,
-                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt)
+                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt, handle_signals=False)
+        signals.hold(sess)
         result = sess.run(traj, stop_after_s=stop_after)
     finally:
+        signals.hold()
         if progress is not None:
             progress.done()
         display.close()

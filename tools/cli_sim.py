@@ -28,6 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "X..Y spread over the group's nodes), delay=0|1|2 (SYNC periods), interp=none|linear, "
                          "vff=on|off; later groups win, e.g. 'tau_ms=8..25,delay=1;3:interp=none' (docs/drive-model.md)")
     ps.add_argument("--heartbeat-ms", type=int, default=0, help="producer heartbeat after boot (0x1017; default 0)")
+    ps.add_argument("--vendor", choices=("cdpr", "other"), default="cdpr",
+                    help="drive type: cdpr (remappable PDOs, the identity of the YAML's drives.expect_identity) or "
+                         "other (a second vendor: its own identity, fixed PDO maps in another field order, remap "
+                         "refused with 0x06010002; its EDS: tests/data/other_vendor.eds); default %(default)s")
     ps.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until signalled)")
     ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
     ps.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
@@ -37,20 +41,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def parse_nodes(text: str) -> list[int]:
-    """'1-16' / '1,3,5-8' -> sorted node ids; ValueError naming the bad part."""
+    """'1-16' / '1,3,5-8' -> sorted node ids; ValueError naming the bad part (echoed cut to 40 characters)."""
+    from bridge.errors import text as echo
+
     nodes: set[int] = set()
     for part in text.split(","):
         part = part.strip()
         if not part:
-            raise ValueError(f"--nodes {text!r}: empty item")
+            raise ValueError(f"--nodes {echo(text)}: empty item")
         lo_s, sep, hi_s = part.partition("-")
         try:
             lo = int(lo_s)
             hi = int(hi_s) if sep else lo
         except ValueError:
-            raise ValueError(f"--nodes {text!r}: {part!r} is not a node id or range like 1-16") from None
+            raise ValueError(f"--nodes {echo(text)}: {echo(part)} is not a node id or range like 1-16") from None
         if not (1 <= lo <= hi <= 127):
-            raise ValueError(f"--nodes {text!r}: {part!r} must lie within 1..127, low to high")
+            raise ValueError(f"--nodes {echo(text)}: {echo(part)} must lie within 1..127, low to high")
         nodes.update(range(lo, hi + 1))
     return sorted(nodes)
 
@@ -61,12 +67,13 @@ def _load(path: str | None) -> Any:
     return load_config(path)
 
 
-def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None) -> dict:
+def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None, vendor: str = "cdpr") -> dict:
     from bridge.homing import home_positions_mm
     from drivers.sim import drive_params_from_mm
     from drivers.sim.dynamics import apply_dynamics
 
-    ident = cfg.drives.get("expect_identity", {})
+    # the default drive takes the YAML's identity; another vendor's drive has its own
+    ident = cfg.drives.get("expect_identity", {}) if vendor == "cdpr" else {}
     home = dict(zip(cfg.nodes, home_positions_mm(cfg).tolist()))   # the platform powers up at the home pose
     models = apply_dynamics(dynamics, {n: cfg.carriage(n).drive for n in nodes})
     out = {}
@@ -78,8 +85,8 @@ def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None)
                                    delay_periods=m.delay_periods, interpolation=m.interpolation,
                                    velocity_feed_forward=m.velocity_feed_forward,
                                    travel_mm=tuple(car.travel_mm), initial_mm=home.get(node),
-                                   vendor_id=int(ident.get("vendor_id", 0x00000CDA)),
-                                   product_code=int(ident.get("product_code", 0x00402016)))[node]
+                                   vendor_id=ident.get("vendor_id"), product_code=ident.get("product_code"),
+                                   vendor=vendor)[node]
         prm.heartbeat_ms = heartbeat_ms
         out[node] = prm
     return out
@@ -136,11 +143,12 @@ def run_sim(args: argparse.Namespace) -> int:
         print(f"[node {node:3d}] {kind}: {text}", file=sys.stderr, flush=True)
 
     try:
-        params = _params(cfg, nodes, args.heartbeat_ms, dynamics)
+        params = _params(cfg, nodes, args.heartbeat_ms, dynamics, args.vendor)
         net = SimNetwork(bus, params, on_event=_print_event if args.verbose else None)
         for spec in faults:
             net.schedule(spec)
-        print(f"cdpr sim: {len(nodes)} drives (nodes {_ranges(nodes)}) on {choice.describe()}; "
+        kind = "" if args.vendor == "cdpr" else f" of vendor {args.vendor} (fixed PDO maps)"
+        print(f"cdpr sim: {len(nodes)} drives{kind} (nodes {_ranges(nodes)}) on {choice.describe()}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         if dynamics is not None or args.verbose:
             print(f"cdpr sim: drive model {_models_text(params)}", file=sys.stderr, flush=True)

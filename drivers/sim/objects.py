@@ -194,9 +194,85 @@ OBJECTS: tuple[Obj, ...] = (
     _var(0x6502, "Supported drive modes", U32, "ro", 0xA1),  # PP, homing, CSP
 )
 
-ENTRIES: dict[tuple[int, int], Entry] = {(e.index, e.sub): e for o in OBJECTS for e in o.entries}
-OBJECT_INDEX: dict[int, Obj] = {o.index: o for o in OBJECTS}
-ATTR_ENTRIES: dict[tuple[int, int], str] = {k: e.attr for k, e in ENTRIES.items() if e.attr}
+
+
+def _fixed_map(index: int, name: str, entries: list[int]) -> Obj:
+    """A PDO mapping the drive does not let be changed: sub0 and the entries read-only (a write aborts
+    with 0x06010002), only the mapped entries present."""
+    subs = [Entry(index, i, f"Mapped object {i}", UNSIGNED32, "ro", v) for i, v in enumerate(entries, 1)]
+    return Obj(index, name, "RECORD", (Entry(index, 0, "Number of mapped objects", UNSIGNED8, "ro", len(entries)),
+                                       *subs))
+
+
+#: the other vendor's fixed maps, in another field order: TPDO1 = position actual, statusword;
+#: RPDO1 = target position, controlword; TPDO2 = torque actual, following error actual
+OTHER_MAPS: dict[int, list[int]] = {0x1600: [0x607A0020, 0x60400010], 0x1A00: [0x60640020, 0x60410010],
+                                     0x1A01: [0x60770010, 0x60F40020]}
+#: names the other vendor's EDS gives some objects (its own wording)
+OTHER_NAMES = {0x6040: "Control word", 0x6041: "Status word", 0x6064: "Actual position",
+               0x607A: "Position setpoint", 0x60F4: "Position deviation", 0x6077: "Actual torque"}
+
+
+def _other_objects() -> tuple[Obj, ...]:
+    """The object table of the second simulated drive type: the same drive, fixed PDO maps (OTHER_MAPS)."""
+    out = []
+    for o in OBJECTS:
+        if 0x1600 <= o.index <= 0x1603 or 0x1A00 <= o.index <= 0x1A03:
+            what = "Receive" if o.index < 0x1A00 else "Transmit"
+            n = (o.index & 0x3) + 1
+            out.append(_fixed_map(o.index, f"{what} PDO {n} mapping (fixed)", OTHER_MAPS.get(o.index, [])))
+        elif o.index in OTHER_NAMES:
+            e = o.entries[0]
+            name = OTHER_NAMES[o.index]
+            out.append(Obj(o.index, name, o.kind, (Entry(e.index, e.sub, name, e.dtype, e.access, e.default,
+                                                         e.mappable, e.attr, e.node_relative, e.low, e.high),)))
+        else:
+            out.append(o)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Vendor:
+    """A simulated drive type: identity, EDS header and object table (what the SDO server serves)."""
+
+    name: str
+    vendor_id: int
+    product_code: int
+    vendor_name: str
+    product_name: str
+    eds_file: str
+    generator: str                  # what regenerates its EDS (named in the file's header)
+    objects: tuple[Obj, ...]
+    fixed_maps: bool = False
+
+    def __post_init__(self) -> None:
+        entries = {(e.index, e.sub): e for o in self.objects for e in o.entries}
+        object.__setattr__(self, "entries", entries)
+        object.__setattr__(self, "object_index", {o.index: o for o in self.objects})
+        object.__setattr__(self, "attr_entries", {k: e.attr for k, e in entries.items() if e.attr})
+
+    entries: dict[tuple[int, int], Entry] = field(init=False, repr=False, compare=False)
+    object_index: dict[int, Obj] = field(init=False, repr=False, compare=False)
+    attr_entries: dict[tuple[int, int], str] = field(init=False, repr=False, compare=False)
+
+
+CDPR = Vendor("cdpr", 0x00000CDA, 0x00402016, "cdpr-bridge", "cdpr-sim servo", "cdpr_drive.eds",
+              "`python -m drivers.sim.objects` from drivers/sim/objects.py", OBJECTS)
+OTHER = Vendor("other", 0x00000A5E, 0x00020402, "Other Motion (simulated)", "OM-402 servo", "other_vendor.eds",
+               "tests/data/make_other_vendor_eds.py from drivers/sim/objects.py", _other_objects(), fixed_maps=True)
+VENDORS: dict[str, Vendor] = {v.name: v for v in (CDPR, OTHER)}
+
+ENTRIES: dict[tuple[int, int], Entry] = CDPR.entries
+OBJECT_INDEX: dict[int, Obj] = CDPR.object_index
+ATTR_ENTRIES: dict[tuple[int, int], str] = CDPR.attr_entries
+
+
+def vendor(name: str) -> Vendor:
+    """The simulated drive type `name` ('cdpr', 'other'); ValueError naming the known ones."""
+    try:
+        return VENDORS[name]
+    except KeyError:
+        raise ValueError(f"unknown simulated drive vendor {name!r} (known: {', '.join(VENDORS)})") from None
 
 
 def default_value(entry: Entry, node: int) -> int | str:
@@ -222,39 +298,44 @@ def _access(a: str) -> str:
     return {"ro": "ro", "rw": "rw", "wo": "wo", "const": "const"}[a]
 
 
-def eds_text(vendor_id: int = 0x00000CDA, product_code: int = 0x00402016) -> str:
-    """The full EDS text of the simulated drive (what drivers/eds/cdpr_drive.eds holds)."""
+def eds_text(v: Vendor = CDPR) -> str:
+    """The full EDS text of a simulated drive type (drivers/eds/cdpr_drive.eds holds CDPR's)."""
+    desc = ("Simulated CiA 402 servo drive for the cdpr-bridge 8-rope robot" if v is CDPR else
+            f"{v.product_name}: simulated CiA 402 servo drive with fixed PDO maps (cdpr-bridge tests)")
+    head = ("; EDS of the cdpr-bridge simulated CiA 402 servo drive." if v is CDPR else
+            f"; EDS of {v.vendor_name} {v.product_name}, the cdpr-bridge simulator's second drive type.")
     lines = [
-        "; EDS of the cdpr-bridge simulated CiA 402 servo drive.",
-        "; Generated by `python -m drivers.sim.objects` from drivers/sim/objects.py; do not edit by hand.",
-        "[FileInfo]", "FileName=cdpr_drive.eds", "FileVersion=1", "FileRevision=0", "EDSVersion=4.0",
-        "Description=Simulated CiA 402 servo drive for the cdpr-bridge 8-rope robot",
+        head,
+        f"; Generated by {v.generator}; do not edit by hand.",
+        "[FileInfo]", f"FileName={v.eds_file}", "FileVersion=1", "FileRevision=0", "EDSVersion=4.0",
+        f"Description={desc}",
         "CreatedBy=cdpr-bridge", "",
-        "[DeviceInfo]", "VendorName=cdpr-bridge", f"VendorNumber=0x{vendor_id:08X}",
-        "ProductName=cdpr-sim servo", f"ProductNumber=0x{product_code:08X}", "RevisionNumber=0x00010000",
+        "[DeviceInfo]", f"VendorName={v.vendor_name}", f"VendorNumber=0x{v.vendor_id:08X}",
+        f"ProductName={v.product_name}", f"ProductNumber=0x{v.product_code:08X}", "RevisionNumber=0x00010000",
         "OrderCode=sim", "BaudRate_125=1", "BaudRate_250=1", "BaudRate_500=1", "BaudRate_1000=1",
         "SimpleBootUpMaster=0", "SimpleBootUpSlave=1", "Granularity=8", "DynamicChannelsSupported=0",
         "GroupMessaging=0", "NrOfRXPDO=4", "NrOfTXPDO=4", "LSS_Supported=0", "",
         "[DummyUsage]", "Dummy0001=0", "Dummy0002=1", "Dummy0003=1", "Dummy0004=1", "Dummy0005=1",
         "Dummy0006=1", "Dummy0007=1", "",
     ]
-    mandatory = [o.index for o in OBJECTS if o.index in (0x1000, 0x1001, 0x1018)]
-    manufacturer = [o.index for o in OBJECTS if 0x2000 <= o.index < 0x6000]
-    optional = [o.index for o in OBJECTS if o.index not in mandatory and o.index not in manufacturer]
+    objects = v.objects
+    mandatory = [o.index for o in objects if o.index in (0x1000, 0x1001, 0x1018)]
+    manufacturer = [o.index for o in objects if 0x2000 <= o.index < 0x6000]
+    optional = [o.index for o in objects if o.index not in mandatory and o.index not in manufacturer]
     for title, idx in (("MandatoryObjects", mandatory), ("OptionalObjects", optional),
                        ("ManufacturerObjects", manufacturer)):
         lines.append(f"[{title}]")
         lines.append(f"SupportedObjects={len(idx)}")
         lines += [f"{i + 1}=0x{x:04X}" for i, x in enumerate(idx)]
         lines.append("")
-    for o in OBJECTS:
+    for o in objects:
         if o.kind == "VAR":
-            lines += _eds_var(f"{o.index:04X}", o.entries[0], vendor_id, product_code)
+            lines += _eds_var(f"{o.index:04X}", o.entries[0], v.vendor_id, v.product_code)
             continue
         lines += [f"[{o.index:04X}]", f"ParameterName={o.name}",
                   f"ObjectType=0x{8 if o.kind == 'ARRAY' else 9}", f"SubNumber=0x{len(o.entries):X}", ""]
         for e in o.entries:
-            lines += _eds_var(f"{o.index:04X}sub{e.sub:X}", e, vendor_id, product_code)
+            lines += _eds_var(f"{o.index:04X}sub{e.sub:X}", e, v.vendor_id, v.product_code)
     return "\n".join(lines) + "\n"
 
 

@@ -102,9 +102,9 @@ class SdoServer:
             self._abort(index, sub, p.SDO_ABORT_COMMAND)
 
     def _lookup(self, index: int, sub: int) -> ob.Entry | int:
-        entry = ob.ENTRIES.get((index, sub))
+        entry = self.drive.entries.get((index, sub))
         if entry is None:
-            return p.SDO_ABORT_NO_SUBINDEX if index in ob.OBJECT_INDEX else p.SDO_ABORT_NO_OBJECT
+            return p.SDO_ABORT_NO_SUBINDEX if index in self.drive.object_index else p.SDO_ABORT_NO_OBJECT
         return entry
 
     def _upload_initiate(self, data: bytes) -> None:
@@ -177,7 +177,7 @@ class SdoServer:
         self.toggle ^= 1
         if cs & p.SDO_NO_MORE_SEGMENTS:
             buf, size = self.buf, self.size
-            entry = ob.ENTRIES[(index, sub)]
+            entry = self.drive.entries[(index, sub)]
             self.reset()
             if size >= 0 and size != len(buf):
                 self._abort(index, sub, p.SDO_ABORT_LENGTH_MISMATCH)

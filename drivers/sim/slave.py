@@ -59,6 +59,7 @@ class SimDriveParams:
     serial: int = 0  # 0: use the node id
     heartbeat_ms: int = 0  # 0x1017 after boot (the master normally configures it)
     extra_defaults: dict[tuple[int, int], int] = field(default_factory=dict)  # other OD values after boot
+    vendor: str = "cdpr"   # the drive type (object table, PDO maps): drivers/sim/objects.py VENDORS
 
     def __post_init__(self) -> None:
         self.model  # noqa: B018 - validates the structure (ValueError)
@@ -78,7 +79,7 @@ class SimDriveParams:
 def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_speed_mm_s: float,
                          max_accel_mm_s2: float, lag_s: float, travel_mm: tuple[float, float] = (0.0, 400.0),
                          initial_mm: float | None = None, switch_margin_mm: float = 2.0,
-                         vendor_id: int = 0x00000CDA, product_code: int = 0x00402016,
+                         vendor_id: int | None = None, product_code: int | None = None, vendor: str = "cdpr",
                          delay_periods: int = 0, interpolation: str = "linear", velocity_feed_forward: bool = False,
                          overrides: dict[int, dict[str, object]] | None = None) -> dict[int, SimDriveParams]:
     """Build SimDriveParams for `nodes` from carriage numbers in mm (the YAML's units).
@@ -86,7 +87,12 @@ def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_
     The carriage starts at `initial_mm` (default: mid-travel); limit switches sit `switch_margin_mm`
     outside the travel. `overrides[node]` may replace travel_mm, max_speed_mm_s, max_accel_mm_s2,
     lag_s, delay_periods, interpolation, velocity_feed_forward, initial_mm or counts_per_mm for one node.
+    `vendor` picks the drive type ('cdpr', 'other'); the identity is its own unless vendor_id /
+    product_code are given.
     """
+    kind = ob.vendor(vendor)
+    vendor_id = kind.vendor_id if vendor_id is None else vendor_id
+    product_code = kind.product_code if product_code is None else product_code
     out: dict[int, SimDriveParams] = {}
     for node in nodes:
         o = dict((overrides or {}).get(node, {}))
@@ -109,7 +115,7 @@ def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_
             vmax=vmax, amax=amax, lag_s=lag, **structure, initial_position=round(init_mm * cpm),
             travel=(round(lo * cpm), round(hi * cpm)),
             neg_switch=round((lo - switch_margin_mm) * cpm), pos_switch=round((hi + switch_margin_mm) * cpm),
-            vendor_id=vendor_id, product_code=product_code)
+            vendor_id=vendor_id, product_code=product_code, vendor=vendor)
     return out
 
 
@@ -158,6 +164,11 @@ class SimDrive:
             raise ValueError(f"node id {node} outside 1..127")
         self.node = node
         self.params = params
+        kind = ob.vendor(params.vendor)
+        self.vendor = kind
+        self.entries = kind.entries          # the object table the SDO server serves
+        self.object_index = kind.object_index
+        self.attr_entries = kind.attr_entries
         self.send = send
         self.clock = clock
         self.on_event = on_event
@@ -185,7 +196,7 @@ class SimDrive:
         node = self.node
         prm = self.params
         values: dict[tuple[int, int], int | str] = {}
-        for key, e in ob.ENTRIES.items():
+        for key, e in self.entries.items():
             if comm_only and not 0x1000 <= key[0] < 0x2000:
                 continue
             values[key] = ob.default_value(e, node)
@@ -209,7 +220,7 @@ class SimDrive:
         if not comm_only:
             self.od: dict[tuple[int, int], int | str] = {}
         for key, v in values.items():
-            attr = ob.ATTR_ENTRIES.get(key)
+            attr = self.attr_entries.get(key)
             if attr:
                 setattr(self, attr, v)
             else:
@@ -511,7 +522,7 @@ class SimDrive:
         entries = []
         attrs = []
         for index, sub, bits in mapping:
-            e = ob.ENTRIES[(index, sub)]
+            e = self.entries[(index, sub)]
             entries.append((index, sub, bits, e.dtype in ob.SIGNED))
             attrs.append(e.attr or "")
         return p.PdoCodec(entries), tuple(attrs)
@@ -870,7 +881,7 @@ class SimDrive:
     # --- OD access for the SDO server -------------------------------------------------------------
     def read_value(self, key: tuple[int, int]) -> int | str:
         """Current value of OD entry `key` (attribute-backed entries read live)."""
-        attr = ob.ATTR_ENTRIES.get(key)
+        attr = self.attr_entries.get(key)
         if attr:
             return getattr(self, attr)
         return self.od[key]
@@ -896,7 +907,7 @@ class SimDrive:
         if index == 0x1010:
             if value != p.STORE_SIGNATURE:
                 return p.SDO_ABORT_DATA_TRANSFER
-            self.stored = {k: self.read_value(k) for k, e in ob.ENTRIES.items()
+            self.stored = {k: self.read_value(k) for k, e in self.entries.items()
                            if e.access == "rw" and not e.mappable and k[0] not in (0x2F00, 0x1010, 0x1011, 0x1003)}
             self._event("store", "parameters saved")
             return 0
@@ -997,9 +1008,9 @@ class SimDrive:
             return p.SDO_ABORT_UNSUPPORTED_ACCESS  # entries only while sub0 = 0
         if value:
             obj_index, obj_sub, bits = p.decode_map_entry(value)
-            target = ob.ENTRIES.get((obj_index, obj_sub))
+            target = self.entries.get((obj_index, obj_sub))
             if target is None:
-                return p.SDO_ABORT_NO_OBJECT if obj_index not in ob.OBJECT_INDEX else p.SDO_ABORT_NO_SUBINDEX
+                return p.SDO_ABORT_NO_OBJECT if obj_index not in self.object_index else p.SDO_ABORT_NO_SUBINDEX
             if not target.mappable or not target.attr:
                 return p.SDO_ABORT_NOT_MAPPABLE
             if rx and target.access not in ("rw", "wo"):

@@ -21,7 +21,8 @@ COUNTS_PER_MM = 131072 / 10.0
 def default_params(nodes: Iterable[int] = range(1, 17), *, dynamics: str | None = None,
                    **kw: object) -> dict[int, SimDriveParams]:
     """Drive params of the skatebot carriages (lead 10 mm, 131072 counts/rev, 250 mm/s, 5000 mm/s², τ 20 ms,
-    delay 0, linear, no feed-forward); `dynamics` a `cdpr sim --dynamics` SPEC (drivers/sim/dynamics.py)."""
+    delay 0, linear, no feed-forward); `dynamics` a `cdpr sim --dynamics` SPEC (drivers/sim/dynamics.py);
+    `vendor="other"` (passed on to drive_params_from_mm) the second drive type, with fixed PDO maps."""
     args: dict[str, object] = dict(counts_per_mm=COUNTS_PER_MM, max_speed_mm_s=250.0, max_accel_mm_s2=5000.0,
                                    lag_s=0.02)
     args.update(kw)

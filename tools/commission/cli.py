@@ -1,8 +1,9 @@
 """`cdpr commission SUBCOMMAND`: field commissioning of the 16 drives — scan, check, write, home, jog,
-enable, disable, fault-reset, verify, monitor (docs/commissioning.md)."""
+enable, disable, fault-reset, verify, monitor, identify (docs/commissioning.md)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -20,6 +21,9 @@ COMMANDS: dict[str, tuple[str, str, bool, bool, str]] = {
     "fault-reset": ("motion", "run_fault_reset", True, True, "reset drives in fault in parallel"),
     "verify": ("verify", "run_verify", False, False, "positions -> rope lengths -> cold FK: pose and residuals"),
     "monitor": ("monitor", "run_monitor", True, True, "live table of NMT/402 state, position, errors, heartbeats"),
+    "identify": ("identify", "run_identify", True, True,
+                 "measure each carriage's CSP response (ropes' pairs in antiphase), fit the drive model, "
+                 "write it into a copy of the YAML"),
 }
 
 
@@ -60,6 +64,8 @@ def _bus_restart(args: argparse.Namespace) -> int:
 def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
     if name == "write":
         p.add_argument("--store", action="store_true", help="also save to non-volatile memory (0x1010:1 'save')")
+        p.add_argument("--dcf-out", default=None, metavar="DIR",
+                       help="also write one DCF per node to DIR (node_NN.dcf: the EDS with the values configured)")
     elif name == "jog":
         p.add_argument("--node", type=int, required=True, help="the carriage (node id) to move")
         p.add_argument("--mm", type=float, required=True, metavar="D", help="distance in mm (+ or -)")
@@ -72,6 +78,14 @@ def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
                        help="stay enabled holding position for S s (Ctrl-C ends), then disable (default 0)")
     elif name == "monitor":
         p.add_argument("--seconds", type=float, default=None, metavar="S", help="end after S s (default: Ctrl-C)")
+    elif name == "identify":
+        p.add_argument("--sync-ms", type=float, default=None, metavar="MS",
+                       help="SYNC period to identify at (default: bus.sync_period_ms; the model depends on it)")
+        p.add_argument("--yes", action="store_true", help="do not ask: the carriages will move")
+        p.add_argument("--write-config", default=None, metavar="FILE",
+                       help="write a copy of the config with the identified models (FILE must not exist)")
+        p.add_argument("--in-place", action="store_true", help="rewrite the input config instead (not a shipped one)")
+        p.add_argument("--json", action="store_true", help="the result as JSON on stdout (other lines on stderr)")
 
 
 def _no_subcommand(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace], int]:
@@ -100,6 +114,15 @@ def select_nodes(text: str | None, known: list[int]) -> list[int]:
     return nodes
 
 
+def with_sync_period(cfg: Any, sync_ms: float) -> Any:
+    """`cfg` running its SYNC at --sync-ms (checked: 1..100 ms, whole µs; exit 2 otherwise)."""
+    import dataclasses
+
+    from tools.cli_run import _period
+
+    return dataclasses.replace(cfg, bus={**cfg.bus, "sync_period_ms": _period(sync_ms, 0.0) * 1000.0})
+
+
 def _command(name: str) -> Callable[[argparse.Namespace], int]:
     def fn(args: argparse.Namespace) -> int:
         import importlib
@@ -112,8 +135,10 @@ def _command(name: str) -> Callable[[argparse.Namespace], int]:
         run: Any = getattr(importlib.import_module(f"tools.commission.{module}"), func)
         cfg = load_config(args.config)
         nodes = select_nodes(getattr(args, "nodes", None), cfg.nodes)
+        if getattr(args, "sync_ms", None) is not None:
+            cfg = with_sync_period(cfg, args.sync_ms)
         cfg, choice = resolve_bus(cfg, args)
-        print(f"bus: {choice.describe()}", flush=True)
+        print(f"bus: {choice.describe()}", flush=True, file=sys.stderr if getattr(args, "json", False) else sys.stdout)
         with link(cfg, choice, nodes, release=cyclic) as lk:
             return int(run(args, lk, nodes))
     return fn

@@ -22,7 +22,7 @@ from bridge.config import Config
 from bridge.errors import UserError
 from drivers.cia402 import Mode, State
 from drivers.errors import BootError, DriverError, StateError
-from drivers.master import Master
+from drivers.master import ConfigureReport, Master
 from drivers.settings import MasterSettings
 
 #: 0x603F error codes worth a name in the one-line refusals (CiA 402 / 301).
@@ -109,10 +109,24 @@ def link(cfg: Config, choice: BusChoice, nodes: Sequence[int],
          extra_nodes: Sequence[int] = (), release: bool = True) -> Iterator[Link]:
     """Open the bus of `choice` and a Master for `nodes`; on exit leave the drives safe (see `leave`)
     and close. Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text)."""
-    bus = WatchBus(open_bus(choice))
+    raw = open_bus(choice)
+    try:
+        with link_on(cfg, raw, nodes, extra_nodes, release=release, interface=choice.interface,
+                     channel=choice.channel) as lk:
+            yield lk
+    finally:
+        raw.shutdown()
+
+
+@contextmanager
+def link_on(cfg: Config, raw_bus: Any, nodes: Sequence[int], extra_nodes: Sequence[int] = (), *,
+            release: bool = True, clock: Any = None, interface: str = "virtual", channel: str = "") -> Iterator[Link]:
+    """`link` on a bus object the caller opened and shuts down (the demo's in-process rig, a test's
+    lockstep rig with its stepped `clock`); the Master is closed on exit, the bus is not."""
+    bus = WatchBus(raw_bus)
     settings = commission_settings(cfg, nodes, extra_nodes)
-    m = Master(bus, settings)
-    lk = Link(cfg, bus, m, choice.interface, choice.channel, settings.sync_period_s)
+    m = Master(bus, settings, clock=clock)
+    lk = Link(cfg, bus, m, interface, channel, settings.sync_period_s)
     try:
         try:
             yield lk
@@ -125,7 +139,6 @@ def link(cfg: Config, choice: BusChoice, nodes: Sequence[int],
                 leave(lk)
     finally:
         m.close()
-        bus.shutdown()
 
 
 def no_answer(lk: Link, exc: BootError) -> UserError:
@@ -139,12 +152,13 @@ def no_answer(lk: Link, exc: BootError) -> UserError:
                      f"after NMT reset communication (others answered)", 1)
 
 
-def bring_up(lk: Link, *, refuse_faults: bool = True) -> None:
+def bring_up(lk: Link, *, refuse_faults: bool = True) -> ConfigureReport:
     """Reset communication, configure (volatile), start SYNC, CSP; refuse drives in FAULT (recovery is
-    explicit: `cdpr commission fault-reset`) unless refuse_faults is False."""
+    explicit: `cdpr commission fault-reset`) unless refuse_faults is False. Returns what `configure`
+    found (the identities 0x1018, serial numbers included)."""
     m = lk.master
     m.reset_communication()
-    m.configure(store=False)
+    rep = m.configure(store=False)
     m.start()
     if refuse_faults:
         faulted = [n for n, s in zip(m.nodes, m.cycle.states) if s in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
@@ -152,6 +166,7 @@ def bring_up(lk: Link, *, refuse_faults: bool = True) -> None:
             raise UserError(f"node(s) {node_ranges(faulted)} in FAULT ({fault_codes(m, faulted)}): "
                             "run `cdpr commission fault-reset` first", 1)
     m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
+    return rep
 
 
 def fault_codes(m: Master, nodes: Sequence[int]) -> str:

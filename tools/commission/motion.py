@@ -148,8 +148,8 @@ def plan_jog(lk: Link, node: int, start_counts: int, d_mm: float, speed: float) 
                    QUINTIC_V * dist / (steps * lk.period_s))
 
 
-def confirm(args: argparse.Namespace, text: str) -> None:
-    """Warn; go on with --yes or a 'y' typed on a terminal, else refuse (one line)."""
+def confirm(args: argparse.Namespace, text: str, what: str = "jog") -> None:
+    """Warn; go on with --yes or a 'y' typed on a terminal, else refuse (one line naming `what`)."""
     print(f"warning: {text}", file=sys.stderr)
     if args.yes:
         return
@@ -160,7 +160,7 @@ def confirm(args: argparse.Namespace, text: str) -> None:
     except EOFError:
         answer = ""
     if answer.strip().lower() not in ("y", "yes"):
-        raise UserError("jog cancelled: nothing moved", 1)
+        raise UserError(f"{what} cancelled: nothing moved", 1)
 
 
 def run_jog(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:

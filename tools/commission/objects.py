@@ -1,16 +1,21 @@
 """`check` and `write`: the drive configuration of the YAML (what `Master.configure` writes) read back
-from every drive and compared object by object; `write` configures, verifies and optionally stores."""
+from every drive and compared object by object; `write` configures, verifies, optionally stores, and
+with `--dcf-out DIR` writes one DCF per node. Both check the configuration against each node's EDS
+first (drivers/od.py): a missing object, a wrong type or access, an unmappable object or PDO maps
+without the cycle's objects are refused, naming node and object, before anything is written."""
 from __future__ import annotations
 
 import argparse
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from bridge.errors import UserError
+from drivers import od as odlib
 from drivers.errors import SdoTimeoutError
 from drivers.master import Master
-from drivers.pdo import ObjectWrite, config_plan
+from drivers.pdo import NodePlan, ObjectWrite
 from tools.commission.connect import Link, node_ranges
 from tools.commission.table import format_table
 
@@ -32,14 +37,33 @@ def object_name(index: int, sub: int) -> str:
     return OBJECT_NAMES.get(index, "")
 
 
-def wanted_objects(master: Master, node: int) -> list[ObjectWrite]:
-    """The final value of every object the configuration writes on `node` (the last write wins:
-    a remap's intermediate 'COB-ID invalid' and 'sub0 = 0' steps are not the configured state)."""
-    last: dict[tuple[int, int], ObjectWrite] = {}
-    for w in config_plan(master.settings, node):
-        last.pop((w.index, w.sub), None)
-        last[(w.index, w.sub)] = w
-    return list(last.values())
+def node_plans(master: Master, nodes: Sequence[int]) -> dict[int, NodePlan]:
+    """What `configure` writes on `nodes`: the plans of the last `configure` if it ran, else checked
+    against each node's EDS now (EdsError names node and object; the maps of fixed-map drives are
+    read back)."""
+    if all(n in master.plans for n in nodes):
+        return {n: master.plans[n] for n in nodes}
+    return master.plan(nodes)
+
+
+def wanted_objects(plan: NodePlan) -> list[ObjectWrite]:
+    """The final value of every object the configuration writes on the plan's node (the last write
+    wins: a remap's intermediate 'COB-ID invalid' and 'sub0 = 0' steps are not the configured state)."""
+    return plan.wanted()
+
+
+def fixed_note(plans: dict[int, NodePlan]) -> str | None:
+    """One line naming the nodes that run on their own PDO maps and those maps, or None."""
+    by: dict[str, list[int]] = {}
+    for n, p in plans.items():
+        if p.fixed:
+            lay = p.layout
+            pdos = [x for x in (lay.rpdo, lay.tpdo, lay.aux) if x is not None]
+            text = "; ".join(f"{x.label} " + ", ".join(f"0x{i:04X}" for i, _, _ in x.entries) for x in pdos)
+            by.setdefault(f"{text} (EDS {p.eds})", []).append(n)
+    if not by:
+        return None
+    return "; ".join(f"node(s) {node_ranges(ns)} run on their own PDO maps: {text}" for text, ns in by.items())
 
 
 @dataclass
@@ -73,18 +97,20 @@ def probe(lk: Link, nodes: Sequence[int]) -> list[int]:
     return silent
 
 
-def config_diff(lk: Link, nodes: Sequence[int]) -> tuple[list[Diff], int]:
+def config_diff(lk: Link, nodes: Sequence[int],
+                plans: dict[int, NodePlan] | None = None) -> tuple[list[Diff], int]:
     """Read back every configured object (and the expected identity) of `nodes`; (diffs, objects read)."""
     m = lk.master
     s = m.settings
-    plans = {n: wanted_objects(m, n) for n in nodes}
+    planned = node_plans(m, nodes) if plans is None else plans
+    plans_w = {n: wanted_objects(planned[n]) for n in nodes}
     ident: list[tuple[int, int, str, int]] = []
     if s.vendor_id is not None:
         ident.append((0x1018, 1, "I", s.vendor_id))
     if s.product_code is not None:
         ident.append((0x1018, 2, "I", s.product_code))
     keys = [(n, i, k, f, v) for n in nodes for i, k, f, v in ident]
-    keys += [(n, w.index, w.sub, w.fmt, w.value) for n in nodes for w in plans[n]]
+    keys += [(n, w.index, w.sub, w.fmt, w.value) for n in nodes for w in plans_w[n]]
     trs = m.sdo_batch(uploads=[(n, i, k) for n, i, k, _, _ in keys])
     diffs = []
     for (n, i, k, fmt, want), t in zip(keys, trs):
@@ -117,8 +143,12 @@ def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     """`check`: diff of drive values against the YAML; exit 1 if any differ or a node is silent."""
     silent = probe(lk, nodes)
     live = [n for n in nodes if n not in silent]
-    diffs, count = config_diff(lk, live)
+    plans = node_plans(lk.master, live)
+    diffs, count = config_diff(lk, live, plans)
     print_diff(diffs, count, live)
+    note = fixed_note(plans)
+    if note:
+        print(note)
     if silent:
         print(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out)")
     return 1 if diffs or silent else 0
@@ -130,11 +160,19 @@ def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     if silent:
         raise UserError(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out); "
                         "nothing written", 1)
+    out_dir = _dcf_dir(args)
     rep = lk.master.configure(store=args.store)
     diffs, count = config_diff(lk, nodes)
     print_diff(diffs, count, nodes)
+    note = fixed_note(lk.master.plans)
+    if note:
+        print(note)
     if diffs:
         return 1
+    if out_dir is not None:
+        files = write_dcfs(lk, nodes, out_dir)
+        print(f"wrote {len(files)} DCF file(s) to {out_dir} ({files[0].name} … {files[-1].name}): the EDS with "
+              f"the values configured (ParameterValue), node id and bitrate")
     where = ("stored to non-volatile memory (0x1010:1 'save')" if rep.stored
              else "not stored: volatile until power-off or reset (add --store to keep it)")
     print(f"wrote {rep.writes} SDO objects in {rep.duration_s * 1e3:.0f} ms, read back and verified; {where}")
@@ -142,3 +180,39 @@ def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
           "EMCY 0x8130 and fault. `cdpr commission fault-reset` clears it; other commissioning commands "
           "switch the watch off when they end.")
     return 0
+
+
+def _dcf_dir(args: argparse.Namespace) -> Path | None:
+    """--dcf-out DIR (created if missing), or None; UserError exit 2 if it cannot be a folder."""
+    if getattr(args, "dcf_out", None) is None:
+        return None
+    d = Path(args.dcf_out).expanduser()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--dcf-out {d}: cannot create the folder: {exc.strerror}", 2) from None
+    return d
+
+
+def dcf_values(plan: NodePlan) -> dict[tuple[int, int], int]:
+    """(index, sub) → value of everything configured on the plan's node: the objects written and,
+    on a fixed-map drive, its own PDO maps (read back)."""
+    values = {(w.index, w.sub): w.value for w in plan.wanted()}
+    if plan.fixed:
+        for (rx, n), entries in plan.layout.maps.items():
+            base = (0x1600 if rx else 0x1A00) + n - 1
+            values[(base, 0)] = len(entries)
+            values.update({(base, k): (i << 16) | (s << 8) | b for k, (i, s, b) in enumerate(entries, 1)})
+    return values
+
+
+def write_dcfs(lk: Link, nodes: Sequence[int], out_dir: Path) -> list[Path]:
+    """One DCF per node (canopen's exporter): `node_NN.dcf` in `out_dir`."""
+    bitrate = lk.cfg.bus.get("bitrate")
+    files = []
+    for n in nodes:
+        plan = lk.master.plans[n]
+        od = odlib.load_od(lk.master.settings.eds_file(n))
+        files.append(odlib.write_dcf(od, n, dcf_values(plan), out_dir / f"node_{n:02d}.dcf",
+                                     int(bitrate) if bitrate else None))
+    return files

@@ -1,0 +1,385 @@
+"""Windows of the two model checks, derived from the drives' identified fit and the speed, and the caps
+a rope sets on them (docs/windows.md).
+
+- Master's model check (|actual − lag model| per carriage): a drive identified to rms e and worst error
+  at speed w, at carriage speed v, with a SYNC timing uncertainty δt, is off its model by at most
+  w + v·δt. Window W_j(v) = w_j + |v_j|·(δt + |gap − T|) with w_j = max(worst_j, 3·e_j) + 1 count
+  (the measured SYNC gap's deviation from T adds to δt in the cycle it happens).
+- Lag-compensated FK residual (rms over the 8 ropes of what no pose explains): model errors within w_j
+  change rope i by at most 2·(w_a + w_b), so R = max(fk.residual_alarm_mm, ‖2·(w_a + w_b)‖/√8). The
+  timing term is left out: one SYNC early or late moves every carriage along the path (δl = l̇·δt = J·q̇·δt),
+  which a pose explains.
+- Caps: a length inconsistency δl of stiff ropes changes the tensions by δt_N with ‖δt_N‖ ≤ k_max·‖P_N·δl‖
+  (k_max = EA / shortest rope, P_N the projection on what no pose explains). Tensions stay inside
+  [min_n, max_n] while that is at most the max-margin solution's margin B: the ropes tolerate
+  δl_cap = B / k_max. Caps: W ≤ δl_cap / 4 (both carriages of a rope at their window), R ≤ δl_cap / √8.
+  EA is not in the YAML yet: ROPE_EA_N (a 5 mm 7×19 steel wire rope, the stiff end).
+
+Without an `identification:` section the fit is a prior (PRIOR_*): the YAML model taken as good to 5 µm,
+which keeps the checks at their most sensitive (a drive whose model is not that good trips them and is
+told to identify). The section's expected shape: {sync_period_ms, serial_numbers: {node: int},
+fit_rms_mm: {node: float}, worst_at_speed_mm: {node: float}}; it is read with get(), any part may miss.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bridge.errors import UserError
+from drivers.drive_model import DriveModel
+
+if TYPE_CHECKING:
+    from bridge.config import Config
+    from kinematics.geometry import Geometry
+
+ROPE_EA_N = 1.0e6            # N: axial stiffness EA of a rope (5 mm 7×19 steel: ≈ 9.4 mm² × ≤ 105 GPa)
+PRIOR_FIT_RMS_MM = 0.0015    # mm: the fit assumed without an identification ...
+PRIOR_WORST_MM = 0.005       # mm: ... and its worst error at speed
+K_RMS = 3.0                  # the worst error is taken as at least 3 × the fit's rms
+HOST_JITTER_S = 65e-6        # s: a PREEMPT_RT host's SYNC wake-up jitter
+SYNC_WAIT_BITS = 135         # a SYNC waits at most one frame on the bus (8 data bytes, stuffed)
+RESIDUAL_ROPES = 8
+FIX_HINT = "run cdpr commission identify"
+MIN_MOTION_MM2_S = 0.1       # mm²/s: the ramp-in motion (Σ v²·T) below which a carriage gets no timing verdict
+MIN_EXPLAINED = 0.8          # a deviation is a timing offset only when the fit explains this share of it
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_kernel(worst, speed, dt, cap):  # pragma: no cover - compiled
+    """min(w_j + |v_j|·δt, cap) for every carriage (Windows.following_mm)."""
+    out = np.empty(worst.shape[0])
+    for j in range(worst.shape[0]):
+        out[j] = min(worst[j] + abs(speed[j]) * dt, cap)
+    return out
+
+
+class WindowError(UserError):
+    """A window over its cap, a lead spread the ropes cannot hold, or a model that does not fit this run:
+    one line; `node`, `figure_mm` and `cap_mm` say which and by how much (None where not a figure)."""
+
+    def __init__(self, message: str, *, node: int | None = None, figure_mm: float | None = None,
+                 cap_mm: float | None = None) -> None:
+        super().__init__(message, 1)
+        self.node = node
+        self.figure_mm = figure_mm
+        self.cap_mm = cap_mm
+
+
+# --------------------------------------------------------------------------- identification
+
+def identification_of(cfg: Any) -> Mapping[str, Any] | None:
+    """The config's `identification:` section, or None (missing, None or empty)."""
+    ident = getattr(cfg, "identification", None)
+    return ident if isinstance(ident, Mapping) and ident else None
+
+
+def _per_node(section: Any, nodes: Sequence[int]) -> dict[int, float]:
+    """{node: value} of a per-node mapping whose keys may be ints or strings; others left out."""
+    out: dict[int, float] = {}
+    if not isinstance(section, Mapping):
+        return out
+    for key, value in section.items():
+        try:
+            node = int(key)
+        except (TypeError, ValueError):
+            continue
+        if node in nodes and isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            out[node] = float(value)
+    return out
+
+
+def sync_jitter_s(cfg: Any, fit: Mapping[str, Any] | None = None) -> float:
+    """δt: the fit's `sync_jitter_ms` if it has one, else the host's jitter plus one frame on the bus."""
+    given = None if fit is None else fit.get("sync_jitter_ms")
+    if isinstance(given, (int, float)) and not isinstance(given, bool) and math.isfinite(given) and given >= 0:
+        return float(given) * 1e-3
+    bitrate = float(cfg.bus.get("bitrate", 1_000_000))
+    return HOST_JITTER_S + SYNC_WAIT_BITS / bitrate
+
+
+def check_identified_period(cfg: Any, period_s: float) -> None:
+    """Refuse (WindowError) a model identified at another SYNC period than this run's."""
+    ident = identification_of(cfg)
+    ms = None if ident is None else ident.get("sync_period_ms")
+    if not isinstance(ms, (int, float)) or isinstance(ms, bool):
+        return
+    if abs(float(ms) - period_s * 1e3) > 1e-6:
+        raise WindowError(f"the drive model was identified at a {float(ms):g} ms SYNC, this run's is "
+                          f"{period_s * 1e3:g} ms: {FIX_HINT} at {period_s * 1e3:g} ms")
+
+
+def check_identified_drives(cfg: Any, serials: Mapping[int, int]) -> None:
+    """Refuse (WindowError) drives whose serial number (0x1018:4, read at boot) is not the one identified."""
+    ident = identification_of(cfg)
+    known = {} if ident is None else ident.get("serial_numbers")
+    if not isinstance(known, Mapping):
+        return
+    for key, want in sorted(known.items(), key=lambda kv: str(kv[0])):
+        try:
+            node, want = int(key), int(want)
+        except (TypeError, ValueError):
+            continue
+        got = serials.get(node)
+        if got is not None and int(got) != want:
+            raise WindowError(f"node {node}: serial number {int(got)} read at boot, the drive model was identified "
+                              f"on serial number {want}: {FIX_HINT}", node=node)
+
+
+# --------------------------------------------------------------------------- caps
+
+@dataclass(frozen=True)
+class Caps:
+    """What a rope tolerates (module doc): tension margin B, shortest rope, its stiffness, the caps."""
+
+    margin_n: float
+    rope_min_mm: float
+    ea_n: float = ROPE_EA_N
+
+    @property
+    def stiffness_n_per_mm(self) -> float:
+        """k_max = EA / the shortest free rope length."""
+        return self.ea_n / self.rope_min_mm
+
+    @property
+    def rope_mm(self) -> float:
+        """δl_cap = B / k_max: rope length inconsistency that keeps tensions inside their margin."""
+        return max(self.margin_n, 0.0) / self.stiffness_n_per_mm
+
+    @property
+    def following_mm(self) -> float:
+        """Cap of the model check's window: both carriages of a rope at it make δl_cap."""
+        return self.rope_mm / 4.0
+
+    @property
+    def residual_mm(self) -> float:
+        """Cap of the residual alarm: an rms residual of δl_cap / √8 is a δl of δl_cap."""
+        return self.rope_mm / math.sqrt(RESIDUAL_ROPES)
+
+    def describe(self) -> str:
+        """e.g. 'margin 584 N / (EA 1e+06 N / 1317 mm = 759 N/mm) = 0.770 mm of rope'."""
+        return (f"margin {self.margin_n:.0f} N / (EA {self.ea_n:.3g} N / {self.rope_min_mm:.0f} mm = "
+                f"{self.stiffness_n_per_mm:.0f} N/mm) = {self.rope_mm:.3f} mm of rope")
+
+
+def reference_caps(cfg: Config, geom: Geometry | None = None) -> Caps:
+    """The caps at the home pose (carriages.home_pose, where drives are identified): the gated load
+    sets' tension margin there and its shortest rope."""
+    from kinematics.geometry import Geometry
+    from kinematics.inverse import inverse_kinematics
+    from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
+
+    geom = Geometry.from_dict(cfg.geometry) if geom is None else geom
+    q = np.asarray(cfg.carriages["home_pose"], dtype=float)
+    tc = TensionCheck(geom, gated_load_set(load_sets(geom, cfg.loads)), TensionLimits.from_dict(cfg.tension))
+    return Caps(margin_n=float(tc.margin(q)), rope_min_mm=float(np.min(inverse_kinematics(geom, q))))
+
+
+def path_caps(geom: Geometry, trajectory: Any, period_s: float, margin_n: float) -> Caps:
+    """The caps over a path: its smallest tension margin (the pre-flight's) and its shortest rope at
+    the SYNC samples."""
+    from kinematics.inverse import inverse_kinematics
+
+    t = np.minimum(np.arange(0.0, float(trajectory.duration) + period_s, period_s), trajectory.duration)
+    return Caps(margin_n=float(margin_n), rope_min_mm=float(np.min(inverse_kinematics(geom, trajectory.sample(t)))))
+
+
+def tighter(a: Caps, b: Caps) -> Caps:
+    """The caps of two paths run one after the other: the smaller margin, the shorter rope."""
+    return Caps(margin_n=min(a.margin_n, b.margin_n), rope_min_mm=min(a.rope_min_mm, b.rope_min_mm),
+                ea_n=max(a.ea_n, b.ea_n))
+
+
+# --------------------------------------------------------------------------- windows
+
+@dataclass(frozen=True)
+class Windows:
+    """The model checks' windows of one run (module doc); arrays in carriage (node) order."""
+
+    nodes: tuple[int, ...]
+    ropes: tuple[int, ...]
+    worst_mm: NDArray[np.float64]     # w_j: the model error at rest (fit worst, ≥ 3 rms, + 1 count)
+    jitter_s: float                   # δt
+    residual_fit_mm: float            # ‖2·(w_a + w_b)‖/√8
+    residual_floor_mm: float          # fk.residual_alarm_mm
+    caps: Caps
+    source: str                       # where the fit came from
+
+    @property
+    def residual_mm(self) -> float:
+        """The residual alarm R = max(floor, fit), never above its cap."""
+        return min(max(self.residual_floor_mm, self.residual_fit_mm), self.caps.residual_mm)
+
+    def following_mm(self, speed_mm_s: ArrayLike, late_s: float = 0.0) -> NDArray[np.float64]:
+        """W_j at carriage speeds v (mm/s) with `late_s` more timing uncertainty, never above the cap."""
+        return _window_kernel(self.worst_mm, np.asarray(speed_mm_s, dtype=float), self.jitter_s + late_s,
+                              self.caps.following_mm)
+
+    def uncapped_following_mm(self, speed_mm_s: ArrayLike) -> NDArray[np.float64]:
+        """W_j at carriage speeds v before the cap (what `derive_windows` holds against it)."""
+        return self.worst_mm + np.abs(speed_mm_s) * self.jitter_s
+
+    def timing_allowance_s(self, speed_mm_s: ArrayLike) -> NDArray[np.float64]:
+        """How much later (or earlier) than its model a drive may follow at speed v before its window
+        is used up: δt + w_j / v."""
+        v = np.maximum(np.abs(np.asarray(speed_mm_s, dtype=float)), 1e-9)
+        return self.jitter_s + self.worst_mm / v
+
+    def describe_following(self, speed_mm_s: ArrayLike) -> str:
+        """The summary's row: the widest window at the given peak speeds, its parts and the cap."""
+        v = np.abs(np.asarray(speed_mm_s, dtype=float))
+        w = self.uncapped_following_mm(v)
+        j = int(np.argmax(w))
+        return (f"max {w[j]:.4f} mm (node {self.nodes[j]}: {self.worst_mm[j]:.4f} mm + {v[j]:.0f} mm/s × "
+                f"{self.jitter_s * 1e3:.3g} ms); cap {self.caps.following_mm:.4f} mm; fit: {self.source}")
+
+    def describe_residual(self) -> str:
+        """The summary's row: R, its parts and the cap."""
+        return (f"{self.residual_mm:.4f} mm (floor fk.residual_alarm_mm {self.residual_floor_mm:g} mm, fit "
+                f"{self.residual_fit_mm:.4f} mm); cap {self.caps.residual_mm:.4f} mm")
+
+
+def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None,
+                   fit: Mapping[str, Any] | None = None, *, caps: Caps | None = None,
+                   speed_mm_s: ArrayLike | None = None) -> Windows:
+    """The windows of a fit (an `identification:`-shaped mapping; None: the prior), held against the
+    caps (`caps`; default: at the home pose) at carriage speeds `speed_mm_s` (default: each carriage's
+    limit). WindowError names the node and the figure of a window over its cap. `drive_models` (one per
+    carriage, in node order) only have to match the carriages; the lead spread is `check_lead_spread`."""
+    cl = cfg.carriage_list
+    nodes = tuple(c.node for c in cl)
+    if drive_models is not None and len(drive_models) != len(nodes):
+        raise ValueError(f"derive_windows: {len(drive_models)} drive models for {len(nodes)} carriages")
+    caps = reference_caps(cfg) if caps is None else caps
+    rms = _per_node(None if fit is None else fit.get("fit_rms_mm"), nodes)
+    worst = _per_node(None if fit is None else fit.get("worst_at_speed_mm"), nodes)
+    count = np.array([1.0 / c.counts_per_mm for c in cl])
+    w = np.array([max(worst.get(n, PRIOR_WORST_MM if n not in rms else 0.0),
+                      K_RMS * rms.get(n, PRIOR_FIT_RMS_MM)) for n in nodes]) + count
+    ropes = tuple(c.rope for c in cl)
+    per_rope = np.zeros(RESIDUAL_ROPES)
+    for j, r in enumerate(ropes):
+        per_rope[r - 1] += 2.0 * w[j]
+    identified = sum(1 for n in nodes if n in rms or n in worst)
+    source = ("prior (no identification): rms {:g} mm, worst {:g} mm".format(PRIOR_FIT_RMS_MM, PRIOR_WORST_MM)
+              if identified == 0 else f"identification of {identified} of {len(nodes)} drives"
+              + (f" at {fit.get('sync_period_ms'):g} ms" if isinstance(fit.get("sync_period_ms"), (int, float)) else ""))
+    win = Windows(nodes=nodes, ropes=ropes, worst_mm=w, jitter_s=sync_jitter_s(cfg, fit),
+                  residual_fit_mm=float(np.linalg.norm(per_rope) / math.sqrt(RESIDUAL_ROPES)),
+                  residual_floor_mm=float(cfg.fk["residual_alarm_mm"]), caps=caps, source=source)
+    v = np.array([c.max_speed_mm_s for c in cl]) if speed_mm_s is None else np.abs(np.asarray(speed_mm_s, dtype=float))
+    over = win.uncapped_following_mm(v)
+    j = int(np.argmax(over / caps.following_mm)) if caps.following_mm > 0 else int(np.argmax(over))
+    if not over[j] <= caps.following_mm:
+        raise WindowError(f"node {nodes[j]} (rope {ropes[j]}): model check window {over[j]:.4f} mm at {v[j]:.0f} mm/s "
+                          f"({w[j]:.4f} mm + {v[j]:.0f} mm/s × {win.jitter_s * 1e3:.3g} ms) exceeds its cap "
+                          f"{caps.following_mm:.4f} mm ({caps.describe()}, / 4): {FIX_HINT}",
+                          node=nodes[j], figure_mm=float(over[j]), cap_mm=caps.following_mm)
+    r = max(win.residual_floor_mm, win.residual_fit_mm)
+    if not r <= caps.residual_mm:
+        what = "fk.residual_alarm_mm" if win.residual_floor_mm >= win.residual_fit_mm else "the fit's residual alarm"
+        worst_rope = int(np.argmax(per_rope)) + 1
+        node = None if what == "fk.residual_alarm_mm" else nodes[int(np.argmax(w))]
+        raise WindowError(f"{what} {r:.4f} mm (largest on rope {worst_rope}) exceeds its cap {caps.residual_mm:.4f} mm "
+                          f"({caps.describe()}, / √8)", node=node, figure_mm=r, cap_mm=caps.residual_mm)
+    return win
+
+
+# --------------------------------------------------------------------------- feed-forward leads
+
+def lead_spread(models: Sequence[DriveModel], nodes: Sequence[int], period_s: float,
+                speed_mm_s: ArrayLike) -> tuple[float, int, int, float]:
+    """(figure mm, node a, node b, lead difference s) of the pair of carriages whose feed-forward leads
+    (`DriveModel.ramp_lag_s`) differ most times the faster one's peak speed: how far apart from one pose
+    their held targets are when the master stops commanding them."""
+    lead = np.array([m.ramp_lag_s(period_s) for m in models])
+    v = np.abs(np.asarray(speed_mm_s, dtype=float))
+    fig = np.abs(lead[:, None] - lead[None, :]) * np.maximum(v[:, None], v[None, :])
+    a, b = np.unravel_index(int(np.argmax(fig)), fig.shape)
+    a, b = (a, b) if a <= b else (b, a)
+    return float(fig[a, b]), int(nodes[a]), int(nodes[b]), float(abs(lead[a] - lead[b]))
+
+
+def check_lead_spread(models: Sequence[DriveModel], nodes: Sequence[int], period_s: float,
+                      speed_mm_s: ArrayLike, caps: Caps) -> float:
+    """The lead spread (mm, `lead_spread`); WindowError naming the pair when it exceeds the model check's
+    cap (a carriage off its pose by more than that is more than a rope tolerates)."""
+    fig, a, b, dl = lead_spread(models, nodes, period_s, speed_mm_s)
+    if not fig <= caps.following_mm:
+        raise WindowError(f"nodes {a} and {b}: feed-forward leads differ by {dl * 1e3:.1f} ms, × their peak speed "
+                          f"= {fig:.3f} mm apart on a master loss, more than the {caps.following_mm:.4f} mm a rope "
+                          f"tolerates ({caps.describe()}, / 4): give both drives one response or slow the path",
+                          node=a, figure_mm=fig, cap_mm=caps.following_mm)
+    return fig
+
+
+# --------------------------------------------------------------------------- the ramp-in
+
+class TimingCheck:
+    """Per carriage, least squares over the ramp-in of the deviation from the model (actual − predicted)
+    against the predicted velocity and acceleration: e ≈ −δ·v + c·a. δ > 0: the drive follows δ later
+    than its model (the acceleration term takes what a different lag structure adds at low speed).
+    `explained` says how much of Σe² the fit accounts for: near 1 for a timing offset, small for a jump."""
+
+    def __init__(self, n: int, period_s: float) -> None:
+        self.T = float(period_s)
+        self._m = np.zeros((n, 3))       # Σ v², Σ v·a, Σ a²
+        self._r = np.zeros((n, 2))       # Σ e·v, Σ e·a
+        self._ee = np.zeros(n)           # Σ e²
+        self._v_prev: np.ndarray | None = None
+        self.samples = np.zeros(n, dtype=int)
+
+    def add(self, deviation_mm: np.ndarray, velocity_mm_s: np.ndarray, mask: np.ndarray) -> None:
+        """One SYNC: deviations of the carriages in `mask` (fresh, following) at predicted velocities."""
+        v = velocity_mm_s
+        a = np.zeros_like(v) if self._v_prev is None else (v - self._v_prev) / self.T
+        self._v_prev = v
+        m = mask.astype(float)
+        e = np.where(mask, deviation_mm, 0.0)
+        self._m += m[:, None] * np.stack((v * v, v * a, a * a), axis=1)
+        self._r += np.stack((e * v, e * a), axis=1)
+        self._ee += e * e
+        self.samples += mask
+
+    def offsets_s(self, min_motion_mm2_s: float = MIN_MOTION_MM2_S) -> NDArray[np.float64]:
+        """δ per carriage (s, + later than the model); NaN for a carriage that hardly moved (Σ v²·T below
+        `min_motion_mm2_s`: 1 mm/s for 0.1 s; the encoder's count alone then pins δ to ≈ 0.1 ms)."""
+        vv, va, aa = self._m.T
+        ev, ea = self._r.T
+        det = vv * aa - va * va
+        ok = (self.samples > 0) & (vv * self.T > min_motion_mm2_s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            two = -(ev * aa - ea * va) / det            # both regressors
+            one = -ev / vv                             # velocity only (a collinear with v)
+        good = ok & (np.abs(det) > 1e-9 * np.maximum(vv * aa, 1e-300))
+        return np.where(good, two, np.where(ok, one, np.nan))
+
+    def explained(self) -> NDArray[np.float64]:
+        """Share of Σe² the fit of `offsets_s` explains, per carriage (0 where nothing deviated)."""
+        vv, va, aa = self._m.T
+        ev, ea = self._r.T
+        det = vv * aa - va * va
+        with np.errstate(divide="ignore", invalid="ignore"):
+            two = (ev * (ev * aa - ea * va) + ea * (ea * vv - ev * va)) / det
+            one = ev * ev / vv
+            fit = np.where(np.abs(det) > 1e-9 * np.maximum(vv * aa, 1e-300), two, one)
+            share = fit / self._ee
+        return np.where(np.isfinite(share), np.clip(share, 0.0, 1.0), 0.0)
+
+
+def mismatch_line(node: int, offset_s: float) -> str:
+    """`node 7 follows 6 ms later than its model: run cdpr commission identify`."""
+    ms = offset_s * 1e3
+    figure = f"{abs(ms):.0f}" if abs(ms) >= 1.0 else f"{abs(ms):.2f}"
+    return f"node {node} follows {figure} ms {'later' if ms >= 0 else 'earlier'} than its model: {FIX_HINT}"
+
+
+__all__ = ["Caps", "FIX_HINT", "PRIOR_FIT_RMS_MM", "PRIOR_WORST_MM", "ROPE_EA_N", "TimingCheck", "WindowError",
+           "Windows", "check_identified_drives", "check_identified_period", "check_lead_spread", "derive_windows",
+           "identification_of", "lead_spread", "mismatch_line", "path_caps", "reference_caps", "sync_jitter_s",
+           "tighter"]

@@ -1,0 +1,268 @@
+"""The soak: the demo's rig (16 simulated drives on their own thread, python-can `virtual`, real time) running
+one long stride at the SYNC period with the .rrd (telemetry child process) and the CAN log written, while a
+thread samples the resident memory of every process of the run once a second: this one, the telemetry
+child and whatever else it started. Memory must be flat: less than 5 MB of growth after the warm-up.
+
+A host stall that stops the run (`sync_stall`: no SYNC for more than 4.5 periods) is reported with its time;
+the soak then starts a new segment (a fresh rig, session and files) for the time that is left, and the
+memory figures cover every segment. Any other stop is reported the same way and restarted too, but makes
+the soak fail. Growth is counted per process from its first sample after the warm-up (a process that
+starts later, the next segment's telemetry child, from its own warm-up) to its last sample.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+GROWTH_LIMIT_MB = 5.0
+MIN_SEGMENT_S = 10.0      # a restart needs at least this much time left
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of a process in MB (None once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/statm", "rb") as f:
+            return int(f.read().split()[1]) * _PAGE / 1e6
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def children(pid: int) -> list[int]:
+    """Every descendant of `pid` (from /proc: parent ids)."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat", "rb") as f:
+                    parent[int(d)] = int(f.read().rsplit(b")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+@dataclass
+class MemorySampler:
+    """Samples the RSS of this process and its descendants every `period_s` on a thread; the set of
+    descendants is refreshed every 2 s (reading all of /proc each second would cost the cycle)."""
+
+    period_s: float = 1.0
+    samples: list[tuple[float, dict[int, float]]] = field(default_factory=list)
+    names: dict[int, str] = field(default_factory=dict)
+
+    def start(self) -> None:
+        """Begin sampling."""
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name="soak-memory", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """End sampling."""
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _name(self, pid: int) -> str:
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            cmd = "?"
+        if pid == os.getpid():
+            return "this process"
+        if "resource_tracker" in cmd:
+            return "multiprocessing resource tracker"
+        return "telemetry child" if "multiprocessing" in cmd else cmd[:40]
+
+    def _run(self) -> None:
+        me = os.getpid()
+        pids: list[int] = []
+        next_scan = 0.0
+        while not self._stop.wait(self.period_s):
+            now = time.monotonic()
+            if now >= next_scan:
+                pids = [me] + children(me)
+                next_scan = now + 2.0
+                for p in pids:
+                    self.names.setdefault(p, self._name(p))
+            snap = {p: v for p in pids if (v := rss_mb(p)) is not None}
+            self.samples.append((now - self._t0, snap))
+
+    def report(self, warm_up_s: float) -> dict[str, Any]:
+        """Per process: first, after its warm-up, last, max, growth after its warm-up; the sum of the growths."""
+        procs: dict[str, Any] = {}
+        growth = 0.0
+        for pid, name in self.names.items():
+            series = [(t, s[pid]) for t, s in self.samples if pid in s]
+            if not series:
+                continue
+            t_warm = max(warm_up_s, series[0][0] + (warm_up_s if pid != os.getpid() else 0.0))
+            after = [(t, v) for t, v in series if t >= t_warm]
+            g = (after[-1][1] - after[0][1]) if after else None
+            growth += g or 0.0
+            procs[f"{name} ({pid})"] = {"first_mb": series[0][1], "warm_mb": after[0][1] if after else None,
+                                        "last_mb": series[-1][1], "max_mb": max(v for _, v in series),
+                                        "growth_mb": g, "slope_mb_per_min": _slope(after),
+                                        "seconds": series[-1][0] - series[0][0]}
+        totals = [(t, sum(s.values())) for t, s in self.samples]
+        return {"processes": procs, "growth_mb": growth, "samples": len(self.samples),
+                "total_max_mb": max((v for _, v in totals), default=0.0)}
+
+
+def _slope(series: list[tuple[float, float]]) -> float:
+    """Least-squares MB per minute."""
+    if len(series) < 2:
+        return 0.0
+    import numpy as np
+
+    t = np.array([a for a, _ in series])
+    v = np.array([b for _, b in series])
+    return float(np.polyfit(t, v, 1)[0] * 60.0)
+
+
+def record_bytes(stats: Any) -> tuple[int, float]:
+    """(cycles, bytes held per cycle) of a run's CycleRecord: the per-cycle lists and their numpy rows."""
+    rec = stats.record
+    total = 0
+    for v in rec.__dict__.values():
+        total += sys.getsizeof(v)
+        for x in v:
+            total += sys.getsizeof(x)
+    n = len(rec.time_s)
+    return n, total / max(n, 1)
+
+
+def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int, display: Any,
+            rt_priority: int) -> dict[str, Any]:
+    """One session on a fresh threaded rig with its .rrd and CAN log; what it did."""
+    from bridge.canlog import CanLogWriter
+    from bridge.demo import SimRig
+    from bridge.session import Session, demo_stride
+    from bridge.errors import UserError
+    from tools.cli_run import DEMO_CHANNEL, _close_outputs, _telemetry
+
+    traj = demo_stride(cfg, duration_s, period_s)
+    rrd, log_path = out / f"soak-{index}.rrd", out / f"soak-{index}.log"
+    log = CanLogWriter(log_path, channel=DEMO_CHANNEL)
+    tel = _telemetry(cfg, rrd)
+    rig = SimRig(cfg, mode="threaded", can_log=log, channel=f"{DEMO_CHANNEL}-soak-{index}")
+    t0 = time.monotonic()
+    result = None
+    refused: str | None = None
+    try:
+        rig.start(rt_priority)
+        sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets, telemetry=tel,
+                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt_priority)
+        result = sess.run(traj)
+    except UserError as exc:          # start-up refused (e.g. drives that faulted in a host stall)
+        refused = str(exc)
+    finally:
+        rig.close()
+        lines, lost = _close_outputs(tel, log, result is not None and result.stats is not None)
+    wall = time.monotonic() - t0
+    st = result.stats if result is not None else None
+    cycles, per_cycle = record_bytes(st) if st is not None else (0, 0.0)
+    reason = result.reason if result is not None else None
+    if refused is not None:
+        return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": 0, "missed_cycles": None,
+                "work_max_ms": None, "reason": refused, "cause": "start_up", "stopped_at_s": 0.0, "files": lines,
+                "files_lost": False, "record_cycles": 0, "record_bytes_per_cycle": 0.0, "exit_code": 1}
+    return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": st.cycles if st else 0,
+            "missed_cycles": st.missed_cycles if st else None,
+            "work_max_ms": result.summary.get("work_max_ms") if result is not None and result.summary else None,
+            "reason": str(reason) if reason is not None else None, "cause": reason.cause if reason else None,
+            "stopped_at_s": reason.time_s if reason else None, "files": lines, "files_lost": lost,
+            "record_cycles": cycles, "record_bytes_per_cycle": per_cycle, "exit_code": result.exit_code if result else None,
+            "rt": st.rt_note if st else "", "sim_rt": rig.net.rt_status.note if rig.net.rt_status is not None else ""}
+
+
+def main(args: argparse.Namespace) -> int:
+    """`cdpr faults soak`."""
+    from bridge.config import load_config
+    from bridge.display import Display
+    from bridge.errors import UserError
+
+    if not 0.1 <= args.minutes <= 24 * 60:
+        raise UserError(f"--minutes {args.minutes:g}: expected 0.1 … 1440", 2)
+    from tools.cli_run import rt_priority_option
+
+    period = args.sync_ms / 1000.0
+    rt = rt_priority_option(args.rt_priority)
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="cdpr-soak-"))
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(None)
+    total_s = 60.0 * args.minutes
+    display = Display(sys.stderr)
+    mem = MemorySampler()
+    mem.start()
+    t0 = time.monotonic()
+    segments: list[dict[str, Any]] = []
+    ok = True
+    try:
+        while True:
+            left = total_s - (time.monotonic() - t0)
+            if left < MIN_SEGMENT_S and segments:
+                break
+            display.put(f"cdpr faults soak: segment {len(segments) + 1}, {max(left, MIN_SEGMENT_S):.0f} s of stride, "
+                        f"SYNC {args.sync_ms:g} ms, files in {out}\n")
+            seg = segment(cfg, max(left, MIN_SEGMENT_S), period, out, len(segments) + 1, display, rt)
+            seg["started_s"] = round(time.monotonic() - t0 - seg["wall_s"], 1)
+            segments.append(seg)
+            if seg["files_lost"] or (seg["cause"] is not None and seg["cause"] != "sync_stall"):
+                ok = False
+            if seg["cause"] in (None, "interrupted"):
+                break
+            display.put(f"  stopped: {seg['reason']} ({seg['started_s'] + (seg['stopped_at_s'] or 0):.0f} s into "
+                        f"the soak); restarting\n")
+    finally:
+        mem.stop()
+        display.close()
+    memory = mem.report(args.warm_up)
+    flat = memory["growth_mb"] < GROWTH_LIMIT_MB
+    _print(segments, memory, args, time.monotonic() - t0, flat)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"segments": segments, "memory": memory,
+                                               "samples": mem.samples}, indent=1, default=str) + "\n")
+    return 0 if ok and flat else 1
+
+
+def _print(segments: list[dict[str, Any]], memory: dict[str, Any], args: argparse.Namespace, wall: float,
+           flat: bool) -> None:
+    print(f"soak: {wall / 60:.1f} min wall, {len(segments)} segment(s), SYNC {args.sync_ms:g} ms, threaded rig, "
+          f"cycle and simulator threads at SCHED_FIFO {args.rt_priority} if permitted")
+    for s in segments:
+        work = "—" if s["work_max_ms"] is None else f"{s['work_max_ms']:.2f} ms"
+        print(f"  segment {s['index']}: from {s['started_s']:.0f} s, {s['wall_s']:.0f} s, {s['cycles']:,} cycles, "
+              f"missed {s['missed_cycles']}, max cycle work {work}, "
+              f"{'ended ok' if s['reason'] is None else 'stopped: ' + s['reason']}")
+        print(f"    CycleRecord: {s['record_cycles']:,} cycles x {s['record_bytes_per_cycle']:.0f} B = "
+              f"{s['record_cycles'] * s['record_bytes_per_cycle'] / 1e6:.1f} MB held for the summary")
+        if s.get("rt") or s.get("sim_rt"):
+            print(f"    scheduling: cycle thread {s.get('rt') or '—'}; simulator thread {s.get('sim_rt') or '—'}")
+        for line in s["files"]:
+            print(f"    {line}")
+    print(f"  memory (RSS, sampled every 1 s; growth counted after {args.warm_up:g} s of each process):")
+    for name, m in memory["processes"].items():
+        print(f"    {name:40s} first {m['first_mb']:.1f} MB, after warm-up {_mb(m['warm_mb'])}, last {m['last_mb']:.1f} MB, "
+              f"max {m['max_mb']:.1f} MB, growth {_mb(m['growth_mb'])} ({m['slope_mb_per_min']:+.2f} MB/min) over "
+              f"{m['seconds']:.0f} s")
+    print(f"  memory {'flat' if flat else 'NOT flat'}: growth {memory['growth_mb']:+.1f} MB summed over the processes "
+          f"(limit {GROWTH_LIMIT_MB:g} MB); all processes together at most {memory['total_max_mb']:.0f} MB")
+
+
+def _mb(v: float | None) -> str:
+    return "—" if v is None else f"{v:.1f} MB"
