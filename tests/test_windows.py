@@ -238,6 +238,21 @@ def test_feed_forward_is_the_exact_inverse_of_every_structure(T: float) -> None:
         assert abs(beta / alpha) < 1.0 and alpha + beta + k == pytest.approx(1.0)   # stable, unit gain
 
 
+def test_path_clock_peek_is_its_own_future() -> None:
+    from bridge.pathclock import PathClock
+
+    pc = PathClock(period_s=0.01)
+    for i in range(40):
+        if i == 17:
+            pc.stop(0.1)              # the lead follows the slowing path
+        ahead = pc.peek(3)
+        clone = PathClock(period_s=0.01, tau_s=pc.tau_s, rate=pc.rate, stop_duration_s=pc.stop_duration_s,
+                          _stop_elapsed_s=pc._stop_elapsed_s)
+        assert ahead == [clone.advance() for _ in range(3)]   # the same sums: equal, not close
+        pc.advance()
+    assert pc.at_rest and pc.peek(2) == [pc.tau_s, pc.tau_s]
+
+
 def test_preflight_checks_the_targets_as_sent() -> None:
     traj = demo_stride(SHIPPED, 3.0, 0.01)
     assert preflight(SHIPPED, traj, 0.01).ok
