@@ -45,7 +45,8 @@ LEG_PROBE_S = 2.0       # leg length at which that fraction is measured (peak sp
 HOLD_MIN_S = 0.1        # the stride ends at rest; the cycle then holds for settle_s (0.15 s) before stopping
 # pose_target is rebuilt by the replay from the RPDO target counts (FK of quantised rope lengths): equal
 # within CONST_TOL (mm, rad) counts as constant, within MATCH_TOL_* as a Table 1 pose
-CONST_TOL = 1e-6
+CONST_TOL = 3e-3          # mm (pose units) a cycle: held. With feed-forward the sent targets settle into a dwell
+                          # over a few cycles (the inverse's tail, steps of 1-3 µm), not at once; a leg moves ≥ 1 mm
 MATCH_TOL_MM, MATCH_TOL_RAD = 0.01, 1e-5
 RUN_TIMEOUT_S = 150.0
 REPLAY_TIMEOUT_S = 120.0
