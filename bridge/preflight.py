@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from bridge.allocation import Allocator
 from bridge.errors import UserError, num
+from bridge.windows import HeldTargets, held_targets
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.jacobian import length_jacobian
@@ -100,6 +101,7 @@ class PreflightReport:
     min_clearance_t: float
     clearance_limit_mm: float
     travel_used_mm: dict[int, tuple[float, float]] = field(default_factory=dict)  # node → (min, max) target
+    held: HeldTargets | None = None             # with `sent`: the fed-forward targets' distance from one pose
 
     def raise_if_failed(self) -> None:
         """Raise PreflightError (one line: first failing time and reason) unless the trajectory passed."""
@@ -214,13 +216,15 @@ def _carriage_velocity_analytic(alloc: Allocator, s: NDArray[np.float64], l_dot:
 
 def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geometry | None = None,
               t0: float = 0.0, from_rest: bool = True, exact_every_s: float = EXACT_EVERY_S,
-              sent: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None) -> PreflightReport:
+              sent: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
+              sent_lead_s: float = 0.0) -> PreflightReport:
     """Check `trajectory` at every SYNC sample t0 + k·period_s up to its end; the report says `.ok`,
     the first failing `(time_s, reason)` and the figures. `from_rest`: the platform is at rest before
     t0 and after the end (the start-up ramp ends at rest, the run ends with a stop), so the first and
     last steps count for the carriage acceleration. `sent`: the carriage targets the cycle sends for
     the allocated positions (the feed-forward, bridge/feedforward.py): their travel, speed and
-    acceleration are the ones checked."""
+    acceleration are the ones checked, and how far they are from one pose (`held`, against the path's
+    pose `sent_lead_s` ahead: the leads' mean)."""
     started = time.perf_counter()
     period_s = float(period_s)
     if not (math.isfinite(period_s) and period_s > 0):
@@ -433,4 +437,5 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
         exact_checks=exact_calls, exact_vs_fast_n=gap,
         min_clearance_mm=min_clr, min_clearance_ropes=pair, min_clearance_t=clr_t, clearance_limit_mm=clear_lim,
         travel_used_mm={nd: (float(s[:m, j].min()), float(s[:m, j].max())) for j, nd in enumerate(nodes)} if m else {},
+        held=held_targets(geom, alloc, trajectory, times[:m], s[:m], sent_lead_s) if sent is not None and m else None,
     )

@@ -34,7 +34,7 @@ from bridge.residual import LagModel
 from bridge.safety_ranges import describe_overrides
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.supervisor import Fault, State, Supervisor
-from bridge.windows import (WindowError, Windows, check_identified_drives, check_identified_period, check_lead_spread,
+from bridge.windows import (WindowError, Windows, check_identified_drives, check_identified_period, check_held_targets,
                             derive_windows, identification_of, path_caps, tighter)
 from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
@@ -348,7 +348,7 @@ class Session:
         self.ff: FeedForward | None = None
         self.windows: Windows | None = None           # the model checks' windows and caps (bridge/windows.py)
         self.peak_speeds: np.ndarray | None = None    # per carriage, of the targets sent (pre-flight)
-        self.lead_spread_mm = 0.0
+        self.held_mm = 0.0
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -411,7 +411,7 @@ class Session:
             self.ff = FeedForward(models, T, [c.travel_mm[0] for c in cl], [c.travel_mm[1] for c in cl],
                                   [c.max_speed_mm_s for c in cl], [c.max_accel_mm_s2 for c in cl])
         sent = self.ff.apply if self.ff is not None else None
-        pre = preflight(cfg, trajectory, T, geom=self.geom, sent=sent)
+        pre = preflight(cfg, trajectory, T, geom=self.geom, sent=sent, sent_lead_s=self._mean_lead())
         pre.raise_if_failed()
         self._check_windows(models, pre, trajectory)
         self.log(f"pre-flight passed: peak carriage speed {pre.peak_carriage_speed_mm_s:.0f} mm/s "
@@ -493,7 +493,8 @@ class Session:
             ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
                             max_rate_rad_s=RAMP_RATE_RAD_S, min_leg_s=split_s)
         chain = ChainedPath(ramp, trajectory)
-        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=sent))
+        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=sent,
+                                                                 sent_lead_s=self._mean_lead()))
         if not pre_ramp.ok:
             self.sup.trip(Fault("preflight", f"start-up ramp refused: {pre_ramp.failure}"))
             self._shutdown(None)
@@ -546,10 +547,17 @@ class Session:
         self.windows = derive_windows(cfg, models, identification_of(cfg), caps=caps, speed_mm_s=speeds)
         self.peak_speeds = speeds
         if self.ff is not None:
-            self.lead_spread_mm = check_lead_spread(models, cfg.nodes, T, speeds, caps)
+            for p in (pre, pre_ramp):
+                if p is not None and p.held is not None:
+                    check_held_targets(p.held, caps, self.ff.leads_s)
+                    self.held_mm = max(self.held_mm, p.held.inconsistency_mm)
         if pre_ramp is None:
             self.log(f"model check window {self.windows.describe_following(speeds)}; FK residual alarm "
                      f"{self.windows.describe_residual()}")
+
+    def _mean_lead(self) -> float:
+        """The feed-forward leads' mean (s; 0 without feed-forward): the held targets' reference."""
+        return float(np.mean(self.ff.leads_s)) if self.ff is not None else 0.0
 
     def _check_serials(self, identities: dict[int, tuple[int, int, int, int]]) -> None:
         """Refuse drives other than the identified ones (0x1018:4 serial numbers read at boot)."""
@@ -741,8 +749,8 @@ class Session:
         if self.ff is not None:
             rows["feed_forward_text"] = (f"exact inverse of each drive model, leads {1e3 * float(np.min(self.ff.leads_s)):.1f}"
                                          f"–{1e3 * float(np.max(self.ff.leads_s)):.1f} ms; held targets "
-                                         f"{self.lead_spread_mm:.4f} mm from one pose on a master loss "
-                                         f"(cap {w.caps.following_mm:.4f} mm)")
+                                         f"{self.held_mm:.4f} mm of rope from one pose on a master loss "
+                                         f"(cap {w.caps.rope_mm:.4f} mm)")
         off = None if self.runner is None else self.runner.ramp_in_offsets_s
         if off is not None and np.isfinite(off).any():
             j = int(np.nanargmax(np.abs(off)))

@@ -60,7 +60,7 @@ def _window_kernel(worst, speed, dt, cap):  # pragma: no cover - compiled
 
 
 class WindowError(UserError):
-    """A window over its cap, a lead spread the ropes cannot hold, or a model that does not fit this run:
+    """A window over its cap, held targets the ropes cannot hold, or a model that does not fit this run:
     one line; `node`, `figure_mm` and `cap_mm` say which and by how much (None where not a figure)."""
 
     def __init__(self, message: str, *, node: int | None = None, figure_mm: float | None = None,
@@ -250,7 +250,7 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
     """The windows of a fit (an `identification:`-shaped mapping; None: the prior), held against the
     caps (`caps`; default: at the home pose) at carriage speeds `speed_mm_s` (default: each carriage's
     limit). WindowError names the node and the figure of a window over its cap. `drive_models` (one per
-    carriage, in node order) only have to match the carriages; the lead spread is `check_lead_spread`."""
+    carriage, in node order) only have to match the carriages; the held targets are `check_held_targets`."""
     cl = cfg.carriage_list
     nodes = tuple(c.node for c in cl)
     if drive_models is not None and len(drive_models) != len(nodes):
@@ -290,32 +290,62 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
     return win
 
 
-# --------------------------------------------------------------------------- feed-forward leads
+# --------------------------------------------------------------------------- held targets
 
-def lead_spread(models: Sequence[DriveModel], nodes: Sequence[int], period_s: float,
-                speed_mm_s: ArrayLike) -> tuple[float, int, int, float]:
-    """(figure mm, node a, node b, lead difference s) of the pair of carriages whose feed-forward leads
-    (`DriveModel.ramp_lag_s`) differ most times the faster one's peak speed: how far apart from one pose
-    their held targets are when the master stops commanding them."""
-    lead = np.array([m.ramp_lag_s(period_s) for m in models])
-    v = np.abs(np.asarray(speed_mm_s, dtype=float))
-    fig = np.abs(lead[:, None] - lead[None, :]) * np.maximum(v[:, None], v[None, :])
-    a, b = np.unravel_index(int(np.argmax(fig)), fig.shape)
-    a, b = (a, b) if a <= b else (b, a)
-    return float(fig[a, b]), int(nodes[a]), int(nodes[b]), float(abs(lead[a] - lead[b]))
+@dataclass(frozen=True)
+class HeldTargets:
+    """How far the fed-forward targets are from one pose, over a path: on a master loss every drive goes
+    to its last target, so this is the rope-length inconsistency that stop leaves (module doc)."""
+
+    inconsistency_mm: float    # max over the samples of ‖P_N·δl‖₂ (mm of rope)
+    time_s: float              # path time of that sample
+    rope: int                  # the rope with the largest share of it there
 
 
-def check_lead_spread(models: Sequence[DriveModel], nodes: Sequence[int], period_s: float,
-                      speed_mm_s: ArrayLike, caps: Caps) -> float:
-    """The lead spread (mm, `lead_spread`); WindowError naming the pair when it exceeds the model check's
-    cap (a carriage off its pose by more than that is more than a rope tolerates)."""
-    fig, a, b, dl = lead_spread(models, nodes, period_s, speed_mm_s)
-    if not fig <= caps.following_mm:
-        raise WindowError(f"nodes {a} and {b}: feed-forward leads differ by {dl * 1e3:.1f} ms, × their peak speed "
-                          f"= {fig:.3f} mm apart on a master loss, more than the {caps.following_mm:.4f} mm a rope "
-                          f"tolerates ({caps.describe()}, / 4): give both drives one response or slow the path",
-                          node=a, figure_mm=fig, cap_mm=caps.following_mm)
-    return fig
+def null_space_part(jac: NDArray[np.float64], dl: NDArray[np.float64]) -> NDArray[np.float64]:
+    """P_N·δl per sample: the part of rope-length changes δl (N, 8) no platform motion explains,
+    δl − J·(JᵀJ)⁻¹·Jᵀ·δl with the length Jacobian J (N, 8, 6)."""
+    jt = np.swapaxes(jac, 1, 2)
+    dq = np.linalg.solve(jt @ jac, (jt @ dl[..., None]))
+    return dl - (jac @ dq)[..., 0]
+
+
+def held_targets(geom: Geometry, alloc: Any, trajectory: Any, times_s: NDArray[np.float64],
+                 s_sent_mm: NDArray[np.float64], lead_s: float, block: int = 4096) -> HeldTargets:
+    """The held targets' inconsistency along a path: at each SYNC sample t, the rope lengths of the
+    fed-forward targets s_sent (N, 16), l0 + K·s_sent, against the path's pose at t + `lead_s` (the
+    leads' mean: what they have in common moves the held targets along the path, which a pose explains),
+    with what a pose near there explains taken out (P_N at that pose)."""
+    from kinematics.inverse import inverse_kinematics
+    from kinematics.jacobian import length_jacobian
+
+    worst, k_worst, rope = 0.0, 0, 1
+    end = float(trajectory.duration)
+    for a in range(0, len(times_s), block):
+        b = slice(a, a + block)
+        q = np.asarray(trajectory.sample(np.minimum(times_s[b] + lead_s, end)), dtype=float).reshape(-1, 6)
+        dl = alloc.lengths_from_carriages(s_sent_mm[b]).reshape(-1, 8) - inverse_kinematics(geom, q).reshape(-1, 8)
+        part = null_space_part(length_jacobian(geom, q).reshape(-1, 8, 6), dl)
+        norm = np.linalg.norm(part, axis=1)
+        k = int(np.argmax(norm)) if len(norm) else 0
+        if len(norm) and norm[k] > worst:
+            worst, k_worst, rope = float(norm[k]), a + k, int(np.argmax(np.abs(part[k]))) + 1
+    return HeldTargets(worst, float(times_s[k_worst]) if len(times_s) else 0.0, rope)
+
+
+def check_held_targets(held: HeldTargets, caps: Caps, leads_s: ArrayLike) -> None:
+    """WindowError when the held targets' inconsistency exceeds what a rope tolerates (δl_cap). It grows
+    at least linearly with the path's speed (lead differences × speed; the lag's extrapolation with its
+    square), so cap / figure is a speed that passes."""
+    lead = np.asarray(leads_s, dtype=float)
+    if not held.inconsistency_mm <= caps.rope_mm:
+        slower = 100.0 * caps.rope_mm / held.inconsistency_mm if held.inconsistency_mm > 0 else 0.0
+        raise WindowError(f"feed-forward leads {np.min(lead) * 1e3:.1f}–{np.max(lead) * 1e3:.1f} ms: on a master loss "
+                          f"the drives' last targets are {held.inconsistency_mm:.3f} mm of rope from one pose (rope "
+                          f"{held.rope}, t = {held.time_s:.2f} s), more than the {caps.rope_mm:.3f} mm a rope tolerates "
+                          f"({caps.describe()}): slow the path to at most {math.floor(slower)} % of its speed, or "
+                          f"tune the drives to more alike and shorter responses", figure_mm=held.inconsistency_mm,
+                          cap_mm=caps.rope_mm)
 
 
 # --------------------------------------------------------------------------- the ramp-in
@@ -380,6 +410,6 @@ def mismatch_line(node: int, offset_s: float) -> str:
 
 
 __all__ = ["Caps", "FIX_HINT", "PRIOR_FIT_RMS_MM", "PRIOR_WORST_MM", "ROPE_EA_N", "TimingCheck", "WindowError",
-           "Windows", "check_identified_drives", "check_identified_period", "check_lead_spread", "derive_windows",
-           "identification_of", "lead_spread", "mismatch_line", "path_caps", "reference_caps", "sync_jitter_s",
+           "Windows", "check_identified_drives", "check_identified_period", "HeldTargets", "check_held_targets", "derive_windows",
+           "identification_of", "held_targets", "null_space_part", "mismatch_line", "path_caps", "reference_caps", "sync_jitter_s",
            "tighter"]

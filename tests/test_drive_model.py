@@ -251,7 +251,8 @@ def test_stride_on_other_drives_runs_clean_with_their_model_and_trips_without(tm
     assert any(rig_models[c.node] != c.drive for c in shipped.carriage_list)
 
     # with feed-forward their held targets would be mm apart on a master loss: refused before motion
-    with pytest.raises(WindowError, match=r"^nodes \d+ and \d+: feed-forward leads differ by [\d.]+ ms"):
+    with pytest.raises(WindowError, match=r"^feed-forward leads [\d.]+–[\d.]+ ms: on a master loss the drives' last "
+                                         r"targets are [\d.]+ mm of rope from one pose"):
         run_on_rig(right, demo_stride(right, 3.0, T), period_s=T, dynamics=SPEC)
     res, rig, lines = run_on_rig(right, demo_stride(right, 3.0, T), period_s=T, dynamics=SPEC, feed_forward=False)
     s = res.summary

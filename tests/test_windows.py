@@ -9,7 +9,9 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,14 +25,16 @@ from bridge.demo import run_on_rig
 from bridge.feedforward import FeedForward, response_coefficients
 from bridge.preflight import preflight
 from bridge.session import EXIT_FAULT, demo_stride, format_summary
-from bridge.windows import (PRIOR_WORST_MM, ROPE_EA_N, Caps, TimingCheck, WindowError, check_lead_spread,
-                            derive_windows, lead_spread, mismatch_line, reference_caps)
+from bridge.windows import (PRIOR_WORST_MM, ROPE_EA_N, Caps, TimingCheck, WindowError, check_held_targets,
+                            derive_windows, mismatch_line, null_space_part, path_caps, reference_caps)
 from drivers.drive_model import DriveModel
 from drivers.sim import FaultSpec
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
+from kinematics.jacobian import length_jacobian
 
 SHIPPED = load_config(None)
+GEOM = Geometry.from_dict(SHIPPED.geometry)
 JUMP_COUNTS = 13107          # 1 mm of carriage: 2 mm of rope
 JUMP_SYNCS = 1               # a jump is caught by the TPDO1 of the SYNC it happens before, at most one later
 FIX = "run cdpr commission identify"
@@ -266,17 +270,50 @@ def test_preflight_checks_the_targets_as_sent() -> None:
     assert rep.failure[1].startswith("t=1.490 s: carriage node 5 speed") or "carriage node 5" in rep.failure[1], rep.failure
 
 
-def test_lead_spread_names_the_pair_and_refuses_what_a_rope_cannot_hold() -> None:
+def _held(models: list[DriveModel], T: float, fraction: float = 0.88) -> tuple[Any, Any, Any]:
+    """Pre-flight of a 3 s stride with these drives' feed-forward: (report, caps, leads)."""
+    cl = SHIPPED.carriage_list
+    traj = demo_stride(SHIPPED, 3.0, T, target_fraction=fraction)
+    ff = FeedForward(models, T, [c.travel_mm[0] for c in cl], [c.travel_mm[1] for c in cl],
+                     [c.max_speed_mm_s for c in cl], [c.max_accel_mm_s2 for c in cl])
+    rep = preflight(SHIPPED, traj, T, sent=ff.apply, sent_lead_s=float(np.mean(ff.leads_s)))
+    return rep, path_caps(GEOM, traj, T, rep.min_gate_margin_n), ff.leads_s
+
+
+def test_null_space_part_keeps_only_what_no_pose_explains() -> None:
+    q = np.array(SHIPPED.carriages["home_pose"], dtype=float)[None, :]
+    jac = length_jacobian(GEOM, q)
+    dq = np.array([[3.0, -2.0, 1.0, 0.01, -0.02, 0.005]])
+    assert np.max(np.abs(null_space_part(jac, np.einsum("nij,nj->ni", jac, dq)))) < 1e-9
+    u, _, _ = np.linalg.svd(jac[0])
+    n = u[:, 6]                                   # a direction no pose change gives
+    assert np.allclose(null_space_part(jac, n[None, :]), n[None, :], atol=1e-12)
+
+
+@pytest.mark.parametrize("T", [0.01, 0.04])
+def test_a_lead_common_to_every_drive_holds_one_pose(T: float) -> None:
+    """Pure delays alike: the held targets are the path's pose one lead ahead."""
+    rep, caps, leads = _held([DriveModel(lag_s=0.0, delay_periods=1, interpolation="none")] * 16, T)
+    assert rep.ok and rep.held is not None and rep.held.inconsistency_mm < 1e-6, rep.held
+    check_held_targets(rep.held, caps, leads)
+
+
+def test_held_targets_of_unlike_drives_are_refused_naming_the_speed_that_passes() -> None:
+    """τ 8–25 ms, one period of delay, at 10 ms: the leads differ by 17 ms, the last targets on a master
+    loss are mm of rope from one pose. The line names the rope and a speed fraction; at it, it passes."""
     T = 0.01
-    models = [DriveModel()] * 16
-    models = models[:5] + [DriveModel(lag_s=0.021)] + models[6:]         # node 6 leads 1 ms more
-    fig, a, b, dl = lead_spread(models, SHIPPED.nodes, T, np.full(16, 200.0))
-    assert (a, b) == (1, 6) and dl == pytest.approx(0.001) and fig == pytest.approx(0.2)
-    caps = Caps(margin_n=600.0, rope_min_mm=1300.0)                      # following cap 0.195 mm
-    with pytest.raises(WindowError, match=r"^nodes 1 and 6: feed-forward leads differ by 1.0 ms, × their peak "
-                                          r"speed = 0.200 mm apart on a master loss, more than the 0.1950 mm"):
-        check_lead_spread(models, SHIPPED.nodes, T, np.full(16, 200.0), caps)
-    assert check_lead_spread(models, SHIPPED.nodes, T, np.full(16, 190.0), caps) == pytest.approx(0.19)
+    models = [DriveModel(lag_s=0.008 + 0.017 * j / 15, delay_periods=1) for j in range(16)]
+    rep, caps, leads = _held(models, T)
+    assert rep.held is not None and rep.held.inconsistency_mm > 3 * caps.rope_mm, rep.held
+    with pytest.raises(WindowError) as ei:
+        check_held_targets(rep.held, caps, leads)
+    msg = str(ei.value)
+    m = re.match(r"feed-forward leads 28.0–45.0 ms: on a master loss the drives' last targets are [0-9.]+ mm of rope "
+                 r"from one pose \(rope \d, t = [0-9.]+ s\), more than the [0-9.]+ mm a rope tolerates \(.*\): slow the "
+                 r"path to at most (\d+) % of its speed", msg)
+    assert m, msg
+    slower, _, _ = _held(models, T, 0.88 * int(m.group(1)) / 100)
+    assert slower.held is not None and slower.held.inconsistency_mm <= caps.rope_mm, (slower.held, caps.rope_mm)
 
 
 @pytest.mark.parametrize("T", [0.01, 0.04])

@@ -23,9 +23,9 @@ from drivers.realtime import DEFAULT_RT_PRIORITY
 DEMO_CHANNEL = "cdpr"   # the demo's in-process python-can virtual channel (also the CAN log's channel name)
 # the demo's simulated drives are not the YAML's guess (τ 20 ms, no delay, linear): one period of delay,
 # odd nodes linear with τ DEMO_LAG_S, even ones (each rope's second carriage) without interpolation with
-# the τ of the same steady lag (drives
-# whose feed-forward leads differ by more than about a millisecond at stride speed are refused:
-# bridge/windows.py); `cdpr commission identify` measures them before the stride
+# the τ of the same steady lag (drives whose fed-forward targets would be further from one pose on a
+# master loss than a rope tolerates are refused: bridge/windows.check_held_targets; these hold 0.52 mm of
+# 0.77 at 10 ms); `cdpr commission identify` measures them before the stride
 DEMO_LAG_S = 0.02
 
 
