@@ -298,6 +298,19 @@ def test_stuck_drive_and_bad_fit_are_refused(tmp_path: Path) -> None:
     assert [r.startswith("node 1: only ") and "brought its TPDO1 in time" in r for r in sparse.refusals] == [True]
 
 
+def test_a_fit_whose_window_exceeds_its_cap_is_refused_naming_node_and_figure() -> None:
+    """Worst error at speed 0.3 mm on node 2 (within the fit cap's reach at speed, beyond what a rope
+    tolerates at the home pose): refused with the window, its cap and the node; node 1 kept."""
+    m = DriveModel()
+    rs = [ci.NodeResult(1, m, 1e-5, 1e-5, 250.0, 10.0, 5.0, 5.0, 1),
+          ci.NodeResult(2, m, 1e-5, 0.03, 250.0, 10.0, 5.0, 5.0, 2)]
+    ci.refuse_over_caps(SHIPPED, rs, 0.01)
+    assert rs[0].refused is None
+    assert rs[1].refused is not None and re.match(
+        r"node 2 \(rope 1\): model check window 0\.3\d+ mm at 250 mm/s \(.*\) exceeds its cap 0\.3168 mm .*"
+        r"run cdpr commission identify \(caps at the home pose\)$", rs[1].refused), rs[1].refused
+
+
 # --------------------------------------------------------------------------- the command
 
 @dataclass

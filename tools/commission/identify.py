@@ -17,7 +17,7 @@ import json
 import math
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -281,7 +281,30 @@ def fit(cfg: Config, rec: Recording, ex: Excitation, serials: Mapping[int, int] 
         ok = valid[:, col[a]] & valid[:, col[b]]
         if ok.any():
             change = max(change, float(np.max(np.abs(y[ok, col[a]] + y[ok, col[b]]))) * abs(PULLEY_GAIN))
+    refuse_over_caps(cfg, out, T)
     return Identification(T, ex, out, rec.late_syncs, change, disturbed)
+
+
+def refuse_over_caps(cfg: Config, results: list[NodeResult], period_s: float) -> None:
+    """Refuse each fit whose model-check window at its carriage speed limit would exceed the cap of what a
+    rope tolerates at the home pose (bridge/windows.py `derive_windows`), naming the node and the figure:
+    `cdpr run` would refuse it anyway, and the field engineer should hear it here."""
+    from bridge.windows import WindowError, derive_windows, reference_caps
+
+    caps = reference_caps(cfg)
+    pending = [r for r in results if r.refused is None]
+    while pending:
+        fit_map = {"sync_period_ms": period_s * 1e3, "fit_rms_mm": {r.node: r.rms_mm for r in pending},
+                   "worst_at_speed_mm": {r.node: r.worst_at_speed_mm for r in pending}}
+        try:
+            derive_windows(cfg, None, fit_map, caps=caps)
+            return
+        except WindowError as exc:
+            hit = next((r for r in pending if r.node == exc.node), None)
+            if hit is None:            # the YAML's own residual floor: the run's refusal says so
+                return
+            results[results.index(hit)] = replace(hit, refused=f"{exc} (caps at the home pose)")
+            pending.remove(hit)
 
 
 def identify(lk: Link, nodes: Sequence[int], ex: Excitation, serials: Mapping[int, int] | None = None, *,
