@@ -40,14 +40,6 @@ class ScalingError(AllocationError):
         self.value = value
 
 
-def structure_K(cfg: Config) -> np.ndarray:
-    """K (8×16): rope-length change per carriage mm; column j is node `cfg.nodes[j]`."""
-    K = np.zeros((8, len(cfg.nodes)))
-    for j, c in enumerate(cfg.carriage_list):
-        K[c.rope - 1, j] = PULLEY_GAIN
-    return K
-
-
 class Allocator:
     """Per-cycle allocation of 8 rope lengths to 16 carriage positions, and drive scaling.
 

@@ -228,16 +228,6 @@ class LagModel:
                 best, dist = d, e
         return best
 
-    def resync(self, positions_mm: np.ndarray, demand_mm: np.ndarray, velocity_mm_s: np.ndarray,
-               mask: np.ndarray) -> None:
-        """Re-anchor carriages in `mask` on a measurement (state otherwise unknown)."""
-        if self.demand is None or self.actual is None:
-            return
-        m = np.asarray(mask, dtype=bool)
-        self.actual = np.where(m, positions_mm, self.actual)
-        self.demand = np.where(m, demand_mm, self.demand)
-        self.velocity = np.where(m, velocity_mm_s, self.velocity)
-
     def freeze(self, positions_mm: np.ndarray, mask: np.ndarray) -> None:
         """Carriages in `mask` stopped following targets (fault, power off): track their measurement
         (when they follow again, their queue of pending targets starts there)."""
@@ -253,12 +243,4 @@ class LagModel:
         self.velocity = np.where(m, 0.0, self.velocity)
 
 
-def stride_lag_bound_mm(lag_s: float, period_s: float, pose_speed_mm_s: float) -> float:
-    """Tracking-error bound of a first-order-lag drive at the SYNC period: (τ + T)·v (DESIGN §2).
-
-    Steady-state lag at speed v is v·τ; the TPDO/target sampling adds up to one period T.
-    """
-    return (lag_s + period_s) * pose_speed_mm_s
-
-
-__all__ = ["LagModel", "stride_lag_bound_mm"]
+__all__ = ["LagModel"]

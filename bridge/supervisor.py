@@ -84,11 +84,6 @@ class Supervisor:
         """The first fault of the run, the one that stopped it."""
         return self.faults[0] if self.faults else None
 
-    @property
-    def motion_allowed(self) -> bool:
-        """Only MOVING may advance the path at full rate; STOPPING only decelerates."""
-        return self.state is State.MOVING and not self.faults
-
     def reset(self) -> None:
         """Explicit fault reset: back to PREOP with the fault list cleared (no motion follows by itself)."""
         if self.state is not State.FAULT:

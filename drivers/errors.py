@@ -92,6 +92,3 @@ class StateError(DriverError):
         super().__init__(f"{what} failed on {len(failed)} drive(s): {parts}")
         self.failed = failed
 
-
-class BusOwnershipError(DriverError):
-    """Two users tried to read the bus at once (e.g. a canopen Network notifier during the cycle)."""

@@ -112,11 +112,6 @@ class SdoEngine:
             self._start(tr)
         return tr
 
-    @property
-    def busy(self) -> bool:
-        """True while any transfer is queued or in flight."""
-        return bool(self._active)
-
     def pending(self, node: int | None = None) -> int:
         """Transfers not finished (for one node, or all)."""
         if node is not None:
@@ -258,10 +253,6 @@ class SdoEngine:
                 self._start(tr)
             else:
                 self._finish(tr, SdoTimeoutError(tr.node, tr.index, tr.sub, self.timeout_s, tr.attempts))
-
-    def next_deadline(self) -> float | None:
-        """Earliest deadline in flight (for the pump's wait), None when idle."""
-        return min((t.deadline for t in self._active.values()), default=None)
 
     def cancel_all(self, reason: str = "cancelled") -> None:
         """Fail every queued and in-flight transfer (e.g. the bus went away)."""

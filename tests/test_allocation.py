@@ -12,8 +12,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.allocation import (AllocationError, Allocator, ScalingError, allocate, lengths_from_carriages,
-                               structure_K)
+from bridge.allocation import AllocationError, Allocator, ScalingError, allocate, lengths_from_carriages
 from bridge.config import load_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -34,15 +33,14 @@ def config_with_overrides(tmp_path: Path, overrides: dict[int, dict[str, Any]]):
     return load_config(path)
 
 
-def test_structure_K_layout(cfg) -> None:
-    K = structure_K(cfg)
+def test_allocator_K_layout(cfg) -> None:
+    K = Allocator.from_config(cfg).K
     assert K.shape == (8, 16)
     for i in range(1, 9):                       # rope i over nodes 2i−1 and 2i (shipped mapping)
         row = np.zeros(16)
         row[[2 * i - 2, 2 * i - 1]] = -2.0
         np.testing.assert_array_equal(K[i - 1], row)
     assert np.all(np.count_nonzero(K, axis=0) == 1)
-    np.testing.assert_array_equal(Allocator.from_config(cfg).K, K)
 
 
 def test_equal_split_around_mid_travel(cfg) -> None:
@@ -54,7 +52,7 @@ def test_equal_split_around_mid_travel(cfg) -> None:
     s = a.allocate(l)
     assert s.shape == (16,)
     np.testing.assert_allclose(s[0::2], s[1::2])     # equal split between partners
-    np.testing.assert_allclose(structure_K(cfg) @ s, l - l0, atol=1e-9)
+    np.testing.assert_allclose(Allocator.from_config(cfg).K @ s, l - l0, atol=1e-9)
     np.testing.assert_allclose(lengths_from_carriages(cfg, s), l, atol=1e-9)
     np.testing.assert_array_equal(allocate(cfg, l), s)
 

@@ -19,9 +19,9 @@ def _walk_to_moving(sup: Supervisor) -> None:
 def test_fault_while_moving_stops_and_first_fault_is_reason() -> None:
     sup = Supervisor()
     _walk_to_moving(sup)
-    assert sup.motion_allowed
+    assert sup.state is State.MOVING and not sup.faults
     assert sup.trip(Fault("heartbeat_lost", "no heartbeat for 250 ms", node=3, cycle=10))
-    assert sup.state is State.STOPPING and not sup.motion_allowed
+    assert sup.state is State.STOPPING and sup.faults
     assert not sup.trip(Fault("missing_tpdo", "3 in a row", node=4, cycle=11))
     assert sup.reason is not None and sup.reason.node == 3
     sup.go(State.FAULT, "at rest")

@@ -29,20 +29,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The full parser; modules not yet present are skipped."""
+    """The full parser: every sub-command module registers itself."""
     parser = _Parser(prog="cdpr", description="cdpr-bridge: kinematics, CANopen drives and motion supervision for the 8-rope skating robot")
     from tools import __version__
 
     parser.add_argument("--version", action="version", version=f"cdpr-bridge {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in SUBCOMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and name.startswith(exc.name):
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
