@@ -199,11 +199,24 @@ def add_bus_arguments(parser: Any) -> None:
                         help="bit/s (else the YAML's bus.bitrate); on socketcan checked against the link")
 
 
+HOLDING_BRAKE_REFUSAL = ("drives.holding_brake: false: every drive state other than operation enabled removes the "
+                         "motor's torque, and a ball screw back-drives under rope tension, so the platform and the "
+                         "athlete would drop: refused on a real bus (fit holding brakes, then set it true)")
+
+
+def check_holding_brake(cfg: Any, real_bus: bool) -> None:
+    """Refuse a real bus without holding brakes (drives.holding_brake), before any frame."""
+    if real_bus and not cfg.drives.get("holding_brake", True):
+        raise UserError(HOLDING_BRAKE_REFUSAL, 2)
+
+
 def resolve_bus(cfg: Any, args: Any, read_link: Callable[[str], dict[str, Any]] = ip_link_details,
                 environ: Mapping[str, str] | None = None) -> tuple[Any, BusChoice]:
-    """choose_bus from a command's arguments, then the link check; returns (cfg for that bus, choice)."""
+    """choose_bus from a command's arguments, the holding-brake fact, then the link check; returns (cfg
+    for that bus, choice)."""
     choice = choose_bus(cfg, getattr(args, "interface", None), getattr(args, "channel", None),
                         getattr(args, "bitrate", None), environ)
+    check_holding_brake(cfg, not choice.virtual)
     choice = check_link_bitrate(choice, read_link, bool(cfg.bus.get("restart_after_bus_off", False)))
     return config_for_bus(cfg, choice), choice
 

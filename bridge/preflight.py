@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from bridge.allocation import Allocator
 from bridge.errors import UserError, num
+from bridge.quickstop import QuickStop, quick_stop_decels, stop_inconsistency
 from bridge.windows import HeldTargets, held_targets
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -102,6 +103,7 @@ class PreflightReport:
     clearance_limit_mm: float
     travel_used_mm: dict[int, tuple[float, float]] = field(default_factory=dict)  # node → (min, max) target
     held: HeldTargets | None = None             # with `sent`: the fed-forward targets' distance from one pose
+    quick_stop: QuickStop | None = None         # the drives' own stop from the path (bridge/quickstop.py)
 
     def raise_if_failed(self) -> None:
         """Raise PreflightError (one line: first failing time and reason) unless the trajectory passed."""
@@ -438,4 +440,15 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
         min_clearance_mm=min_clr, min_clearance_ropes=pair, min_clearance_t=clr_t, clearance_limit_mm=clear_lim,
         travel_used_mm={nd: (float(s[:m, j].min()), float(s[:m, j].max())) for j, nd in enumerate(nodes)} if m else {},
         held=held_targets(geom, alloc, trajectory, times[:m], s[:m], sent_lead_s) if sent is not None and m else None,
+        quick_stop=_quick_stop(cfg, geom, alloc, q[:m], s_nominal, vel_nominal, times[:m]) if m > 1 else None,
     )
+
+
+def _quick_stop(cfg: Config, geom: Geometry, alloc: Allocator, q: NDArray[np.float64], s: NDArray[np.float64],
+                vel: NDArray[np.float64], times: NDArray[np.float64]) -> QuickStop:
+    """The carriages' quick-stop decelerations from their peak speeds on the path, and the ropes'
+    inconsistency of a stop from any sample of it."""
+    peaks = dict(zip(alloc.nodes, np.abs(vel).max(axis=0).tolist()))
+    decel, stop_s = quick_stop_decels(cfg, peaks)
+    worst, t, rope = stop_inconsistency(geom, alloc, q, s, vel, times, decel, stop_s)
+    return QuickStop(decel, stop_s, worst, t, rope)

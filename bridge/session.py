@@ -25,6 +25,7 @@ from bridge.allocation import Allocator
 from bridge.config import Config
 from bridge.cycle import CycleRunner, RunStats
 from bridge.display import CLOSE_TIMEOUT_S, Display
+from bridge.canbus import HOLDING_BRAKE_REFUSAL, check_holding_brake
 from bridge.errors import UserError, num
 from bridge.errors import text as echo
 from bridge.feedforward import FeedForward
@@ -289,10 +290,24 @@ def safety_limits(cfg: Config) -> SafetyLimits:
         residual_alarm_mm=float(cfg.fk["residual_alarm_mm"]))
 
 
-def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] | None = None) -> Any:
+def unknown_reaction_lines(master: Any) -> list[str]:
+    """One line per thing the drives decide on their own that their EDS does not let the master set
+    (drivers/reactions.py), the nodes sharing it named together."""
+    from drivers import od as odlib
+    from drivers.reactions import unknown_reactions
+
+    probs = [(n, t) for n in master.nodes for t in unknown_reactions(odlib.load_od(master.settings.eds_file(n)))]
+    return odlib.group(probs)
+
+
+def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] | None = None,
+                    quick_stop: Any = None) -> Any:
     """MasterSettings from the YAML. The drives' own following-error window is widened by the nominal
     lag at full speed (v_max·τ): a first-order-lag drive lags by v·τ, so the YAML window is the
-    allowed deviation beyond it; the master checks that same YAML window against its lag model."""
+    allowed deviation beyond it; the master checks that same YAML window against its lag model. The
+    quick-stop decelerations (0x6085) are `quick_stop`'s (a path's, bridge/quickstop.py), else one stop
+    time from every carriage's speed limit."""
+    from bridge.quickstop import decel_counts, quick_stop_decels
     from drivers.settings import MasterSettings
 
     cl = cfg.carriage_list
@@ -303,7 +318,9 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     drives["following_error_window_counts"] = int(cfg.drives["following_error_window_counts"] + math.ceil(lag_counts))
     bus = dict(cfg.bus)
     bus["sync_period_ms"] = period_s * 1000.0
-    return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets)
+    decel = quick_stop.decel_mm_s2 if quick_stop is not None else quick_stop_decels(cfg)[0]
+    return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets,
+                                        quick_stop_decel=decel_counts(cfg, decel))
 
 
 class Session:
@@ -349,6 +366,7 @@ class Session:
         self.windows: Windows | None = None           # the model checks' windows and caps (bridge/windows.py)
         self.peak_speeds: np.ndarray | None = None    # per carriage, of the targets sent (pre-flight)
         self.held_mm = 0.0
+        self.quick_stop: Any = None                   # the drives' own stop from this path (bridge/quickstop.py)
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -405,6 +423,7 @@ class Session:
         self.load = check_bus_load(cfg, real_bus=self.real_bus, sync_period_s=T)
         self.log(f"bus load: {self.load.describe()}")
         check_identified_period(cfg, T)
+        check_holding_brake(cfg, self.real_bus)
         cl = cfg.carriage_list
         models = [c.drive for c in cl]
         if self.feed_forward:
@@ -421,7 +440,8 @@ class Session:
         self._check_signal("pre-flight")
         # 2. boot, identity, configure (everything the cycle needs is built first: once the drives
         # are cyclic, nothing may stall the bus thread for more than a SYNC period or two)
-        settings = master_settings(cfg, T, self.home_offsets)
+        settings = master_settings(cfg, T, self.home_offsets, pre.quick_stop)
+        self.quick_stop = pre.quick_stop
         self.master = m = Master(self.bus, settings, clock=self.clock)
         lag = LagModel.for_drives([c.drive for c in cl], T, np.array([c.max_speed_mm_s for c in cl]),
                                   np.array([c.max_accel_mm_s2 for c in cl]))
@@ -447,6 +467,8 @@ class Session:
             self._check_serials(rep.identities)
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
+            for line in unknown_reaction_lines(m):
+                self.log(line)
             self._check_signal("configure")
             # 3. operational, CSP, enable, home
             m.start()
@@ -751,6 +773,9 @@ class Session:
                                          f"–{1e3 * float(np.max(self.ff.leads_s)):.1f} ms; held targets "
                                          f"{self.held_mm:.4f} mm of rope from one pose on a master loss "
                                          f"(cap {w.caps.rope_mm:.4f} mm)")
+        qs = getattr(self, "quick_stop", None)
+        if qs is not None:
+            rows["quick_stop_text"] = qs.describe(w.caps.rope_mm)
         off = None if self.runner is None else self.runner.ramp_in_offsets_s
         if off is not None and np.isfinite(off).any():
             j = int(np.nanargmax(np.abs(off)))
@@ -791,7 +816,8 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         *[(label, s[key]) for label, key in (("model check window", "window_following"),
                                              ("FK residual alarm", "window_residual"),
                                              ("drive timing vs model (ramp-in)", "ramp_in"),
-                                             ("feed-forward", "feed_forward_text")) if s.get(key)],
+                                             ("feed-forward", "feed_forward_text"),
+                                             ("drives' own quick stop", "quick_stop_text")) if s.get(key)],
         ("rope tension (max-margin model)", f"min {s['tension_min_n']:.1f} N, max {s['tension_max_n']:.1f} N; "
                                             f"min margin {s['margin_min_n']:.1f} N"),
         ("bus load", f"{100 * s['bus_load']:.1f} %"),

@@ -107,6 +107,8 @@ drives:
   following_error_window_counts: 13107
   following_error_timeout_ms: 20
   quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
+  holding_brake: true                # the carriages hold by their brakes whenever a drive has no torque (a ball screw
+                                      # back-drives under rope tension); false is refused on a real bus
 
 fk:
   residual_converged_mm: 0.01         # FK reports converged only below this rms residual

@@ -21,8 +21,10 @@ from canopen.objectdictionary import datatypes as dt
 from drivers.errors import EdsError
 from drivers.pdo import (DUMMY_INDICES, STORE_SIGNATURE, Entries, NodePlan, ObjectWrite, config_plan, default_maps,
                          layout_from_maps, pdo_name)
+from drivers.reactions import OPTIONAL, reaction_problems
 from drivers.settings import MasterSettings
 
+REACTION_KEYS = frozenset((r.index, r.sub) for r in OPTIONAL)
 DEFAULT_EDS = Path(__file__).resolve().parent / "eds" / "cdpr_drive.eds"
 
 #: struct codes of the integer types the master writes and maps
@@ -291,6 +293,12 @@ def group(problems: Iterable[tuple[int, str]]) -> list[str]:
     return [f"node{'s' if len(ns) > 1 else ''} {node_ranges(ns)}: {text}" for text, ns in by.items()]
 
 
+def _read_only_reaction(od: DriveOd, w: ObjectWrite) -> bool:
+    """An optional reaction (drivers/reactions.py) the EDS has read-only: not written, its value checked."""
+    v = od.var(w.index, w.sub)
+    return (w.index, w.sub) in REACTION_KEYS and v is not None and not v.writable
+
+
 def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[bool, int], Entries] | None = None,
               *, store: bool = False) -> tuple[NodePlan | None, list[tuple[int, str]]]:
     """The configuration of one node, checked against its EDS: (plan, []) or (None, problems).
@@ -303,9 +311,10 @@ def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[boo
     if layout is None:
         return None, problems
     problems += check_maps(od, node, layout.maps)
-    writes = [od.typed(w) for w in config_plan(s, node, layout, present=od.has)]
+    writes = [od.typed(w) for w in config_plan(s, node, layout, present=od.has) if not _read_only_reaction(od, w)]
     extra = [ObjectWrite(0x1010, 1, "I", STORE_SIGNATURE)] if store else []
     problems += check_writes(od, node, writes + extra)
+    problems += reaction_problems(od, node)
     return (None if problems else NodePlan(node, writes, layout, od.file)), problems
 
 

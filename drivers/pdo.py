@@ -284,6 +284,8 @@ def parameter_plan(s: MasterSettings, node: int) -> list[ObjectWrite]:
         ObjectWrite(0x6065, 0, "I", s.following_error_window, source="drives.following_error_window_counts"),
         ObjectWrite(0x6066, 0, "H", s.following_error_timeout_ms, source="drives.following_error_timeout_ms"),
         ObjectWrite(0x605A, 0, "h", s.quick_stop_option, source="drives.quick_stop_option"),
+        *([ObjectWrite(0x6085, 0, "I", s.quick_stop_decel[node], source="carriages max_accel_mm_s2 (one stop time)")]
+          if node in s.quick_stop_decel else []),
         ObjectWrite(0x6098, 0, "b", s.homing_method, source="drives.homing.method"),
         ObjectWrite(0x607C, 0, "i", s.home_offsets.get(node, 0), source="carriages.home_pose"),
         ObjectWrite(0x6099, 1, "I", s.homing_speeds[0], source="drives.homing.speeds_counts_s"),
@@ -294,8 +296,11 @@ def parameter_plan(s: MasterSettings, node: int) -> list[ObjectWrite]:
 def config_plan(s: MasterSettings, node: int, layout: NodeLayout | None = None,
                 present: Callable[[int], bool] | None = None) -> list[ObjectWrite]:
     """All configuration writes for one node, in the order they must be sent (types as CiA 301/402
-    give them; `drivers.od.plan_node` retypes them from the node's EDS)."""
-    return pdo_plan(node, layout, present) + parameter_plan(s, node)
+    give them; `drivers.od.plan_node` retypes them from the node's EDS), with the reactions of
+    drivers/reactions.py the EDS has."""
+    from drivers.reactions import reaction_writes
+
+    return pdo_plan(node, layout, present) + parameter_plan(s, node) + reaction_writes(present)
 
 
 @dataclass

@@ -27,6 +27,18 @@ def _get(d: Mapping[str, Any], path: str, default: Any = ...) -> Any:
     return cur
 
 
+def _decels(decels: Mapping[int, int] | None, nodes: tuple[int, ...]) -> dict[int, int]:
+    """{node: 0x6085 counts/s²} for the nodes given, each a u32 > 0."""
+    out: dict[int, int] = {}
+    for n, v in (decels or {}).items():
+        if int(n) not in nodes:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= 0xFFFFFFFF:
+            raise SettingsError(f"quick_stop_decel[{n}]: expected counts/s² as a u32 > 0, got {v!r}")
+        out[int(n)] = v
+    return out
+
+
 def _num(section: Mapping[str, Any], name: str, key: str, default: Any = ..., *, integer: bool = False,
          lo: float | None = None, hi: float | None = None, strict_lo: bool = False) -> Any:
     v = _get(section, key, default)
@@ -87,6 +99,8 @@ class MasterSettings:
     following_error_window: int = 13107
     following_error_timeout_ms: int = 20
     quick_stop_option: int = 6
+    quick_stop_decel: dict[int, int] = field(default_factory=dict)   # node → 0x6085 counts/s² (none: not written)
+    holding_brake: bool = True            # drives.holding_brake: the carriages hold by brakes without torque
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
     socketcan_errors: bool = True         # error frames carry SocketCAN's meanings (socketcan, virtual)
     eds: dict[int, str] = field(default_factory=dict)   # node → EDS/DCF path ('' or absent: drivers/od.DEFAULT_EDS)
@@ -94,7 +108,8 @@ class MasterSettings:
     @classmethod
     def from_sections(cls, bus: Mapping[str, Any], drives: Mapping[str, Any], nodes: Sequence[int],
                       soft_limits: Mapping[int, Sequence[int]],
-                      home_offsets: Mapping[int, int] | None = None) -> "MasterSettings":
+                      home_offsets: Mapping[int, int] | None = None,
+                      quick_stop_decel: Mapping[int, int] | None = None) -> "MasterSettings":
         """Validate the YAML `bus`/`drives` dicts, the node list and {node: (min, max) counts}."""
         ns = tuple(int(n) for n in nodes)
         if not ns:
@@ -154,6 +169,8 @@ class MasterSettings:
             following_error_timeout_ms=_num(drives, "drives", "following_error_timeout_ms", 20, integer=True, lo=0,
                                             hi=65535),
             quick_stop_option=_num(drives, "drives", "quick_stop_option", 6, integer=True, lo=-32768, hi=32767),
+            quick_stop_decel=_decels(quick_stop_decel, ns),
+            holding_brake=bool(_get(drives, "holding_brake", True)),
             error_passive_limit_s=_num(bus, "bus", "error_passive_limit_ms", 500, lo=0, hi=10_000) / 1000.0,
             socketcan_errors=str(_get(bus, "interface", "virtual")) in ("socketcan", "virtual"),
             eds=eds_files(drives, ns),

@@ -25,8 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="also write the table as JSON to FILE")
     p.add_argument("--out", default=None, metavar="DIR", help="keep every row's CAN log and .rrd in DIR "
                                                              "(default: a temporary folder, removed)")
-    p.add_argument("--rrd", default="fastest", choices=("all", "fastest", "none"),
-                   help="which rows write and verify a .rrd (default: the rows at the fastest moment)")
+    p.add_argument("--rrd", default="all", choices=("all", "fastest", "none"),
+                   help="which rows write and verify a .rrd: all (default; not the master-killed rows, whose "
+                        "telemetry dies with the master), the rows at the fastest moment, none")
     p.add_argument("--no-recovery", action="store_true", help="skip the fault-reset and re-enable after each row")
     p.set_defaults(func=_campaign)
     fs = p.add_subparsers(dest="faults_command", metavar="{fuzz,soak}")

@@ -129,6 +129,7 @@ OBJECTS: tuple[Obj, ...] = (
         (3, "Revision number", U32, "ro", 0x00010000),
         (4, "Serial number", U32, "ro", 0),
     ]),
+    _rec(0x1029, "Error behaviour", "ARRAY", [(1, "Communication error", U8, "rw", 1, "error_behaviour")]),
     _rec(0x1200, "SDO server parameter", "RECORD", [
         (1, "COB-ID client to server", U32, "ro", p.SDO_RX_BASE, None, False, True),
         (2, "COB-ID server to client", U32, "ro", p.SDO_TX_BASE, None, False, True),
@@ -151,13 +152,14 @@ OBJECTS: tuple[Obj, ...] = (
     _pdo_map(0x1A03, "TPDO4 mapping parameter", []),
     _var(0x2000, "SYNC loss periods", U8, "rw", 3, attr="sync_loss_periods"),
     _var(0x2F00, "Simulator fault injection", VS, "rw", ""),
+    _var(0x6007, "Abort connection option code", I16, "rw", 1, attr="abort_connection_option", low=0, high=3),
     _var(0x603F, "Error code", U16, "ro", 0, mappable=True, attr="error_code"),
     _var(0x6040, "Controlword", U16, "rw", 0, mappable=True, attr="controlword"),
     _var(0x6041, "Statusword", U16, "ro", 0, mappable=True, attr="statusword"),
     _var(0x605A, "Quick stop option code", I16, "rw", 2, attr="quick_stop_option", low=0, high=8),
-    _var(0x605B, "Shutdown option code", I16, "rw", 0),
-    _var(0x605C, "Disable operation option code", I16, "rw", 1),
-    _var(0x605E, "Fault reaction option code", I16, "rw", 2),
+    _var(0x605B, "Shutdown option code", I16, "rw", 0, attr="shutdown_option", low=-1, high=1),
+    _var(0x605C, "Disable operation option code", I16, "rw", 1, attr="disable_operation_option", low=-1, high=1),
+    _var(0x605E, "Fault reaction option code", I16, "rw", 2, attr="fault_reaction_option", low=0, high=4),
     _var(0x6060, "Modes of operation", I8, "rw", 0, mappable=True, attr="mode"),
     _var(0x6061, "Modes of operation display", I8, "ro", 0, mappable=True, attr="mode_display"),
     _var(0x6062, "Position demand value", I32, "ro", 0, mappable=True, attr="position_demand"),
@@ -213,10 +215,16 @@ OTHER_NAMES = {0x6040: "Control word", 0x6041: "Status word", 0x6064: "Actual po
                0x607A: "Position setpoint", 0x60F4: "Position deviation", 0x6077: "Actual torque"}
 
 
+OTHER_LACKS = frozenset({0x1029, 0x6007})   # the second drive type has no error behaviour, no abort option
+
+
 def _other_objects() -> tuple[Obj, ...]:
-    """The object table of the second simulated drive type: the same drive, fixed PDO maps (OTHER_MAPS)."""
+    """The object table of the second simulated drive type: the same drive, fixed PDO maps (OTHER_MAPS),
+    without the objects OTHER_LACKS (the master reports what such a drive does on its own as unknown)."""
     out = []
     for o in OBJECTS:
+        if o.index in OTHER_LACKS:
+            continue
         if 0x1600 <= o.index <= 0x1603 or 0x1A00 <= o.index <= 0x1A03:
             what = "Receive" if o.index < 0x1A00 else "Transmit"
             n = (o.index & 0x3) + 1

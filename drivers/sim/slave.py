@@ -630,6 +630,25 @@ class SimDrive:
             self._event("402", c.transition_text(n14))  # type: ignore[arg-type]
         self._update_outputs()
 
+    def abort_connection(self, data: bytes) -> None:
+        """A communication error (a 0x1016 consumer timed out): EMCY 0x8130, then what 0x6007 (abort
+        connection option) says: 0 nothing, 1 fault (the fault reaction), 2 disable voltage, 3 quick stop;
+        and what 0x1029:1 (error behaviour) says of the NMT state: 0 pre-operational, 1 none, 2 stopped."""
+        option = int(self.abort_connection_option)
+        if option:
+            self.error_code = p.EMCY_HEARTBEAT
+        if option == 1:
+            self.fault(p.EMCY_HEARTBEAT, p.ERR_REG_COMMUNICATION, data=data)
+        else:
+            self._emcy(p.EMCY_HEARTBEAT, p.ERR_REG_COMMUNICATION, data=data, fault=False)
+            if option == 2 and self.state in _ENABLED_LIKE:
+                self._take(State.SWITCH_ON_DISABLED, 9)       # torque off at once
+            elif option == 3 and self.state is State.OPERATION_ENABLED:
+                self._take(State.QUICK_STOP_ACTIVE, 11)
+            self._update_outputs()
+        if self.nmt == p.NmtState.OPERATIONAL and int(self.error_behaviour) in (0, 2):
+            self.on_nmt(p.NMT_PREOP if int(self.error_behaviour) == 0 else p.NMT_STOP)
+
     def _emcy(self, code: int, register_bits: int, *, data: bytes = b"", fault: bool) -> None:
         if fault or code:
             self.error_register |= register_bits | p.ERR_REG_GENERIC
@@ -773,7 +792,10 @@ class SimDrive:
                     self._event("402", c.transition_text(t12))
                     axis.freeze()
         elif state is State.FAULT_REACTION_ACTIVE:
-            if axis.stop_step(float(self.quick_stop_deceleration), dt):
+            # 0x605E: 0 torque off at once, 1 the slow-down ramp (0x6084), 2-4 the quick-stop ramp (0x6085)
+            option = int(self.fault_reaction_option)
+            decel = 0.0 if option == 0 else float(self.profile_deceleration if option == 1 else self.quick_stop_deceleration)
+            if axis.stop_step(decel, dt):
                 self.state, t14 = c.on_fault_reaction_complete(state)
                 self._event("402", c.transition_text(t14))  # type: ignore[arg-type]
                 axis.freeze()
@@ -858,7 +880,7 @@ class SimDrive:
             if seen is not None and not entry[3] and now - seen > entry[1]:
                 entry[3] = True
                 self._event("heartbeat", f"consumer timeout: node {entry[0]} silent for > {entry[1] * 1000:.0f} ms")
-                self.fault(p.EMCY_HEARTBEAT, p.ERR_REG_COMMUNICATION, data=bytes([entry[0]]))
+                self.abort_connection(bytes([entry[0]]))
         if (self.nmt == p.NmtState.OPERATIONAL and self.last_sync is not None and not self.sync_lost
                 and self.sync_loss_periods and self.cycle_period_us
                 and self.state is State.OPERATION_ENABLED

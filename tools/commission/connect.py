@@ -108,7 +108,11 @@ def commission_settings(cfg: Config, nodes: Sequence[int], extra_nodes: Sequence
 def link(cfg: Config, choice: BusChoice, nodes: Sequence[int],
          extra_nodes: Sequence[int] = (), release: bool = True) -> Iterator[Link]:
     """Open the bus of `choice` and a Master for `nodes`; on exit leave the drives safe (see `leave`)
-    and close. Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text)."""
+    and close. Driver errors become one-line UserErrors (SDO aborts keep node, object and abort text).
+    A real bus without holding brakes (drives.holding_brake: false) is refused before it is opened."""
+    from bridge.canbus import check_holding_brake
+
+    check_holding_brake(cfg, not choice.virtual)
     raw = open_bus(choice)
     try:
         with link_on(cfg, raw, nodes, extra_nodes, release=release, interface=choice.interface,

@@ -25,7 +25,9 @@ OBJECT_NAMES = {0x1005: "SYNC COB-ID", 0x1006: "cycle period (us)", 0x1016: "con
                 0x60C2: "interpolation period", 0x607D: "software position limit",
                 0x6065: "following error window", 0x6066: "following error timeout (ms)",
                 0x605A: "quick stop option", 0x6098: "homing method", 0x607C: "home offset",
-                0x6099: "homing speeds"}
+                0x6099: "homing speeds", 0x6085: "quick stop deceleration", 0x605B: "shutdown option",
+                0x605C: "disable operation option", 0x605E: "fault reaction option",
+                0x6007: "abort connection option", 0x1029: "error behaviour"}
 
 
 def object_name(index: int, sub: int) -> str:
@@ -139,6 +141,25 @@ def print_diff(diffs: list[Diff], count: int, nodes: Sequence[int]) -> None:
           "`cdpr commission write` sets them")
 
 
+def reaction_lines(lk: Link, nodes: Sequence[int]) -> list[str]:
+    """What each drive does on its own as configured (drivers/reactions.py), nodes alike together, and
+    what holds the carriage once torque is off."""
+    from drivers.reactions import reaction_table
+
+    s = lk.master.settings
+    by: dict[tuple, list[int]] = {}
+    for n in nodes:
+        by.setdefault(tuple(reaction_table(odlib.load_od(s.eds_file(n)), s.quick_stop_option)), []).append(n)
+    brake = ("the holding brake (drives.holding_brake: true)" if s.holding_brake
+             else "nothing: drives.holding_brake is false (refused on a real bus)")
+    out = []
+    for rows, ns in by.items():
+        out.append(f"what node{'s' if len(ns) > 1 else ''} {node_ranges(ns)} do on their own; once torque is off, "
+                   f"the carriage is held by {brake}:")
+        out += [f"  {when:<28} {what}" for when, what in rows]
+    return out
+
+
 def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     """`check`: diff of drive values against the YAML; exit 1 if any differ or a node is silent."""
     silent = probe(lk, nodes)
@@ -149,6 +170,8 @@ def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     note = fixed_note(plans)
     if note:
         print(note)
+    for line in reaction_lines(lk, live):
+        print(line)
     if silent:
         print(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out)")
     return 1 if diffs or silent else 0

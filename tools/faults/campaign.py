@@ -32,6 +32,7 @@ from tools.faults.matrix import Injection, Row
 T = 0.01
 STRIDE_S = 3.0            # one stride period of 1 s between its ramp-in and ramp-out periods
 KILL_STEP_S = 0.001       # the drives' clock step after the master is killed
+REACTED = ("quick stop active", "fault reaction active", "fault")   # a drive's own stop (0x6007 = 3: quick stop)
 SESSION_TIMEOUT_S = 120.0  # a row whose session does not end in this wall time fails (blocked stderr)
 MAX_CYCLES = 1500         # a run not at rest after this many cycles (the longest row needs ≈ 500) is stopped
 
@@ -139,6 +140,7 @@ class RowRun:
     display: dict[str, Any] | None = None
     killed: bool = False
     never_at_rest: str | None = None   # why the run was cut off (MAX_CYCLES)
+    caps: Any = None                   # the run's rope caps (bridge/windows.py: what a rope tolerates)
 
 
 @dataclass
@@ -149,11 +151,12 @@ class Env:
     traj: Any
     t_fast_s: float
     out: Path
-    rrd_rows: str = "fastest"      # all | fastest | none: which rows write a .rrd
+    rrd_rows: str = "all"          # all | fastest | none: which rows write a .rrd
     residual_bound_mm: float = math.nan   # healthy ropes' FK residual allowed during a stop (set from the reference run)
+    caps: Any = None                      # the reference run's rope caps (bridge/windows.py)
 
     @classmethod
-    def create(cls, out: Path | None = None, rrd_rows: str = "fastest") -> Env:
+    def create(cls, out: Path | None = None, rrd_rows: str = "all") -> Env:
         """The shipped config, a 3 s stride at 10 ms, a folder for the files (a fresh temporary one by default)."""
         cfg = load_config(None)
         traj = demo_stride(cfg, STRIDE_S, T)
@@ -233,7 +236,7 @@ def _afterlife(rig: Any, master: Any, drives: list[Any], horizon_s: float) -> di
         rig.net.tick()
         now = clock.now()
         for d in drives:
-            if d.node not in faulted and d.state.value in ("fault reaction active", "fault"):
+            if d.node not in faulted and d.state.value in REACTED:
                 faulted[d.node] = now
                 codes[d.node] = int(d.error_code)
         if now >= next_sample - 1e-9:
@@ -334,8 +337,9 @@ def run_row(env: Env, row: Row) -> RowRun:
         raise
     for b in others:
         b.shutdown()
+    windows = getattr(box.get("session"), "windows", None)
     return RowRun(row, result, trace, rig, lines, log_path, log_error, rrd_out, rrd_error,
-                  time.monotonic() - t_wall, disp, killed, never)
+                  time.monotonic() - t_wall, disp, killed, never, getattr(windows, "caps", None))
 
 
 def _run_blocked(sess: Any, env: Env, progress: Any, display: Any, stream: BlockedStream) -> tuple[Any, dict[str, Any]]:

@@ -55,7 +55,7 @@ class Trigger:
     reaction: str = "ramp"     # ramp | drives | none | killed
     specs: Callable[[int], list[FaultSpec]] | None = None   # per node: what the drives get (repaired before recovery)
     needs: str = ""            # "log" | "stream": the row gets a failing CAN log / a blocked stderr
-    signal: int | None = None  # SIGINT / SIGTERM rows: the exit code it must give
+    exit_code: int = 3         # the session's exit code when it is detected (130/143 for SIGINT/SIGTERM)
 
 
 def _drive_fault(make: Callable[[int], list[FaultSpec]]) -> Callable[[Injection], None]:
@@ -136,8 +136,8 @@ def _triggers() -> tuple[Trigger, ...]:
         Trigger("bus-off", "bus-off (error frame)", _bus_off, ("bus_off",), per_node=False, reaction="drives"),
         Trigger("log-failure", "CAN log write failure (ENOSPC)", _disk_full, ("log_write_failed",), per_node=False,
                 needs="log"),
-        Trigger("sigint", "SIGINT", _signal(signal.SIGINT), ("interrupted",), per_node=False, signal=130),
-        Trigger("sigterm", "SIGTERM", _signal(signal.SIGTERM), ("interrupted",), per_node=False, signal=143),
+        Trigger("sigint", "SIGINT", _signal(signal.SIGINT), ("interrupted",), per_node=False, exit_code=130),
+        Trigger("sigterm", "SIGTERM", _signal(signal.SIGTERM), ("interrupted",), per_node=False, exit_code=143),
         Trigger("blocked-stderr", "a blocked stderr (display)", _block_stream, (), per_node=False, reaction="none",
                 needs="stream"),
         Trigger("master-killed", "master killed (0x1016 on the drives)", _kill_master, ("0x1016",), per_node=False,

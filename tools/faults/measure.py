@@ -12,7 +12,9 @@
   master's last heartbeat + the drives' consumer time to the last drive's fault reaction;
 - ropes: from the drives' own positions after every cycle of the stop, the rope lengths l0 + K·s, and
   the pose fitted to the healthy ropes only (ropes none of whose carriages is faulty): the rms residual
-  of that fit (the FK residual of the healthy ropes) and the max-margin tensions at that pose;
+  of that fit (the FK residual of the healthy ropes), held against the run's residual cap (what a rope
+  tolerates, bridge/windows.py), and the max-margin tensions at that pose widened by what the residual
+  costs, k_max·‖residual‖₂ (docs/windows.md);
 - targets after standstill: RPDO1 target changes to a drive in operation enabled, read from the CAN
   log after the cycle the path came to rest (and the record's targets after it).
 """
@@ -64,6 +66,7 @@ class RowResult:
     tension_max_n: float | None = None
     tension_ok: bool | None = None
     targets_after: int | None = None
+    end_wait_s: float | None = None      # a blocked stderr: how long the end of the run waited for it
     log: str = ""
     rrd: str = "—"
     recovered: str = "n/a"
@@ -126,10 +129,13 @@ class Ropes:
 
 
 def consistency(ropes: Ropes, counts: list[np.ndarray], poses: list[np.ndarray | None],
-                mask: np.ndarray) -> tuple[float, float, float, bool]:
-    """Over the samples: max rms residual of the healthy ropes' fit, min and max tension, all feasible."""
+                mask: np.ndarray, stiffness_n_per_mm: float = 0.0) -> tuple[float, float, float, bool]:
+    """Over the samples: max rms residual of the healthy ropes' fit; min and max tension, the max-margin
+    ones widened by stiffness × ‖residual‖₂ (the tension change an inconsistency δl costs at most); all
+    feasible."""
     worst, t_lo, t_hi, ok = 0.0, math.inf, -math.inf, True
     q = None
+    n = int(np.count_nonzero(mask))
     for c, q0 in zip(counts, poses):
         start = q0 if q0 is not None else q
         if start is None:
@@ -140,7 +146,8 @@ def consistency(ropes: Ropes, counts: list[np.ndarray], poses: list[np.ndarray |
         feasible, lo, hi = ropes.tensions(q)
         ok = ok and feasible
         if feasible:
-            t_lo, t_hi = min(t_lo, lo), max(t_hi, hi)
+            dt = stiffness_n_per_mm * res * math.sqrt(n)
+            t_lo, t_hi = min(t_lo, lo - dt), max(t_hi, hi + dt)
     return worst, t_lo, t_hi, ok
 
 
@@ -324,8 +331,7 @@ def _session(run: RowRun, env: Env, ropes: Ropes, ref: RowRun | None, out: RowRe
         fail.append(f"stopped before the run: {res.reason}")
         return
     k_det = out.k_detect = detectable_cycle(run, ref)
-    want_code = trig.signal if trig.signal is not None else 3
-    right = res.reason is not None and res.reason.cause in trig.causes and out.exit_code == want_code
+    right = res.reason is not None and res.reason.cause in trig.causes and out.exit_code == trig.exit_code
     if trig.per_node:
         right = right and res.reason.node in run.row.nodes
     out.detected = bool(right and k_det is not None and out.k_trip is not None and out.k_trip >= k_det)
@@ -352,7 +358,7 @@ def _session(run: RowRun, env: Env, ropes: Ropes, ref: RowRun | None, out: RowRe
     # ropes during the stop: the drives' own positions after each cycle from the trip to the end
     h0 = out.k_trip + 1
     poses = [rec["pose"][min(h - 1, len(rec["pose"]) - 1)] for h in range(h0, len(run.trace.pos))]
-    _ropes(out, ropes, run.trace.pos[h0:], poses, ropes.healthy(run.row.nodes), env)
+    _ropes(out, ropes, run.trace.pos[h0:], poses, ropes.healthy(run.row.nodes), env, run.caps)
     _targets(run, rec, out)
 
 
@@ -363,15 +369,18 @@ def _drives_bound(run: RowRun) -> float:
 
 
 def _ropes(out: RowResult, ropes: Ropes, counts: list[np.ndarray], poses: list[Any], mask: np.ndarray,
-           env: Env) -> None:
+           env: Env, caps: Any) -> None:
+    """The healthy ropes' residual against the run's residual cap (the campaign's bound where the run
+    has none) and the tensions it costs."""
     if not counts:
         out.failures.append("no samples of the stop")
         return
-    worst, lo, hi, feasible = consistency(ropes, counts, poses, mask)
+    k = caps.stiffness_n_per_mm if caps is not None else 0.0
+    worst, lo, hi, feasible = consistency(ropes, counts, poses, mask, k)
     out.residual_mm, out.tension_min_n, out.tension_max_n = worst, lo, hi
-    out.residual_bound_mm = env.residual_bound_mm
+    out.residual_bound_mm = caps.residual_mm if caps is not None else env.residual_bound_mm
     out.tension_ok = feasible and lo >= ropes.t_min and hi <= ropes.t_max
-    if worst > env.residual_bound_mm:
+    if worst > out.residual_bound_mm:
         out.failures.append("ropes")
     if not out.tension_ok:
         out.failures.append("tension")
@@ -404,8 +413,7 @@ def _no_fault(run: RowRun, ropes: Ropes, out: RowResult, env: Env) -> None:
     out.detected = res.reason is None and res.exit_code == 0 and bool(d.get("finished"))
     if not out.detected:
         fail.append(f"the run did not end ok: {res.reason}")
-    out.periods = d.get("close_wait_s")
-    out.periods_bound = None
+    out.end_wait_s = d.get("close_wait_s")
     if not d.get("blocked") or d.get("dropped", 0) + d.get("lost", 0) == 0:
         fail.append("the stream was never blocked")
     if d.get("close_wait_s", 99.0) > 1.5:
@@ -417,7 +425,7 @@ def _no_fault(run: RowRun, ropes: Ropes, out: RowResult, env: Env) -> None:
     rec = st.record.arrays()
     h0 = (out.k_inject or 0) + 1
     poses = [rec["pose"][min(h - 1, len(rec["pose"]) - 1)] for h in range(h0, len(run.trace.pos))]
-    _ropes(out, ropes, run.trace.pos[h0:], poses, np.ones(8, dtype=bool), env)
+    _ropes(out, ropes, run.trace.pos[h0:], poses, np.ones(8, dtype=bool), env, run.caps)
     _targets(run, rec, out)
 
 
@@ -446,5 +454,5 @@ def _killed(run: RowRun, ropes: Ropes, out: RowResult, env: Env) -> None:
                      f"kill -9): 250–261 ms after the last heartbeat, 180–225 ms after the kill")
     if not k["standstill"]:
         fail.append("drives still moving at the end")
-    _ropes(out, ropes, k["pos"], [None] * len(k["pos"]), np.ones(8, dtype=bool), env)
+    _ropes(out, ropes, k["pos"], [None] * len(k["pos"]), np.ones(8, dtype=bool), env, run.caps)
     out.targets_after = 0           # nothing is sent after the kill: the bus object is gone

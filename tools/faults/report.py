@@ -17,7 +17,7 @@ from tools.faults.campaign import Env, RowRun, run_row
 from tools.faults.matrix import Row, Trigger
 from tools.faults.measure import Ropes, RowResult, consistency, measure
 
-RESIDUAL_FACTOR = 2.0      # healthy ropes' residual allowed during a stop: this × the fault-free run's maximum,
+RESIDUAL_FACTOR = 2.0      # without rope caps (a session that has none): this × the fault-free run's maximum,
 RESIDUAL_FLOOR_MM = 0.15   # and at least the raw in-motion maximum of the demo stride (docs/supervisor.md)
 
 DEFINITIONS = """\
@@ -41,13 +41,15 @@ a 3 s stride at 88 % of the carriage speed limit after the start-up ramp from th
 - ropes consistent: measured on the healthy ropes (none of their carriages faulty; for an encoder jump
   the faulty rope's residual is the fault itself): from the drives' own positions after every cycle from
   the trip to the end, the pose fitted to the healthy ropes; its rms residual (max over the stop) must
-  stay within {factor:g} × the fault-free run's maximum in motion ({ref:.4f} mm), and at least the
-  {floor:g} mm docs/supervisor.md gives for the demo stride: here {bound:.4f} mm; the max-margin
-  tensions at that pose (min–max over the stop) within [{tmin:g}, {tmax:g}] N.
+  stay within {bound_text}.
+  The fault-free run's maximum in motion: {ref:.4f} mm.
+- tension min–max: the max-margin tensions at the fitted pose, widened by k_max·‖residual‖₂ (the most
+  an inconsistency of the ropes changes them, docs/windows.md), min and max over the stop: within
+  [{tmin:g}, {tmax:g}] N.
 - targets after standstill: RPDO1 target changes to a drive in operation enabled after the cycle the
   path came to rest (CAN log, and the record's targets): must be 0.
-- files: the CAN log parses to its last line (`load_log`; a failed log's FILE.part); .rrd ({rrd}): finished
-  with Rerun's footer (`rerun_bindings.check_for_rrd_footer`).
+- files: the CAN log parses to its last line (`load_log`; a failed log's FILE.part); the .rrd
+  ({rrd}) is finished with Rerun's footer (`rerun_bindings.check_for_rrd_footer`).
 - recovered: the fault removed (where it lasts), a new master: reset communication, configure, start,
   fault-reset, CSP, enable all 16, 20 SYNCs holding: all in operation enabled, no fault, no motion."""
 
@@ -60,6 +62,12 @@ def reference(env: Env) -> tuple[RowRun, float]:
     maximum residual in motion, from the drives' positions after every cycle."""
     trig = Trigger("reference", "fault-free", lambda inj: None, reaction="none", per_node=False)
     run = run_row(env, Row(trig, "-", (), "fastest"))
+    try:
+        _user_stop(run)
+    except KeyboardInterrupt:
+        run.rig.close()
+        raise
+    env.caps = run.caps
     res = run.result
     if res is None or res.exit_code != 0 or res.stats is None:
         run.rig.close()
@@ -77,11 +85,13 @@ def run_campaign(rows: list[Row], env: Env, *, on_row: Callable[[int, RowResult]
     """Every row in order; returns the results and the reference run's residual (mm)."""
     ropes = Ropes(env.cfg)
     ref, ref_res = reference(env)
-    env.residual_bound_mm = max(RESIDUAL_FACTOR * ref_res, RESIDUAL_FLOOR_MM)
+    env.residual_bound_mm = (env.caps.residual_mm if env.caps is not None
+                             else max(RESIDUAL_FACTOR * ref_res, RESIDUAL_FLOOR_MM))
     out = []
     for i, row in enumerate(rows):
         run = run_row(env, row)
         try:
+            _user_stop(run)
             res = measure(run, env, ropes, ref, recovery=recovery)
         finally:
             run.rig.close()
@@ -89,6 +99,14 @@ def run_campaign(rows: list[Row], env: Env, *, on_row: Callable[[int, RowResult]
         if on_row is not None:
             on_row(i, res)
     return out, ref_res
+
+
+def _user_stop(run: RowRun) -> None:
+    """A SIGINT/SIGTERM the row did not inject (Ctrl-C): the session stopped on it; so does the campaign."""
+    res = run.result
+    if res is not None and res.reason is not None and res.reason.cause == "interrupted" \
+            and run.row.trigger.key not in ("sigint", "sigterm"):
+        raise KeyboardInterrupt
 
 
 def _num(v: float | None, fmt: str) -> str:
@@ -104,10 +122,10 @@ def cells(r: RowResult) -> list[str]:
     if r.trigger.startswith("a blocked"):    # not a fault: the run must end as without it
         det, who = ("none needed" if r.detected else "NO"), "ran to its end, result ok" if r.detected else who
     trip = "—" if r.k_detect is None and r.k_trip is None else f"{_num(r.k_detect, 'd')}→{_num(r.k_trip, 'd')}"
-    if r.periods is None:
+    if r.end_wait_s is not None:
+        per = f"— (end waited {r.end_wait_s:.2f} s)"
+    elif r.periods is None:
         per = "—"
-    elif r.trigger.startswith("a blocked"):
-        per = f"— (end waited {r.periods:.2f} s)"
     else:
         per = f"{r.periods:.1f}" if r.periods != int(r.periods) else f"{int(r.periods)}"
         per += f" (≤ {_num(r.periods_bound, 'g')})"
@@ -136,12 +154,18 @@ def notes(results: list[RowResult]) -> list[str]:
 
 def definitions(env: Env, ref_res: float) -> str:
     """The definitions with this run's figures."""
-    from tools.faults.measure import Ropes
-
     ropes = Ropes(env.cfg)
-    rrd = {"all": "every row", "fastest": "the rows at the fastest moment", "none": "no row"}[env.rrd_rows]
-    return DEFINITIONS.format(factor=RESIDUAL_FACTOR, ref=ref_res, floor=RESIDUAL_FLOOR_MM,
-                              bound=env.residual_bound_mm, tmin=ropes.t_min,
+    rrd = {"all": "every row but the master-killed ones", "fastest": "the rows at the fastest moment",
+           "none": "no row"}[env.rrd_rows]
+    if env.caps is not None:
+        c = env.caps
+        bound_text = (f"the run's residual cap, {env.residual_bound_mm:.4f} mm (bridge/windows.py, what a rope "
+                      f"tolerates: the path's\n  tension margin {c.margin_n:.0f} N / (EA {c.ea_n:.3g} N / shortest "
+                      f"rope {c.rope_min_mm:.0f} mm = {c.stiffness_n_per_mm:.0f} N/mm) / √8)")
+    else:
+        bound_text = (f"{RESIDUAL_FACTOR:g} × the fault-free run's maximum, at least {RESIDUAL_FLOOR_MM:g} mm: "
+                      f"{env.residual_bound_mm:.4f} mm")
+    return DEFINITIONS.format(bound_text=bound_text, ref=ref_res, tmin=ropes.t_min,
                               tmax=ropes.t_max, rrd=rrd)
 
 
