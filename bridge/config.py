@@ -597,7 +597,7 @@ def _bus(v: _V, b: Any) -> dict:
 
 
 #: keys of one `drives.nodes.N` entry (→ required): what differs per drive
-_DRIVE_NODE_KEYS: dict[str, bool] = {"eds": False}
+_DRIVE_NODE_KEYS: dict[str, bool] = {"eds": False, "serial_number": False, "revision_number": False}
 
 
 def _eds_path(v: _V, value: Any, path: str, base: Path) -> str:
@@ -609,7 +609,8 @@ def _eds_path(v: _V, value: Any, path: str, base: Path) -> str:
 
 
 def _drive_files(v: _V, d: dict, base: Path, nodes: Iterable[int]) -> dict:
-    """`drives.eds` (every drive's EDS) and `drives.nodes: {N: {eds: FILE}}` (per node), validated."""
+    """`drives.eds` (every drive's EDS) and `drives.nodes: {N: {eds: FILE, serial_number: u32,
+    revision_number: u32}}` (per node: its EDS, the identity of the one drive that belongs there), validated."""
     out: dict[str, Any] = {}
     if "eds" in d:
         out["eds"] = _eds_path(v, d["eds"], "drives.eds", base)
@@ -624,6 +625,9 @@ def _drive_files(v: _V, d: dict, base: Path, nodes: Iterable[int]) -> dict:
                 raise v.fail(key, f"not a drive node of carriages.rope_of_node ({sorted(known)[0]}-{sorted(known)[-1]})")
             e = v.mapping(entry, key, _DRIVE_NODE_KEYS)
             per[n] = {"eds": _eds_path(v, e["eds"], f"{key}.eds", base)} if "eds" in e else {}
+            for k in ("serial_number", "revision_number"):
+                if k in e:
+                    per[n][k] = v.integer(e[k], f"{key}.{k}", lo=0, hi=0xFFFFFFFF)
         out["nodes"] = per
     return out
 

@@ -27,6 +27,7 @@ from drivers.errors import BootError, ConfigMismatchError, DriverError, Identity
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
 from drivers.nmt import NmtCommand, NmtState, nmt_frame
+from drivers.identity import identity_problems
 from drivers.pdo import STORE_SIGNATURE, Entries, NodePlan, ObjectWrite, config_plan
 from drivers.protocol import Kind, classify
 from drivers.sdo import SdoEngine, SdoTransfer
@@ -397,6 +398,8 @@ class Master:
                 problems.append(f"node {n}: 0x1018:1 vendor 0x{ven:08X}, expected 0x{s.vendor_id:08X}")
             if s.product_code is not None and prod != s.product_code:
                 problems.append(f"node {n}: 0x1018:2 product 0x{prod:08X}, expected 0x{s.product_code:08X}")
+        found = {n: (ids[n][2], ids[n][3]) for n in ids}
+        problems += [f"node {n}: {t}" for n, t in identity_problems(s.node_identity, found).items()]
         if problems:
             raise IdentityError("identity check failed: " + "; ".join(problems))
         return ids

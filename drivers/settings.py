@@ -27,6 +27,16 @@ def _get(d: Mapping[str, Any], path: str, default: Any = ...) -> Any:
     return cur
 
 
+def _node_identity(drives: Mapping[str, Any], nodes: tuple[int, ...]) -> dict[int, dict[str, int]]:
+    """drives.nodes.N.{serial_number, revision_number}: the one drive each node id belongs to."""
+    out: dict[int, dict[str, int]] = {}
+    for n, entry in (_get(drives, "nodes", None) or {}).items():
+        got = {k: int(entry[k]) for k in ("serial_number", "revision_number") if isinstance(entry, Mapping) and k in entry}
+        if got and int(n) in nodes:
+            out[int(n)] = got
+    return out
+
+
 def _decels(decels: Mapping[int, int] | None, nodes: tuple[int, ...]) -> dict[int, int]:
     """{node: 0x6085 counts/s²} for the nodes given, each a u32 > 0."""
     out: dict[int, int] = {}
@@ -101,6 +111,7 @@ class MasterSettings:
     quick_stop_option: int = 6
     quick_stop_decel: dict[int, int] = field(default_factory=dict)   # node → 0x6085 counts/s² (none: not written)
     holding_brake: bool = True            # drives.holding_brake: the carriages hold by brakes without torque
+    node_identity: dict[int, dict[str, int]] = field(default_factory=dict)  # node → serial_number/revision_number
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
     socketcan_errors: bool = True         # error frames carry SocketCAN's meanings (socketcan, virtual)
     eds: dict[int, str] = field(default_factory=dict)   # node → EDS/DCF path ('' or absent: drivers/od.DEFAULT_EDS)
@@ -171,6 +182,7 @@ class MasterSettings:
             quick_stop_option=_num(drives, "drives", "quick_stop_option", 6, integer=True, lo=-32768, hi=32767),
             quick_stop_decel=_decels(quick_stop_decel, ns),
             holding_brake=bool(_get(drives, "holding_brake", True)),
+            node_identity=_node_identity(drives, ns),
             error_passive_limit_s=_num(bus, "bus", "error_passive_limit_ms", 500, lo=0, hi=10_000) / 1000.0,
             socketcan_errors=str(_get(bus, "interface", "virtual")) in ("socketcan", "virtual"),
             eds=eds_files(drives, ns),

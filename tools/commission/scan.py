@@ -7,6 +7,7 @@ import struct
 
 from bridge.errors import UserError
 from drivers.errors import BootError
+from drivers.identity import identity_problems
 from drivers.master import Master
 from tools.commission.connect import Link, commission_settings, node_ranges
 from tools.commission.table import format_table, hex32
@@ -54,6 +55,7 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
                         f"{s.boot_timeout_s:.1f} s after NMT reset communication (check wiring, power, bitrate "
                         f"{lk.cfg.bus.get('bitrate')} bit/s, node ids)", 1)
     ids = _identities(lk, booted, extra)
+    wrong = identity_problems(s.node_identity, {n: (v[3], v[4]) for n, v in ids.items()})
     rows, bad = [], 0
     for n in sorted(nodes + extra):
         if n in missing:
@@ -73,6 +75,8 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
                 problems.append(f"WRONG vendor, expected {hex32(s.vendor_id)}")
             if prod is not None and s.product_code is not None and prod != s.product_code:
                 problems.append(f"WRONG product, expected {hex32(s.product_code)}")
+            if n in wrong:
+                problems.append("WRONG drive: " + wrong[n])
             bad += bool(problems)
         rows.append([n, "yes", hex32(ven), hex32(prod), hex32(rev), "-" if ser is None else ser, hex32(dev),
                      "; ".join(problems) or "ok"])
