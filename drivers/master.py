@@ -354,15 +354,17 @@ class Master:
             raise BootError(missing, t)
         return ns
 
-    def reset_communication(self, timeout_s: float | None = None) -> set[int]:
-        """NMT reset communication to all, then wait for every boot-up."""
+    def reset_communication(self, timeout_s: float | None = None, *, addressed: bool = False) -> set[int]:
+        """NMT reset communication to all (`addressed`: to each of our nodes, so that the other drives of
+        the bus go on undisturbed), then wait for every boot-up."""
         # The bus may have been open but unread for a while (pre-flight): the drives' heartbeats then
         # fill the socket's receive queue and the kernel would drop the boot-ups that follow the reset.
         self.drain()
         before = dict(self.heartbeat.bootups)
         for n in self.nodes:
             self.heartbeat.forget(n)
-        self.nmt(NmtCommand.RESET_COMMUNICATION)
+        for n in (self.nodes if addressed else (0,)):
+            self.nmt(NmtCommand.RESET_COMMUNICATION, n)
         t = self.settings.boot_timeout_s if timeout_s is None else timeout_s
         self.wait(lambda: all(self.heartbeat.bootups[n] > before[n] for n in self.nodes), t)
         missing = [n for n in self.nodes if self.heartbeat.bootups[n] <= before[n]]

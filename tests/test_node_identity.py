@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import can
 import pytest
 import yaml
 from test_commission import ROOT, SimBus, run
@@ -87,3 +88,26 @@ def test_the_table_is_validated(tmp_path: Path) -> None:
     p.write_text(yaml.safe_dump(doc))
     with pytest.raises(ConfigError, match=r"drives\.nodes\.3\.serial_number"):
         load_config(p)
+
+
+def test_scan_of_one_node_resets_only_that_node(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`scan --nodes 3`: NMT reset communication addressed to node 3 only (the other drives of the bus
+    go on undisturbed); the whole scan broadcasts it."""
+    s = SimBus()
+    listener = can.Bus(interface="virtual", channel=s.channel)
+    try:
+        code, out, _ = run(capsys, *s.args("scan", "--nodes", "3", "--config", table_config(tmp_path)))
+        assert code == 0, out
+        nmt = []
+        while (m := listener.recv(0.0)) is not None:
+            if m.arbitration_id == 0:
+                nmt.append(bytes(m.data))
+        assert nmt == [bytes([0x82, 3])], nmt
+        code, out, _ = run(capsys, *s.args("scan", "--config", table_config(tmp_path)))
+        while (m := listener.recv(0.0)) is not None:
+            if m.arbitration_id == 0:
+                nmt.append(bytes(m.data))
+        assert nmt[1:] == [bytes([0x82, 0])], nmt
+    finally:
+        listener.shutdown()
+        s.close()

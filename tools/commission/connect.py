@@ -89,6 +89,11 @@ class Link:
         """'socketcan:can0' — named in every 'no drive answers' error."""
         return f"{self.interface}:{self.channel}"
 
+    @property
+    def selected(self) -> bool:
+        """Only some of the YAML's drives (`--nodes`): NMT goes to each of them, not to the whole bus."""
+        return not set(self.cfg.nodes) <= set(self.master.nodes)
+
 
 def commission_settings(cfg: Config, nodes: Sequence[int], extra_nodes: Sequence[int] = ()) -> MasterSettings:
     """MasterSettings for `nodes` (the same values `cdpr run` writes) plus `extra_nodes` (unknown ids
@@ -161,7 +166,7 @@ def bring_up(lk: Link, *, refuse_faults: bool = True) -> ConfigureReport:
     explicit: `cdpr commission fault-reset`) unless refuse_faults is False. Returns what `configure`
     found (the identities 0x1018, serial numbers included)."""
     m = lk.master
-    m.reset_communication()
+    m.reset_communication(addressed=lk.selected)
     rep = m.configure(store=False)
     m.start()
     if refuse_faults:

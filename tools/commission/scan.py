@@ -17,11 +17,12 @@ LATE_BOOT_S = 0.2  # after the expected nodes booted, listen this long for unexp
 
 
 def _boot(lk: Link) -> list[int]:
-    """Reset communication on the whole bus and wait for boot-ups; returns the expected nodes missing."""
+    """Reset communication (on the whole bus; a `--nodes` selection: on those nodes only) and wait for
+    boot-ups; returns the expected nodes missing."""
     m = lk.master
     lk.bus.bootups.clear()
     try:
-        m.reset_communication()
+        m.reset_communication(addressed=lk.selected)
         missing: list[int] = []
     except BootError as exc:
         missing = list(exc.missing)
