@@ -1,4 +1,4 @@
-"""Ropes to ball screws (DESIGN §6): l = l0 + K·s, the bounded minimum-norm split, mm ↔ counts.
+"""Ropes to ball screws (docs/kinematics.md): l = l0 + K·s, the bounded minimum-norm split, mm ↔ counts.
 
 Rope i runs over two moving-pulley carriages; moving one by s shortens the free rope by 2·s, so
 K (8×16, columns in sorted node order) holds −2 at (rope−1, column of each of its two nodes).

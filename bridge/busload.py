@@ -1,4 +1,4 @@
-"""CAN bus budget of one SYNC cycle (DESIGN §7): bits per cycle from the PDO maps, load at the bitrate.
+"""CAN bus budget of one SYNC cycle: bits per cycle from the PDO maps, load at the bitrate.
 
 Standard 11-bit frames take 47 + 8·n bits (n data bytes), plus up to ⌊(34 + 8·n − 1)/4⌋ stuff bits in
 the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus, naming where

@@ -1,7 +1,7 @@
 """A thin python-can bus wrapper that copies every frame sent and received into a CanLogWriter.
 
 The master owns the bus during the cycle and is the only reader, so wrapping its bus object puts
-every frame on the wire (ours and everyone else's) into the candump `-l` log (DESIGN §10) without
+every frame on the wire (ours and everyone else's) into the candump `-l` log without
 a second reader. Logging only enqueues (CanLogWriter formats on its own thread): the cycle never
 waits for the disk. A log that failed never fails a send or a receive: its frames are counted in
 `unlogged`, and the cycle, which polls `CanLogWriter.failure`, stops the run (`log_write_failed`).

@@ -1,4 +1,4 @@
-"""CAN logs (DESIGN §10): a candump `-l` writer off the SYNC thread, and tolerant log readers.
+"""CAN logs: a candump `-l` writer off the SYNC thread, and tolerant log readers.
 
 Writing: `CanLogWriter` formats exactly as can-utils' candump `-l` does
 (`(1797187280.799295) vcan0 201#0F00A0860100`), in a background thread fed by a queue, into

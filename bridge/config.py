@@ -1,4 +1,4 @@
-"""Load and validate one robot YAML (DESIGN §4) once, and hand each layer its part.
+"""Load and validate one robot YAML (docs/config.md) once, and hand each layer its part.
 
 Every problem raises `ConfigError` with one line: `FILE: key.path[i]: problem (line N)`.
 List indices in key paths are 0-based (`frame_anchors[3]` is the 4th anchor). The document is bounded

@@ -60,7 +60,7 @@ class LockstepBus:
 
 class FlakyBus:
     """Bus wrapper whose sends fail (can.CanOperationError) while `failing` is set: the
-    'CAN send failure' trigger of DESIGN §8 (transmit queue full / bus-off on a real interface).
+    'CAN send failure' trigger (transmit queue full / bus-off on a real interface).
 
     With an `owner` (an object with an `inner` bus, e.g. the LoggedBus) it puts itself into the
     owner's chain only while failing, so a healthy run pays nothing for it."""

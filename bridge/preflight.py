@@ -1,4 +1,4 @@
-"""Pre-flight check of a whole trajectory at the SYNC period, before any drive is enabled (DESIGN §2, §8).
+"""Pre-flight check of a whole trajectory at the SYNC period, before any drive is enabled.
 
 Every SYNC sample is checked, vectorised: pose finite and in the workspace box, IK finite, rope
 lengths within the carriages' travel, rope speed, carriage speed and acceleration (finite

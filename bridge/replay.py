@@ -1,6 +1,6 @@
-"""Replay a CAN log into the same Rerun recording a live run makes (DESIGN §9, §10).
+"""Replay a CAN log into the same Rerun recording a live run makes (docs/telemetry.md).
 
-Frames are decoded in file order (NMT, SYNC, PDOs by the current PDO mapping — DESIGN §7
+Frames are decoded in file order (NMT, SYNC, PDOs by the current PDO mapping — the default layout
 defaults, or a fixed-map drive's own maps from its EDS, updated by SDO remap writes and by the
 upload responses of map read-backs seen in the log, with the types of each node's EDS — EMCY,
 heartbeat, SDO). Each SYNC closes a cycle: carriage counts → mm (`bridge.allocation`) → rope lengths
@@ -123,7 +123,7 @@ class ReplayResult:
 
 class _Layout:
     """The PDO mapping per (node, PDO): at the start each node's own maps where its EDS gives them as
-    read-only (a fixed-map drive), else DESIGN §7; then what the log shows: SDO writes to 0x1400–0x1A03
+    read-only (a fixed-map drive), else the default layout; then what the log shows: SDO writes to 0x1400–0x1A03
     (undone when the drive aborts them) and upload responses of 0x1600–0x1A03 (a master reading the
     maps back). `signed(node, index, sub)` says how a mapped object decodes (from the node's EDS)."""
 
@@ -257,7 +257,7 @@ class LogReplayer:
             if len(fmt) != len(mapping) + 1:
                 continue   # a mapping with odd sizes: left undecodable, counted
             fields = tuple(_FIELD_OF.get(idx, _F_NONE) for idx, _, _ in mapping)
-            # the cycle's TPDO (TPDO1 of DESIGN §7) is the one with position actual, in any field order
+            # the cycle's TPDO (TPDO1 of the default layout) is the one with position actual, in any field order
             label = "rpdo" if key[1] == "rpdo" else (
                 "tpdo1" if any(idx == OBJ_POSITION for idx, _, _ in mapping) else "tpdo2")
             table[cob] = (_K_PDO, node, (struct.Struct(fmt), fields, self.col.get(node), label))

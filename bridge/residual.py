@@ -1,4 +1,4 @@
-"""Lag-compensated FK residual (DESIGN §5, §8): predict each carriage from its targets with the drive's
+"""Lag-compensated FK residual (docs/windows.md): predict each carriage from its targets with the drive's
 response model, so a slip shows in the residual while the normal in-motion lag does not.
 
 In motion the drives' lag makes the 8 measured rope lengths slightly inconsistent (0.1–0.6 mm raw

@@ -1,4 +1,4 @@
-"""Per-cycle safety checks (DESIGN §8): bus events, statuswords, following error, FK residual,
+"""Per-cycle safety checks (docs/design.md, where a fault goes): bus events, statuswords, following error, FK residual,
 limits and the run's record (CAN log, telemetry) turned into supervisor Faults, each naming cause,
 node, cycle and time.
 

@@ -1,4 +1,4 @@
-"""The plausible range of every safety key of the robot YAML (DESIGN §8), in one table.
+"""The plausible range of every safety key of the robot YAML (docs/config.md), in one table.
 
 A value can be valid (a number the drives can store) and still defeat the check it sets: a residual
 alarm of 1e9 mm never fires, a 65 s heartbeat finds a dead drive after a minute. `check_safety`

@@ -1,4 +1,4 @@
-"""Start-up and shut-down around the SYNC cycle (DESIGN §2, §8): pre-flight, boot, identity,
+"""Start-up and shut-down around the SYNC cycle (docs/design.md): pre-flight, boot, identity,
 configure, bus load, home, enable, pose from the encoders, a C2 ramp to the trajectory's start,
 the run, the stop, disable, and the logs closed (telemetry and CAN log renamed atomically).
 

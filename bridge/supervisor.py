@@ -1,4 +1,4 @@
-"""The supervisor's state machine (DESIGN §8): which state the robot is in, and why it left it.
+"""The supervisor's state machine (docs/design.md, where a fault goes): which state the robot is in, and why it left it.
 
 States run OFFLINE → PREOP → READY → ENABLED → MOVING → STOPPING → FAULT; recovery is explicit
 (fault reset, re-enable), never motion on its own. The first fault of a run is its reason.
@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 
 class State(enum.Enum):
-    """Supervisor states of DESIGN §8."""
+    """Supervisor states."""
 
     OFFLINE = "offline"
     PREOP = "preop"
@@ -61,7 +61,7 @@ class Supervisor:
     history: list[tuple[State, State, str]] = field(default_factory=list)
 
     def go(self, new: State, reason: str = "") -> None:
-        """Change state, recording why; refuses transitions DESIGN §8 does not have."""
+        """Change state, recording why; refuses transitions the machine does not have."""
         if new is self.state:
             return
         if new not in _ALLOWED[self.state]:

@@ -1,4 +1,4 @@
-# cdpr-bridge robot configuration: the paper's straight rope layout (DESIGN §5), for reproduction.
+# cdpr-bridge robot configuration: the paper's straight rope layout (docs/kinematics.md), for reproduction.
 # Fitted by least squares to the paper's Table 2 rows 2-5 (l6 excluded): 1.4 mm rms, 2.7 mm max.
 # Warning: with straight routing every yaw winds all 8 ropes the same way; only 3-5 % of the
 # workspace is wrench-feasible under gravity. Not for running the machine. Units are in every key or comment.

@@ -1,4 +1,4 @@
-# cdpr-bridge robot configuration: the product's default geometry (DESIGN §5).
+# cdpr-bridge robot configuration: the product's default geometry (docs/kinematics.md).
 # Ropes crossed in y in both layers; the second rope of each crossed pair moved 300 mm inward in x
 # on frame and platform so that crossed ropes pass each other. Units are in every key or comment.
 name: skatebot

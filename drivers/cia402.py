@@ -75,7 +75,7 @@ SW_HOMING_TARGET_REACHED = SW_TARGET_REACHED
 SW_HOMING_ATTAINED = SW_OMS1
 SW_HOMING_ERROR = SW_OMS2
 
-# (mask, value) patterns of DESIGN §7, in the order they are tested
+# (mask, value) patterns of the CiA 402 statusword, in the order they are tested
 STATUSWORD_PATTERNS: tuple[tuple[int, int, State], ...] = (
     (0x4F, 0x00, State.NOT_READY_TO_SWITCH_ON),
     (0x4F, 0x40, State.SWITCH_ON_DISABLED),
@@ -116,7 +116,7 @@ _SW_TABLE = _build_sw_table()
 
 
 def decode_statusword(sw: int) -> State:
-    """Power state of a statusword by the masks of DESIGN §7 (one table lookup)."""
+    """Power state of a statusword by the CiA 402 masks (one table lookup)."""
     return _SW_TABLE[sw & 0x7F]
 
 

@@ -15,7 +15,7 @@ owed ones as this cycle's. If the window ends with only owed answers, the last i
 this and the previous SYNCs, may `reclassify_stale` it. The SYNC's own send time (the master's clock) and its gap to the previous
 SYNC are reported, so a late SYNC (host stall) is seen where it happened.
 
-"RPDO1", "TPDO1" and "TPDO2" name the roles of DESIGN §7 (controlword + target; statusword + position
+"RPDO1", "TPDO1" and "TPDO2" name the roles of the default PDO layout (docs/design.md, Protocol use; controlword + target; statusword + position
 actual; following error + torque); on a drive with fixed maps they are whichever PDOs carry those
 objects, in the drive's field order (`use_layouts`, drivers/pdo.py `NodeLayout`).
 """
@@ -121,7 +121,7 @@ class CyclicExchange:
     def use_layouts(self, layouts: Mapping[int, NodeLayout]) -> None:
         """Encode and decode each node's PDOs by its layout (drivers/pdo.py), built here once: the
         cycle only looks them up. When every node has the same layout (one vendor) the cycle runs one
-        codec with a fixed field order, as for the DESIGN §7 layout; mixed layouts go node by node."""
+        codec with a fixed field order, as for the default layout; mixed layouts go node by node."""
         self.layouts = {x: layouts[x] for x in self.nodes}
         lays = [self.layouts[x] for x in self.nodes]
         self._rpdo_msgs = [can.Message(arbitration_id=lay.rpdo.cob_id, data=bytes(lay.rpdo_codec[0].size),

@@ -83,7 +83,7 @@ class SteppedClock:
 
 
 class EventKind(str, enum.Enum):
-    """What happened; the `FAULT_KINDS` subset are safety triggers (DESIGN §8)."""
+    """What happened; the `FAULT_KINDS` subset are safety triggers (docs/design.md, where a fault goes)."""
 
     NMT_STATE = "nmt_state"            # heartbeat state of a node changed
     BOOTUP = "bootup"                  # boot-up frame (0x700+n, 0x00)

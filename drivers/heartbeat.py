@@ -1,6 +1,6 @@
 """Heartbeat consumer (per-node timeout, boot-up detection) and the master's heartbeat producer.
 
-The canopen package has no heartbeat-timeout callback (DESIGN §7), so this watches every node's
+The canopen package has no heartbeat-timeout callback, so this watches every node's
 0x700+n frames against its consumer time (2.5 × drives.heartbeat_ms) on the injectable clock.
 """
 from __future__ import annotations

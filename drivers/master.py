@@ -1,5 +1,5 @@
 """The CANopen master for many CiA 402 drives on one python-can bus: NMT, SDO, heartbeat, EMCY, configuration,
-enable/homing/quick stop in parallel, and the SYNC cycle (DESIGN §2, §7, §8).
+enable/homing/quick stop in parallel, and the SYNC cycle (docs/design.md).
 
 One thread owns the bus: whoever calls into the master. There is no reader thread (and no canopen
 Network notifier may run on this bus): waits either pump the bus (before the drives are started) or

@@ -1,11 +1,11 @@
-"""PDO layout of DESIGN §7, the PDO maps a node actually runs on, and the per-node configuration plan
+"""The default PDO layout (docs/design.md, Protocol use), the PDO maps a node actually runs on, and the per-node configuration plan
 (remap + drive parameters) the master writes.
 
 RPDO1 = 0x6040 u16 + 0x607A i32; TPDO1 = 0x6041 u16 + 0x6064 i32 (type 1); TPDO2 = 0x60F4 i32 +
 0x6077 i16 (type 10); all other PDOs disabled. Remap: COB-ID bit 31 set, map sub0 = 0, entries,
 sub0 = n, COB-ID bit 31 cleared. A drive whose maps cannot be changed (read-only in its EDS, or the
 remap refused) runs on its own maps: `layout_from_maps` finds the cycle's objects in them, and
-`NodeLayout` holds the precompiled codecs the cyclic exchange uses. Also the bus-load estimate of §7.
+`NodeLayout` holds the precompiled codecs the cyclic exchange uses. Also the bus-load estimate.
 """
 from __future__ import annotations
 
@@ -149,7 +149,7 @@ class NodeLayout:
 
 
 def default_maps() -> dict[tuple[bool, int], Entries]:
-    """The DESIGN §7 maps by (rx, n)."""
+    """The default maps by (rx, n)."""
     return {(True, 1): RPDO1_MAP, (False, 1): TPDO1_MAP, (False, 2): TPDO2_MAP}
 
 
@@ -220,7 +220,7 @@ def layout_from_maps(node: int, maps: Mapping[tuple[bool, int], Entries], *, fix
 
 
 def default_layout(node: int) -> NodeLayout:
-    """The DESIGN §7 layout of `node` (what the remap writes)."""
+    """The default layout of `node` (what the remap writes)."""
     lay, problems = layout_from_maps(node, default_maps())
     assert lay is not None, problems
     return lay
@@ -246,7 +246,7 @@ def _enable(comm: int, cob_id: int, trans_type: int) -> list[ObjectWrite]:
 
 def pdo_plan(node: int, layout: NodeLayout | None = None,
              present: Callable[[int], bool] | None = None) -> list[ObjectWrite]:
-    """The PDO writes for one node: the DESIGN §7 remap (RPDO1, TPDO1, TPDO2 mapped; the rest disabled),
+    """The PDO writes for one node: the default remap (RPDO1, TPDO1, TPDO2 mapped; the rest disabled),
     or for a `layout.fixed` node its own maps switched on (no map writes) and the rest disabled.
     `present(index)` leaves out PDOs whose communication object the drive does not have."""
     has = present or (lambda index: True)

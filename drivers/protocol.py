@@ -10,7 +10,7 @@ import struct
 from collections.abc import Sequence
 from typing import NamedTuple
 
-# --- COB-ID bases (DESIGN §7) --------------------------------------------------------------
+# --- COB-ID bases (CiA 301) -----------------------------------------------------------------
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 EMCY_BASE = 0x080
@@ -319,7 +319,7 @@ def unpack_pdo(mapping: Sequence[tuple[int, int, int, bool]], data: bytes) -> tu
     return codec.unpack(data)
 
 
-# --- object indices (DESIGN §7) --------------------------------------------------------------
+# --- object indices (CiA 301/402) -----------------------------------------------------------------
 OD_DEVICE_TYPE = 0x1000
 OD_ERROR_REGISTER = 0x1001
 OD_PREDEFINED_ERROR_FIELD = 0x1003

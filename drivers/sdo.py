@@ -2,7 +2,7 @@
 
 It never reads the bus itself: whoever owns the bus (the master's pump, or the cyclic exchange) feeds
 it the server's frames (0x580+n) through `on_frame`, and calls `service(now)` for timeouts. This is
-why it, and not canopen's per-node, blocking, non-thread-safe SdoClient, is used (DESIGN §7).
+why it, and not canopen's per-node, blocking, non-thread-safe SdoClient, is used.
 Expedited and segmented upload and download; abort codes decoded to text; timeout + retry policy.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The robot's geometry: frame anchors A_i, platform points a_i and the platform's box and mass.
 
-Built from the `geometry:` section of a robot YAML (a plain dict, DESIGN §4) and validated here so
+Built from the `geometry:` section of a robot YAML (a plain dict, docs/config.md) and validated here so
 that the kinematics never sees a malformed array: every error names the key and the problem.
 """
 from __future__ import annotations

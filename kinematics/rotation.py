@@ -1,4 +1,4 @@
-"""Rotation matrices of the pose angles: R = Rz(γ)·Ry(β)·Rx(α) (fixed-axis X-Y-Z, DESIGN §0), batched.
+"""Rotation matrices of the pose angles: R = Rz(γ)·Ry(β)·Rx(α) (fixed-axis X-Y-Z), batched.
 
 Also the partial derivatives dR/dα, dR/dβ, dR/dγ the analytic Jacobian needs, and the map from
 Euler-angle rates to angular velocity. Angles in rad; every function accepts (...,3) angle arrays.

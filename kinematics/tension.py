@@ -1,4 +1,4 @@
-"""Rope tensions and wrench feasibility for the configured load sets (DESIGN §2, §5).
+"""Rope tensions and wrench feasibility for the configured load sets (docs/kinematics.md).
 
 Load sets are built from the YAML `loads:` section: `gravity` (platform weight at its centre of
 mass), `athlete` (gravity, and gravity plus the athlete's weight at `com_above_top_mm` above the

@@ -17,7 +17,7 @@ for _key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
 # ---------------------------------------------------------------------------------------------
 # vcan section (tools/vcan owner): real SocketCAN on vcan0, natively or inside User-Mode Linux.
 # Tests marked `vcan` take the `vcan_channel` fixture.  Outside vcan0 they skip; in CI (CI=true)
-# a vcan test that does not run is a failure, not a skip (issue 3).
+# a vcan test that does not run is a failure, not a skip.
 # ---------------------------------------------------------------------------------------------
 
 

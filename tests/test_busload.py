@@ -1,4 +1,4 @@
-"""Bus budget of DESIGN §7: frame sizes, bus time per cycle, the 80 % gate on real buses only."""
+"""Bus budget of one SYNC cycle: frame sizes, bus time per cycle, the 80 % gate on real buses only."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -2,7 +2,7 @@
 
 Within 1e-9 mm / 1e-12 rad at every cycle both recordings contain, and each holds ≥ 95 % of the
 run's cycles. Both recordings are aligned on the `cycle` timeline, which is the master's SYNC
-count (DESIGN §9; replay numbers the log's first SYNC 1, as `drivers.cycle.CyclicExchange` does).
+count (docs/telemetry.md; replay numbers the log's first SYNC 1, as `drivers.cycle.CyclicExchange` does).
 
 Cycles disturbed by a late TPDO1 cannot be rebuilt exactly from a log: when a drive's TPDO1 misses
 the live deadline the cycle puts its lag model's estimate in place of the position (not a whole

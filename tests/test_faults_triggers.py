@@ -1,4 +1,4 @@
-"""Every safety trigger of DESIGN §8 injected mid-stride on the lockstep rig: the path ramps down
+"""Every safety trigger injected mid-stride on the lockstep rig: the path ramps down
 within 2 SYNC periods of the fault becoming detectable, the ropes stay consistent during the stop,
 no motion targets follow standstill, the reason is logged and the exit code is non-zero."""
 from __future__ import annotations

@@ -118,7 +118,7 @@ def test_lm_fallback_from_far_start(skatebot: Geometry) -> None:
 
 
 def test_noise_gives_bounded_position_error(skatebot: Geometry) -> None:
-    """±0.1 mm uniform noise on every length → ≤ 0.3 mm rms position error (DESIGN acceptance)."""
+    """±0.1 mm uniform noise on every length → ≤ 0.3 mm rms position error (the kinematics' accuracy target)."""
     q = _poses(3000, 19)
     noisy = inverse_kinematics(skatebot, q) + np.random.default_rng(20).uniform(-0.1, 0.1, (3000, 8))
     res = forward_kinematics_batch(skatebot, noisy, q[0])

@@ -93,7 +93,7 @@ def test_tensions_balance_the_wrench_and_respect_the_margin() -> None:
 
 
 def test_infeasible_pose_has_negative_margin() -> None:
-    """The paper's Table 1 pose 2 cannot be held with straight routing (DESIGN §5)."""
+    """The paper's Table 1 pose 2 cannot be held with straight routing (docs/kinematics.md)."""
     cfg, geom, limits = _setup("paper")
     q = np.array([279, -361, 1342, 0.181, 0.239, 0.171])
     ls = load_sets(geom, cfg["loads"])["gravity"]
@@ -152,7 +152,7 @@ def test_clearances_default_geometry() -> None:
 
 @pytest.mark.parametrize("name, gravity_lo, gravity_hi, athlete_lo", [("skatebot", 0.99, 1.0, 0.98), ("paper", 0.02, 0.07, 0.0)])
 def test_workspace_fractions_10000_samples(name: str, gravity_lo: float, gravity_hi: float, athlete_lo: float) -> None:
-    """The acceptance figures of issue 2 (≥ 10,000 samples, fast enough to stay unmarked)."""
+    """The workspace figures of docs/kinematics.md (≥ 10,000 samples, fast enough to stay unmarked)."""
     cfg, geom, _ = _setup(name)
     rep = analyse_workspace(geom, cfg["workspace"], cfg["loads"], cfg["tension"], samples=10_000, seed=0,
                             clearance_mm=cfg["clearance_mm"])

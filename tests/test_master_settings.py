@@ -60,7 +60,7 @@ def test_plan_and_frame_bits_match_design_numbers() -> None:
     s = _make()
     plan = config_plan(s, 4)
     idx = [(w.index, w.sub) for w in plan]
-    # remap order of DESIGN §7: disable (bit 31), sub0 = 0, entries, sub0 = n, enable
+    # remap order (CiA 301): disable (bit 31), sub0 = 0, entries, sub0 = n, enable
     i = idx.index((0x1A00, 0))
     assert plan[i - 1].index == 0x1800 and plan[i - 1].value == 0x80000184
     assert [w.value for w in plan[i:i + 4]] == [0, 0x60410010, 0x60640020, 2]

@@ -1,4 +1,4 @@
-"""Pre-flight of whole trajectories (DESIGN §2, §8): a good stride passes, each failure kind is caught
+"""Pre-flight of whole trajectories (bridge/preflight.py): a good stride passes, each failure kind is caught
 at its first failing SYNC sample, which an independent per-sample loop finds too."""
 from __future__ import annotations
 

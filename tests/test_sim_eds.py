@@ -1,5 +1,5 @@
 """The simulated drive's EDS: loadable by canopen.import_od, generated from the object table,
-identity as in config/skatebot.yaml, every DESIGN §7 object and the §7 PDO defaults."""
+identity as in config/skatebot.yaml, every object of the default layout and its PDO defaults."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,6 +1,6 @@
 """A master built only from the canopen package against `cdpr sim` in another process, on vcan0.
 
-Proves the simulated drives are a real CANopen slave any master can use (issue 3): 16 nodes boot,
+Proves the simulated drives are a real CANopen slave any master can use: 16 nodes boot,
 identity reads over SDO match the EDS, and with a SYNC producer running and the default PDOs a
 BaseNode402 reaches OPERATION ENABLED.  Uses nothing of drivers/ but its EDS file.
 """

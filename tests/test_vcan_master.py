@@ -81,7 +81,7 @@ class TestOneMasterSixteenDrives:
         assert all(ident[:2] == (s.vendor_id, s.product_code) for ident in up.configure.identities.values()), \
             up.configure.identities
         assert up.configure.writes >= 30 * len(NODES) and up.configure.reads >= up.configure.writes // 2
-        # DESIGN §7 maps, read back independently of configure(): RPDO1, TPDO1, TPDO2 on every node
+        # the default PDO maps, read back independently of configure(): RPDO1, TPDO1, TPDO2 on every node
         want = {(0x1600, 1): 0x60400010, (0x1600, 2): 0x607A0020, (0x1A00, 1): 0x60410010,
                 (0x1A00, 2): 0x60640020, (0x1A01, 1): 0x60F40020, (0x1A01, 2): 0x60770010}
         for (index, sub), value in want.items():

@@ -1,4 +1,4 @@
-"""`cdpr run` against `cdpr sim` in another process on a real SocketCAN vcan0, at a 20 ms SYNC (issue 4).
+"""`cdpr run` against `cdpr sim` in another process on a real SocketCAN vcan0, at a 20 ms SYNC.
 
 Issue 4's vcan acceptance: a skating stride and the paper's five Table 1 poses executed end to end
 (boot, configure, home with method 35, enable, ramp, run, stop) by the `cdpr` CLI; once settled, the

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Make docs/img/viewer.png: a screenshot of the Rerun viewer showing a `cdpr demo` recording.
-# One-off documentation helper (issue 5), not part of the install or the test suite.
+# One-off documentation helper (the viewer screenshots of docs/img), not part of the install or the test suite.
 #
 # Usage:  tools/screenshot_viewer.sh [RECORDING.rrd] [OUT.png]
 #   RECORDING  default: run `cdpr demo` into a temporary folder and use its demo.rrd

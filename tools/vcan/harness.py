@@ -1,4 +1,4 @@
-"""Run a command on a real SocketCAN vcan0 inside User-Mode Linux (DESIGN.md section 11).
+"""Run a command on a real SocketCAN vcan0 inside User-Mode Linux (docs/vcan.md).
 
 Measures the host's and UML's XSTATE regset sizes and builds and preloads the ptrace shim where
 UML's buffer is the smaller, finds the UML kernel's module folder, picks a RAM-file directory,

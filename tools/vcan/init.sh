@@ -1,5 +1,5 @@
 #!/bin/sh
-# PID 1 inside the User-Mode Linux guest (DESIGN.md section 11): mount what a normal system has,
+# PID 1 inside the User-Mode Linux guest (docs/vcan.md): mount what a normal system has,
 # bring up vcan0, mount the workspace writable, run the job, hand its exit code back, power off.
 # Environment (from the kernel command line, set by tools/vcan/harness.py):
 #   VCAN_JOBDIR  host directory with job.sh; rc and guest.log are written there (hostfs, rw)
