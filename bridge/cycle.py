@@ -18,6 +18,9 @@ Each cycle computes its targets first and then waits for its deadline, so the SY
 even when that computation is slow; "work" counts the computation on both sides of the wait.
 Per cycle the nominal targets (pose, IK, allocation at the path clock's grid) come from a table
 computed in blocks, so only the checks, the exchange, FK and the bookkeeping run every cycle.
+`CycleRunner._loop` runs each cycle as phases over one `CycleState` (one object per run, overwritten each
+cycle): plan → exchange → estimate → check → react → record, then the end conditions; each phase reads what
+the ones before it left there, so each can be driven on its own (tests/test_cycle_phases.py).
 """
 from __future__ import annotations
 
@@ -64,6 +67,7 @@ TABLE_BLOCK = 128                 # nominal targets computed per block
 SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
 _NAN2 = np.array([math.nan, math.nan])
 _OE = DriveState.OPERATION_ENABLED
+_GAIN = float(PULLEY_GAIN)        # K entry as a float (rope length per mm of carriage)
 
 
 class TargetTable:
@@ -213,6 +217,84 @@ class RunStats:
     stale_tpdos: int = 0             # TPDO1s recognised as answering the previous SYNC
     rt_note: str = ""                # the cycle thread's scheduling, e.g. "SCHED_FIFO 20"
     origin_s: float = 0.0            # clock time of record.time_s = 0 (the run's t = 0)
+
+
+@dataclass(slots=True, eq=False)
+class CycleState:
+    """What the phases of one SYNC cycle hand each other (plan → exchange → estimate → check → react →
+    record) and what carries over to the next cycle. One object per run (`CycleRunner._new_state`), its
+    fields overwritten every cycle, so the hot path allocates no state of its own."""
+
+    # the run's fixed context
+    rec: CycleRecord
+    pc: PathClock
+    rows_at: Callable[[list[float], int | None], list[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+    duration: float                   # the trajectory's, s of path time
+    stop_at_s: float | None           # path time of a controlled stop (not a fault), or None
+    origin: float                     # clock time of the run's t = 0
+    ahead_max: int                    # the longest feed-forward lead, SYNCs (0: no feed-forward)
+    one_ahead: int | None             # the lead when every drive has the same one
+    cols: np.ndarray                  # 0 … n − 1 (picks each drive's lead row)
+    window_min: float                 # the narrowest fixed following window, mm (a gap the model cannot explain)
+    alarm: float | None               # the windows' residual alarm, mm (None: the SafetyLimits' own)
+    cap_window: np.ndarray | None     # the ramp-in's following window: each drive's cap
+    expect_all: np.ndarray            # every drive expected operation enabled
+    cw_enable: np.ndarray             # the controlwords while running
+    cw_quick: np.ndarray              # the controlwords once the bus cannot be trusted (0x605A quick stop)
+    # carried from cycle to cycle
+    t0: float                         # the schedule: deadline of cycle k = t0 + k·T (a late SYNC re-bases it)
+    s_meas: np.ndarray                # carriage positions, mm (where a TPDO1 is missing: the lag model's)
+    q_prev: np.ndarray                # the last FK pose (the next FK's warm start)
+    q_comp_prev: np.ndarray           # the last lag-compensated FK pose (its warm start)
+    s_prev: np.ndarray | None         # the last targets that went out, mm
+    s_prev2: np.ndarray | None        # the ones before
+    s_ref: np.ndarray                 # the path's carriage positions at this SYNC (the residual corrects to them)
+    counts: np.ndarray                # the targets this SYNC carries, counts
+    cw: np.ndarray                    # the controlwords it carries
+    fresh: np.ndarray                 # TPDO1s in and current (last cycle's, until the exchange)
+    k: int = 0                        # this cycle's index in the run
+    path_i: int = 0                   # the path clock's grid row of this SYNC (TargetTable)
+    tau: float = 0.0                  # path time of this SYNC's targets, s
+    l_prev: np.ndarray | None = None  # the ropes of the last targets sent, mm
+    model_ok: bool = True             # False once the master stalled: the lag model no longer describes the drives
+    sink_failed: bool = False         # a record sink's failure was tripped (reported once)
+    qs_mode: bool = False             # the drives' quick stop replaces the ramp-down (bus dead)
+    hold_left: int | None = None      # cycles still to hold at rest (None: not yet at rest)
+    qs_left: int = 0                  # cycles the quick stop may still take
+    # handed on within one cycle
+    deadline: float = 0.0             # when this SYNC is due (clock time)
+    t_begin: float = 0.0              # when this cycle's work began
+    t_start: float = 0.0              # when its SYNC went out (before the exchange: when it will)
+    t_rel: float = 0.0                # t_start on the run's time base
+    pre_work: float = 0.0             # work before the wait, s
+    new_targets: bool = False         # new targets go out this cycle
+    res: Any = None                   # the master's CycleResult
+    s_sent: np.ndarray | None = None  # the targets that went out, mm
+    sync_late: float = 0.0            # SYNC send time − its deadline, s
+    all_in: bool = True               # every TPDO1 arrived in time (the master's CycleResult.all_in)
+    all_fresh: bool = True            # every TPDO1 in and current (none stale either): `fresh.all()`
+    states: list[DriveState] = field(default_factory=list)
+    following: np.ndarray | None = None   # per drive: operation enabled (None: all of them)
+    moving: bool = False              # a carriage faster than 1 mm/s before this SYNC
+    drives_ahead: bool = False        # the drives ran periods of their own before this SYNC
+    s_pred: np.ndarray | None = None  # the lag model's positions at this SYNC, mm
+    l_meas: np.ndarray | None = None  # rope lengths from s_meas, mm
+    q_act: np.ndarray | None = None   # the pose by FK from them
+    residual_mm: float = 0.0          # that FK's residual
+    residual_comp_mm: float = 0.0     # the lag-compensated FK's residual (the alarm's)
+    margin: float = math.nan          # tension margin, N (NaN: not computed this cycle)
+    tens_mm: np.ndarray = field(default_factory=lambda: _NAN2)   # [min, max] tension, N (NaN: not this cycle)
+    faults: list[Fault] = field(default_factory=list)   # this cycle's, for the react phase
+    # the run's counts and outcome
+    missed: int = 0
+    late: int = 0
+    overruns: int = 0
+    missing_cycles: int = 0
+    ahead: int = 0
+    stale: int = 0
+    trip_cycle: int | None = None
+    ramp_start: int | None = None
+    rest_cycle: int | None = None
 
 
 class CycleRunner:
@@ -447,321 +529,409 @@ class CycleRunner:
         if not m.any():
             return s_pred, False
         dev = np.abs(s_meas - s_pred)
-        if float(np.max(dev[m])) <= FREE_RUN_TRIGGER_MM:
+        if float(dev[m].max()) <= FREE_RUN_TRIGGER_MM:
             return s_pred, False
         lag.restore(saved)
         s_alt = lag.step_after_gap(s_sent, 4, s_meas, m, common=True, within_mm=FREE_RUN_TRIGGER_MM)
         return s_alt, bool(lag.extra_periods.any())
 
+    def _new_state(self, trajectory: Trajectory, rec: CycleRecord, pc: PathClock, s_meas: np.ndarray,
+                   q_prev: np.ndarray, stop_at_s: float | None, table: TargetTable) -> CycleState:
+        """The run's CycleState before its first cycle, at the measured start; the schedule starts now."""
+        n, ff, windows = self.n, self.ff, self.windows
+        cw_enable = np.full(n, cia402.CW_ENABLE_OPERATION, dtype=np.int64)
+        st = CycleState(
+            rec=rec, pc=pc, rows_at=PathRows(table, trajectory, self.geom, self.alloc).rows,
+            duration=float(trajectory.duration), stop_at_s=stop_at_s, origin=0.0,
+            ahead_max=int(ff.ahead.max()) if ff is not None else 0,
+            one_ahead=int(ff.ahead[0]) if ff is not None and (ff.ahead == ff.ahead[0]).all() else None,
+            cols=np.arange(n), window_min=float(np.min(self.safety.limits.following_window_mm)),
+            alarm=windows.residual_mm if windows is not None else None,
+            cap_window=np.full(n, windows.caps.following_mm) if windows is not None else None,
+            expect_all=np.ones(n, dtype=bool), cw_enable=cw_enable,
+            cw_quick=np.full(n, cia402.CW_QUICK_STOP, dtype=np.int64),
+            t0=0.0, s_meas=s_meas, q_prev=q_prev, q_comp_prev=q_prev.copy(), s_prev=s_meas.copy(),
+            s_prev2=s_meas.copy(), s_ref=s_meas.copy(), counts=self.last_counts, cw=cw_enable,
+            fresh=np.ones(n, dtype=bool), qs_left=self.qs_timeout_cycles)
+        st.t0 = self.clock.now()
+        st.origin = st.t0 if self.time_origin is None else float(self.time_origin)
+        self._origin = st.origin
+        return st
+
     def _loop(self, trajectory: Trajectory, rec: CycleRecord, pc: PathClock, s_meas: np.ndarray,
               q_prev: np.ndarray, stop_at_s: float | None, table: TargetTable) -> RunStats:
-        """The cycle loop proper (see `run`)."""
-        master, alloc, sup, clock, T = self.master, self.alloc, self.sup, self.clock, self.T
-        geom, lag, safety, tension = self.geom, self.lag, self.safety, self.tension
-        cpm = alloc.counts_per_mm
-        l0, ca, cb, gain = alloc.l0_mm, alloc.col_a, alloc.col_b, float(PULLEY_GAIN)
-        n = self.n
-        q_comp_prev = q_prev.copy()
-        l_prev: np.ndarray | None = None
-        s_prev: np.ndarray | None = s_meas.copy()
-        s_prev2: np.ndarray | None = s_meas.copy()
-        counts = self.last_counts
-        cw_enable = np.full(n, cia402.CW_ENABLE_OPERATION, dtype=np.int64)
-        cw = cw_enable
-        fresh = np.ones(n, dtype=bool)
-        expect_all = np.ones(n, dtype=bool)
-        missed = late = overruns = missing_cycles = ahead = stale = 0
-        model_ok = True   # False once the master stalled: the lag model no longer describes the drives
-        sink_failed = False   # True once a record sink's failure was tripped (reported once)
-        window_min = float(np.min(safety.limits.following_window_mm))
-        ff, windows = self.ff, self.windows
-        rows_at = PathRows(table, trajectory, geom, alloc).rows
-        ahead_max = int(ff.ahead.max()) if ff is not None else 0
-        one_ahead = int(ff.ahead[0]) if ff is not None and (ff.ahead == ff.ahead[0]).all() else None
-        cols = np.arange(n)
-        s_ref = s_meas.copy()   # the path's carriage positions at this SYNC (what the residual corrects to)
-        alarm = windows.residual_mm if windows is not None else None
-        cap_window = np.full(n, windows.caps.following_mm) if windows is not None else None
-        trip_cycle: int | None = None
-        ramp_start: int | None = None
-        rest_cycle: int | None = None
-        qs_mode = False
-        hold_left: int | None = None
-        qs_left = self.qs_timeout_cycles
-        duration = float(trajectory.duration)
-        path_i = 0
-        t0 = clock.now()
-        origin = t0 if self.time_origin is None else float(self.time_origin)
-        self._origin = origin
-        k = 0
+        """The cycle loop proper (see `run`): one CycleState through the phases, cycle after cycle."""
+        st = self._new_state(trajectory, rec, pc, s_meas, q_prev, stop_at_s, table)
+        plan, exchange, estimate, check = self._plan, self._exchange, self._estimate, self._check
+        react, record, finished = self._react, self._record, self._finished
         while True:
-            self.cycle_index = k
-            self.sync_count = master.cycle.cycle + 1   # the SYNC count this cycle's SYNC will have
-            self.tau_s = pc.tau_s
-            deadline = t0 + k * T
-            t_begin = clock.now()             # the targets are computed before the deadline (slack time):
-            t_start = max(t_begin, deadline)  # a stall there delays no SYNC; t_start = when it goes out
-            t_rel = t_start - origin
-            for hook in self.hooks:
-                hook(self, k)
-            if self.stop_request is not None and not sup.faults:
-                req = self.stop_request()
-                if req is not None:
-                    self._trip(Fault(req.cause, req.detail, cycle=k, time_s=t_rel), s_meas, pc, s_prev)
-                    trip_cycle = k
-            # 1. path time and targets
-            new_targets = False
-            if qs_mode:
-                cw = np.full(n, cia402.CW_QUICK_STOP, dtype=np.int64)
-                tau = pc.tau_s
-            elif hold_left is None:
-                grid_i = None
-                if not pc.at_rest:
-                    if not pc.stopping:
-                        path_i += 1
-                        grid_i = path_i
-                    tau = pc.advance()
-                else:
-                    tau = pc.tau_s
-                tau = min(tau, duration)
-                q_star = self._q_star
-                try:
-                    # this SYNC's path row and, fed forward, the rows d + 1 SYNCs ahead (the path clock's
-                    # own future: during a stop the lead follows the slowing path)
-                    taus = [tau] + [min(t, duration) for t in pc.peek(ahead_max)] if ahead_max else [tau]
-                    rows = rows_at(taus, grid_i)
-                    q_star, l_star, s_nom = rows[0]
-                    s_nom = self._blend(s_nom, tau)
-                    if ff is not None:
-                        if one_ahead is not None:
-                            aims = self._blend(rows[one_ahead][2], taus[one_ahead])
-                        else:
-                            aims = np.stack([self._blend(r[2], t) for r, t in zip(rows, taus)])[ff.ahead, cols]
-                        if self.pinned:   # the pair's rope as fed forward, less the pinned one's actual
-                            s_star = self._apply_pins(ff.step(aims), s_meas, fresh, s_prev, s_prev2)
-                            s_star = ff.limit(s_star, s_prev, s_prev2)
-                            l_star = l0 + gain * (s_star[ca] + s_star[cb])   # the sent targets are checked
-                        else:
-                            s_star, l_star = ff.step_limited(aims, s_prev, s_prev2, l0, ca, cb, gain)
-                    else:
-                        s_star = s_nom
-                        if self.pinned:
-                            s_star = self._apply_pins(s_star, s_meas, fresh, s_prev, s_prev2)
-                    skip = list(self.pinned) + [int(self.partner[j]) for j in self.pinned] if self.pinned else None
-                    fault = safety.check_targets(l_star, l_prev, s_star, s_prev, s_prev2, k, t_rel, skip=skip)
-                    if fault is None:
-                        # check_targets has verified finite values within travel: the encode is exact
-                        counts = np.rint(s_star * cpm).astype(np.int64)
-                        new_targets = True
-                        s_ref = s_nom   # pinned or not: only the ropes (sums of a pair) enter the FK
-                    else:
-                        self._trip(fault, s_meas, pc, s_prev)
-                        trip_cycle = k if trip_cycle is None else trip_cycle
-                except AllocationError as exc:  # includes ScalingError: no frame with that target
-                    cause = "scaling" if type(exc).__name__ == "ScalingError" else "allocation"
-                    self._trip(Fault(cause, str(exc), node=getattr(exc, "node", None), cycle=k,
-                                     time_s=t_rel), s_meas, pc, s_prev)
-                    trip_cycle = k if trip_cycle is None else trip_cycle
-                if new_targets:
-                    l_prev = l_star
-                    s_prev2, s_prev = s_prev, s_star
-                self._q_star = q_star
-            # 2. the exchange, at the deadline
-            now = clock.now()
-            if now < deadline:
-                clock.sleep(deadline - now)
-            t_start = max(now, deadline)
-            t_rel = t_start - origin
-            pre_work = now - t_begin
-            try:
-                res = master.exchange(cw, counts, t_start)
-            except TargetError as exc:
-                self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_rel), s_meas, pc, s_prev)
-                trip_cycle = k if trip_cycle is None else trip_cycle
-                res = master.exchange(cw, self.last_counts, t_start)
-                counts = self.last_counts
-            self.last_counts = counts
-            s_sent = counts / cpm
-            self._prev_sent = self.last_s
-            self.last_s = s_sent
-            sync_late = res.sync_s - deadline
-            if sync_late > 0.5 * T:
-                late += 1
-                t0 += sync_late  # re-base: the next SYNC one period after this one, no catch-up burst
-            # 3. feedback
-            fresh = ~res.missing_mask
-            if not res.all_in:
-                missing_cycles += 1
-            s_meas = res.positions / cpm
-            states = res.states
-            following = None
-            if not all(st is _OE for st in states):
-                following = np.array([st is _OE for st in states])
-            moving = k > 0 and float(np.max(np.abs(lag.velocity))) > 1.0   # mm/s, before this SYNC
-            self._gap_dev = 0.0
-            s_pred, drives_ahead = self._predict(res, s_sent, s_meas, fresh, following)
-            stall = None
-            gap = res.sync_gap_s
-            if model_ok and gap > 1.5 * T:
-                why = None
-                if moving and gap > self.sync_stall_periods * T:
-                    why = f"bound {self.sync_stall_periods:g} periods"
-                elif self._gap_dev > window_min:
-                    why = f"the lag model cannot explain it: {self._gap_dev:.3f} mm off"
-                if why is not None:
-                    stall = sync_stall_fault(gap, T, k, t_rel, why)
-                    model_ok = False
-            if drives_ahead:
-                ahead += 1
-            amb = res.ambiguous_mask
-            if amb is not None and amb.any():
-                for j in np.flatnonzero(amb & fresh):
-                    # the only TPDO1 of a node that owed some: does it answer an earlier SYNC?
-                    behind = lag.cycles_behind(int(j), float(s_meas[j]))
-                    if behind:
-                        fresh[j] = False
-                        stale += 1
-                        master.cycle.reclassify_stale(int(j), t_start, behind)
-            if following is not None:
-                not_following = ~following
-                lag.freeze(s_meas, not_following & fresh)
-                s_pred = lag.actual
-            if not fresh.all():  # a missing TPDO: the model's estimate stands in for the stale value
-                s_meas = np.where(fresh, s_meas, s_pred)
-            l_meas = l0 + gain * (s_meas[ca] + s_meas[cb])     # l = l0 + K·s
-            fk = forward_kinematics(geom, l_meas, q_prev)
-            q_act = fk.pose if math.isfinite(float(fk.pose.sum())) else q_prev
-            # lengths corrected by the lag model: the path's carriage positions at this SYNC (consistent: one
-            # pose) plus each drive's deviation from its model. s_pred is the model's, never the drive's own
-            # demand or following error (0x6062, 0x60F4): s_meas + (s_cmd − s_drive) is consistent by
-            # construction and blind to the encoder (tests/test_windows.py)
-            comp = s_ref - s_pred
-            if self.pinned:   # a pinned pair no longer follows the path: its ropes enter as the model has them
-                comp = comp.copy()
-                comp[[*self.pinned, *(int(self.partner[j]) for j in self.pinned)]] = 0.0
-            if following is not None:
-                comp = np.where(following, comp, 0.0)
-            sc = s_meas + comp
-            l_comp = l0 + gain * (sc[ca] + sc[cb])
-            fkc = forward_kinematics(geom, l_comp, q_comp_prev)
-            q_comp_prev = fkc.pose if math.isfinite(float(fkc.pose.sum())) else q_comp_prev
-            q_prev = q_act
-            margin = math.nan
-            tens_mm = _NAN2
-            self._tensions = None
-            if tension is not None:
-                if k % TELEMETRY_TENSION_EVERY == 0:
-                    feas = tension.check(q_act)
-                    margin = feas.margin_n
-                    if feas.feasible:
-                        self._tensions = feas.tensions_n[0]
-                        tens_mm = np.array([feas.tensions_n.min(), feas.tensions_n.max()])
-                elif k % MARGIN_EVERY == 0 or sup.faults:
-                    margin = tension.margin(q_act)
-            # 4. safety
-            faults = faults_from_events(res.events, k, t_rel) if res.events else []
-            if stall is not None:
-                faults.insert(0, stall)
-            if self.sink_failure is not None and not sink_failed and (why := self.sink_failure()) is not None:
-                sink_failed = True
-                faults.append(log_write_fault(why, k, t_rel))
-            if self.pinned or qs_mode:
-                expect = expect_all.copy()
-                for j in self.pinned:
-                    expect[j] = False
-                if qs_mode:
-                    expect[:] = False
+            plan(st)
+            exchange(st)
+            estimate(st)
+            check(st)
+            react(st)
+            record(st)
+            st.k += 1
+            if finished(st):
+                break
+        return self._stats(st)
+
+    # -- the phases of one cycle ------------------------------------------------------------------
+    def _plan(self, st: CycleState) -> None:
+        """Phase 1, before the deadline: this cycle's timing, the hooks, an operator's stop request, then
+        what its SYNC carries: the path's targets (`_plan_path`; after a trip the path clock's ramp-down),
+        the quick stop's controlwords, or while holding at rest the last targets again."""
+        k = st.k
+        self.cycle_index = k
+        self.sync_count = self.master.cycle.cycle + 1   # the SYNC count this cycle's SYNC will have
+        self.tau_s = st.pc.tau_s
+        st.deadline = deadline = st.t0 + k * self.T
+        st.t_begin = t_begin = self.clock.now()  # the targets are computed before the deadline (slack time):
+        st.t_start = max(t_begin, deadline)      # a stall there delays no SYNC; t_start = when it goes out
+        st.t_rel = st.t_start - st.origin
+        for hook in self.hooks:
+            hook(self, k)
+        if self.stop_request is not None and not self.sup.faults:
+            req = self.stop_request()
+            if req is not None:
+                self._trip(Fault(req.cause, req.detail, cycle=k, time_s=st.t_rel), st.s_meas, st.pc, st.s_prev)
+                st.trip_cycle = k
+        st.new_targets = False
+        if st.qs_mode:
+            st.cw = st.cw_quick
+            st.tau = st.pc.tau_s
+        elif st.hold_left is None:
+            self._plan_path(st)
+
+    def _plan_path(self, st: CycleState) -> None:
+        """This SYNC's targets on the path: advance the path clock, the nominal rows (this SYNC's and,
+        fed forward, those d + 1 SYNCs ahead), the pins, the targets' checks; a refused target trips (the
+        last counts go out again) and an unallocatable row too."""
+        pc, duration, k = st.pc, st.duration, st.k
+        grid_i = None
+        if not pc.at_rest:
+            if not pc.stopping:
+                st.path_i += 1
+                grid_i = st.path_i
+            tau = pc.advance()
+        else:
+            tau = pc.tau_s
+        st.tau = tau = min(tau, duration)
+        q_star = self._q_star
+        try:
+            # this SYNC's path row and, fed forward, the rows d + 1 SYNCs ahead (the path clock's
+            # own future: during a stop the lead follows the slowing path)
+            taus = [tau] + [min(t, duration) for t in pc.peek(st.ahead_max)] if st.ahead_max else [tau]
+            rows = st.rows_at(taus, grid_i)
+            q_star, l_star, s_nom = rows[0]
+            s_nom = self._blend(s_nom, tau)
+            s_star, l_star = self._aim(st, rows, taus, s_nom, l_star)
+            skip = list(self.pinned) + [int(self.partner[j]) for j in self.pinned] if self.pinned else None
+            fault = self.safety.check_targets(l_star, st.l_prev, s_star, st.s_prev, st.s_prev2, k, st.t_rel,
+                                              skip=skip)
+            if fault is None:
+                # check_targets has verified finite values within travel: the encode is exact
+                st.counts = np.rint(s_star * self.alloc.counts_per_mm).astype(np.int64)
+                st.new_targets = True
+                st.s_ref = s_nom   # pinned or not: only the ropes (sums of a pair) enter the FK
             else:
-                expect = expect_all
-            faults += safety.check_drives(states, res.statuswords, fresh, expect, k, t_rel)
-            if model_ok:
-                win = None
-                if windows is not None:
-                    if self._timing is not None:   # the ramp-in: up to the cap, the timing check judges
-                        win = cap_window
-                    else:
-                        off_t = min(abs(res.sync_gap_s - T), 0.5 * T) if k > 0 else 0.0   # this SYNC's timing
-                        win = windows.following_mm(lag.velocity, off_t)
-                mf = safety.check_model(fresh, expect, s_meas, s_pred, fkc.residual_mm, k, t_rel,
-                                        window_mm=win, alarm_mm=alarm)
-                if self._timing is not None:
-                    mask = fresh & expect if following is None else fresh & expect & following
-                    mf = self._ramp_in(mf, s_meas - s_pred, mask, tau, k, t_rel)
-                faults += mf
-            for f in faults:
-                first = self._trip(f, s_meas, pc, s_prev)
-                if first:
-                    trip_cycle = k
-                if f.cause in BUS_DEAD_CAUSES and not qs_mode:
-                    qs_mode = True
-                    self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive", None, t_rel)
-            if sup.faults and ramp_start is None and (pc.stopping or qs_mode):
-                ramp_start = k + 1
-            # 5. telemetry (enqueue only) and the record
-            work = clock.now() - t_start + pre_work
-            if work > T:
-                overruns += 1
-            is_missed = work > T or not res.all_in or sync_late > 0.5 * T or drives_ahead
-            if is_missed:
-                missed += 1
-            if self.telemetry is not None:
-                self.sync_count = res.cycle
-                self._log(res.cycle, t_rel, res, q_act, s_meas, s_sent, l_meas, fk.residual_mm, work)
-            rec.time_s.append(t_rel)
-            rec.tau_s.append(pc.tau_s)
-            rec.rate.append(pc.rate)
-            rec.pose.append(q_act)
-            rec.pose_target.append(self._q_star)
-            rec.targets_mm.append(s_sent)
-            rec.positions_mm.append(s_meas)
-            rec.residual_mm.append(fk.residual_mm)
-            rec.residual_comp_mm.append(fkc.residual_mm)
-            rec.margin_n.append(margin)
-            rec.tension_n.append(tens_mm)
-            if fresh.all():
-                rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred))))
+                self._trip(fault, st.s_meas, pc, st.s_prev)
+                st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
+        except AllocationError as exc:  # includes ScalingError: no frame with that target
+            cause = "scaling" if type(exc).__name__ == "ScalingError" else "allocation"
+            self._trip(Fault(cause, str(exc), node=getattr(exc, "node", None), cycle=k, time_s=st.t_rel),
+                       st.s_meas, pc, st.s_prev)
+            st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
+        if st.new_targets:
+            st.l_prev = l_star
+            st.s_prev2, st.s_prev = st.s_prev, s_star
+        self._q_star = q_star
+
+    def _aim(self, st: CycleState, rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]], taus: list[float],
+             s_nom: np.ndarray, l_nom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s*, l*) to send: the nominal row, or fed forward each drive's row d + 1 SYNCs ahead through its
+        response model within its limits; pinned carriages hold and their partners take the rope."""
+        ff = self.ff
+        if ff is None:
+            if self.pinned:
+                return self._apply_pins(s_nom, st.s_meas, st.fresh, st.s_prev, st.s_prev2), l_nom
+            return s_nom, l_nom
+        alloc = self.alloc
+        if st.one_ahead is not None:
+            aims = self._blend(rows[st.one_ahead][2], taus[st.one_ahead])
+        else:
+            aims = np.stack([self._blend(r[2], t) for r, t in zip(rows, taus)])[ff.ahead, st.cols]
+        if self.pinned:   # the pair's rope as fed forward, less the pinned one's actual
+            s_star = self._apply_pins(ff.step(aims), st.s_meas, st.fresh, st.s_prev, st.s_prev2)
+            s_star = ff.limit(s_star, st.s_prev, st.s_prev2)
+            return s_star, alloc.l0_mm + _GAIN * (s_star[alloc.col_a] + s_star[alloc.col_b])   # sent: checked
+        return ff.step_limited(aims, st.s_prev, st.s_prev2, alloc.l0_mm, alloc.col_a, alloc.col_b, _GAIN)
+
+    def _exchange(self, st: CycleState) -> None:
+        """Phase 2, at the deadline: wait for it, send the RPDOs and the SYNC and gather the TPDOs (the
+        master). A late SYNC re-bases the schedule (no catch-up burst); targets the master refuses trip
+        and the last counts go out instead. Leaves this SYNC's positions, states and which TPDO1s came in."""
+        clock, master, T, k = self.clock, self.master, self.T, st.k
+        deadline = st.deadline
+        now = clock.now()
+        if now < deadline:
+            clock.sleep(deadline - now)
+        st.t_start = t_start = max(now, deadline)
+        st.t_rel = t_rel = t_start - st.origin
+        st.pre_work = now - st.t_begin
+        try:
+            res = master.exchange(st.cw, st.counts, t_start)
+        except TargetError as exc:
+            self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_rel), st.s_meas, st.pc, st.s_prev)
+            st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
+            res = master.exchange(st.cw, self.last_counts, t_start)
+            st.counts = self.last_counts
+        st.res = res
+        self.last_counts = st.counts
+        cpm = self.alloc.counts_per_mm
+        st.s_sent = s_sent = st.counts / cpm
+        self._prev_sent = self.last_s
+        self.last_s = s_sent
+        st.sync_late = sync_late = res.sync_s - deadline
+        if sync_late > 0.5 * T:
+            st.late += 1
+            st.t0 += sync_late  # re-base: the next SYNC one period after this one, no catch-up burst
+        # the TPDOs this SYNC brought
+        st.fresh = ~res.missing_mask
+        st.all_in = all_in = res.all_in   # a reduction over the mask: once a cycle
+        if not all_in:
+            st.missing_cycles += 1
+        st.s_meas = res.positions / cpm
+        st.states = states = res.states
+        # (Enum members compare by identity: count() is `all(s is _OE ...)` without a Python-level loop)
+        st.following = None if states.count(_OE) == len(states) else np.array([s is _OE for s in states])
+
+    def _estimate(self, st: CycleState) -> None:
+        """Phase 3: step the lag model over this SYNC (periods the drives ran on their own, a TPDO1 that
+        answers an earlier SYNC taken as stale); a missing position becomes the model's. Then the pose by
+        FK from the measured ropes and from the ropes the model corrects (`_fk`), and the tensions."""
+        lag, res, fresh, following = self.lag, st.res, st.fresh, st.following
+        s_meas = st.s_meas
+        st.moving = st.k > 0 and float(np.abs(lag.velocity).max()) > 1.0   # mm/s, before this SYNC
+        self._gap_dev = 0.0
+        s_pred, st.drives_ahead = self._predict(res, st.s_sent, s_meas, fresh, following)
+        if st.drives_ahead:
+            st.ahead += 1
+        amb = res.ambiguous_mask
+        if amb is not None and amb.any():
+            for j in np.flatnonzero(amb & fresh):
+                # the only TPDO1 of a node that owed some: does it answer an earlier SYNC?
+                behind = lag.cycles_behind(int(j), float(s_meas[j]))
+                if behind:
+                    fresh[j] = False
+                    st.stale += 1
+                    self.master.cycle.reclassify_stale(int(j), st.t_start, behind)
+        if following is not None:
+            lag.freeze(s_meas, ~following & fresh)
+            s_pred = lag.actual
+        st.all_fresh = all_fresh = bool(fresh.all())   # fresh is final from here on
+        if not all_fresh:  # a missing TPDO: the model's estimate stands in for the stale value
+            st.s_meas = s_meas = np.where(fresh, s_meas, s_pred)
+        st.s_pred = s_pred
+        self._fk(st, s_meas, s_pred)
+        self._tensions_at(st)
+
+    def _fk(self, st: CycleState, s_meas: np.ndarray, s_pred: np.ndarray) -> None:
+        """The pose by FK (warm-started at the last one) from the measured ropes, and the residual of the
+        ropes the lag model corrects: the path's carriage positions at this SYNC (consistent: one pose) plus
+        each drive's deviation from its model. s_pred is the model's, never the drive's own demand or
+        following error (0x6062, 0x60F4): s_meas + (s_cmd − s_drive) is consistent by construction and
+        blind to the encoder (tests/test_windows.py)."""
+        alloc, geom, following = self.alloc, self.geom, st.following
+        l0, ca, cb = alloc.l0_mm, alloc.col_a, alloc.col_b
+        st.l_meas = l_meas = l0 + _GAIN * (s_meas[ca] + s_meas[cb])     # l = l0 + K·s
+        fk = forward_kinematics(geom, l_meas, st.q_prev)
+        q_act = fk.pose if math.isfinite(float(fk.pose.sum())) else st.q_prev
+        comp = st.s_ref - s_pred
+        if self.pinned:   # a pinned pair no longer follows the path: its ropes enter as the model has them
+            comp = comp.copy()
+            comp[[*self.pinned, *(int(self.partner[j]) for j in self.pinned)]] = 0.0
+        if following is not None:
+            comp = np.where(following, comp, 0.0)
+        sc = s_meas + comp
+        l_comp = l0 + _GAIN * (sc[ca] + sc[cb])
+        fkc = forward_kinematics(geom, l_comp, st.q_comp_prev)
+        if math.isfinite(float(fkc.pose.sum())):
+            st.q_comp_prev = fkc.pose
+        st.q_act = st.q_prev = q_act
+        st.residual_mm = fk.residual_mm
+        st.residual_comp_mm = fkc.residual_mm
+
+    def _tensions_at(self, st: CycleState) -> None:
+        """Tension margin at the FK pose: the full check (tensions for telemetry and the record) every
+        TELEMETRY_TENSION_EVERY cycles, the margin every MARGIN_EVERY (every cycle once a fault stops the run)."""
+        st.margin = math.nan
+        st.tens_mm = _NAN2
+        self._tensions = None
+        tension, k = self.tension, st.k
+        if tension is None:
+            return
+        if k % TELEMETRY_TENSION_EVERY == 0:
+            feas = tension.check(st.q_act)
+            st.margin = feas.margin_n
+            if feas.feasible:
+                self._tensions = feas.tensions_n[0]
+                st.tens_mm = np.array([feas.tensions_n.min(), feas.tensions_n.max()])
+        elif k % MARGIN_EVERY == 0 or self.sup.faults:
+            st.margin = tension.margin(st.q_act)
+
+    def _check(self, st: CycleState) -> None:
+        """Phase 4: this cycle's faults, none tripped yet (`_react` does): a SYNC stall, the bus's events,
+        a failed record sink (its flag polled, never waited on), the drives' own reports and, while the lag
+        model holds, its following windows and the lag-compensated FK residual (`_check_model`)."""
+        k, t_rel, res = st.k, st.t_rel, st.res
+        stall = self._stall(st)
+        faults = faults_from_events(res.events, k, t_rel) if res.events else []
+        if stall is not None:
+            faults.insert(0, stall)
+        if self.sink_failure is not None and not st.sink_failed and (why := self.sink_failure()) is not None:
+            st.sink_failed = True
+            faults.append(log_write_fault(why, k, t_rel))
+        if self.pinned or st.qs_mode:
+            expect = st.expect_all.copy()
+            for j in self.pinned:
+                expect[j] = False
+            if st.qs_mode:
+                expect[:] = False
+        else:
+            expect = st.expect_all
+        faults += self.safety.check_drives(st.states, res.statuswords, st.fresh, expect, k, t_rel)
+        if st.model_ok:
+            faults += self._check_model(st, expect)
+        st.faults = faults
+
+    def _stall(self, st: CycleState) -> Fault | None:
+        """`sync_stall` for a SYNC gap the lag model cannot explain, or longer than sync_stall_periods while
+        moving; the model checks are off from then on (model_ok), so the reason names the stall."""
+        T, gap = self.T, st.res.sync_gap_s
+        if not (st.model_ok and gap > 1.5 * T):
+            return None
+        if st.moving and gap > self.sync_stall_periods * T:
+            why = f"bound {self.sync_stall_periods:g} periods"
+        elif self._gap_dev > st.window_min:
+            why = f"the lag model cannot explain it: {self._gap_dev:.3f} mm off"
+        else:
+            return None
+        st.model_ok = False
+        return sync_stall_fault(gap, T, st.k, st.t_rel, why)
+
+    def _check_model(self, st: CycleState, expect: np.ndarray) -> list[Fault]:
+        """The drives against their lag model (following windows) and the lag-compensated FK residual
+        against its alarm; in the ramp-in the timing check judges a deviation (`_ramp_in`)."""
+        windows, T, k = self.windows, self.T, st.k
+        win = None
+        if windows is not None:
+            if self._timing is not None:   # the ramp-in: up to the cap, the timing check judges
+                win = st.cap_window
             else:
-                rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
-            rec.controlwords.append(cw)
-            rec.sent.append(new_targets)
-            rec.state.append(sup.state.value)
-            rec.work_s.append(work)
-            rec.sync_late_s.append(sync_late)
-            rec.all_in.append(bool(fresh.all()))
-            rec.missed.append(bool(is_missed))
-            if self.progress is not None:
-                self.progress(k, pc.tau_s, duration, t_rel)
-            k += 1
-            # 6. end conditions
-            if qs_mode:
-                qs_left -= 1
-                done = all(st in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT, DriveState.SWITCH_ON_DISABLED)
-                           for st in states) and bool(res.all_in)
-                if done or qs_left <= 0:
-                    rest_cycle = k
-                    break
-            elif hold_left is None:
-                if stop_at_s is not None and tau >= stop_at_s and not pc.stopping:
-                    pc.stop(stop_time_s(max(self._speed_now(), 1e-3), self.amin))
-                path_done = (pc.at_rest and pc.stopping) or (not pc.stopping and tau >= duration)
-                # pinned partners may still be catching up (rate-limited): rest once targets stop changing;
-                # fed-forward targets once they have reached their standing aim
-                settled = (self._prev_sent is not None and float(np.max(np.abs(s_sent - self._prev_sent))) < 1e-6
-                           if self.pinned or ff is not None else True) and (ff is None or ff.settled)
-                if path_done and settled:
-                    hold_left = self.settle_cycles
-                    rest_cycle = k
-            else:
-                hold_left -= 1
-                if hold_left <= 0:
-                    break
+                off_t = min(abs(st.res.sync_gap_s - T), 0.5 * T) if k > 0 else 0.0   # this SYNC's timing
+                win = windows.following_mm(self.lag.velocity, off_t)
+        fresh, s_meas, s_pred = st.fresh, st.s_meas, st.s_pred
+        mf = self.safety.check_model(fresh, expect, s_meas, s_pred, st.residual_comp_mm, k, st.t_rel,
+                                     window_mm=win, alarm_mm=st.alarm)
+        if self._timing is not None:
+            mask = fresh & expect if st.following is None else fresh & expect & st.following
+            mf = self._ramp_in(mf, s_meas - s_pred, mask, st.tau, k, st.t_rel)
+        return mf
+
+    def _react(self, st: CycleState) -> None:
+        """Phase 5: trip the supervisor with this cycle's faults (the first starts the synchronised
+        ramp-down of the path clock, a faulty node is pinned: `_trip`); a dead bus hands the stop to the
+        drives' quick stop. Notes the first cycle of the ramp."""
+        k, pc, s_meas, s_prev = st.k, st.pc, st.s_meas, st.s_prev
+        for f in st.faults:
+            if self._trip(f, s_meas, pc, s_prev):
+                st.trip_cycle = k
+            if f.cause in BUS_DEAD_CAUSES and not st.qs_mode:
+                st.qs_mode = True
+                self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive", None, st.t_rel)
+        if self.sup.faults and st.ramp_start is None and (pc.stopping or st.qs_mode):
+            st.ramp_start = k + 1
+
+    def _record(self, st: CycleState) -> None:
+        """Phase 6: this cycle's work and missed-cycle counts, its telemetry sample (enqueued only), its
+        CycleRecord row and the progress callback (which only queues a line): nothing here waits."""
+        T, res, rec, pc = self.T, st.res, st.rec, st.pc
+        work = self.clock.now() - st.t_start + st.pre_work
+        if work > T:
+            st.overruns += 1
+        is_missed = work > T or not st.all_in or st.sync_late > 0.5 * T or st.drives_ahead
+        if is_missed:
+            st.missed += 1
+        s_meas, s_pred, fresh, t_rel = st.s_meas, st.s_pred, st.fresh, st.t_rel
+        if self.telemetry is not None:
+            self.sync_count = res.cycle
+            self._log(res.cycle, t_rel, res, st.q_act, s_meas, st.s_sent, st.l_meas, st.residual_mm, work)
+        rec.time_s.append(t_rel)
+        rec.tau_s.append(pc.tau_s)
+        rec.rate.append(pc.rate)
+        rec.pose.append(st.q_act)
+        rec.pose_target.append(self._q_star)
+        rec.targets_mm.append(st.s_sent)
+        rec.positions_mm.append(s_meas)
+        rec.residual_mm.append(st.residual_mm)
+        rec.residual_comp_mm.append(st.residual_comp_mm)
+        rec.margin_n.append(st.margin)
+        rec.tension_n.append(st.tens_mm)
+        if st.all_fresh:
+            rec.following_mm.append(float(np.abs(s_meas - s_pred).max()))
+        else:
+            rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
+        rec.controlwords.append(st.cw)
+        rec.sent.append(st.new_targets)
+        rec.state.append(self.sup.state.value)
+        rec.work_s.append(work)
+        rec.sync_late_s.append(st.sync_late)
+        rec.all_in.append(st.all_fresh)
+        rec.missed.append(bool(is_missed))
+        if self.progress is not None:
+            self.progress(st.k, pc.tau_s, st.duration, t_rel)
+
+    def _finished(self, st: CycleState) -> bool:
+        """The end conditions after a cycle (st.k counts the cycles done): the quick stop done or timed out;
+        the path at its end or stopped, the targets settled, then settle_cycles of hold. A controlled stop
+        at stop_at_s starts here."""
+        pc = st.pc
+        if st.qs_mode:
+            st.qs_left -= 1
+            done = all(s in (DriveState.QUICK_STOP_ACTIVE, DriveState.FAULT, DriveState.SWITCH_ON_DISABLED)
+                       for s in st.states) and st.all_in
+            if done or st.qs_left <= 0:
+                st.rest_cycle = st.k
+                return True
+        elif st.hold_left is None:
+            if st.stop_at_s is not None and st.tau >= st.stop_at_s and not pc.stopping:
+                pc.stop(stop_time_s(max(self._speed_now(), 1e-3), self.amin))
+            path_done = (pc.at_rest and pc.stopping) or (not pc.stopping and st.tau >= st.duration)
+            # pinned partners may still be catching up (rate-limited): rest once targets stop changing;
+            # fed-forward targets once they have reached their standing aim
+            ff = self.ff
+            settled = (self._prev_sent is not None and float(np.abs(st.s_sent - self._prev_sent).max()) < 1e-6
+                       if self.pinned or ff is not None else True) and (ff is None or ff.settled)
+            if path_done and settled:
+                st.hold_left = self.settle_cycles
+                st.rest_cycle = st.k
+        else:
+            st.hold_left -= 1
+            if st.hold_left <= 0:
+                return True
+        return False
+
+    def _stats(self, st: CycleState) -> RunStats:
+        """The run's outcome once the loop ends (the supervisor back to ENABLED if the trajectory is done)."""
+        sup = self.sup
         if sup.state is State.MOVING:
             sup.go(State.ENABLED, "trajectory done")
-        return RunStats(cycles=k, missed_cycles=missed, late_starts=late, overruns=overruns,
-                        missing_tpdo_cycles=missing_cycles, reason=sup.reason, quick_stop_fallback=qs_mode,
-                        record=rec, trip_cycle=trip_cycle, ramp_start_cycle=ramp_start, rest_cycle=rest_cycle,
-                        pinned_nodes=[alloc.nodes[j] for j in sorted(self.pinned)],
-                        drives_ahead_cycles=ahead, stale_tpdos=stale)
+        return RunStats(cycles=st.k, missed_cycles=st.missed, late_starts=st.late, overruns=st.overruns,
+                        missing_tpdo_cycles=st.missing_cycles, reason=sup.reason, quick_stop_fallback=st.qs_mode,
+                        record=st.rec, trip_cycle=st.trip_cycle, ramp_start_cycle=st.ramp_start,
+                        rest_cycle=st.rest_cycle, pinned_nodes=[self.alloc.nodes[j] for j in sorted(self.pinned)],
+                        drives_ahead_cycles=st.ahead, stale_tpdos=st.stale)
 
     def _ramp_in(self, faults: list[Fault], dev: np.ndarray, mask: np.ndarray, tau: float, k: int,
                  t_rel: float) -> list[Fault]:

@@ -440,7 +440,7 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
         min_clearance_mm=min_clr, min_clearance_ropes=pair, min_clearance_t=clr_t, clearance_limit_mm=clear_lim,
         travel_used_mm={nd: (float(s[:m, j].min()), float(s[:m, j].max())) for j, nd in enumerate(nodes)} if m else {},
         held=held_targets(geom, alloc, trajectory, times[:m], s[:m], sent_lead_s) if sent is not None and m else None,
-        quick_stop=_quick_stop(cfg, geom, alloc, q[:m], s_nominal, vel_nominal, times[:m]) if m > 1 else None,
+        quick_stop=_quick_stop(cfg, geom, alloc, q[:m], s_nominal[:m], vel_nominal[:m], times[:m]) if m > 1 else None,
     )
 
 
