@@ -6,11 +6,10 @@ stamping events) so that live batching and one-shot replay send the same rows.
 """
 from __future__ import annotations
 
-import itertools
 import json
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -23,6 +22,44 @@ POSE_NAMES = ["x (mm)", "y (mm)", "z (mm)", "α (rad)", "β (rad)", "γ (rad)"]
 CYCLE = "cycle"
 TIME = "time"
 CYCLE_MEMORY = 10_000     # cycles whose time is remembered for stamping events (100 s at 10 ms)
+
+
+class CycleTimes:
+    """cycle → time of the most recent `size` rows sent (for stamping events), in arrays allocated once,
+    so that a long run's memory does not grow with it."""
+
+    def __init__(self, size: int = 2 * CYCLE_MEMORY) -> None:
+        self.size = int(size)
+        self._cycle = np.zeros(self.size, dtype=np.int64)
+        self._time = np.zeros(self.size, dtype=np.float64)
+        self._seq = np.full(self.size, -1, dtype=np.int64)   # order written; -1 = empty slot
+        self._n = 0
+
+    def __len__(self) -> int:
+        return min(self._n, self.size)
+
+    def add(self, cycles: np.ndarray, times: np.ndarray) -> None:
+        """Remember these rows (the last `size` of them if there are more)."""
+        k = int(cycles.shape[0])
+        skip = max(0, k - self.size)
+        seq = self._n + np.arange(skip, k, dtype=np.int64)
+        pos = seq % self.size
+        self._cycle[pos] = cycles[skip:]
+        self._time[pos] = times[skip:]
+        self._seq[pos] = seq
+        self._n += k
+
+    def time_of(self, cycle: int) -> float | None:
+        """The time of `cycle` (its latest row), or None if it is not remembered."""
+        hit = np.flatnonzero((self._cycle == cycle) & (self._seq >= 0))
+        if hit.size == 0:
+            return None
+        return float(self._time[hit[np.argmax(self._seq[hit])]])
+
+    def last_at_or_before(self, time_s: float) -> int | None:
+        """The highest remembered cycle whose time is at or before `time_s`, or None."""
+        ok = (self._seq >= 0) & (self._time <= time_s)
+        return int(self._cycle[ok].max()) if ok.any() else None
 
 
 def _index(cycle: np.ndarray, time_s: np.ndarray) -> list[rr.TimeColumn]:
@@ -39,7 +76,8 @@ class ColumnSender:
         self.stream = stream
         # On the live telemetry thread, give the GIL back after every send so that the cycle
         # thread, waking for its deadline, waits ~0.1 ms instead of a full switch interval (5 ms).
-        self._pause = (lambda: time.sleep(0)) if yield_gil else (lambda: None)
+        self._yield = (lambda: time.sleep(0)) if yield_gil else (lambda: None)
+        self._settle: Callable[[], None] | None = None   # `send(settle=...)`, for the call's duration
         self.geometry = geometry
         self.node_ids = [int(n) for n in node_ids]
         self.scene_hz = float(scene_hz)
@@ -48,7 +86,7 @@ class ColumnSender:
         self._last_bucket: int | None = None
         self._last_states: list[str] = [""] * len(self.node_ids)
         self._last_tensions: np.ndarray | None = None   # last complete tension vector (colours)
-        self._cycle_time: dict[int, float] = {}          # cycle → time of recent rows (events)
+        self._cycle_time = CycleTimes()                  # cycle → time of recent rows (events)
         self.max_cycle = -(2 ** 62)                      # highest cycle sent so far
         self._lock = threading.Lock()
         self.rows_sent = 0
@@ -86,6 +124,13 @@ class ColumnSender:
                             static=True)
 
     # -- per-cycle columns ----------------------------------------------------------------------
+    def _pause(self) -> None:
+        """After each `send_columns`: wait until it is written if `send` was given `settle`, then give
+        the GIL back if `yield_gil`."""
+        if self._settle is not None:
+            self._settle()
+        self._yield()
+
     def _scalars(self, path: str, idx: list[rr.TimeColumn], values: np.ndarray) -> None:
         self.stream.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
         self._pause()
@@ -97,41 +142,51 @@ class ColumnSender:
         elif mask.any():
             self._scalars(path, _index(cols.cycle[mask], cols.time_s[mask]), values[mask])
 
-    def send(self, cols: CycleColumns) -> None:
-        """Send every entity for these rows; the 3D scene only on rows `decimate` keeps."""
+    def send(self, cols: CycleColumns, settle: Callable[[], None] | None = None) -> None:
+        """Send every entity for these rows; the 3D scene only on rows `decimate` keeps. `settle` is called
+        after each entity's columns (the writer waits there until they are written, so that a large
+        batch never has all its entities in Rerun's queues at once)."""
         n = len(cols)
         if n == 0:
             return
         cols.validate(self.geometry.n_ropes, len(self.node_ids))
         with self._lock:
-            idx = _index(cols.cycle, cols.time_s)
-            self._scalars("platform/pose", idx, cols.pose)
-            self._scalars("platform/pose_target", idx, cols.pose_target)
-            if cols.fk_residual_mm is not None:
-                self._masked("platform/fk_residual", cols, cols.fk_residual_mm, np.isfinite(cols.fk_residual_mm))
-            for i in range(cols.n_ropes):
-                base = f"cables/{i + 1}"
-                self._scalars(f"{base}/length", idx, cols.lengths[:, i])
-                self._scalars(f"{base}/target", idx, cols.lengths_target[:, i])
-                if cols.tensions is not None:
-                    t = cols.tensions[:, i]
-                    self._masked(f"{base}/tension", cols, t, np.isfinite(t))
-            for j, node in enumerate(self.node_ids):
-                base = f"drives/{node}"
-                self._scalars(f"{base}/position", idx, cols.positions_mm[:, j])
-                self._scalars(f"{base}/target", idx, cols.targets_mm[:, j])
-                if cols.following_error_mm is not None:
-                    fe = cols.following_error_mm[:, j]
-                    self._masked(f"{base}/following_error", cols, fe, np.isfinite(fe))
-            if cols.drive_states is not None:
-                self._send_states(cols)
-            if cols.bus_load is not None:
-                self._masked("bus/load", cols, cols.bus_load, np.isfinite(cols.bus_load))
-            if cols.cycle_time_s is not None:
-                self._masked("bus/cycle_time", cols, cols.cycle_time_s, np.isfinite(cols.cycle_time_s))
-            self._send_scene(cols)
-            self._remember_cycles(cols)
-            self.rows_sent += n
+            self._settle = settle
+            try:
+                self._send_locked(cols)
+            finally:
+                self._settle = None
+
+    def _send_locked(self, cols: CycleColumns) -> None:
+        """`send`'s work, under its lock."""
+        idx = _index(cols.cycle, cols.time_s)
+        self._scalars("platform/pose", idx, cols.pose)
+        self._scalars("platform/pose_target", idx, cols.pose_target)
+        if cols.fk_residual_mm is not None:
+            self._masked("platform/fk_residual", cols, cols.fk_residual_mm, np.isfinite(cols.fk_residual_mm))
+        for i in range(cols.n_ropes):
+            base = f"cables/{i + 1}"
+            self._scalars(f"{base}/length", idx, cols.lengths[:, i])
+            self._scalars(f"{base}/target", idx, cols.lengths_target[:, i])
+            if cols.tensions is not None:
+                t = cols.tensions[:, i]
+                self._masked(f"{base}/tension", cols, t, np.isfinite(t))
+        for j, node in enumerate(self.node_ids):
+            base = f"drives/{node}"
+            self._scalars(f"{base}/position", idx, cols.positions_mm[:, j])
+            self._scalars(f"{base}/target", idx, cols.targets_mm[:, j])
+            if cols.following_error_mm is not None:
+                fe = cols.following_error_mm[:, j]
+                self._masked(f"{base}/following_error", cols, fe, np.isfinite(fe))
+        if cols.drive_states is not None:
+            self._send_states(cols)
+        if cols.bus_load is not None:
+            self._masked("bus/load", cols, cols.bus_load, np.isfinite(cols.bus_load))
+        if cols.cycle_time_s is not None:
+            self._masked("bus/cycle_time", cols, cols.cycle_time_s, np.isfinite(cols.cycle_time_s))
+        self._send_scene(cols)
+        self._remember_cycles(cols)
+        self.rows_sent += len(cols)
 
     def _send_states(self, cols: CycleColumns) -> None:
         """`drives/{node}/state` as StateChange, only on rows where the state changed."""
@@ -211,13 +266,9 @@ class ColumnSender:
 
     # -- events on the run's own timeline ------------------------------------------------------
     def _remember_cycles(self, cols: CycleColumns) -> None:
-        """Keep cycle → time of the rows sent (the most recent `CYCLE_MEMORY` cycles)."""
-        ct = self._cycle_time
-        ct.update(zip(cols.cycle.tolist(), cols.time_s.tolist()))
+        """Keep cycle → time of the rows sent (at least the most recent `CYCLE_MEMORY` cycles)."""
+        self._cycle_time.add(cols.cycle, cols.time_s)
         self.max_cycle = max(self.max_cycle, int(cols.cycle.max()))
-        if len(ct) > 2 * CYCLE_MEMORY:
-            for c in list(itertools.islice(ct, len(ct) - CYCLE_MEMORY)):
-                del ct[c]
 
     def waits_for_its_cycle(self, ev: Event) -> bool:
         """True if `ev` names a cycle not sent yet (live: its sample is still queued)."""
@@ -227,10 +278,10 @@ class ColumnSender:
         """(cycle, time) an event is shown at: its cycle's own time when that cycle was sent, else its
         own time (and, for an event without a cycle, the last sent cycle at or before that time)."""
         if ev.cycle is not None:
-            t = self._cycle_time.get(ev.cycle)
+            t = self._cycle_time.time_of(ev.cycle)
             return ev.cycle, (float(ev.time_s) if t is None else t)
-        before = [c for c, t in self._cycle_time.items() if t <= ev.time_s]
-        return (max(before) if before else 0), float(ev.time_s)
+        before = self._cycle_time.last_at_or_before(float(ev.time_s))
+        return (0 if before is None else before), float(ev.time_s)
 
     def send_events(self, events: Sequence[Event]) -> None:
         """The `events` TextLog rows, one per event, on both timelines (see `stamp`)."""

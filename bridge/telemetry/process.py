@@ -7,7 +7,9 @@ stacks each flush period's cycles into `CycleColumns` and pickles them down a pi
 (spawned, normal priority, SIGINT/SIGTERM ignored: the parent decides when a run ends) sends them
 to Rerun with the same `TelemetryWriter` code, so the recording is identical. If the parent dies,
 the child sees the pipe close and leaves FILE.part (not a whole run); if the child dies, the
-parent counts what it could not send as dropped and says why in `first_error`.
+parent counts what it could not send as dropped and says why in `first_error`. The child's writer
+sends an .rrd-only recording `RRD_CHUNK_S` of cycles at a time (writer.py's note on memory: Rerun's
+file sink keeps metadata per chunk until close), so its memory stays flat over a long run.
 
 Nothing here waits without a bound: the cycle's side only appends to deques (`set_meta` too), all
 pipe writes are the feed thread's, and `close()` gives the child `CLOSE_TIMEOUT_S` to take the rest

@@ -215,6 +215,40 @@ class CycleColumns:
                    tensions=tensions, following_error_mm=ferr, drive_states=states,
                    **{k: (v if seen[k] else None) for k, v in scalars.items()})
 
+    @classmethod
+    def concat(cls, parts: Sequence[CycleColumns]) -> CycleColumns:
+        """The rows of `parts`, in order, as one set of columns (same shapes). An optional column that
+        only some parts carry is NaN ("" for states) on the other parts' rows, which the writer treats
+        exactly as absent: the columns send the same rows as the parts one by one."""
+        if not parts:
+            raise ValueError("CycleColumns.concat: expected at least one part")
+        if len(parts) == 1:
+            return parts[0]
+
+        def stack(name: str) -> np.ndarray:
+            return np.concatenate([getattr(p, name) for p in parts])
+
+        def optional(name: str, fill: Any, dtype: Any) -> np.ndarray | None:
+            arrs = [getattr(p, name) for p in parts]
+            like = next((a for a in arrs if a is not None), None)
+            if like is None:
+                return None
+            return np.concatenate([a if a is not None else np.full((len(p),) + like.shape[1:], fill, dtype=dtype)
+                                   for p, a in zip(parts, arrs)])
+
+        extra: dict[str, Any] = {}
+        for p in parts:
+            extra.update(p.extra)
+        return cls(cycle=stack("cycle"), time_s=stack("time_s"), pose=stack("pose"), pose_target=stack("pose_target"),
+                   lengths=stack("lengths"), lengths_target=stack("lengths_target"),
+                   positions_mm=stack("positions_mm"), targets_mm=stack("targets_mm"),
+                   tensions=optional("tensions", np.nan, np.float64),
+                   following_error_mm=optional("following_error_mm", np.nan, np.float64),
+                   drive_states=optional("drive_states", "", object),
+                   bus_load=optional("bus_load", np.nan, np.float64),
+                   cycle_time_s=optional("cycle_time_s", np.nan, np.float64),
+                   fk_residual_mm=optional("fk_residual_mm", np.nan, np.float64), extra=extra)
+
 
 @dataclass(frozen=True)
 class SceneGeometry:

@@ -25,6 +25,9 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: never returns once its file writer has failed (a full disk); with one it reports the failure
 FILE_FLUSH_TIMEOUT_S = 60.0
 NETWORK_FLUSH_TIMEOUT_S = 3.0   # a viewer that is gone must not hold up the end of a run
+#: bound on `OpenRecording.settle`'s wait after each batch the writer sends (the child has its parent's
+#: queue of cycles behind it: 100 s at a 10 ms cycle)
+SETTLE_TIMEOUT_S = 5.0
 _URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
@@ -91,6 +94,7 @@ class OpenRecording:
         self.flush_timeout_s = NETWORK_FLUSH_TIMEOUT_S if network else FILE_FLUSH_TIMEOUT_S
         self.flush_error: str | None = None    # the flush did not finish (a viewer gone, a failed file write)
         self.error: str | None = None          # why FILE was not written (FILE.part kept)
+        self._settle_failed = False            # a `settle` did not finish: it is not tried again
         if not spec.enabled:
             return
         sinks: list[rr.FileSink | rr.GrpcSink] = []
@@ -105,6 +109,18 @@ class OpenRecording:
             self.stream.set_sinks(*sinks, default_blueprint=blueprint)
         except RuntimeError as exc:   # Rerun opens the file here: e.g. a read-only disk
             raise UserError(f"--rrd {spec.rrd}: cannot write the recording: {exc}") from None
+
+    def settle(self, timeout_s: float = SETTLE_TIMEOUT_S) -> None:
+        """Wait, bounded, until what was sent so far is written, so that a large batch is encoded and
+        freed before the next one piles up behind it in Rerun's queues (a peak of memory that stays
+        resident). Once a wait fails (a failed or stalled writer) it is not tried again: `close()` finds
+        out and reports it, as it always did."""
+        if self._settle_failed or self._closed or not self.spec.enabled:
+            return
+        try:
+            self.stream.flush(timeout_sec=timeout_s)
+        except Exception:  # noqa: BLE001 - rerun raises on a timeout or a failed writer; close() reports
+            self._settle_failed = True
 
     def _file_sink(self) -> rr.FileSink:
         """The sink writing FILE.part (a stale FILE.part from an earlier run is removed first)."""

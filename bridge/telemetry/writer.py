@@ -3,6 +3,17 @@
 Live: `log_cycle` only appends to a bounded deque (never blocks, counts drops when full); a
 background thread drains it every `flush_period_s` and sends columns of many cycles at once.
 Replay: `write_batch` / `write_columns` send synchronously, columnar, on the caller's thread.
+
+Memory: every `send_columns` call is one Rerun chunk of one entity, and Rerun 0.41's file sink keeps
+a row of metadata per chunk (~1.3 KB, plus its vectors' spare capacity: the RRD footer's manifest,
+written at close) for the whole run; see `rerun.FileSink(write_footer=...)`. Sending the ~80 entities
+of a 10 ms run every 0.1 s grew the writer by ~120 MB per 10,000 cycles (and wrote 11.6 KB a cycle,
+mostly per-chunk overhead). So a recording that goes only to an .rrd holds drained cycles back
+(`HeldColumns`, bounded) and sends them `RRD_CHUNK_S` at a time, waiting (bounded) until each chunk is
+written: the same rows, in 1/600 of the chunks (~1.2 KB a cycle on disk, ~0.35 MB of footer metadata
+per 10,000 cycles). The cost: up to `RRD_CHUNK_S` of cycles are only in the writer's memory, so a
+writer killed outright loses them from FILE.part (not a whole run anyway; the CAN log has them). A
+viewer attached (--spawn/--connect) gets every drain at once, as before.
 """
 from __future__ import annotations
 
@@ -25,6 +36,20 @@ APPLICATION_ID = "cdpr-bridge"
 #: full scale of the length-error colours when no config is given: skatebot's normal lag bound,
 #: rope speed limit × (drive lag + SYNC period) = 1000 mm/s × (0.02 + 0.01) s
 DEFAULT_LENGTH_ERROR_SCALE_MM = 30.0
+#: cycle time sent to an .rrd-only recording as one set of columns (one chunk per entity, each ~1.3 KB
+#: of footer metadata, ~2 KB with its vectors' spare room, that Rerun's file sink keeps until close):
+#: ~80 entities every 60 s, measured in the telemetry child over an hour of 10 ms cycles: +0.34 MB per
+#: 10k cycles, ~2 MB per 10 min (30 s: +0.97 MB per 10k cycles; tools/bench/bench_telemetry_memory.py)
+RRD_CHUNK_S = 60.0
+#: ... and at most this many rows at once (a faster cycle), which bounds the columns held back
+#: (~1 KB a row: ~6 MB at 10 ms)
+RRD_CHUNK_MAX_ROWS = 8192
+
+
+def default_chunk_s(sinks: SinkSpec) -> float:
+    """`RRD_CHUNK_S` for a recording that goes only to an .rrd file; 0 (send every drain at once) when a
+    viewer shows it live (--spawn/--connect) or nothing is written."""
+    return RRD_CHUNK_S if sinks.rrd is not None and not sinks.spawn and sinks.connect is None else 0.0
 
 
 def stack_samples(batch: Sequence[CycleSample], n_ropes: int, n_drives: int,
@@ -120,10 +145,46 @@ class LiveQueue:
             self._first_error = text
 
 
+class HeldColumns:
+    """Drained cycles held back until they span `span_s` of cycle time or `max_rows` rows, then taken as
+    one set of columns (`CycleColumns.concat`: the same rows as the parts one by one). Holds at most
+    `max_rows` plus one drain's rows; `span_s` 0 makes every drain due at once."""
+
+    def __init__(self, span_s: float, max_rows: int = RRD_CHUNK_MAX_ROWS) -> None:
+        if span_s < 0 or max_rows < 1:
+            raise ValueError(f"HeldColumns: expected span_s >= 0 and max_rows >= 1, got {span_s}, {max_rows}")
+        self.span_s = float(span_s)
+        self.max_rows = int(max_rows)
+        self._parts: list[CycleColumns] = []
+        self._t0 = 0.0
+        self.rows = 0
+
+    def add(self, cols: CycleColumns) -> None:
+        """Hold these rows (after those held already)."""
+        if len(cols) == 0:
+            return
+        if not self._parts:
+            self._t0 = float(cols.time_s[0])
+        self._parts.append(cols)
+        self.rows += len(cols)
+
+    def due(self) -> bool:
+        """True when the rows held span `span_s` or number `max_rows`."""
+        if not self._parts:
+            return False
+        return self.rows >= self.max_rows or float(self._parts[-1].time_s[-1]) - self._t0 >= self.span_s
+
+    def take(self) -> CycleColumns | None:
+        """All rows held, as one set of columns (None if none); holds nothing afterwards."""
+        parts, self._parts, self.rows = self._parts, [], 0
+        return CycleColumns.concat(parts) if parts else None
+
+
 class TelemetryWriter(LiveQueue):
     """Writes CycleSamples and Events as Rerun entities (DESIGN §9) to the sinks of a SinkSpec.
 
-    Use as a context manager or call `close()`; geometry is given once (plain arrays).
+    Use as a context manager or call `close()`; geometry is given once (plain arrays). Live cycles are
+    sent `chunk_s` of cycle time at a time (None: `default_chunk_s`, see the module's note on memory).
     """
 
     def __init__(self, geometry: SceneGeometry, sinks: SinkSpec | None = None, *,
@@ -132,7 +193,7 @@ class TelemetryWriter(LiveQueue):
                  tension_range_n: tuple[float, float] = (20.0, 2000.0),
                  length_error_full_scale_mm: float = DEFAULT_LENGTH_ERROR_SCALE_MM,
                  application_id: str = APPLICATION_ID,
-                 recording_id: str | None = None, threaded: bool = True) -> None:
+                 recording_id: str | None = None, threaded: bool = True, chunk_s: float | None = None) -> None:
         super().__init__(queue_size, geometry.n_ropes, len(node_ids))
         if flush_period_s <= 0:
             raise ValueError(f"TelemetryWriter: flush_period_s: expected > 0, got {flush_period_s}")
@@ -148,6 +209,8 @@ class TelemetryWriter(LiveQueue):
         if meta:
             self.sender.send_meta(meta)
         self.flush_period_s = float(flush_period_s)
+        self.chunk_s = default_chunk_s(self.sinks) if chunk_s is None else float(chunk_s)
+        self._held = HeldColumns(self.chunk_s)   # drained cycles not sent yet (bounded)
         self._pending: list[Event] = []      # events whose cycle has not been sent yet
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -198,37 +261,60 @@ class TelemetryWriter(LiveQueue):
         self.write_drained(cols, events, final)
 
     def write_drained(self, cols: CycleColumns | None, events: list[Event], final: bool = False) -> None:
-        """Cycles first (so their times are known), then the events; an event naming a cycle not
-        sent yet waits for the next drain (its sample may still be on its way), except at the end."""
+        """Cycles first (so their times are known), then the events. Cycles are held back until they
+        span `chunk_s` (`HeldColumns`), and events with them (their stamps may need the held cycles);
+        with none held, an event naming a cycle not sent yet waits for the next drain (its sample may
+        still be on its way). At the end (`final`) everything goes."""
         if cols is not None and len(cols):
-            self.sender.send(cols)
+            cols.validate(self.geometry.n_ropes, len(self.node_ids))   # a bad batch fails alone, not held
+            self._held.add(cols)
+        if final or self._held.due():
+            self._send_held()
         events = self._pending + list(events)
-        self._pending = [] if final else [e for e in events if self.sender.waits_for_its_cycle(e)]
-        ready = events if final else [e for e in events if not self.sender.waits_for_its_cycle(e)]
+        if final:
+            ready, self._pending = events, []
+        elif self._held.rows:
+            ready, self._pending = [], events
+        else:
+            ready = [e for e in events if not self.sender.waits_for_its_cycle(e)]
+            self._pending = [e for e in events if self.sender.waits_for_its_cycle(e)]
         if ready:
             self.sender.send_events(ready)
+
+    def _send_held(self) -> None:
+        """Send the cycles held back, as one set of columns; with `chunk_s` > 0, waiting (bounded) after
+        each entity until it is written (`OpenRecording.settle`), so that a batch of a minute of cycles
+        never has all its ~80 chunks in Rerun's queues at once: that peak would stay resident."""
+        cols = self._held.take()
+        if cols is not None:
+            self.sender.send(cols, settle=self._rec.settle if self.chunk_s > 0 else None)
 
     # -- replay path ----------------------------------------------------------------------------
     def write_batch(self, samples: Sequence[CycleSample], events: Iterable[Event] = ()) -> None:
         """Send many samples now, on this thread (replay); a malformed sample raises ValueError.
         Events are stamped on their cycle's time (`ColumnSender.stamp`)."""
+        with self._drain_lock:   # live cycles held back go first
+            self._send_held()
         self.sender.send(CycleColumns.from_samples(samples, self.geometry.n_ropes, len(self.node_ids)))
         self.sender.send_events(list(events))
 
     def write_columns(self, cols: CycleColumns, events: Iterable[Event] = ()) -> None:
         """Send already-stacked columns now (the fastest path, used by replay), then the events."""
+        with self._drain_lock:   # live cycles held back go first
+            self._send_held()
         self.sender.send(cols)
         self.sender.send_events(list(events))
 
     # -- end ------------------------------------------------------------------------------------
     def flush(self, timeout_s: float = 5.0) -> None:
-        """Wait until everything queued so far has been sent (tests, before reading back)."""
+        """Wait until everything queued so far has been sent, the cycles held back too (tests)."""
         deadline = time.monotonic() + timeout_s
         while (self._cycles or self._events) and time.monotonic() < deadline:
             self._wake.set()
             time.sleep(0.005)
         with self._drain_lock:  # a drain that already popped its batch finishes sending it
-            pass
+            self._send_held()
+            self.write_drained(None, [])   # the events that waited for those cycles
 
     def stats(self) -> TelemetryStats:
         """Counters so far (the supervisor reports drops; replay reports rejects)."""
@@ -246,7 +332,13 @@ class TelemetryWriter(LiveQueue):
             self._stop.set()
             self._wake.set()
             if self._thread is not None:
-                self._thread.join()
+                self._thread.join()   # its last drain sent everything
+            else:
+                try:
+                    self._drain(final=True)   # threaded=False: the cycles held back, the events waiting
+                except Exception as exc:  # noqa: BLE001 - the sinks are still closed below
+                    if self._first_error is None:
+                        self._first_error = f"telemetry: closing: {type(exc).__name__}: {exc}"
             self._rrd = self._rec.close(finalise)
         return self.stats()
 
