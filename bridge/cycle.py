@@ -63,6 +63,7 @@ TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telem
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
+FREE_RUN_MAX_RUN = 3              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
 TABLE_BLOCK = 128                 # nominal targets computed per block
 SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
 _NAN2 = np.array([math.nan, math.nan])
@@ -361,6 +362,10 @@ class CycleRunner:
         self._prepared: tuple[Any, TargetTable] | None = None   # prepare()'s result for run()
         self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
         self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
+        self._free_run = 0                # on-time SYNCs in a row before which the drives seemed to run alone
+        self._free_run_at = -10           # ... the last of them (a count of `_predictions`)
+        self._predictions = 0
+        self._ahead_of_model: tuple[int, float] | None = None   # (column, s) once that is a model mismatch
 
     # -- helpers ------------------------------------------------------------------------------
     def set_split_blend(self, offset_mm: np.ndarray, until_s: float) -> None:
@@ -513,7 +518,10 @@ class CycleRunner:
         A late SYNC (gap > 1.5 T): each carriage keeps the number of free periods its measurement
         fits. Otherwise a deviation above FREE_RUN_TRIGGER_MM on most moving carriages at once, that
         one common number of free periods explains, is the simulator's thread stalled between SYNCs;
-        a deviation on a single carriage is left alone (a slip stays visible)."""
+        a deviation on a single carriage is left alone (a slip stays visible). A stall is one event:
+        drives that seem to run ahead of their model on FREE_RUN_MAX_RUN SYNCs in a row (at most one
+        between) that came on time follow earlier than their model: that is a `model_mismatch` (`_check_model`; in the ramp-in the
+        line `node N follows … ms earlier than its model`), and the search stays off for the run."""
         lag, T = self.lag, self.T
         m = fresh if following is None else fresh & following
         amb = res.ambiguous_mask
@@ -524,16 +532,24 @@ class CycleRunner:
             s_pred = lag.step_after_gap(s_sent, min(int(gap / T) + 1, 50), s_meas, m)
             self._gap_dev = float(np.max(np.abs(s_meas - s_pred)[m])) if m.any() else 0.0
             return s_pred, bool(lag.extra_periods.any())
+        self._predictions += 1
         saved = lag.snapshot()
         s_pred = lag.step(s_sent)
         if not m.any():
             return s_pred, False
         dev = np.abs(s_meas - s_pred)
-        if float(dev[m].max()) <= FREE_RUN_TRIGGER_MM:
-            return s_pred, False
+        if float(dev[m].max()) <= FREE_RUN_TRIGGER_MM or self._free_run >= FREE_RUN_MAX_RUN:
+            return s_pred, False     # once the drives ran ahead that often, the search is off for the run
         lag.restore(saved)
         s_alt = lag.step_after_gap(s_sent, 4, s_meas, m, common=True, within_mm=FREE_RUN_TRIGGER_MM)
-        return s_alt, bool(lag.extra_periods.any())
+        ahead = bool(lag.extra_periods.any())
+        if ahead:       # a stall is one event: runs of them (at most a SYNC apart) count
+            self._free_run = self._free_run + 1 if self._predictions - self._free_run_at <= 2 else 1
+            self._free_run_at = self._predictions
+            if self._free_run >= FREE_RUN_MAX_RUN:   # not a stall: the drives follow earlier than modelled
+                j = int(np.argmax(np.where(m, dev, -1.0)))
+                self._ahead_of_model = (j, float(lag.extra_periods[j]) * T)
+        return s_alt, ahead
 
     def _new_state(self, trajectory: Trajectory, rec: CycleRecord, pc: PathClock, s_meas: np.ndarray,
                    q_prev: np.ndarray, stop_at_s: float | None, table: TargetTable) -> CycleState:
@@ -837,6 +853,15 @@ class CycleRunner:
         if self._timing is not None:
             mask = fresh & expect if st.following is None else fresh & expect & st.following
             mf = self._ramp_in(mf, s_meas - s_pred, mask, st.tau, k, st.t_rel)
+        if self._ahead_of_model is not None:
+            j, early_s = self._ahead_of_model
+            self._ahead_of_model = None
+            node = self.alloc.nodes[j]
+            off = -early_s
+            if self._timing is not None:   # the ramp-in's timing fit, where it has one, says how far and which way
+                fit = float(self._timing.offsets_s()[j])
+                off = fit if math.isfinite(fit) and abs(fit) > 0.3 * T else off
+            mf = [Fault("model_mismatch", mismatch_line(node, off), node=node, cycle=k, time_s=st.t_rel)] + mf
         return mf
 
     def _react(self, st: CycleState) -> None:

@@ -14,7 +14,10 @@ whose model is wrong:
    never shows at a SYNC: the run goes on, as the encoders cannot tell (tension sensing can);
 4. the identified config with a faster model than the drives' (a period less delay, or τ 5 ms shorter)
    is refused in the ramp-in, before any trajectory cycle, with `node N follows … ms later than its
-   model: run cdpr commission identify` (drives of τ < 6 ms without delay have no faster model);
+   model: run cdpr commission identify` (drives of τ < 6 ms without delay have no faster model), and
+   one with a slower model (a period more delay, or τ 5 ms longer) in the ramp-in too: with `… ms
+   earlier …` where the drives are seen running a period ahead of it, else by the model checks
+   themselves (`following_error`, `fk_residual`) before the timing fit has its verdict;
 5. the identified config run at the other period is refused before motion.
 """
 from __future__ import annotations
@@ -123,31 +126,42 @@ def _jump(cfg: Config, spec: str, T: float, fraction: float) -> bool:
     return True
 
 
-def _faster_model(path: Path, tmp_path: Path) -> Config | None:
-    """The identified config with every drive's model faster than the drive: one period less delay, or
-    (without delay) τ 5 ms shorter; None where no faster model exists (τ < 6 ms without delay)."""
+def _off_model(path: Path, tmp_path: Path, faster: bool) -> Config | None:
+    """The identified config with every drive's model off by one period of delay (faster: one less;
+    slower: one more), or without that room by τ 5 ms; None where no such model exists."""
     doc = yaml.safe_load(path.read_text())
     car = doc["carriages"]
     sections = [s for s in [car.get("defaults", {})] + list((car.get("overrides") or {}).values()) if "lag_s" in s]
     for sec in sections:
-        if int(sec["delay_periods"]) >= 1:
-            sec["delay_periods"] = int(sec["delay_periods"]) - 1
-        elif float(sec["lag_s"]) >= 0.006:
-            sec["lag_s"] = float(sec["lag_s"]) - 0.005
+        d, tau = int(sec["delay_periods"]), float(sec["lag_s"])
+        if faster and d >= 1 or not faster and d <= 1:
+            sec["delay_periods"] = d - 1 if faster else d + 1
+        elif faster and tau >= 0.006 or not faster and tau <= 0.09:
+            sec["lag_s"] = tau - 0.005 if faster else tau + 0.005
         else:
             return None
-    out = tmp_path / "faster.yaml"
+    out = tmp_path / ("faster.yaml" if faster else "slower.yaml")
     out.write_text(yaml.safe_dump(doc, sort_keys=False))
     return load_config(out)
 
 
-def _ramp_in_refusal(cfg: Config, spec: str, T: float, fraction: float) -> None:
-    res, lines = _run(cfg, spec, T, fraction)
+def _ramp_in_refusal(cfg: Config, spec: str, T: float, fraction: float, when: str) -> str:
+    """Refused in the ramp-in, before any trajectory cycle: with the model-mismatch line (always for a
+    faster model; for a slower one the model checks may trip first, as `following_error` or
+    `fk_residual`, still in the ramp-in). Returns the cause."""
+    try:
+        res, lines = _run(cfg, spec, T, fraction)
+    except WindowError as exc:      # a slower model's longer lead: its held targets refused before motion
+        assert when == "earlier" and "on a master loss the drives' last targets" in str(exc), str(exc)
+        return "held targets, before motion"
     assert res.exit_code == EXIT_FAULT and res.reason is not None, lines[-3:]
-    assert res.reason.cause == "model_mismatch", str(res.reason)
-    assert re.fullmatch(rf"node {res.reason.node} follows [0-9.]+ ms later than its model: {FIX}",
-                        res.reason.detail), res.reason.detail
     assert max(res.stats.record.tau_s) < res.ramp_s
+    if when == "earlier" and res.reason.cause in ("following_error", "fk_residual"):
+        return res.reason.cause
+    assert res.reason.cause == "model_mismatch", str(res.reason)
+    assert re.fullmatch(rf"node {res.reason.node} follows [0-9.]+ ms {when} than its model: {FIX}",
+                        res.reason.detail), res.reason.detail
+    return res.reason.cause
 
 
 def _other_period(cfg: Config, spec: str, T: float) -> None:
@@ -164,11 +178,14 @@ def test_foreign_drives_end_to_end(spec: str, T: float, tmp_path: Path) -> None:
     if fraction < FRACTION:
         _clean(cfg, spec, T, fraction)
     caught = _jump(cfg, spec, T, fraction)
-    faster = _faster_model(path, tmp_path)
+    faster = _off_model(path, tmp_path, True)
     if faster is not None:
-        _ramp_in_refusal(faster, spec, T, fraction)
+        _ramp_in_refusal(faster, spec, T, fraction, "later")
+    slower = _off_model(path, tmp_path, False)
+    slow_cause = _ramp_in_refusal(slower, spec, T, fraction, "earlier") if slower is not None else "not run"
     _other_period(cfg, spec, T)
     print(f"{spec} at {T * 1e3:g} ms: identified, stride clean at {100 * fraction:.0f} % of the speed limit, "
           f"jump {'caught' if caught else 'not seen (less than 0.1 mm of it left at the next SYNC)'}, "
           f"{'a faster model refused in the ramp-in' if faster is not None else 'no faster model exists (not run)'}, "
+          f"a slower one refused in the ramp-in ({slow_cause}), "
           f"other period refused")
