@@ -91,6 +91,7 @@ class LagModel:
         self.linear = interp == "linear"
         self.vff = _per_carriage(velocity_feed_forward, n, bool)
         self._cols = np.arange(n)
+        self._one_delay = int(self.delay[0]) if n and (self.delay == self.delay[0]).all() else None
         self.demand: np.ndarray | None = None
         self.velocity = np.zeros_like(self.tau)
         self.actual: np.ndarray | None = None
@@ -151,9 +152,16 @@ class LagModel:
         return tgt
 
     def _latch(self, latched: np.ndarray, tgt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(the target of the period that ends at this SYNC, the pending targets after latching `tgt`)."""
-        seg = latched[self.delay, self._cols]
-        return seg, np.concatenate((tgt[None, :], latched[:-1]))
+        """(the target of the period that ends at this SYNC, the pending targets after latching `tgt`).
+        One delay for every carriage (the common case) takes a row, not a gather."""
+        d = self._one_delay
+        seg = latched[d] if d is not None else latched[self.delay, self._cols]
+        if len(latched) == 1:
+            return seg, tgt[None, :].copy()   # never the caller's buffer
+        out = np.empty_like(latched)
+        out[0] = tgt
+        out[1:] = latched[:-1]
+        return seg, out
 
     def _csp(self, d0: np.ndarray, v0: np.ndarray, a0: np.ndarray,
              tgt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
