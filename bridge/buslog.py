@@ -63,7 +63,8 @@ class LoggedBus:
         log: Any = self.log
         try:
             log.log(timestamp, msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id,
-                    is_rtr=msg.is_remote_frame, is_error=msg.is_error_frame, dlc=msg.dlc if msg.is_remote_frame else None)
+                    is_rtr=msg.is_remote_frame, is_error=msg.is_error_frame,
+                    dlc=msg.dlc if msg.is_remote_frame else None)
         except RuntimeError:
             self.unlogged += 1
 

@@ -21,8 +21,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
-from bridge.errors import UserError, num
-from bridge.errors import text as echo
+from bridge.errors import UserError, num, text as echo
 
 ENV_VARS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
 FLAGS = {"interface": "--interface", "channel": "--channel", "bitrate": "--bitrate"}
@@ -119,7 +118,8 @@ def ip_link_details(channel: str) -> dict[str, Any]:
         proc = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
                               capture_output=True, text=True, timeout=5.0)
     except FileNotFoundError:
-        raise UserError(f"socketcan:{channel}: cannot read the link's bitrate: `ip` (iproute2) is not installed", 2) from None
+        raise UserError(f"socketcan:{channel}: cannot read the link's bitrate: `ip` (iproute2) is not installed",
+                        2) from None
     except subprocess.TimeoutExpired:
         raise UserError(f"socketcan:{channel}: cannot read the link's bitrate: `ip link show` timed out", 2) from None
     if proc.returncode != 0:
@@ -192,7 +192,8 @@ def config_for_bus(cfg: Any, choice: BusChoice) -> Any:
 def add_bus_arguments(parser: Any) -> None:
     """--interface/--channel/--bitrate, with the precedence in their help."""
     parser.add_argument("--interface", default=None,
-                        help="python-can interface, e.g. socketcan (else bus.interface in the YAML, else CAN_INTERFACE)")
+                        help="python-can interface, e.g. socketcan (else bus.interface in the YAML, "
+                             "else CAN_INTERFACE)")
     parser.add_argument("--channel", default=None,
                         help="CAN channel, e.g. can0 (else bus.channel in the YAML, else CAN_CHANNEL)")
     parser.add_argument("--bitrate", default=None, type=int, metavar="BIT_S",

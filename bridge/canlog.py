@@ -189,7 +189,7 @@ class CanLogWriter(can.Listener):
         self._close_lock = threading.Lock()
         try:
             remove_stale(self.part_path)
-            self._file: IO[str] = open(self.part_path, "w", encoding="ascii", newline="\n")  # noqa: SIM115
+            self._file: IO[str] = open(self.part_path, "w", encoding="ascii", newline="\n")
         except OSError as exc:
             raise UserError(f"{self.part_path}: cannot write CAN log: {exc.strerror or exc}") from None
         self._thread = threading.Thread(target=self._run, name=f"canlog:{self.path.name}", daemon=True)
@@ -281,8 +281,9 @@ class CanLogWriter(can.Listener):
                 return f"({us // 1_000_000:010d}.{us % 1_000_000:06d}) {ch} {aid:08X}#{data.hex().upper()}\n"
             return f"({us // 1_000_000:010d}.{us % 1_000_000:06d}) {ch} {aid:03X}#{data.hex().upper()}\n"
         try:
-            return (f"{format_timestamp(ts)} {ch} "
-                    f"{format_frame(aid, data, is_extended=ext, is_rtr=rtr, is_fd=fd, fd_flags=fdf, is_error=err, dlc=dlc)}\n")
+            stamp = format_timestamp(ts)
+            frame = format_frame(aid, data, is_extended=ext, is_rtr=rtr, is_fd=fd, fd_flags=fdf, is_error=err, dlc=dlc)
+            return f"{stamp} {ch} {frame}\n"
         except (ValueError, TypeError) as exc:
             self.frames_rejected += 1
             if self.first_reject is None:
@@ -525,7 +526,7 @@ def _looks_like_id(tok: str) -> bool:
     return bool(s) and not s.strip(_HEX)
 
 
-def _parse_asc_frame(ts: float, parts: list[str], hexbase: bool) -> CanRecord | None:
+def _parse_asc_frame(ts: float, parts: list[str], hexbase: bool) -> CanRecord:
     """A classic `ts ch id dir d dlc data…` / `ts ch id dir r [dlc]` or a `ts CANFD ch dir id …` line."""
     if parts[1] == "CANFD":
         # ts CANFD ch dir id [name] brs esi dlc data_length data… [trailing fields]

@@ -113,7 +113,7 @@ class Config:
         pair = tuple(c.node for c in self.carriage_list if c.rope == rope)
         if len(pair) != 2:
             raise KeyError(f"{self.path}: rope {rope} is not a rope (ropes 1..{N_ROPES})")
-        return pair  # type: ignore[return-value]
+        return pair
 
     def as_dict(self) -> dict[str, Any]:
         """The validated YAML sections as one plain dict (defaults filled in)."""
@@ -622,7 +622,8 @@ def _drive_files(v: _V, d: dict, base: Path, nodes: Iterable[int]) -> dict:
         for n, entry in d["nodes"].items():
             key = _join("drives.nodes", n)
             if isinstance(n, bool) or not isinstance(n, int) or n not in known:
-                raise v.fail(key, f"not a drive node of carriages.rope_of_node ({sorted(known)[0]}-{sorted(known)[-1]})")
+                raise v.fail(key, f"not a drive node of carriages.rope_of_node "
+                                  f"({sorted(known)[0]}-{sorted(known)[-1]})")
             e = v.mapping(entry, key, _DRIVE_NODE_KEYS)
             per[n] = {"eds": _eds_path(v, e["eds"], f"{key}.eds", base)} if "eds" in e else {}
             for k in ("serial_number", "revision_number"):
@@ -647,8 +648,8 @@ def _drives(v: _V, d: Any, base: Path = Path("."), nodes: Iterable[int] = ()) ->
     to = v.mapping(d["timeouts_ms"], f"{p}.timeouts_ms", {k: True for k in tk})
     timeouts = {k: v.number(to[k], f"{p}.timeouts_ms.{k}", lo=0.0, lo_open=True) for k in tk}
     h = v.mapping(d["homing"], f"{p}.homing", {"method": True, "offset_mm": False, "speeds_counts_s": False})
-    homing = {"method": v.integer(h["method"], f"{p}.homing.method", lo=-128, hi=127),
-              "offset_mm": v.number(h.get("offset_mm", 0.0), f"{p}.homing.offset_mm")}
+    homing: dict[str, Any] = {"method": v.integer(h["method"], f"{p}.homing.method", lo=-128, hi=127),
+                              "offset_mm": v.number(h.get("offset_mm", 0.0), f"{p}.homing.offset_mm")}
     if "speeds_counts_s" in h:
         sp = v.seq(h["speeds_counts_s"], f"{p}.homing.speeds_counts_s", 2, "numbers")
         homing["speeds_counts_s"] = [v.integer(x, f"{p}.homing.speeds_counts_s[{i}]", lo=1, **{"hi": u32["hi"]})
@@ -742,8 +743,9 @@ def _check_counts(v: _V, c: dict, cl: tuple[Carriage, ...]) -> None:
         if key.endswith("lead_mm"):
             raise v.fail(key, f"must be >= {_fmt(car.counts_per_rev / cpm_max)} so that {travel} at counts_per_rev "
                               f"{car.counts_per_rev} fits int32 counts, got {_fmt(car.lead_mm)}")
-        raise v.fail(key, f"must lie within [{_fmt(INT32[0] / car.counts_per_mm)}, {_fmt(INT32[1] / car.counts_per_mm)}] "
-                          f"mm so that it fits int32 counts at {_fmt(car.counts_per_mm)} counts/mm, got "
+        raise v.fail(key, f"must lie within [{_fmt(INT32[0] / car.counts_per_mm)}, "
+                          f"{_fmt(INT32[1] / car.counts_per_mm)}] mm so that it fits int32 counts at "
+                          f"{_fmt(car.counts_per_mm)} counts/mm, got "
                           f"[{_fmt(lo)}, {_fmt(hi)}]")
 
 
@@ -801,8 +803,9 @@ def _check_home(v: _V, cfg: Config) -> None:
     off = float(cfg.drives["homing"]["offset_mm"])
     lo, hi = float(np.max(alloc.lo - s)), float(np.min(alloc.hi - s))
     if not lo - 1e-9 <= off <= hi + 1e-9:
-        raise v.fail("drives.homing.offset_mm", f"must lie in [{num(lo, 3)}, {num(hi, 3)}] mm so that every carriage's "
-                                                f"home position (at carriages.home_pose) stays in its travel, got {_fmt(off)}")
+        raise v.fail("drives.homing.offset_mm", f"must lie in [{num(lo, 3)}, {num(hi, 3)}] mm so that every "
+                                                f"carriage's home position (at carriages.home_pose) stays in its "
+                                                f"travel, got {_fmt(off)}")
 
 
 def _carriage_views(c: dict) -> tuple[Carriage, ...]:

@@ -155,7 +155,7 @@ class SimRig:
             self.clock = MonotonicClock()
             self.net = SimNetwork(self.sim_bus, params, boot=False)
             base = self.master_bus
-        self.bus = LoggedBus(base, can_log)  # type: ignore[arg-type]
+        self.bus = LoggedBus(base, can_log)
         self.flaky = FlakyBus(base, owner=self.bus)
         self._started = False
 

@@ -15,6 +15,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -27,9 +28,18 @@ from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, sta
 from drivers.errors import EdsError
 from drivers.od import DriveOd, load_od
 from drivers.pdo import CIA_SIGNED, default_maps, frame_bits
+from drivers.protocol import (
+    EMCY_BASE,
+    HEARTBEAT_BASE,
+    RPDO_BASES,
+    SDO_RX_BASE,
+    SDO_TX_BASE,
+    SYNC_COB_ID,
+    TPDO_BASES,
+    abort_text,
+    emcy_text,
+)
 from drivers.settings import eds_files
-from drivers.protocol import (EMCY_BASE, HEARTBEAT_BASE, RPDO_BASES, SDO_RX_BASE, SDO_TX_BASE, SYNC_COB_ID,
-                              TPDO_BASES, abort_text, emcy_text)
 from kinematics.forward import forward_kinematics_batch, forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
@@ -106,7 +116,8 @@ class ReplayResult:
         parts = [f"replayed {self.frames} frames ({self.decoded} decoded), {self.cycles} SYNC cycles, "
                  f"{self.cycles_written} written, {self.events} events"]
         if self.undecodable:
-            parts.append("undecodable frames skipped: " + ", ".join(f"{r} {n}" for r, n in sorted(self.undecodable.items())))
+            parts.append("undecodable frames skipped: "
+                         + ", ".join(f"{r} {n}" for r, n in sorted(self.undecodable.items())))
         parts.append(self.log.summary())
         if self.cycles_before_positions:
             parts.append(f"{self.cycles_before_positions} SYNC cycles before every drive had reported a "
@@ -240,7 +251,7 @@ class LogReplayer:
 
     def _build_table(self) -> None:
         """cob_id → (kind, node, decoder): every id this bus uses, by the current PDO layout."""
-        table: dict[int, tuple[int, int, object]] = {SYNC_COB_ID: (_K_SYNC, 0, None), 0: (_K_NMT, 0, None)}
+        table: dict[int, tuple[int, int, Any]] = {SYNC_COB_ID: (_K_SYNC, 0, None), 0: (_K_NMT, 0, None)}
         for node in range(1, 128):
             table[EMCY_BASE + node] = (_K_EMCY, node, None)
             table[HEARTBEAT_BASE + node] = (_K_HB, node, None)
@@ -267,7 +278,8 @@ class LogReplayer:
         self.table = table
 
     def run(self, records: Iterable[CanRecord], *, t_from: float | None = None, t_to: float | None = None,
-            progress: Callable[[int, int, float], None] | None = None) -> tuple[CycleColumns, list[Event], ReplayResult]:
+            progress: Callable[[int, int, float], None] | None = None
+            ) -> tuple[CycleColumns, list[Event], ReplayResult]:
         """Decode every record; return the columns of cycles inside [t_from, t_to] (s from the first frame)."""
         n = len(self.nodes)
         sw = [0] * n
@@ -328,7 +340,7 @@ class LogReplayer:
             kind, node, dec = entry
             data = rec.data
             if kind == _K_PDO:
-                codec, fields, j, label = dec  # type: ignore[misc]
+                codec, fields, j, label = dec
                 if len(data) != codec.size:
                     undecodable["PDO with wrong length"] += 1
                     continue
@@ -628,10 +640,10 @@ class LogReplayer:
     fk_max_residual = float("nan")
 
 
-def _progress_printer(stream: object) -> Callable[[int, int, float], None]:
+def _progress_printer(stream: TextIO) -> Callable[[int, int, float], None]:
     """A one-line progress display on a terminal (\\r-updated)."""
     def show(frames: int, cycles: int, t: float) -> None:
-        print(f"\rreplay: {frames:,} frames, {cycles:,} cycles, {t:8.2f} s of log", end="", file=stream, flush=True)  # type: ignore[arg-type]
+        print(f"\rreplay: {frames:,} frames, {cycles:,} cycles, {t:8.2f} s of log", end="", file=stream, flush=True)
     return show
 
 
@@ -670,10 +682,11 @@ def replay_log(path: str | Path, cfg: Config, sinks: SinkSpec | None = None, *, 
 
 def iter_summary(res: ReplayResult) -> Iterator[str]:
     """Lines of the per-drive statistics table for `--summary`."""
-    yield (f"{'node':>4} {'TPDO1':>7} {'missing':>7} {'late':>4} {'dup':>4} {'TPDO2':>6} {'RPDO':>7} {'EMCY':>5} {'HB':>5} "
-           f"{'NMT':>15} {'402 state':>22} {'trans':>5} {'pos min mm':>11} {'pos max mm':>11} {'|ferr| max mm':>13}")
+    yield (f"{'node':>4} {'TPDO1':>7} {'missing':>7} {'late':>4} {'dup':>4} {'TPDO2':>6} {'RPDO':>7} "
+           f"{'EMCY':>5} {'HB':>5} {'NMT':>15} {'402 state':>22} {'trans':>5} {'pos min mm':>11} {'pos max mm':>11} "
+           f"{'|ferr| max mm':>13}")
     for node, d in sorted(res.drives.items()):
-        yield (f"{node:>4} {d.tpdo1:>7} {d.missing_tpdo1:>7} {d.late_tpdo1:>4} {d.duplicate_tpdo1:>4} {d.tpdo2:>6} {d.rpdo:>7} "
-               f"{d.emcy:>5} {d.heartbeats:>5} "
+        yield (f"{node:>4} {d.tpdo1:>7} {d.missing_tpdo1:>7} {d.late_tpdo1:>4} {d.duplicate_tpdo1:>4} "
+               f"{d.tpdo2:>6} {d.rpdo:>7} {d.emcy:>5} {d.heartbeats:>5} "
                f"{d.nmt_state:>15} {d.state:>22} {d.transitions:>5} {d.pos_min_mm:>11.3f} {d.pos_max_mm:>11.3f} "
                f"{d.max_abs_following_error_mm:>13.4f}")

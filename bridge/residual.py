@@ -229,7 +229,7 @@ class LagModel:
     def cycles_behind(self, j: int, measured_mm: float) -> int:
         """Which SYNC a lone TPDO1 of carriage j answers: 0 = the last one stepped, d = d before
         (the prediction it is closest to; ties go to the newest)."""
-        best, dist = 0, abs(measured_mm - float(self.actual[j]))  # type: ignore[index]
+        best, dist = 0, abs(measured_mm - float(self.actual[j]))  # type: ignore[index]  # set once stepped
         for d, past in enumerate(reversed(self.history), start=1):
             e = abs(measured_mm - float(past[j]))
             if e < dist - 1e-6:

@@ -8,10 +8,9 @@ as one numba kernel (≈ 1 µs instead of ≈ 25 µs of small numpy calls); mess
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
-
-import math
 
 import numba
 import numpy as np

@@ -38,13 +38,13 @@ class SafetyRange:
         """The range as messages and docs print it, e.g. `0.001 … 0.5 mm`."""
         unit = f" {self.unit}" if self.unit else ""
         if self.key == "drives.following_error_window_counts":
-            return f"1 count … {num(self.hi)} mm of carriage (at each carriage's counts_per_mm)"
+            return f"1 count … {num(self.hi)} mm of carriage (at each carriage's counts_per_mm)"  # type: ignore[arg-type]  # hi set
         if self.key in ("workspace.x_mm", "workspace.y_mm"):
             return f"inside the frame anchors' {self.key[10]} extent"
         if self.key == "workspace.z_mm":
             return "lowest frame anchor … highest less the platform height"
         if self.lo is None:
-            return f"<= {num(self.hi)}{unit}"
+            return f"<= {num(self.hi)}{unit}"  # type: ignore[arg-type]  # a range has a bound
         if self.hi is None:
             return f">= {num(self.lo)}{unit}"
         return f"{num(self.lo)} … {num(self.hi)}{unit}"
@@ -163,7 +163,7 @@ def _outside(r: SafetyRange, key: str, value: Any, sections: dict[str, Any]) -> 
         mm = value / worst.counts_per_mm
         if mm <= r.hi:
             return None
-        return (f"must be <= {math.floor(r.hi * worst.counts_per_mm)} counts, {num(r.hi)} mm of carriage at node "
+        return (f"must be <= {math.floor(r.hi * worst.counts_per_mm)} counts, {num(r.hi)} mm of carriage at node "  # type: ignore[arg-type]  # hi set
                 f"{worst.node}'s {num(worst.counts_per_mm, 1)} counts/mm (safety range: {r.why}), got {num(value)} "
                 f"({num(mm, 3)} mm)")
     if r.key.startswith("workspace.") and r.key != "workspace.angle_rad":

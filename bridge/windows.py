@@ -266,9 +266,10 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
     for j, r in enumerate(ropes):
         per_rope[r - 1] += 2.0 * w[j]
     identified = sum(1 for n in nodes if n in rms or n in worst)
-    source = ("prior (no identification): rms {:g} mm, worst {:g} mm".format(PRIOR_FIT_RMS_MM, PRIOR_WORST_MM)
+    period_ms = None if fit is None else fit.get("sync_period_ms")
+    source = (f"prior (no identification): rms {PRIOR_FIT_RMS_MM:g} mm, worst {PRIOR_WORST_MM:g} mm"
               if identified == 0 else f"identification of {identified} of {len(nodes)} drives"
-              + (f" at {fit.get('sync_period_ms'):g} ms" if isinstance(fit.get("sync_period_ms"), (int, float)) else ""))
+              + (f" at {period_ms:g} ms" if isinstance(period_ms, (int, float)) else ""))
     win = Windows(nodes=nodes, ropes=ropes, worst_mm=w, jitter_s=sync_jitter_s(cfg, fit),
                   residual_fit_mm=float(np.linalg.norm(per_rope) / math.sqrt(RESIDUAL_ROPES)),
                   residual_floor_mm=float(cfg.fk["residual_alarm_mm"]), caps=caps, source=source)
@@ -280,13 +281,14 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
                           f"({w[j]:.4f} mm + {v[j]:.0f} mm/s × {win.jitter_s * 1e3:.3g} ms) exceeds its cap "
                           f"{caps.following_mm:.4f} mm ({caps.describe()}, / 4): {FIX_HINT}",
                           node=nodes[j], figure_mm=float(over[j]), cap_mm=caps.following_mm)
-    r = max(win.residual_floor_mm, win.residual_fit_mm)
-    if not r <= caps.residual_mm:
+    resid = max(win.residual_floor_mm, win.residual_fit_mm)
+    if not resid <= caps.residual_mm:
         what = "fk.residual_alarm_mm" if win.residual_floor_mm >= win.residual_fit_mm else "the fit's residual alarm"
         worst_rope = int(np.argmax(per_rope)) + 1
         node = None if what == "fk.residual_alarm_mm" else nodes[int(np.argmax(w))]
-        raise WindowError(f"{what} {r:.4f} mm (largest on rope {worst_rope}) exceeds its cap {caps.residual_mm:.4f} mm "
-                          f"({caps.describe()}, / √8)", node=node, figure_mm=r, cap_mm=caps.residual_mm)
+        raise WindowError(f"{what} {resid:.4f} mm (largest on rope {worst_rope}) exceeds its cap "
+                          f"{caps.residual_mm:.4f} mm ({caps.describe()}, / √8)", node=node, figure_mm=resid,
+                          cap_mm=caps.residual_mm)
     return win
 
 
@@ -342,8 +344,9 @@ def check_held_targets(held: HeldTargets, caps: Caps, leads_s: ArrayLike) -> Non
         slower = 100.0 * caps.rope_mm / held.inconsistency_mm if held.inconsistency_mm > 0 else 0.0
         raise WindowError(f"feed-forward leads {np.min(lead) * 1e3:.1f}–{np.max(lead) * 1e3:.1f} ms: on a master loss "
                           f"the drives' last targets are {held.inconsistency_mm:.3f} mm of rope from one pose (rope "
-                          f"{held.rope}, t = {held.time_s:.2f} s), more than the {caps.rope_mm:.3f} mm a rope tolerates "
-                          f"({caps.describe()}): slow the path to at most {math.floor(slower)} % of its speed, or "
+                          f"{held.rope}, t = {held.time_s:.2f} s), more than the {caps.rope_mm:.3f} mm a rope "
+                          f"tolerates ({caps.describe()}): slow the path to at most {math.floor(slower)} % of its "
+                          f"speed, or "
                           f"tune the drives to more alike and shorter responses", figure_mm=held.inconsistency_mm,
                           cap_mm=caps.rope_mm)
 
@@ -410,6 +413,6 @@ def mismatch_line(node: int, offset_s: float) -> str:
 
 
 __all__ = ["Caps", "FIX_HINT", "PRIOR_FIT_RMS_MM", "PRIOR_WORST_MM", "ROPE_EA_N", "TimingCheck", "WindowError",
-           "Windows", "check_identified_drives", "check_identified_period", "HeldTargets", "check_held_targets", "derive_windows",
-           "identification_of", "held_targets", "null_space_part", "mismatch_line", "path_caps", "reference_caps", "sync_jitter_s",
-           "tighter"]
+           "Windows", "check_identified_drives", "check_identified_period", "HeldTargets", "check_held_targets",
+           "derive_windows", "identification_of", "held_targets", "null_space_part", "mismatch_line", "path_caps",
+           "reference_caps", "sync_jitter_s", "tighter"]

@@ -12,25 +12,28 @@ A TPDO1 that misses its deadline is owed: the next TPDO1 of that node is taken a
 (frames of one node keep their order; up to OWED_MAX SYNCs are remembered) and the one after all
 owed ones as this cycle's. If the window ends with only owed answers, the last is used but flagged
 `ambiguous` (a frame may have been lost instead); the caller, which can predict the positions of
-this and the previous SYNCs, may `reclassify_stale` it. The SYNC's own send time (the master's clock) and its gap to the previous
-SYNC are reported, so a late SYNC (host stall) is seen where it happened.
+this and the previous SYNCs, may `reclassify_stale` it. The SYNC's own send time (the master's
+clock) and its gap to the previous SYNC are reported, so a late SYNC (host stall) is seen where it
+happened.
 
-"RPDO1", "TPDO1" and "TPDO2" name the roles of the default PDO layout (docs/design.md, Protocol use; controlword + target; statusword + position
-actual; following error + torque); on a drive with fixed maps they are whichever PDOs carry those
-objects, in the drive's field order (`use_layouts`, drivers/pdo.py `NodeLayout`).
+"RPDO1", "TPDO1" and "TPDO2" name the roles of the default PDO layout (docs/design.md, Protocol
+use; controlword + target; statusword + position actual; following error + torque); on a drive
+with fixed maps they are whichever PDOs carry those objects, in the drive's field order
+(`use_layouts`, drivers/pdo.py `NodeLayout`).
 """
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
+from typing import Any
 
 import can
 import numpy as np
 
 from drivers.cia402 import State, decode_statusword
-from drivers.events import Event, EventKind, EventStream
 from drivers.errors import TargetError
+from drivers.events import Event, EventKind, EventStream
 from drivers.pdo import NodeLayout, default_layout
 from drivers.protocol import SYNC_COB_ID
 
@@ -232,6 +235,8 @@ class CyclicExchange:
             self._deferred = []
         owed = self._owed
         carry, self._carry = self._carry, None   # a frame the last window's drain stopped at
+        msg: can.Message | None
+        i: int | None
         while True:
             if carry is not None:
                 msg, carry = carry, None
@@ -252,6 +257,7 @@ class CyclicExchange:
             else:
                 dispatch(msg, now)
         uni = self._rpdo_uniform
+        pack: Callable[[bytearray, int, int, int], None]
         if uni is not None:
             pack, cw_first = uni
             first, second = (cws, tgs) if cw_first else (tgs, cws)
@@ -354,7 +360,8 @@ class CyclicExchange:
                 c.in_a_row[i] += 1
                 if c.in_a_row[i] == limit:
                     self._events.publish(Event(now, self.nodes[i], EventKind.TPDO_MISSING,
-                                               f"{limit} TPDO1 in a row missing (deadline {self.deadline_s * 1000:.1f} ms)",
+                                               f"{limit} TPDO1 in a row missing "
+                                               f"(deadline {self.deadline_s * 1000:.1f} ms)",
                                                {"in_a_row": limit}))
         if self._on_cycle_end is not None:
             self._on_cycle_end(now)
@@ -390,7 +397,7 @@ class CyclicExchange:
                                         f"{self.missing_limit} TPDO1 in a row missing (one answered the "
                                         f"previous SYNC)", {"in_a_row": self.missing_limit}))
 
-    def _tpdo2(self, ent: tuple[int, Callable[[bytes], tuple], int, int, int], data: bytearray) -> None:
+    def _tpdo2(self, ent: tuple[int, Callable[[bytearray], tuple[Any, ...]], int, int, int], data: bytearray) -> None:
         i, unpack, size, ife, itq = ent
         if len(data) < size:
             self.counters.malformed += 1

@@ -4,7 +4,7 @@ Code 0x0000 is "error reset / no error" (not a fault); any other code is a fault
 """
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 from drivers.events import Event, EventKind, EventStream
 from drivers.protocol import EMCY_BASE, decode_emcy as _decode, emcy_text

@@ -10,8 +10,9 @@ import collections
 import enum
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 
 class Clock(Protocol):
@@ -82,7 +83,7 @@ class SteppedClock:
             self.advance(dt)
 
 
-class EventKind(str, enum.Enum):
+class EventKind(str, enum.Enum):  # noqa: UP042 - not StrEnum: str()/format() give `EventKind.X`, not the value
     """What happened; the `FAULT_KINDS` subset are safety triggers (docs/design.md, where a fault goes)."""
 
     NMT_STATE = "nmt_state"            # heartbeat state of a node changed

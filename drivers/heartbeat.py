@@ -5,7 +5,7 @@ The canopen package has no heartbeat-timeout callback, so this watches every nod
 """
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 from drivers.events import Event, EventKind, EventStream
 from drivers.nmt import HEARTBEAT_BASE, NmtState, state_name
@@ -49,7 +49,8 @@ class HeartbeatConsumer:
             return self._events.publish(Event(now, node, EventKind.BOOTUP, detail, {"fault": fault}))
         if prev != st:
             ev = self._events.publish(Event(now, node, EventKind.NMT_STATE,
-                                            f"{state_name(prev) if prev is not None else 'unknown'} -> {state_name(st)}",
+                                            f"{state_name(prev) if prev is not None else 'unknown'} -> "
+                                            f"{state_name(st)}",
                                             {"state": st}))
         return ev
 
@@ -87,7 +88,7 @@ class HeartbeatConsumer:
 class HeartbeatProducer:
     """The master's own heartbeat (0x700 + master_node_id), sent when due by whoever pumps the bus."""
 
-    def __init__(self, node_id: int, period_s: float, send: Callable[[int, bytes], None],
+    def __init__(self, node_id: int, period_s: float, send: Callable[[int, bytes], object],
                  state: int = NmtState.OPERATIONAL) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"master_node_id must be 1..127, got {node_id}")

@@ -118,7 +118,8 @@ def respond_batch(targets: ArrayLike, period_s: float, lag_s: ArrayLike, delay_p
     for i in range(n):
         x = k * x + drive[i]
         out[i] = x
-    return out + u0[0]
+    response: NDArray[np.float64] = out + u0[0]
+    return response
 
 
 # --------------------------------------------------------------------------- the excitation
@@ -144,7 +145,8 @@ def chirp_shape(period_s: float, duration_s: float, f_lo_hz: float, f_hi_hz: flo
     body[-1] = 0.0
     tail = int(math.ceil(SETTLE_S / T)) + DELAY_PERIODS_RANGE[1] + 1
     u = np.r_[np.zeros(LEAD_PERIODS), body, np.zeros(tail)]
-    return u / (np.max(np.abs(np.diff(u))) / T)
+    scaled: NDArray[np.float64] = u / (np.max(np.abs(np.diff(u))) / T)
+    return scaled
 
 
 def prior_spread(shape: ArrayLike, period_s: float) -> float:
@@ -222,7 +224,8 @@ def _rms(pred: NDArray[np.float64], meas: NDArray[np.float64], w: NDArray[np.flo
     """rms over axis 0 of pred − meas, weights w (n, c) (0 = not valid), batched over the middle axes."""
     e = pred - meas.reshape(meas.shape[0], *(1,) * (pred.ndim - 2), meas.shape[1])
     ww = w.reshape(e.shape[0], *(1,) * (pred.ndim - 2), w.shape[1])
-    return np.sqrt(np.sum(ww * e * e, axis=0) / np.maximum(np.sum(ww, axis=0), 1.0))
+    rms: NDArray[np.float64] = np.sqrt(np.sum(ww * e * e, axis=0) / np.maximum(np.sum(ww, axis=0), 1.0))
+    return rms
 
 
 def _structure_arrays() -> tuple[NDArray[np.bool_], NDArray[np.int64], NDArray[np.bool_]]:
@@ -340,7 +343,7 @@ def common_disturbances(resid: ArrayLike, valid: ArrayLike, resolution_mm: Array
         if k > last:
             events += 1
         out[max(k - 1, 0):k + settle_periods + 1] = False
-        last = k + settle_periods
+        last = int(k) + settle_periods
     return out, events
 
 

@@ -11,25 +11,24 @@ from __future__ import annotations
 import struct
 import time
 from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
 
 import can
 import numpy as np
 
-from drivers import cia402
-from drivers import od as odlib
+from drivers import cia402, od as odlib
+from drivers.canerror import BusErrorState, TierChange
 from drivers.cia402 import Mode, State
 from drivers.cycle import CycleResult, CyclicExchange
-from drivers.canerror import BusErrorState, TierChange
 from drivers.emcy import EmcyConsumer
 from drivers.errors import BootError, ConfigMismatchError, DriverError, IdentityError, SdoAbortError, StateError
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
-from drivers.nmt import NmtCommand, NmtState, nmt_frame
 from drivers.identity import identity_problems
-from drivers.pdo import STORE_SIGNATURE, Entries, NodePlan, ObjectWrite, config_plan
-from drivers.protocol import Kind, classify
+from drivers.nmt import NmtCommand, NmtState, nmt_frame
+from drivers.pdo import Entries, NodePlan, ObjectWrite, config_plan
+from drivers.protocol import STORE_SIGNATURE, Kind, classify
 from drivers.sdo import SdoEngine, SdoTransfer
 from drivers.settings import MasterSettings
 
@@ -71,7 +70,7 @@ class StateReport:
     cycles: int
     duration_s: float
 
-    def check(self, what: str) -> "StateReport":
+    def check(self, what: str) -> StateReport:
         """Raise StateError naming every failed node and its state, else return self."""
         if self.failed:
             raise StateError(what, self.failed)
@@ -197,8 +196,8 @@ class Master:
             if ch.fault == "bus_off":
                 self.cycle.silent = True
             h = self.errors.health
-            data: dict = {"tier": ch.tier.name.lower(), "error_frames": h.error_frames, "warnings": h.warnings,
-                          "passive": h.passive, "bus_off": h.bus_off}
+            data: dict[str, object] = {"tier": ch.tier.name.lower(), "error_frames": h.error_frames,
+                                       "warnings": h.warnings, "passive": h.passive, "bus_off": h.bus_off}
             if err_class is not None:
                 data["class"] = err_class
             text = f"{ch.text} [tier {ch.tier.name.lower()}; {h.brief()}]"
@@ -309,7 +308,7 @@ class Master:
 
     def write(self, node: int, index: int, sub: int, value: int | bytes, fmt: str | None = None) -> None:
         """Blocking SDO download of bytes, or of `value` packed with struct `fmt`."""
-        data = struct.pack("<" + fmt, value) if fmt else bytes(value)  # type: ignore[arg-type]
+        data = struct.pack("<" + fmt, value) if fmt else bytes(value)
         tr = self.sdo.download(node, index, sub, data)
         self._sdo_wait([tr])
         tr.result()
@@ -388,11 +387,14 @@ class Master:
         self._raise_first([t for t in trs if not (t.index == 0x1018 and t.sub in (3, 4))])
         ids: dict[int, tuple[int, int, int, int]] = {}
         problems = []
+
+        def val(n: int, i: int, k: int) -> int:
+            t = by[(n, i, k)]
+            return _U32.unpack(t.payload.ljust(4, b"\0")[:4])[0] if t.error is None else 0
+
         for n in self.nodes:
-            def val(i: int, k: int) -> int:
-                t = by[(n, i, k)]
-                return _U32.unpack(t.payload.ljust(4, b"\0")[:4])[0] if t.error is None else 0
-            dev, ven, prod, rev, ser = val(0x1000, 0), val(0x1018, 1), val(0x1018, 2), val(0x1018, 3), val(0x1018, 4)
+            dev, ven, prod = val(n, 0x1000, 0), val(n, 0x1018, 1), val(n, 0x1018, 2)
+            rev, ser = val(n, 0x1018, 3), val(n, 0x1018, 4)
             ids[n] = (ven, prod, rev, ser)
             if s.device_type is not None and dev & 0xFFFF != s.device_type & 0xFFFF:
                 problems.append(f"node {n}: 0x1000 device type 0x{dev:08X}, expected 0x{s.device_type:08X}")
@@ -518,7 +520,8 @@ class Master:
             try:
                 got = w.decode(t.payload)
             except struct.error:
-                mism.append(f"node {n}: {w.name} wrote {w.value}, read back {t.payload.hex()} (length {len(t.payload)})")
+                mism.append(f"node {n}: {w.name} wrote {w.value}, read back {t.payload.hex()} "
+                            f"(length {len(t.payload)})")
                 continue
             if got != w.value:
                 mism.append(f"node {n}: {w.name} wrote {_fmt(w.value, w.fmt)}, read back {_fmt(got, w.fmt)}")

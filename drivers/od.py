@@ -15,12 +15,20 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import canopen
-from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictionary
-from canopen.objectdictionary import datatypes as dt
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable, datatypes as dt
 
 from drivers.errors import EdsError
-from drivers.pdo import (DUMMY_INDICES, STORE_SIGNATURE, Entries, NodePlan, ObjectWrite, config_plan, default_maps,
-                         layout_from_maps, pdo_name)
+from drivers.pdo import (
+    DUMMY_INDICES,
+    Entries,
+    NodePlan,
+    ObjectWrite,
+    config_plan,
+    default_maps,
+    layout_from_maps,
+    pdo_name,
+)
+from drivers.protocol import STORE_SIGNATURE
 from drivers.reactions import OPTIONAL, reaction_problems
 from drivers.settings import MasterSettings
 
@@ -164,9 +172,9 @@ class DriveOd:
                 n0 = self.var(base + k, 0)
                 count = n0.default if n0 is not None and isinstance(n0.default, int) else 0
                 vals = [self.var(base + k, e) for e in range(1, count + 1)]
-                if count and all(v is not None and isinstance(v.default, int) for v in vals):
-                    out[(rx, k + 1)] = tuple(((v.default >> 16) & 0xFFFF, (v.default >> 8) & 0xFF, v.default & 0xFF)
-                                             for v in vals)  # type: ignore[union-attr]
+                words = [v.default for v in vals if v is not None and isinstance(v.default, int)]
+                if count and len(words) == len(vals):
+                    out[(rx, k + 1)] = tuple(((w >> 16) & 0xFFFF, (w >> 8) & 0xFF, w & 0xFF) for w in words)
         return out
 
     @property
@@ -305,7 +313,7 @@ def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[boo
     `maps` = the node's own PDO maps (read back from a drive that cannot be remapped): the plan then
     switches them on instead of remapping. Writes take the EDS's types."""
     fixed = maps is not None
-    layout, lp = layout_from_maps(node, maps if fixed else default_maps(), fixed=fixed, signed=od.signed,
+    layout, lp = layout_from_maps(node, maps if maps is not None else default_maps(), fixed=fixed, signed=od.signed,
                                   name=od.name)
     problems = [(node, t) for t in lp]
     if layout is None:
@@ -348,7 +356,7 @@ def write_dcf(od: DriveOd, node: int, values: Mapping[tuple[int, int], int], des
         if v is None:
             continue
         v.value = int(value)
-        v.value_raw = f"0x{value:X}" if value >= 0 else str(value)   # canopen writes value_raw as it is
+        v.value_raw = f"0x{value:X}" if value >= 0 else str(value)  # type: ignore[union-attr]  # canopen's own undeclared attribute: its exporter writes value_raw as it is
     dcf.node_id = node
     dcf.bitrate = bitrate
     out = Path(dest)

@@ -1,5 +1,5 @@
-"""The default PDO layout (docs/design.md, Protocol use), the PDO maps a node actually runs on, and the per-node configuration plan
-(remap + drive parameters) the master writes.
+"""The default PDO layout (docs/design.md, Protocol use), the PDO maps a node actually runs on, and
+the per-node configuration plan (remap + drive parameters) the master writes.
 
 RPDO1 = 0x6040 u16 + 0x607A i32; TPDO1 = 0x6041 u16 + 0x6064 i32 (type 1); TPDO2 = 0x60F4 i32 +
 0x6077 i16 (type 10); all other PDOs disabled. Remap: COB-ID bit 31 set, map sub0 = 0, entries,
@@ -13,8 +13,15 @@ import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-from drivers.protocol import COB_ID_INVALID as PDO_DISABLED
-from drivers.protocol import RPDO1_STRUCT, RPDO_BASES, STORE_SIGNATURE, SYNC_COB_ID, TPDO1_STRUCT, TPDO2_STRUCT, TPDO_BASES
+from drivers.protocol import (
+    COB_ID_INVALID as PDO_DISABLED,
+    RPDO1_STRUCT,
+    RPDO_BASES,
+    SYNC_COB_ID,
+    TPDO1_STRUCT,
+    TPDO2_STRUCT,
+    TPDO_BASES,
+)
 from drivers.settings import MasterSettings
 
 #: (index, sub, bits) of the default mappings.
@@ -64,7 +71,8 @@ class ObjectWrite:
 
     def decode(self, raw: bytes) -> int:
         """Value of read-back bytes in this object's type (raises struct.error if the length is wrong)."""
-        return struct.unpack("<" + self.fmt, raw[: struct.calcsize(self.fmt)])[0]
+        value: int = struct.unpack("<" + self.fmt, raw[: struct.calcsize(self.fmt)])[0]
+        return value
 
     @property
     def name(self) -> str:
@@ -129,7 +137,8 @@ class NodeLayout:
         object.__setattr__(self, "tpdo_codec", (struct.Struct("<" + tfmt), order.index(OBJ_STATUSWORD)))
         aux = None
         if self.aux is not None:
-            afmt, at = "", {}
+            afmt = ""
+            at: dict[int, int] = {}
             for i, s, b in self.aux.entries:
                 if i in AUX_OBJECTS and i not in at:
                     at[i] = len(at)
@@ -186,8 +195,8 @@ def layout_from_maps(node: int, maps: Mapping[tuple[bool, int], Entries], *, fix
                             f"({mapped(rx)})")
     if problems:
         return None, problems
-    (rn, rent), (tn, tent) = found[True], found[False]  # type: ignore[misc]
-    for i, s, b in rent:
+    (rn, rent), (tn, tent) = found[True], found[False]  # type: ignore[misc]  # neither None: that is a problem above
+    for i, s, _bits in rent:
         if i not in CYCLE_RPDO and i not in DUMMY_INDICES:
             problems.append(f"{pdo_name(True, rn)} also maps {obj(i, s)}: the master fills only controlword, "
                             f"target position and dummy entries")

@@ -252,7 +252,7 @@ unpack_tpdo2 = TPDO2_STRUCT.unpack  # 6 bytes -> (following error, torque)
 class MapEntry(NamedTuple):
     """One PDO mapping entry: object index, sub-index, length in bits, signedness."""
 
-    index: int
+    index: int  # type: ignore[assignment]  # the CANopen name; shadows tuple.index(), which nothing calls
     sub: int
     bits: int
     signed: bool = False
@@ -558,7 +558,8 @@ SDO_ABORT_TEXT: dict[int, str] = {
     SDO_ABORT_GENERAL: "general error",
     SDO_ABORT_DATA_TRANSFER: "data cannot be transferred or stored to the application",
     SDO_ABORT_LOCAL_CONTROL: "data cannot be transferred or stored to the application because of local control",
-    SDO_ABORT_DEVICE_STATE: "data cannot be transferred or stored to the application because of the present device state",
+    SDO_ABORT_DEVICE_STATE: "data cannot be transferred or stored to the application because of the present "
+                            "device state",
     SDO_ABORT_NO_OD: "object dictionary dynamic generation fails or no object dictionary is present",
     SDO_ABORT_NO_DATA: "no data available",
 }

@@ -55,8 +55,8 @@ FAULT_REACTION = Reaction(0x605E, 0, "h", 2, "fault reaction option code", "on a
                            2: "quick-stop ramp, then torque off", 3: "current limit, then torque off",
                            4: "voltage limit, then torque off"}, frozenset({0}))
 ABORT_CONNECTION = Reaction(0x6007, 0, "h", 3, "abort connection option code", "on a lost master (0x1016)",
-                            {0: "no action", 1: "fault, then the fault reaction", 2: "disable voltage: torque off at once",
-                             3: "quick stop"}, frozenset({2}))
+                            {0: "no action", 1: "fault, then the fault reaction",
+                             2: "disable voltage: torque off at once", 3: "quick stop"}, frozenset({2}))
 ERROR_BEHAVIOUR = Reaction(0x1029, 1, "B", 1, "error behaviour, communication error", "NMT on a communication error",
                            {0: "pre-operational", 1: "no change", 2: "stopped"})
 #: written where the EDS has them (the quick-stop pair is required: drivers/pdo.parameter_plan)
@@ -93,7 +93,8 @@ def reaction_problems(od: Any, node: int) -> list[tuple[int, str]]:
 def reaction_table(od: Any, quick_stop_option: int) -> list[tuple[str, str]]:
     """(event, what the drive does) as the master leaves it configured, for `check` and the start-up:
     the value written, the EDS's read-only value, or unknown where the EDS lacks the object."""
-    rows = [("on quick stop", f"0x605A:0 {quick_stop_option} ({QUICK_STOP_MEANING.get(quick_stop_option, 'vendor-specific')})")]
+    meaning = QUICK_STOP_MEANING.get(quick_stop_option, 'vendor-specific')
+    rows = [("on quick stop", f"0x605A:0 {quick_stop_option} ({meaning})")]
     for r in OPTIONAL:
         var = od.var(r.index, r.sub)
         if var is None:

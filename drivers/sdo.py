@@ -10,8 +10,8 @@ from __future__ import annotations
 import collections
 import enum
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from drivers.errors import SdoAbortError, SdoError, SdoTimeoutError
 from drivers.events import Clock
@@ -60,7 +60,7 @@ class SdoTransfer:
     error: SdoError | None = None
     started_s: float = 0.0
     finished_s: float = 0.0
-    on_done: Callable[["SdoTransfer"], None] | None = field(default=None, repr=False)
+    on_done: Callable[[SdoTransfer], None] | None = field(default=None, repr=False)
 
     @property
     def done(self) -> bool:
@@ -80,7 +80,7 @@ class SdoTransfer:
 class SdoEngine:
     """Per-node serialised SDO client for any number of nodes, fed frames by the bus owner."""
 
-    def __init__(self, send: Callable[[int, bytes], None], clock: Clock, timeout_s: float = 0.1,
+    def __init__(self, send: Callable[[int, bytes], object], clock: Clock, timeout_s: float = 0.1,
                  retries: int = 2) -> None:
         self._send = send
         self._clock = clock

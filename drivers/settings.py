@@ -10,8 +10,9 @@ drive's EDS] (paths; bridge/config resolves them against the YAML's folder).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from drivers.errors import SettingsError
 
@@ -31,7 +32,8 @@ def _node_identity(drives: Mapping[str, Any], nodes: tuple[int, ...]) -> dict[in
     """drives.nodes.N.{serial_number, revision_number}: the one drive each node id belongs to."""
     out: dict[int, dict[str, int]] = {}
     for n, entry in (_get(drives, "nodes", None) or {}).items():
-        got = {k: int(entry[k]) for k in ("serial_number", "revision_number") if isinstance(entry, Mapping) and k in entry}
+        got = {k: int(entry[k]) for k in ("serial_number", "revision_number")
+               if isinstance(entry, Mapping) and k in entry}
         if got and int(n) in nodes:
             out[int(n)] = got
     return out
@@ -120,7 +122,7 @@ class MasterSettings:
     def from_sections(cls, bus: Mapping[str, Any], drives: Mapping[str, Any], nodes: Sequence[int],
                       soft_limits: Mapping[int, Sequence[int]],
                       home_offsets: Mapping[int, int] | None = None,
-                      quick_stop_decel: Mapping[int, int] | None = None) -> "MasterSettings":
+                      quick_stop_decel: Mapping[int, int] | None = None) -> MasterSettings:
         """Validate the YAML `bus`/`drives` dicts, the node list and {node: (min, max) counts}."""
         ns = tuple(int(n) for n in nodes)
         if not ns:

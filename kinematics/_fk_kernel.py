@@ -11,8 +11,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinematics._jit import njit_cached
+
+F64 = NDArray[np.float64]
 
 ANGLE_SCALE_MM = 1000.0   # ρ: 1 rad counts like 1000 mm in the step-size test
 LAMBDA_START = 1e-4       # first damping when a Gauss–Newton step fails to reduce the cost
@@ -20,7 +23,8 @@ LAMBDA_DROP = 1e-9        # damping below this returns to pure Gauss–Newton
 
 
 @njit_cached
-def residual_and_jacobian(anchors, points, q, lengths, f, jac):  # pragma: no cover - compiled
+def residual_and_jacobian(anchors: F64, points: F64, q: F64, lengths: F64, f: F64,
+                          jac: F64) -> float:  # pragma: no cover - compiled
     """Fill f (8,) = ‖L_i‖ − l_i and jac (8,6) = ∂‖L_i‖/∂q at pose q; return Σf² (inf if degenerate)."""
     ca = math.cos(q[3]); sa = math.sin(q[3])
     cb = math.cos(q[4]); sb = math.sin(q[4])
@@ -61,7 +65,7 @@ def residual_and_jacobian(anchors, points, q, lengths, f, jac):  # pragma: no co
 
 
 @njit_cached
-def solve_damped(jac, f, lam, delta):  # pragma: no cover - compiled
+def solve_damped(jac: F64, f: F64, lam: float, delta: F64) -> bool:  # pragma: no cover - compiled
     """δ = −(JᵀJ + λ·diag(JᵀJ))⁻¹Jᵀf by Jacobi-scaled Cholesky; False if not positive definite."""
     h = np.empty((6, 6))
     g = np.empty(6)
@@ -116,7 +120,8 @@ def solve_damped(jac, f, lam, delta):  # pragma: no cover - compiled
 
 
 @njit_cached
-def fk_solve(anchors, points, lengths, q, xtol, max_iter):  # pragma: no cover - compiled
+def fk_solve(anchors: F64, points: F64, lengths: F64, q: F64, xtol: float,
+             max_iter: int) -> tuple[float, int, bool]:  # pragma: no cover - compiled
     """Solve in place from the start pose q; return (Σf², iterations, step_converged)."""
     f = np.empty(8); jac = np.empty((8, 6))
     ft = np.empty(8); jact = np.empty((8, 6))
@@ -165,7 +170,7 @@ def fk_solve(anchors, points, lengths, q, xtol, max_iter):  # pragma: no cover -
 
 
 @njit_cached
-def wrap_angles(q):  # pragma: no cover - compiled
+def wrap_angles(q: F64) -> None:  # pragma: no cover - compiled
     """Canonical Euler angles in place: |β| ≤ π/2 (R(α+π, π−β, γ+π) is the same R), α, γ in (−π, π]."""
     b = math.atan2(math.sin(q[4]), math.cos(q[4]))
     if abs(b) > 0.5 * math.pi:
@@ -178,7 +183,9 @@ def wrap_angles(q):  # pragma: no cover - compiled
 
 
 @njit_cached
-def fk_batch_warm(anchors, points, lengths, q0, xtol, max_iter, out_q, out_cost, out_it, out_ok):  # pragma: no cover
+def fk_batch_warm(anchors: F64, points: F64, lengths: F64, q0: F64, xtol: float, max_iter: int, out_q: F64,
+                  out_cost: F64, out_it: NDArray[np.int64],
+                  out_ok: NDArray[np.bool_]) -> None:  # pragma: no cover - compiled
     """Rows solved in order, each warm-started from the previous row's solution (q0 for row 0)."""
     q = q0.copy()
     start = q0.copy()
@@ -197,7 +204,9 @@ def fk_batch_warm(anchors, points, lengths, q0, xtol, max_iter, out_q, out_cost,
 
 
 @njit_cached
-def fk_batch_cold(anchors, points, lengths, seeds, xtol, max_iter, cost_gate, out_q, out_cost, out_it, out_ok):  # pragma: no cover
+def fk_batch_cold(anchors: F64, points: F64, lengths: F64, seeds: F64, xtol: float, max_iter: int, cost_gate: float,
+                  out_q: F64, out_cost: F64, out_it: NDArray[np.int64],
+                  out_ok: NDArray[np.bool_]) -> None:  # pragma: no cover - compiled
     """Each row solved from seeds in turn until one converges with Σf² ≤ cost_gate; best kept."""
     q = np.empty(6)
     for n in range(lengths.shape[0]):
@@ -224,7 +233,8 @@ def fk_batch_cold(anchors, points, lengths, seeds, xtol, max_iter, cost_gate, ou
 
 
 @njit_cached
-def fk_solve_one(anchors, points, lengths, q0, xtol, max_iter, out_q):  # pragma: no cover - compiled
+def fk_solve_one(anchors: F64, points: F64, lengths: F64, q0: F64, xtol: float, max_iter: int,
+                 out_q: F64) -> tuple[float, int, bool, bool]:  # pragma: no cover - compiled
     """Checked single solve for the per-cycle path: returns (Σf², iterations, step_converged, bad_input).
 
     bad_input is True (and nothing solved) if a length is not finite and positive or q0 not finite.

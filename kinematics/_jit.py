@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numba
 
@@ -18,7 +18,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 def njit_cached(fn: F) -> F:
     """Compile `fn` with `@njit(cache=True)`, falling back to `@njit` if caching is impossible."""
     try:
-        return numba.njit(cache=True, nogil=True)(fn)  # type: ignore[no-any-return]
+        return cast(F, numba.njit(cache=True, nogil=True)(fn))   # a Dispatcher, called like fn
     except RuntimeError as exc:  # "cannot cache function ...: no locator available"
-        warnings.warn(f"numba cache unavailable ({exc}); compiling {fn.__name__} in memory", RuntimeWarning, stacklevel=2)
-        return numba.njit(cache=False, nogil=True)(fn)  # type: ignore[no-any-return]
+        warnings.warn(f"numba cache unavailable ({exc}); compiling {fn.__name__} in memory", RuntimeWarning,
+                      stacklevel=2)
+        return cast(F, numba.njit(cache=False, nogil=True)(fn))

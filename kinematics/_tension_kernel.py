@@ -9,12 +9,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from kinematics._jit import njit_cached
 
+F64 = NDArray[np.float64]
+
 
 @njit_cached
-def rotation_kernel(q, r):  # pragma: no cover - compiled
+def rotation_kernel(q: F64, r: F64) -> None:  # pragma: no cover - compiled
     """Fill r (3,3) with R = Rz(γ)·Ry(β)·Rx(α) of pose q."""
     ca = math.cos(q[3]); sa = math.sin(q[3])
     cb = math.cos(q[4]); sb = math.sin(q[4])
@@ -25,7 +28,8 @@ def rotation_kernel(q, r):  # pragma: no cover - compiled
 
 
 @njit_cached
-def structure_and_wrenches(anchors, points, q, forces, apoints, a_out, w_out):  # pragma: no cover - compiled
+def structure_and_wrenches(anchors: F64, points: F64, q: F64, forces: F64, apoints: F64, a_out: F64,
+                           w_out: F64) -> None:  # pragma: no cover - compiled
     """A (6,8) at pose q and the vertex wrenches w_k = Σ_m [F_km; (R·c_km) × F_km] (V,6)."""
     r = np.empty((3, 3))
     rotation_kernel(q, r)
@@ -57,7 +61,8 @@ def structure_and_wrenches(anchors, points, q, forces, apoints, a_out, w_out):  
 
 
 @njit_cached
-def max_margin_null_space(tp, nb, tmin, tmax, t_out):  # pragma: no cover - compiled
+def max_margin_null_space(tp: F64, nb: F64, tmin: float, tmax: float,
+                          t_out: F64) -> float:  # pragma: no cover - compiled
     """max s s.t. t_min + s ≤ tp + nb·λ ≤ t_max − s (nb: (8,2)); fills t_out, returns s (−inf if none)."""
     # constraint rows g·(λ1, λ2, s) ≤ h
     g = np.empty((16, 3)); h = np.empty(16)
@@ -100,7 +105,7 @@ def max_margin_null_space(tp, nb, tmin, tmax, t_out):  # pragma: no cover - comp
 
 
 @njit_cached
-def margin_for_vertices(a, w, tmin, tmax, t_out):  # pragma: no cover - compiled
+def margin_for_vertices(a: F64, w: F64, tmin: float, tmax: float, t_out: F64) -> float:  # pragma: no cover - compiled
     """Smallest max-margin over wrench vertices w (V,6) at structure matrix a (6,8); t_out (V,8)."""
     u, sv, vt = np.linalg.svd(a)          # a = u·diag(sv)·vt[:6]
     if sv[5] < 1e-9 * sv[0]:
@@ -135,7 +140,8 @@ def margin_for_vertices(a, w, tmin, tmax, t_out):  # pragma: no cover - compiled
 
 
 @njit_cached
-def margin_at_pose(anchors, points, q, forces, apoints, tmin, tmax, t_out):  # pragma: no cover - compiled
+def margin_at_pose(anchors: F64, points: F64, q: F64, forces: F64, apoints: F64, tmin: float, tmax: float,
+                   t_out: F64) -> float:  # pragma: no cover - compiled
     """Per-cycle check: min over vertices of the max tension margin (N) at pose q; fills t_out (V,8)."""
     a = np.empty((6, 8)); w = np.empty((forces.shape[0], 6))
     structure_and_wrenches(anchors, points, q, forces, apoints, a, w)
@@ -143,7 +149,8 @@ def margin_at_pose(anchors, points, q, forces, apoints, tmin, tmax, t_out):  # p
 
 
 @njit_cached
-def margins_batch(anchors, points, qs, forces, apoints, tmin, tmax, out):  # pragma: no cover - compiled
+def margins_batch(anchors: F64, points: F64, qs: F64, forces: F64, apoints: F64, tmin: float, tmax: float,
+                  out: F64) -> None:  # pragma: no cover - compiled
     """margin_at_pose for each row of qs (N,6) into out (N,)."""
     t = np.empty((forces.shape[0], 8))
     for n in range(qs.shape[0]):

@@ -47,7 +47,8 @@ class FKBatchResult:
         return len(self.residual_mm)
 
     def __getitem__(self, n: int) -> FKResult:
-        return FKResult(self.pose[n].copy(), float(self.residual_mm[n]), int(self.iterations[n]), bool(self.converged[n]))
+        return FKResult(self.pose[n].copy(), float(self.residual_mm[n]), int(self.iterations[n]),
+                        bool(self.converged[n]))
 
 
 def _rms(cost: NDArray[np.float64] | float) -> Any:
@@ -88,11 +89,13 @@ def _single(checked: tuple[NDArray[np.float64], bool], name: str, width: int) ->
     arr, single = checked
     if not single:
         raise ValueError(f"{name}: expected shape ({width},), got {arr.shape}; use forward_kinematics_batch for rows")
-    return arr[0]
+    row: NDArray[np.float64] = arr[0]
+    return row
 
 
-def forward_kinematics_batch(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, *, residual_tol_mm: float = RESIDUAL_TOL_MM,
-                             xtol: float = XTOL_MM, max_iter: int = MAX_ITER_WARM) -> FKBatchResult:
+def forward_kinematics_batch(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, *,
+                             residual_tol_mm: float = RESIDUAL_TOL_MM, xtol: float = XTOL_MM,
+                             max_iter: int = MAX_ITER_WARM) -> FKBatchResult:
     """FK of rows (N,8) in order, each warm-started from the previous solution (row 0 from q0): for logs."""
     l, _ = as_lengths(lengths)
     q, single_q = as_poses(q0, "q0")
@@ -100,8 +103,10 @@ def forward_kinematics_batch(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, 
         raise ValueError(f"q0: expected shape (6,), got {q.shape}")
     _check_tol(residual_tol_mm, xtol, max_iter)
     n = l.shape[0]
-    out_q = np.empty((n, 6)); out_cost = np.empty(n)
-    out_it = np.empty(n, dtype=np.int64); out_ok = np.empty(n, dtype=np.bool_)
+    out_q = np.empty((n, 6))
+    out_cost = np.empty(n)
+    out_it = np.empty(n, dtype=np.int64)
+    out_ok = np.empty(n, dtype=np.bool_)
     _k.fk_batch_warm(geom.frame_anchors, geom.platform_points, l, q[0], float(xtol), int(max_iter),
                      out_q, out_cost, out_it, out_ok)
     res = _rms(out_cost)
@@ -127,10 +132,14 @@ def cold_start_seeds(geom: Geometry, workspace: Mapping[str, Any] | None = None)
     for sx in (-1, 1):
         for sy in (-1, 1):
             for sz in (-1, 1):
-                s = centre.copy(); s[:3] += half * (sx, sy, sz); seeds.append(s)
+                s = centre.copy()
+                s[:3] += half * (sx, sy, sz)
+                seeds.append(s)
     for a in range(3):
         for sign in (-1, 1):
-            s = centre.copy(); s[3 + a] = sign * angle / 2; seeds.append(s)
+            s = centre.copy()
+            s[3 + a] = sign * angle / 2
+            seeds.append(s)
     return np.ascontiguousarray(seeds)
 
 
@@ -145,8 +154,10 @@ def forward_kinematics_cold(geom: Geometry, lengths: ArrayLike, *, workspace: Ma
     s = cold_start_seeds(geom, workspace) if seeds is None else as_poses(seeds, "seeds")[0]
     _check_tol(residual_tol_mm, xtol, max_iter)
     n = l.shape[0]
-    out_q = np.empty((n, 6)); out_cost = np.empty(n)
-    out_it = np.empty(n, dtype=np.int64); out_ok = np.empty(n, dtype=np.bool_)
+    out_q = np.empty((n, 6))
+    out_cost = np.empty(n)
+    out_it = np.empty(n, dtype=np.int64)
+    out_ok = np.empty(n, dtype=np.bool_)
     gate = 8.0 * residual_tol_mm ** 2
     _k.fk_batch_cold(geom.frame_anchors, geom.platform_points, l, s, float(xtol), int(max_iter), gate,
                      out_q, out_cost, out_it, out_ok)

@@ -32,8 +32,9 @@ def _damped_step(jac: np.ndarray, f: np.ndarray, lam: float) -> np.ndarray | Non
     return y * d
 
 
-def forward_kinematics_numpy(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, *, residual_tol_mm: float = RESIDUAL_TOL_MM,
-                             xtol: float = XTOL_MM, max_iter: int = MAX_ITER_WARM) -> FKResult:
+def forward_kinematics_numpy(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, *,
+                             residual_tol_mm: float = RESIDUAL_TOL_MM, xtol: float = XTOL_MM,
+                             max_iter: int = MAX_ITER_WARM) -> FKResult:
     """Reference Gauss–Newton/LM FK of one length vector (8,) from q0 (6,)."""
     l = as_lengths(lengths)[0][0]
     q = as_poses(q0, "q0")[0][0].copy()

@@ -74,7 +74,7 @@ class Geometry:
             raise ValueError("geometry: frame_anchors and platform_points must be (8,3)")
 
     @classmethod
-    def from_dict(cls, geometry: Mapping[str, Any], where: str = "geometry") -> "Geometry":
+    def from_dict(cls, geometry: Mapping[str, Any], where: str = "geometry") -> Geometry:
         """Build and validate from the YAML `geometry:` section; ValueError names the key path."""
         if not isinstance(geometry, Mapping):
             raise ValueError(f"{where}: expected a mapping, got {type(geometry).__name__}")

@@ -17,7 +17,8 @@ def platform_points_world(geom: Geometry, poses: ArrayLike) -> NDArray[np.float6
     q, single = as_poses(poses)
     r = rotation_matrix(q[:, 3:])
     b = q[:, None, :3] + np.einsum("njk,ik->nij", r, geom.platform_points)
-    return b[0] if single else b
+    out: NDArray[np.float64] = b[0] if single else b
+    return out
 
 
 def rope_vectors(geom: Geometry, poses: ArrayLike) -> NDArray[np.float64]:
@@ -27,10 +28,12 @@ def rope_vectors(geom: Geometry, poses: ArrayLike) -> NDArray[np.float64]:
 
 def inverse_kinematics(geom: Geometry, poses: ArrayLike) -> NDArray[np.float64]:
     """Rope lengths l_i = ‖p + R·a_i − A_i‖ (eq. 5) in mm: (6,) → (8,), (N,6) → (N,8)."""
-    return np.linalg.norm(rope_vectors(geom, poses), axis=-1)
+    lengths: NDArray[np.float64] = np.linalg.norm(rope_vectors(geom, poses), axis=-1)
+    return lengths
 
 
 def unit_rope_vectors(geom: Geometry, poses: ArrayLike) -> NDArray[np.float64]:
     """û_i = L_i/‖L_i‖, from anchor toward platform point, (…,8,3)."""
     v = rope_vectors(geom, poses)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    unit: NDArray[np.float64] = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return unit

@@ -32,7 +32,8 @@ _DIRECTIONS = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0
 
 @dataclass(frozen=True, eq=False)
 class LoadSet:
-    """Wrench vertices of one load set: vertex k is the point forces forces_n[k, m] (world, N) at points_mm[k, m] (platform frame)."""
+    """Wrench vertices of one load set: vertex k is the point forces forces_n[k, m] (world, N) at
+    points_mm[k, m] (platform frame)."""
 
     name: str
     forces_n: NDArray[np.float64]    # (V, M, 3)
@@ -54,7 +55,7 @@ class TensionLimits:
     max_n: float
 
     @classmethod
-    def from_dict(cls, tension: Mapping[str, Any], where: str = "tension") -> "TensionLimits":
+    def from_dict(cls, tension: Mapping[str, Any], where: str = "tension") -> TensionLimits:
         """Validate {min_n, max_n}: finite, 0 ≤ min < max."""
         if not isinstance(tension, Mapping):
             raise ValueError(f"{where}: expected a mapping, got {type(tension).__name__}")
@@ -125,10 +126,12 @@ def load_sets(geom: Geometry, loads: Mapping[str, Any] | None, where: str = "loa
     out = {}
     for name, verts in vertices.items():
         m = max(len(v) for v in verts)
-        f = np.zeros((len(verts), m, 3)); p = np.zeros((len(verts), m, 3))
+        f = np.zeros((len(verts), m, 3))
+        p = np.zeros((len(verts), m, 3))
         for k, v in enumerate(verts):
             for j, (force_j, point_j) in enumerate(v):
-                f[k, j] = force_j; p[k, j] = point_j
+                f[k, j] = force_j
+                p[k, j] = point_j
         out[name] = LoadSet(name, f, p, gates[name])
     return out
 
@@ -166,9 +169,12 @@ def wrench_feasibility(geom: Geometry, pose: ArrayLike, load_set: LoadSet, limit
     for k in range(v):
         a_eq[6 * k:6 * k + 6, 8 * k:8 * k + 8] = a
     a_ub = np.zeros((2 * nv, nv + 1))
-    a_ub[:nv, :nv] = -np.eye(nv); a_ub[nv:, :nv] = np.eye(nv); a_ub[:, nv] = 1.0
+    a_ub[:nv, :nv] = -np.eye(nv)
+    a_ub[nv:, :nv] = np.eye(nv)
+    a_ub[:, nv] = 1.0
     b_ub = np.concatenate([np.full(nv, -limits.min_n), np.full(nv, limits.max_n)])
-    c = np.zeros(nv + 1); c[-1] = -1.0
+    c = np.zeros(nv + 1)
+    c[-1] = -1.0
     bounds = [(None, None)] * nv + [(-10.0 * span, span / 2)]
     res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=-w.ravel(), bounds=bounds, method="highs")
     if res.status != 0:
@@ -208,7 +214,8 @@ class TensionCheck:
         return out
 
 
-def tension_distribution(geom: Geometry, pose: ArrayLike, limits: TensionLimits, reference_n: float | None = None) -> NDArray[np.float64]:
+def tension_distribution(geom: Geometry, pose: ArrayLike, limits: TensionLimits,
+                         reference_n: float | None = None) -> NDArray[np.float64]:
     """Representative tensions (8,) for gravity at a pose (telemetry): closed form t = t_ref + A⁺(−w − A·t_ref).
 
     t_ref defaults to mid-range (Pott's closed-form method); if that leaves [min, max], the
@@ -219,8 +226,9 @@ def tension_distribution(geom: Geometry, pose: ArrayLike, limits: TensionLimits,
     a = structure_matrix(geom, q)
     w = gravity.wrenches(q)[0]
     t_ref = np.full(8, 0.5 * (limits.min_n + limits.max_n) if reference_n is None else float(reference_n))
-    t = t_ref + np.linalg.pinv(a) @ (-w - a @ t_ref)
+    t: NDArray[np.float64] = t_ref + np.linalg.pinv(a) @ (-w - a @ t_ref)
     if np.all(t >= limits.min_n - 1e-9) and np.all(t <= limits.max_n + 1e-9):
         return t
     res = TensionCheck(geom, gravity, limits).check(q)
-    return res.tensions_n[0] if res.feasible else np.full(8, np.nan)
+    tensions: NDArray[np.float64] = res.tensions_n[0] if res.feasible else np.full(8, np.nan)
+    return tensions

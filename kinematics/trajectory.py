@@ -40,7 +40,8 @@ class SkatingStride:
     def __init__(self, centre: ArrayLike = (0.0, 0.0, 1500.0, 0.0, 0.0, 0.0), *, amplitude_mm: float = 250.0,
                  period_s: float = 2.0, height_mm: float = 50.0, tilt_rad: float = 0.15, strides: int = 3) -> None:
         c = as_poses(centre, "centre")[0][0]
-        for name, v in (("amplitude_mm", amplitude_mm), ("period_s", period_s), ("height_mm", height_mm), ("tilt_rad", tilt_rad)):
+        for name, v in (("amplitude_mm", amplitude_mm), ("period_s", period_s), ("height_mm", height_mm),
+                        ("tilt_rad", tilt_rad)):
             if not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v}")
         if period_s <= 0:
@@ -48,7 +49,8 @@ class SkatingStride:
         if int(strides) < 1:
             raise ValueError(f"strides: expected >= 1, got {strides}")
         self.centre = c
-        self.amplitude_mm, self.period_s, self.height_mm, self.tilt_rad = float(amplitude_mm), float(period_s), float(height_mm), float(tilt_rad)
+        self.amplitude_mm, self.period_s = float(amplitude_mm), float(period_s)
+        self.height_mm, self.tilt_rad = float(height_mm), float(tilt_rad)
         self.strides = int(strides)
         self.duration = (self.strides + 2) * self.period_s      # one ramp-in and one ramp-out period
 
@@ -58,12 +60,18 @@ class SkatingStride:
     def _shape(self, phi: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Offsets (N,6) from the centre at phase φ, and their φ-derivatives."""
         s1, c1, s2, c2 = np.sin(phi), np.cos(phi), np.sin(2 * phi), np.cos(2 * phi)
-        off = np.zeros(phi.shape + (6,)); d = np.zeros_like(off)
-        off[:, 1] = self.amplitude_mm * self._NORM * (s1 + 0.25 * s2); d[:, 1] = self.amplitude_mm * self._NORM * (c1 + 0.5 * c2)
-        off[:, 2] = -0.5 * self.height_mm * (1 - c2); d[:, 2] = -self.height_mm * s2
-        off[:, 3] = self.tilt_rad * s1; d[:, 3] = self.tilt_rad * c1
-        off[:, 5] = 0.3 * self.tilt_rad * s2; d[:, 5] = 0.6 * self.tilt_rad * c2
-        off[:, 0] = 0.2 * self.amplitude_mm * (1 - c1) * 0.5; d[:, 0] = 0.1 * self.amplitude_mm * s1
+        off = np.zeros(phi.shape + (6,))
+        d = np.zeros_like(off)
+        off[:, 1] = self.amplitude_mm * self._NORM * (s1 + 0.25 * s2)
+        d[:, 1] = self.amplitude_mm * self._NORM * (c1 + 0.5 * c2)
+        off[:, 2] = -0.5 * self.height_mm * (1 - c2)
+        d[:, 2] = -self.height_mm * s2
+        off[:, 3] = self.tilt_rad * s1
+        d[:, 3] = self.tilt_rad * c1
+        off[:, 5] = 0.3 * self.tilt_rad * s2
+        d[:, 5] = 0.6 * self.tilt_rad * c2
+        off[:, 0] = 0.2 * self.amplitude_mm * (1 - c1) * 0.5
+        d[:, 0] = 0.1 * self.amplitude_mm * s1
         return off, d
 
     def _envelope(self, t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -77,7 +85,8 @@ class SkatingStride:
         tt = _times(t, self.duration)
         off, _ = self._shape(2 * math.pi * tt / self.period_s)
         env, _ = self._envelope(tt)
-        return self.centre + env[:, None] * off
+        poses: NDArray[np.float64] = self.centre + env[:, None] * off
+        return poses
 
     def sample_velocity(self, t: ArrayLike) -> NDArray[np.float64]:
         """Pose rates (N,6) (mm/s, rad/s) at times t (s)."""
@@ -100,16 +109,19 @@ class PosePath:
         p, _ = as_poses(poses, "poses")
         if len(p) < 1:
             raise ValueError("poses: expected at least one pose")
-        dw = np.broadcast_to(np.asarray(dwell_s, dtype=float), (len(p),)).copy() if np.ndim(dwell_s) == 0 else np.asarray(dwell_s, dtype=float)
+        dw = (np.broadcast_to(np.asarray(dwell_s, dtype=float), (len(p),)).copy() if np.ndim(dwell_s) == 0
+              else np.asarray(dwell_s, dtype=float))
         if dw.shape != (len(p),) or not np.all(np.isfinite(dw)) or np.any(dw < 0):
             raise ValueError(f"dwell_s: expected one number >= 0 or one per pose ({len(p)}), got {dwell_s!r}")
-        for name, v in (("max_speed_mm_s", max_speed_mm_s), ("max_rate_rad_s", max_rate_rad_s), ("min_leg_s", min_leg_s)):
+        for name, v in (("max_speed_mm_s", max_speed_mm_s), ("max_rate_rad_s", max_rate_rad_s),
+                        ("min_leg_s", min_leg_s)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a positive number, got {v}")
         self.poses = p
         legs = []
         for k in range(len(p) - 1):
-            dp = np.linalg.norm(p[k + 1, :3] - p[k, :3]); da = np.abs(p[k + 1, 3:] - p[k, 3:]).max()
+            dp = np.linalg.norm(p[k + 1, :3] - p[k, :3])
+            da = np.abs(p[k + 1, 3:] - p[k, 3:]).max()
             legs.append(max(min_leg_s, 1.875 * dp / max_speed_mm_s, 1.875 * da / max_rate_rad_s))
         # timeline: dwell at pose 0, leg 0, dwell at pose 1, ...
         starts, t = [], 0.0

@@ -22,20 +22,24 @@ from kinematics.tension import LoadSet, TensionCheck, TensionLimits, load_sets, 
 PAIRS = np.array(list(itertools.combinations(range(8), 2)))     # the 28 rope pairs
 
 
-def workspace_box(workspace: Mapping[str, Any], where: str = "workspace") -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def workspace_box(workspace: Mapping[str, Any],
+                  where: str = "workspace") -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(lo, hi) pose bounds (6,) from the YAML `workspace:` section {x_mm, y_mm, z_mm: [min, max], angle_rad}."""
     if not isinstance(workspace, Mapping):
         raise ValueError(f"{where}: expected a mapping, got {type(workspace).__name__}")
     lo, hi = [], []
     for key in ("x_mm", "y_mm", "z_mm"):
         v = workspace.get(key)
-        if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
+        if not (isinstance(v, (list, tuple)) and len(v) == 2
+                and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
             raise ValueError(f"{where}.{key}: expected [min, max] in mm, got {v!r}")
         if not v[0] <= v[1]:
             raise ValueError(f"{where}.{key}: expected min <= max, got {v!r}")
-        lo.append(float(v[0])); hi.append(float(v[1]))
+        lo.append(float(v[0]))
+        hi.append(float(v[1]))
     ang = workspace.get("angle_rad")
-    if isinstance(ang, bool) or not isinstance(ang, (int, float)) or not (math.isfinite(ang) and 0 <= ang < math.pi / 2):
+    if (isinstance(ang, bool) or not isinstance(ang, (int, float))
+            or not (math.isfinite(ang) and 0 <= ang < math.pi / 2)):
         raise ValueError(f"{where}.angle_rad: expected a number in [0, pi/2), got {ang!r}")
     return np.array(lo + [-float(ang)] * 3), np.array(hi + [float(ang)] * 3)
 
@@ -52,11 +56,17 @@ def box_corners(workspace: Mapping[str, Any]) -> NDArray[np.float64]:
     return np.array([[hi[j] if bits >> j & 1 else lo[j] for j in range(6)] for bits in range(64)])
 
 
-def segment_distances(p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDArray[np.float64], q1: NDArray[np.float64]) -> NDArray[np.float64]:
+def segment_distances(p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDArray[np.float64],
+                      q1: NDArray[np.float64]) -> NDArray[np.float64]:
     """Closest distance between segments p0–p1 and q0–q1 (…,3) → (…) (clamped closest points, Ericson §5.1.9)."""
-    d1 = p1 - p0; d2 = q1 - q0; r = p0 - q0
-    a = np.einsum("...i,...i", d1, d1); e = np.einsum("...i,...i", d2, d2)
-    f = np.einsum("...i,...i", d2, r); c = np.einsum("...i,...i", d1, r); b = np.einsum("...i,...i", d1, d2)
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = np.einsum("...i,...i", d1, d1)
+    e = np.einsum("...i,...i", d2, d2)
+    f = np.einsum("...i,...i", d2, r)
+    c = np.einsum("...i,...i", d1, r)
+    b = np.einsum("...i,...i", d1, d2)
     denom = a * e - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
@@ -64,7 +74,8 @@ def segment_distances(p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDAr
         t_c = np.clip(t, 0.0, 1.0)
         s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
     diff = (p0 + s[..., None] * d1) - (q0 + t_c[..., None] * d2)
-    return np.linalg.norm(diff, axis=-1)
+    dist: NDArray[np.float64] = np.linalg.norm(diff, axis=-1)
+    return dist
 
 
 def rope_clearances(geom: Geometry, poses: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -133,7 +144,8 @@ def analyse_workspace(geom: Geometry, workspace: Mapping[str, Any], loads: Mappi
         mc = _decide_near_zero(geom, corners, check.margins(corners), ls, limits)
         finite = np.where(np.isfinite(m), m, -np.inf)
         reports[name] = LoadSetReport(name, ls.gate, float(np.mean(m >= 0)), float(np.mean(mc >= 0)),
-                                      float(finite.min()), float(np.median(finite)), float(np.percentile(finite, 5)), m, mc)
+                                      float(finite.min()), float(np.median(finite)), float(np.percentile(finite, 5)),
+                                      m, mc)
     clr = rope_clearances(geom, poses)
     clr_c = rope_clearances(geom, corners)
     per_pose = clr.min(axis=1)
@@ -147,15 +159,20 @@ def analyse_workspace(geom: Geometry, workspace: Mapping[str, Any], loads: Mappi
 
 def format_report(report: WorkspaceReport, title: str = "") -> str:
     """Human-readable lines of a WorkspaceReport (what `cdpr workspace` prints)."""
-    lines = [f"workspace analysis{(' of ' + title) if title else ''}: {report.samples} random poses (seed {report.seed}) + 64 box corners"]
+    lines = [f"workspace analysis{(' of ' + title) if title else ''}: {report.samples} random poses "
+             f"(seed {report.seed}) + 64 box corners"]
     lines.append("wrench-feasible (tensions within limits, all vertices of the set together):")
     for r in report.load_sets.values():
-        lines.append(f"  {r.name:8s} {'gate' if r.gate else 'info'}  samples {100 * r.fraction:6.2f} %   corners {100 * r.corner_fraction:6.2f} %"
-                     f"   margin min {r.margin_min_n:9.1f} N  p5 {r.margin_p5_n:8.1f} N  median {r.margin_median_n:7.1f} N")
-    lines.append(f"rope-rope closest approach: min {report.clearance_min_mm:.1f} mm (ropes {report.closest_pair[0]}-{report.closest_pair[1]}),"
+        lines.append(f"  {r.name:8s} {'gate' if r.gate else 'info'}  samples {100 * r.fraction:6.2f} %   "
+                     f"corners {100 * r.corner_fraction:6.2f} %   margin min {r.margin_min_n:9.1f} N  "
+                     f"p5 {r.margin_p5_n:8.1f} N  median {r.margin_median_n:7.1f} N")
+    lines.append(f"rope-rope closest approach: min {report.clearance_min_mm:.1f} mm "
+                 f"(ropes {report.closest_pair[0]}-{report.closest_pair[1]}),"
                  f" median {report.clearance_median_mm:.1f} mm; corners min {report.corner_clearance_min_mm:.1f} mm")
     if report.clearance_limit_mm is not None:
-        lines.append(f"  poses closer than clearance_mm = {report.clearance_limit_mm:g}: {100 * report.clearance_below_fraction:.2f} %")
+        lines.append(f"  poses closer than clearance_mm = {report.clearance_limit_mm:g}: "
+                     f"{100 * report.clearance_below_fraction:.2f} %")
     lines.append("rope lengths over samples and corners (mm):")
-    lines.append("  " + "  ".join(f"l{i + 1} {lo:.0f}-{hi:.0f}" for i, (lo, hi) in enumerate(zip(report.length_min_mm, report.length_max_mm))))
+    lines.append("  " + "  ".join(f"l{i + 1} {lo:.0f}-{hi:.0f}"
+                                  for i, (lo, hi) in enumerate(zip(report.length_min_mm, report.length_max_mm))))
     return "\n".join(lines)

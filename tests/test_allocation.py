@@ -9,8 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from bridge.allocation import AllocationError, Allocator, ScalingError, allocate, lengths_from_carriages
 from bridge.config import load_config

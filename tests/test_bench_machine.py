@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tools.bench import bench_machine as bm  # noqa: E402
+from tools.bench import bench_machine as bm
 
 
 def test_episodes_group_events_closer_than_the_gap() -> None:

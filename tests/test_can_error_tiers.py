@@ -7,9 +7,19 @@ import can
 import numpy as np
 import pytest
 
-from drivers.canerror import (CAN_ERR_ACK, CAN_ERR_BUSOFF, CAN_ERR_CNT, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE,
-                              CAN_ERR_CRTL_RX_WARNING, CAN_ERR_CRTL_TX_PASSIVE, CAN_ERR_RESTARTED,
-                              BusErrorState, Tier, decode_socketcan_error)
+from drivers.canerror import (
+    CAN_ERR_ACK,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CNT,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_CRTL_RX_WARNING,
+    CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_RESTARTED,
+    BusErrorState,
+    Tier,
+    decode_socketcan_error,
+)
 from drivers.events import EventKind, SteppedClock
 from drivers.master import Master
 from tests.master_rig import Responder, channel, settings

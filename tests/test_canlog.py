@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -16,8 +15,16 @@ import can
 import pytest
 from needs import need_tool
 
-from bridge.canlog import (CanLogWriter, CanRecord, detect_format, format_frame, format_line,
-                           format_timestamp, load_log, read_log)
+from bridge.canlog import (
+    CanLogWriter,
+    CanRecord,
+    detect_format,
+    format_frame,
+    format_line,
+    format_timestamp,
+    load_log,
+    read_log,
+)
 from bridge.errors import UserError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -36,7 +43,8 @@ def sample_records(n: int = 50) -> list[CanRecord]:
             out.append(CanRecord(round(t, 6), "vcan0", 0x201 + k % 16, False, False,
                                  bytes([0x0F, 0x00]) + (100000 + k).to_bytes(4, "little")))
         elif kind == 2:
-            out.append(CanRecord(round(t, 6), "vcan0", 0x181 + k % 16, False, False, bytes([0x37, 0x06, k % 256, 0, 0, 0])))
+            out.append(CanRecord(round(t, 6), "vcan0", 0x181 + k % 16, False, False,
+                                 bytes([0x37, 0x06, k % 256, 0, 0, 0])))
         elif kind == 3:
             out.append(CanRecord(round(t, 6), "vcan0", 0x1ABCDE00 + k, True, False, bytes(range(8))))
         elif kind == 4:

@@ -6,14 +6,14 @@ import copy
 import dataclasses
 import hashlib
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 import yaml
 
-from bridge.config import (Carriage, Config, default_config_path, load_config, parse_config,
-                           resolve_config_path)
+from bridge.config import Carriage, Config, default_config_path, load_config, parse_config, resolve_config_path
 from bridge.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -175,7 +175,8 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("rope uncovered", _del("carriages.rope_of_node.15"),
      r"^carriages\.rope_of_node: rope 8 needs exactly 2 nodes \(carriages\), got nodes \[16\]"),
     ("rope out of range", _set("carriages.rope_of_node.16", 9), r"^carriages\.rope_of_node\.16: must be <= 8, got 9"),
-    ("node id out of range", lambda d: d["carriages"]["rope_of_node"].__setitem__(200, d["carriages"]["rope_of_node"].pop(16)),
+    ("node id out of range",
+     lambda d: d["carriages"]["rope_of_node"].__setitem__(200, d["carriages"]["rope_of_node"].pop(16)),
      r"^carriages\.rope_of_node\.200: must be <= 127, got 200"),
     ("sync period zero", _set("bus.sync_period_ms", 0), r"^bus\.sync_period_ms: must be > 0, got 0"),
     ("sync period negative", _set("bus.sync_period_ms", -10), r"^bus\.sync_period_ms: must be > 0, got -10"),
@@ -218,7 +219,8 @@ def test_duplicate_node_id(tmp_path: Path) -> None:
     assert text != SKATEBOT.read_text()
     path = tmp_path / "dup.yaml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match=r"^.*dup\.yaml: carriages\.rope_of_node\.1: duplicate key, given twice \(line \d+\)$"):
+    with pytest.raises(ConfigError,
+                       match=r"^.*dup\.yaml: carriages\.rope_of_node\.1: duplicate key, given twice \(line \d+\)$"):
         load_config(path)
 
 

@@ -7,8 +7,9 @@ import copy
 import re
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 import yaml
@@ -61,7 +62,8 @@ def test_billion_laughs_stops_at_the_node_limit_at_once(tmp_path: Path) -> None:
 
 
 def test_recursive_alias_and_long_values_and_big_files(tmp_path: Path) -> None:
-    assert refusal(tmp_path, "a: &x [1, *x]\n") == "<top>: alias *x inside its own anchor (a recursive document) (line 1)"
+    assert (refusal(tmp_path, "a: &x [1, *x]\n")
+            == "<top>: alias *x inside its own anchor (a recursive document) (line 1)")
     assert refusal(tmp_path, "name: " + "1" * 5000 + "\n").startswith("<top>: a value of 5000 characters")
     assert refusal(tmp_path, b"#" * (2 << 20)).startswith("<top>: file too large: more than 1048576 bytes")
     assert "more than" in refusal(tmp_path, "a: [" + ",".join(["1"] * (MAX_YAML_NODES + 5)) + "]\n")

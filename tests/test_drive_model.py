@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
+import drivers.sim.objects as ob
 from bridge.allocation import Allocator
 from bridge.config import default_config_path, load_config, parse_config
 from bridge.demo import run_on_rig
@@ -21,9 +22,7 @@ from bridge.errors import ConfigError
 from bridge.residual import LagModel
 from bridge.session import demo_stride
 from bridge.windows import WindowError
-import drivers.sim.objects as ob
-from drivers import cia402 as c
-from drivers import protocol as p
+from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
 from drivers.drive_model import DriveModel
 from drivers.sim.dynamics import DynamicsSpec

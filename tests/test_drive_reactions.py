@@ -20,8 +20,7 @@ from bridge.demo import run_on_rig
 from bridge.preflight import preflight
 from bridge.quickstop import DECEL_FLOOR, quick_stop_decels, stop_positions
 from bridge.session import HOLDING_BRAKE_REFUSAL, demo_stride, master_settings
-from drivers import od as odlib
-from drivers import protocol as p
+from drivers import od as odlib, protocol as p
 from drivers.cia402 import State
 from drivers.errors import EdsError
 from drivers.reactions import OPTIONAL, reaction_table, unknown_reactions

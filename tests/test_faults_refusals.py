@@ -85,7 +85,8 @@ def test_residual_sees_a_half_mm_carriage_slip_on_every_carriage(cfg) -> None:
     n = len(cfg.nodes)
     model = LagModel(np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
     plant = LagModel(np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
-    model.reset(s_cmd[0]); plant.reset(s_cmd[0])
+    model.reset(s_cmd[0])
+    plant.reset(s_cmd[0])
     worst = np.inf
     quiet = 0.0
     for k in range(1, len(t)):

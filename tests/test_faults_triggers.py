@@ -96,10 +96,12 @@ def _rope_error_at_rest(cfg, rec, rig=None):
 
     alloc = Allocator.from_config(cfg)
     if rig is not None:
-        s = np.array([rig.net.drives[n].position_actual / c.counts_per_mm for n, c in zip(cfg.nodes, cfg.carriage_list)])
+        s = np.array([rig.net.drives[n].position_actual / c.counts_per_mm
+                      for n, c in zip(cfg.nodes, cfg.carriage_list)])
     else:
         s = rec["positions_mm"][-1]
-    return alloc.lengths_from_carriages(s) - inverse_kinematics(Geometry.from_dict(cfg.geometry), rec["pose_target"][-1])
+    return (alloc.lengths_from_carriages(s)
+            - inverse_kinematics(Geometry.from_dict(cfg.geometry), rec["pose_target"][-1]))
 
 
 def test_heartbeat_loss(cfg, traj) -> None:

@@ -48,7 +48,7 @@ def test_master_dispatch_takes_any_frame(frames) -> None:
     clock = SteppedClock(0.0)
     m = fuzz._master(fuzz._NullBus(), clock)
     try:
-        for i, f in enumerate(frames):
+        for f in frames:
             clock.advance(0.001)
             m._dispatch(f.message(), clock.now())
             m._service(clock.now())

@@ -27,8 +27,15 @@ from bridge.errors import ConfigError, UserError
 from bridge.homing import home_positions_mm
 from bridge.session import demo_stride
 from drivers.drive_model import DriveModel
-from drivers.identify import (PRIOR_LAG_S, STRUCTURES, chirp_shape, design_excitation, fit_drives, prior_spread,
-                              respond_batch)
+from drivers.identify import (
+    PRIOR_LAG_S,
+    STRUCTURES,
+    chirp_shape,
+    design_excitation,
+    fit_drives,
+    prior_spread,
+    respond_batch,
+)
 from drivers.sim import SimNetwork, drive_params_from_mm
 from drivers.sim.dynamics import DynamicsSpec
 from tools.cli import main

@@ -41,7 +41,8 @@ def test_ik_json_and_text(capsys: pytest.CaptureFixture[str]) -> None:
     np.testing.assert_allclose([float(v) for v in out.split(":")[1].split()], inverse_kinematics(GEOM, POSE), atol=1e-6)
 
 
-def test_config_resolves_from_another_cwd(capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_config_resolves_from_another_cwd(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     rc, out, _ = _run(["ik", "--pose", *map(str, POSE), "--json", "--config", "config/paper.yaml"], capsys)
     paper = Geometry.from_dict(yaml.safe_load((ROOT / "config" / "paper.yaml").read_text())["geometry"])
@@ -52,7 +53,8 @@ def test_config_resolves_from_another_cwd(capsys: pytest.CaptureFixture[str], tm
 @pytest.mark.parametrize("seed", [None, [0, 0, 1500, 0, 0, 0]])
 def test_fk_json_round_trip(capsys: pytest.CaptureFixture[str], seed: list[float] | None) -> None:
     lengths = inverse_kinematics(GEOM, POSE)
-    argv = ["fk", "--lengths", *(repr(float(v)) for v in lengths), "--json"] + ([] if seed is None else ["--seed", *map(str, seed)])
+    argv = (["fk", "--lengths", *(repr(float(v)) for v in lengths), "--json"]
+            + ([] if seed is None else ["--seed", *map(str, seed)]))
     rc, out, _ = _run(argv, capsys)
     res = json.loads(out)
     assert rc == 0 and res["converged"] is True and res["residual_mm"] < 1e-9 and res["iterations"] >= 1
@@ -76,7 +78,8 @@ def test_fk_no_pose_fits_is_error_exit_1(capsys: pytest.CaptureFixture[str]) -> 
     (["ik", "--pose", *["0"] * 6, "--config", "no/such.yaml"], 2, ["no/such.yaml", "not found"]),
     (["workspace", "--samples", "0"], 2, ["--samples"]),
 ])
-def test_bad_arguments_are_one_line_errors(capsys: pytest.CaptureFixture[str], argv: list[str], code: int, words: list[str]) -> None:
+def test_bad_arguments_are_one_line_errors(capsys: pytest.CaptureFixture[str], argv: list[str], code: int,
+                                           words: list[str]) -> None:
     rc, out, err = _run(argv, capsys)
     assert rc == code and out == ""
     _one_line_error(err, *words)
@@ -101,7 +104,9 @@ def test_bad_geometry_in_config(capsys: pytest.CaptureFixture[str], tmp_path: Pa
 
 def _write(path: Path, header: list[str], rows: list[list[object]]) -> None:
     with path.open("w", newline="") as fh:
-        w = csv.writer(fh); w.writerow(header); w.writerows(rows)
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
 
 
 def _read(path: Path) -> list[dict[str, str]]:
@@ -110,7 +115,8 @@ def _read(path: Path) -> list[dict[str, str]]:
 
 
 def test_batch_ik_then_fk(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    poses = np.random.default_rng(3).uniform([-300, -400, 1200, -0.25, -0.25, -0.25], [300, 400, 1800, 0.25, 0.25, 0.25], (40, 6))
+    poses = np.random.default_rng(3).uniform([-300, -400, 1200, -0.25, -0.25, -0.25],
+                                             [300, 400, 1800, 0.25, 0.25, 0.25], (40, 6))
     _write(tmp_path / "poses.csv", ["x", "y", "z", "alpha", "beta", "gamma"], poses.tolist())
     rc, _, _ = _run(["ik", "--input", str(tmp_path / "poses.csv"), "--output", str(tmp_path / "lengths.csv")], capsys)
     assert rc == 0
@@ -143,13 +149,15 @@ def test_batch_fk_reports_bad_rows_and_keeps_good_ones(capsys: pytest.CaptureFix
 
 @pytest.mark.parametrize("header, rows, words", [
     (["x", "y", "z", "alpha", "beta"], [[0, 0, 1500, 0, 0]], ["missing column 'gamma'"]),
-    (["x", "y", "z", "alpha", "beta", "gamma"], [[0, 0, 1500, 0, 0, 0], [0, "abc", 1500, 0, 0, 0]], ["row 2 (line 3), column y", "abc"]),
+    (["x", "y", "z", "alpha", "beta", "gamma"], [[0, 0, 1500, 0, 0, 0], [0, "abc", 1500, 0, 0, 0]],
+     ["row 2 (line 3), column y", "abc"]),
     (["x", "y", "z", "alpha", "beta", "gamma"], [[0, 0, "nan", 0, 0, 0]], ["row 1 (line 2), column z", "finite"]),
     (["x", "y", "z", "alpha", "beta", "gamma"], [[0, 0, 1500, 0, 0]], ["row 1 (line 2)", "expected 6 fields"]),
     (["x", "y", "z", "alpha", "beta", "gamma"], [], ["no data rows"]),
 ])
 def test_bad_csv_is_one_line_naming_file_row_column(capsys: pytest.CaptureFixture[str], tmp_path: Path,
-                                                    header: list[str], rows: list[list[object]], words: list[str]) -> None:
+                                                    header: list[str], rows: list[list[object]],
+                                                    words: list[str]) -> None:
     src = tmp_path / "in.csv"
     _write(src, header, rows)
     dst = tmp_path / "out.csv"

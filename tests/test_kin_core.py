@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics, rope_vectors, unit_rope_vectors
@@ -42,7 +41,8 @@ def test_rotation_derivatives_match_finite_differences(ang: list[float]) -> None
     d = rotation_derivatives(ang)
     h = 1e-6
     for k in range(3):
-        e = np.zeros(3); e[k] = h
+        e = np.zeros(3)
+        e[k] = h
         fd = (rotation_matrix(np.add(ang, e)) - rotation_matrix(np.subtract(ang, e))) / (2 * h)
         np.testing.assert_allclose(d[k], fd, atol=1e-8)
 
@@ -124,7 +124,8 @@ def test_length_jacobian_matches_finite_differences(name: str) -> None:
     for q in _poses(20, 2):
         jac = length_jacobian(g, q)
         h = 1e-5
-        fd = np.stack([(inverse_kinematics(g, q + h * e) - inverse_kinematics(g, q - h * e)) / (2 * h) for e in np.eye(6)], axis=1)
+        fd = np.stack([(inverse_kinematics(g, q + h * e) - inverse_kinematics(g, q - h * e)) / (2 * h)
+                       for e in np.eye(6)], axis=1)
         np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-6)
     assert length_jacobian(g, _poses(5, 3)).shape == (5, 8, 6)
 
@@ -134,7 +135,8 @@ def test_structure_matrix_is_minus_jacobian_transpose_in_twist_coordinates() -> 
     g = _geometry("skatebot")
     for q in _poses(10, 4):
         a = structure_matrix(g, q)
-        b = np.eye(6); b[3:, 3:] = euler_rate_matrix(q[3:])
+        b = np.eye(6)
+        b[3:, 3:] = euler_rate_matrix(q[3:])
         np.testing.assert_allclose(a, -(length_jacobian(g, q) @ np.linalg.inv(b)).T, atol=1e-9)
 
 
@@ -145,7 +147,8 @@ def test_structure_matrix_static_balance() -> None:
     a = structure_matrix(g, q)
     t = np.linspace(100.0, 800.0, 8)
     b = q[:3, None] + rotation_matrix(q[3:]) @ g.platform_points.T   # platform points, world (3,8)
-    force = np.zeros(3); moment = np.zeros(3)
+    force = np.zeros(3)
+    moment = np.zeros(3)
     for i in range(8):
         u = g.frame_anchors[i] - b[:, i]
         fi = t[i] * u / np.linalg.norm(u)

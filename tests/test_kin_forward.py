@@ -9,11 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
-from kinematics.forward import (FKBatchResult, cold_start_seeds, forward_kinematics, forward_kinematics_batch,
-                                forward_kinematics_cold)
+from kinematics.forward import (
+    FKBatchResult,
+    cold_start_seeds,
+    forward_kinematics,
+    forward_kinematics_batch,
+    forward_kinematics_cold,
+)
 from kinematics.forward_numpy import forward_kinematics_numpy
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
@@ -112,7 +116,8 @@ def test_numba_kernel_matches_numpy_reference(skatebot: Geometry) -> None:
 def test_lm_fallback_from_far_start(skatebot: Geometry) -> None:
     """From 400 mm and 0.5 rad away plain Gauss–Newton may overshoot; the damped fallback still lands."""
     q = np.array([100.0, -200.0, 1400.0, 0.2, -0.1, 0.15])
-    r = forward_kinematics(skatebot, inverse_kinematics(skatebot, q), np.array([-300.0, 200.0, 1750.0, -0.3, 0.3, -0.35]), max_iter=100)
+    r = forward_kinematics(skatebot, inverse_kinematics(skatebot, q),
+                           np.array([-300.0, 200.0, 1750.0, -0.3, 0.3, -0.35]), max_iter=100)
     assert r.converged
     np.testing.assert_allclose(r.pose, q, atol=1e-8)
 

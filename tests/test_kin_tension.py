@@ -9,10 +9,22 @@ import yaml
 
 from kinematics.geometry import GRAVITY_M_S2, Geometry
 from kinematics.jacobian import structure_matrix
-from kinematics.tension import (TensionCheck, TensionLimits, gated_load_set, load_sets, tension_distribution,
-                                wrench_feasibility)
-from kinematics.workspace import (analyse_workspace, box_corners, format_report, rope_clearances, sample_poses,
-                                  segment_distances)
+from kinematics.tension import (
+    TensionCheck,
+    TensionLimits,
+    gated_load_set,
+    load_sets,
+    tension_distribution,
+    wrench_feasibility,
+)
+from kinematics.workspace import (
+    analyse_workspace,
+    box_corners,
+    format_report,
+    rope_clearances,
+    sample_poses,
+    segment_distances,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -41,7 +53,8 @@ def test_load_sets_from_config() -> None:
     np.testing.assert_allclose(w_p[1, :3] - w_p[0, :3], [500, 0, 0])
     assert w_p[1, 4] == pytest.approx(334 * 500)       # +x push at the top face: moment about y
     tilted = sets["athlete"].wrenches([0, 0, 1500, 0.2, 0, 0])
-    assert tilted[1, 3] == pytest.approx((334 + 1000) * np.sin(0.2) * 80 * GRAVITY_M_S2 + 167 * np.sin(0.2) * 8 * GRAVITY_M_S2, rel=1e-9)
+    assert tilted[1, 3] == pytest.approx((334 + 1000) * np.sin(0.2) * 80 * GRAVITY_M_S2
+                                         + 167 * np.sin(0.2) * 8 * GRAVITY_M_S2, rel=1e-9)
     assert len(gated_load_set(sets).forces_n) == 2        # gravity counted once
 
 
@@ -118,7 +131,8 @@ def test_tension_distribution_nan_where_no_tension_holds() -> None:
 
 def test_segment_distance_cases() -> None:
     z = np.zeros(3)
-    x = np.array([1.0, 0, 0]); y = np.array([0, 1.0, 0])
+    x = np.array([1.0, 0, 0])
+    y = np.array([0, 1.0, 0])
     # crossing at distance 2 (skew lines), parallel, and endpoint-clamped
     assert segment_distances(-x, x, -y + [0, 0, 2], y + [0, 0, 2]) == pytest.approx(2.0)
     assert segment_distances(z, x, y, x + y) == pytest.approx(1.0)
@@ -150,7 +164,8 @@ def test_clearances_default_geometry() -> None:
     assert c.shape == (200, 28) and c.min() > cfg["clearance_mm"]
 
 
-@pytest.mark.parametrize("name, gravity_lo, gravity_hi, athlete_lo", [("skatebot", 0.99, 1.0, 0.98), ("paper", 0.02, 0.07, 0.0)])
+@pytest.mark.parametrize("name, gravity_lo, gravity_hi, athlete_lo",
+                         [("skatebot", 0.99, 1.0, 0.98), ("paper", 0.02, 0.07, 0.0)])
 def test_workspace_fractions_10000_samples(name: str, gravity_lo: float, gravity_hi: float, athlete_lo: float) -> None:
     """The workspace figures of docs/kinematics.md (≥ 10,000 samples, fast enough to stay unmarked)."""
     cfg, geom, _ = _setup(name)

@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from kinematics.trajectory import PosePath, SkatingStride, smoothstep5
 
@@ -31,7 +30,8 @@ def _c2_check(traj: SkatingStride | PosePath) -> None:
 
 def test_smoothstep_ends() -> None:
     s, ds = smoothstep5(np.array([0.0, 0.5, 1.0]))
-    np.testing.assert_allclose(s, [0, 0.5, 1]); np.testing.assert_allclose(ds[[0, 2]], 0)
+    np.testing.assert_allclose(s, [0, 0.5, 1])
+    np.testing.assert_allclose(ds[[0, 2]], 0)
 
 
 def test_stride_is_c2_and_starts_and_ends_at_rest() -> None:

@@ -82,7 +82,8 @@ def test_readback_mismatch_names_node_object_and_both_values(slaves) -> None:
 
     nodes[7].add_read_callback(liar)
     w = m.settings.following_error_window
-    with pytest.raises(ConfigMismatchError, match=rf"node 7: 0x6065:0 wrote {w} \(0x{w:08X}\), read back 999 \(0x000003E7\)"):
+    with pytest.raises(ConfigMismatchError,
+                       match=rf"node 7: 0x6065:0 wrote {w} \(0x{w:08X}\), read back 999 \(0x000003E7\)"):
         m.configure()
 
 

@@ -71,7 +71,7 @@ def test_missing_tpdos_fault_after_limit(rig) -> None:
     _cycle(m, clk, tg)
     resp.silent.add(9)
     kinds = []
-    for k in range(3):
+    for _ in range(3):
         res = _cycle(m, clk, tg)
         assert res.missing_mask.tolist() == [n == 9 for n in NODES]
         kinds.append([(e.kind, e.node) for e in res.events])
@@ -188,7 +188,8 @@ def test_error_frames_become_tiered_bus_events(rig) -> None:
         other.send(can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes((0, 0x20, 0, 0, 0, 0, 0, 0))))
         other.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
         res = _cycle(m, clk, np.full(16, 5000, dtype=np.int32))
-        got = [(e.kind, e.detail.split(" [")[0]) for e in res.events if e.kind in (EventKind.BUS_STATE, EventKind.BUS_OFF)]
+        got = [(e.kind, e.detail.split(" [")[0]) for e in res.events
+               if e.kind in (EventKind.BUS_STATE, EventKind.BUS_OFF)]
         assert got == [(EventKind.BUS_STATE, "controller problem, TX error-passive"), (EventKind.BUS_OFF, "bus-off")]
         assert "2 error frames, 0 warning, 1 passive, 1 bus-off" in res.events[-1].detail or any(
             "1 bus-off" in e.detail for e in res.events)
@@ -227,7 +228,6 @@ def test_random_foreign_frames_crash_nothing_and_are_counted(rig) -> None:
                 other.send(can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
                                        data=rng.randbytes(rng.randrange(9))))
         before = m.stats.received
-        tpdos_eaten = sum(m.cycle.counters.late) + m.cycle.counters.malformed
         m.pump(0.2)
         assert m.stats.received - before == 10_000
         assert sum(m.stats.by_kind.values()) == 10_000

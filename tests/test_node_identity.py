@@ -68,7 +68,8 @@ def test_run_refuses_before_motion(swapped: SimBus, tmp_path: Path, capsys: pyte
     assert all(d.state.value != "operation enabled" for d in swapped.net.drives.values())   # nothing enabled
 
 
-def test_the_right_drives_pass_and_a_wrong_revision_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_right_drives_pass_and_a_wrong_revision_is_named(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
     s = SimBus()
     try:
         code, out, _ = run(capsys, *s.args("scan", "--config", table_config(tmp_path)))

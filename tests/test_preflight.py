@@ -131,7 +131,8 @@ def test_pose_leaving_the_workspace(cfg: Config) -> None:
     r = preflight(cfg, path, T)
     assert not r.ok and expected is not None and 0.2 < expected
     assert r.failure[0] == pytest.approx(expected)
-    assert r.failure[1].startswith(f"t={expected:.3f} s: pose x=") and "outside workspace x_mm [-300, 300]" in r.failure[1]
+    assert r.failure[1].startswith(f"t={expected:.3f} s: pose x=")
+    assert "outside workspace x_mm [-300, 300]" in r.failure[1]
     assert r.samples_checked == round(expected / T)
 
 
@@ -158,7 +159,9 @@ def test_rope_too_fast(cfg: Config, geom: Geometry) -> None:
     path = PosePath([(0, 0, 1250.0, 0, 0, 0), (0, 0, 1750.0, 0, 0, 0)], dwell_s=0.2, max_speed_mm_s=1500.0)
     t = grid(path)
     h = 1e-5
-    speed = lambda k: np.abs(inverse_kinematics(geom, path.sample(t[k] + h)) - inverse_kinematics(geom, path.sample(t[k] - h))) / (2 * h)  # noqa: E731
+    def speed(k: int) -> np.ndarray:
+        return np.abs(inverse_kinematics(geom, path.sample(t[k] + h))
+                      - inverse_kinematics(geom, path.sample(t[k] - h))) / (2 * h)
     limit = cfg.ropes["max_speed_mm_s"]
     expected = first_time(t, lambda k: speed(k).max() > limit)
     r = preflight(cfg, path, T)
@@ -204,7 +207,8 @@ def test_limits_at_the_measured_peak_are_no_false_alarm(tmp_path: Path, cfg: Con
     v, a = r.peak_carriage_speed_mm_s, r.peak_carriage_accel_mm_s2
 
     def limits(vmax: float, amax: float) -> Config:
-        return config_with(tmp_path, lambda d: d["carriages"]["defaults"].update(max_speed_mm_s=vmax, max_accel_mm_s2=amax))
+        return config_with(tmp_path,
+                           lambda d: d["carriages"]["defaults"].update(max_speed_mm_s=vmax, max_accel_mm_s2=amax))
     assert preflight(limits(v, a), stride, T).ok
     assert list(preflight(limits(0.99 * v, a), stride, T).first_failures) == ["carriage_speed"]
     assert list(preflight(limits(v, 0.99 * a), stride, T).first_failures) == ["carriage_accel"]
@@ -300,7 +304,8 @@ def test_rope_clearance(tmp_path: Path, geom: Geometry, stride: SkatingStride) -
 
 def test_earliest_failure_wins(tmp_path: Path, stride: SkatingStride) -> None:
     """Two problems: the reported one is whichever comes first in time."""
-    cfg2 = config_with(tmp_path, lambda d: (d["carriages"]["defaults"].update(max_speed_mm_s=150.0, max_accel_mm_s2=500.0)))
+    cfg2 = config_with(tmp_path,
+                       lambda d: (d["carriages"]["defaults"].update(max_speed_mm_s=150.0, max_accel_mm_s2=500.0)))
     r = preflight(cfg2, stride, T)
     assert {"carriage_speed", "carriage_accel"} <= set(r.first_failures)
     first = min(r.first_failures.values(), key=lambda tv: tv[0])

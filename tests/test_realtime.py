@@ -9,6 +9,7 @@ import pytest
 from drivers import realtime
 from drivers.realtime import check_priority, fifo, set_fifo
 
+
 def fifo_permitted() -> bool:
     """Whether this process may use SCHED_FIFO, asked of the OS directly in a throwaway thread."""
     box = {"ok": False}

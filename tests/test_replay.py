@@ -105,7 +105,8 @@ def test_pdo_remap_written_by_sdo_is_followed(cfg: Config) -> None:
 
 
 def test_missing_tpdo_holds_the_last_position_and_is_counted(cfg: Config) -> None:
-    recs = [r for r in _pdo_log(cfg, remap=False) if not (r.arbitration_id == 0x183 and 100.025 < r.timestamp < 100.035)]
+    recs = [r for r in _pdo_log(cfg, remap=False)
+            if not (r.arbitration_id == 0x183 and 100.025 < r.timestamp < 100.035)]
     cols, _, res = LogReplayer(cfg).run(iter(recs))
     assert res.drives[3].missing_tpdo1 == 1 and res.drives[4].missing_tpdo1 == 0
     assert cols.positions_mm[2, 2] == cols.positions_mm[1, 2] != cols.positions_mm[2, 3]

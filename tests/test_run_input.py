@@ -51,7 +51,8 @@ def _capped(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
 def test_low_bitrate_on_a_real_interface_names_the_key(tmp_path: Path, capsys) -> None:
     """Refused before the bus is opened (the slcan channel does not exist): 4030 % at 10 kbit/s."""
     path = _config(tmp_path, bitrate=10_000)
-    line = _one_line(capsys, ["run", "--config", str(path), "--interface", "slcan", "--channel", "/dev/no-such-cdpr"], 2)
+    line = _one_line(capsys, ["run", "--config", str(path), "--interface", "slcan", "--channel", "/dev/no-such-cdpr"],
+                     2)
     assert "bus load 4030 % (worst case" in line and "above the 80 % limit" in line, line
     assert "(bus.sync_period_ms in robot.yaml)" in line and "(bus.bitrate in robot.yaml)" in line, line
     assert "the heartbeats alone need 110 % of it: use a higher bitrate" in line, line

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import copy
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -111,7 +112,8 @@ def test_a_carriage_override_is_checked_and_overridden_per_node(base: dict[str, 
 def test_hard_bounds_hold_even_when_overridden(base: dict[str, Any]) -> None:
     msg = refused(base, _set("drives.heartbeat_ms", 70000), _set("overrides_safety", ["drives.heartbeat_ms"]))
     assert msg.startswith("drives.heartbeat_ms: must be <= 65535"), msg
-    msg = refused(base, _set("carriages.defaults.lag_s", 10), _set("overrides_safety", ["carriages.defaults.max_speed_mm_s"]))
+    msg = refused(base, _set("carriages.defaults.lag_s", 10),
+                  _set("overrides_safety", ["carriages.defaults.max_speed_mm_s"]))
     assert msg.startswith("carriages.defaults.lag_s: must be <= 0.1, got 10"), msg
 
 

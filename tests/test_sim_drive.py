@@ -7,8 +7,7 @@ import struct
 
 import pytest
 
-from drivers import cia402 as c
-from drivers import protocol as p
+from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
 from drivers.sim.testing import Rig, default_params
 
@@ -229,7 +228,7 @@ def test_consumer_heartbeat_stops_drive(rig: Rig) -> None:
             rig.sync({4: (0x0F, pos)})
     assert d.state is State.OPERATION_ENABLED
     rig.frames()
-    for k in range(30):  # master dies: no heartbeat, no SYNC; time still passes
+    for k in range(30):  # noqa: B007 - k is read after the loop; master dies: no heartbeat, no SYNC; time still passes
         rig.step(0.01)
         if d.state is not State.OPERATION_ENABLED:
             break

@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import cia402 as c
-from drivers import protocol as p
+from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
 from drivers.sim import FaultSpec
 from drivers.sim.testing import Rig, default_params
@@ -83,7 +82,7 @@ def test_stuck_axis_stays_and_following_error_follows(rig: Rig) -> None:
     rig.net.inject("node=1,kind=stuck")
     before = d.position_actual
     codes = []
-    for k in range(20):
+    for _ in range(20):
         rig.pos[1] += 20000
         codes += [p.decode_emcy(x).code for cob, x in cycle(rig) if cob == 0x081]
     assert d.position_actual == before

@@ -174,7 +174,7 @@ def test_slow_sdo_fault_delays_answers() -> None:
     try:
         sdo = m.nodes[5].sdo
         t0 = time.monotonic()
-        sdo[0x1000].raw
+        _ = sdo[0x1000].raw   # an SDO upload
         fast = time.monotonic() - t0
         m.net.inject("node=5,kind=slow_sdo,ms=120")
         time.sleep(0.02)

@@ -13,8 +13,16 @@ import rerun as rr
 import yaml
 
 from bridge.errors import UserError
-from bridge.telemetry import (CycleColumns, CycleSample, Event, SceneGeometry, SinkSpec, TelemetryWriter,
-                              read_rrd, statusword_state)
+from bridge.telemetry import (
+    CycleColumns,
+    CycleSample,
+    Event,
+    SceneGeometry,
+    SinkSpec,
+    TelemetryWriter,
+    read_rrd,
+    statusword_state,
+)
 from bridge.telemetry.scene import decimate, quaternions_xyzw, rope_strips, rotation_matrices
 
 ROOT = Path(__file__).resolve().parents[1]

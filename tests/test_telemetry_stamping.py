@@ -8,8 +8,15 @@ import pytest
 import rerun as rr
 
 from bridge.config import Config, load_config
-from bridge.telemetry import (CycleColumns, CycleSample, Event, SceneGeometry, SinkSpec, TelemetryWriter,
-                              length_error_scale_mm, read_rrd)
+from bridge.telemetry import (
+    CycleColumns,
+    CycleSample,
+    Event,
+    SinkSpec,
+    TelemetryWriter,
+    length_error_scale_mm,
+    read_rrd,
+)
 
 MASTER_CLOCK_S = 1671.25     # a perf_counter reading: the master's clock, not the run's
 

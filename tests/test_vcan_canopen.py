@@ -105,7 +105,8 @@ def test_canopen_base_node_402_reaches_operation_enabled(network: canopen.Networ
         setattr(node, attr, 4 * getattr(canopen.BaseNode402, attr))  # slack for UML's slow system calls
     node.nmt.state = "PRE-OPERATIONAL"
     node.setup_402_state_machine()  # reads the PDO configuration over SDO
-    assert 0x6041 in node.tpdo_values and 0x6040 in node.rpdo_pointers, "default PDOs: statusword in a TPDO, controlword in an RPDO"
+    assert 0x6041 in node.tpdo_values and 0x6040 in node.rpdo_pointers, \
+        "default PDOs: statusword in a TPDO, controlword in an RPDO"
     network.sync.start(SYNC_PERIOD_S)
     node.nmt.state = "OPERATIONAL"
     assert node.tpdo[1].wait_for_reception(2.0) is not None, "no TPDO1 after start with SYNC running"

@@ -174,7 +174,8 @@ def _fake_kernel(path: Path, xstate_len: int | None) -> Path:
 
 def test_probe_measures_the_kernels_buffer_and_caches_it_per_binary(
         shim_so: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The shim's probe mode records the first XSTATE iov_len; the cache is keyed by the binary; no call: fallback + warning."""
+    """The shim's probe mode records the first XSTATE iov_len; the cache is keyed by the binary; no call:
+    fallback + warning."""
     kernel = _fake_kernel(tmp_path / "linux.uml", 1234)
     build = shim_so.parent
     assert harness.probe_uml_xstate(kernel, build) == 1234
@@ -193,7 +194,8 @@ def test_probe_measures_the_kernels_buffer_and_caches_it_per_binary(
 
 
 def test_shim_decision_for_this_machine_matches_the_measured_sizes(shim_so: Path) -> None:
-    """On this host: the measured sizes decide the preload, and a boot without the shim fails exactly when it is needed."""
+    """On this host: the measured sizes decide the preload, and a boot without the shim fails exactly when it
+    is needed."""
     _need_uml()
     kernel = harness.find_uml()
     assert kernel is not None
@@ -239,10 +241,13 @@ def test_junit_keys_match_collected_node_ids(tmp_path: Path) -> None:
         "class TestK:\n"
         "    @pytest.mark.parametrize('v', [1, 2])\n"
         "    def test_p(self, v): pass\n")
-    base = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c", os.devnull, "--rootdir", str(tmp_path)]
-    collected = subprocess.run(base + ["--collect-only", "test_fake.py"], cwd=tmp_path, capture_output=True, text=True).stdout
+    base = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c", os.devnull, "--rootdir",
+            str(tmp_path)]
+    collected = subprocess.run(base + ["--collect-only", "test_fake.py"], cwd=tmp_path, capture_output=True,
+                               text=True).stdout
     ids = [line for line in collected.splitlines() if "::" in line]
-    subprocess.run(base + ["--junitxml=j.xml", "-o", "junit_family=xunit1", "test_fake.py"], cwd=tmp_path, capture_output=True)
+    subprocess.run(base + ["--junitxml=j.xml", "-o", "junit_family=xunit1", "test_fake.py"], cwd=tmp_path,
+                   capture_output=True)
     tally = run.read_junit(tmp_path / "j.xml")
     assert len(ids) == 5
     assert sorted(ids) == sorted(tally.passed + tally.failed + tally.skipped)
@@ -255,7 +260,8 @@ def test_junit_keys_match_collected_node_ids(tmp_path: Path) -> None:
 def test_summary_line_and_ci_rules(capsys: pytest.CaptureFixture[str]) -> None:
     """All passed: exit 0 and the summary line; skipped or missing tests fail only in CI."""
     ok = run.Tally(passed=["tests/test_a.py::test_x", "tests/test_a.py::test_y"])
-    assert run.summarise(ok, ["tests/test_a.py::test_x", "tests/test_a.py::test_y"], 0, "user-mode linux", 1.5, ci=True) == 0
+    assert run.summarise(ok, ["tests/test_a.py::test_x", "tests/test_a.py::test_y"], 0, "user-mode linux", 1.5,
+                         ci=True) == 0
     assert capsys.readouterr().out.splitlines()[-1] == "2 vcan tests passed on vcan0 (user-mode linux)"
     partial = run.Tally(passed=["tests/test_a.py::test_x"], skipped=["tests/test_a.py::test_y"])
     expected = ["tests/test_a.py::test_x", "tests/test_a.py::test_y", "tests/test_a.py::test_z"]

@@ -27,7 +27,18 @@ from drivers.cia402 import State, decode_statusword
 from drivers.events import Event, EventKind
 from drivers.master import Master
 from drivers.protocol import EMCY_HEARTBEAT, decode_emcy
-from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, BringUp, bring_up, make_master, master_settings, run_csp, start_sim, stop_process
+from tools.vcan.csp_master import (
+    NODES,
+    OD_SYNC_LOSS_PERIODS,
+    ROOT,
+    BringUp,
+    bring_up,
+    make_master,
+    master_settings,
+    run_csp,
+    start_sim,
+    stop_process,
+)
 
 PERIOD_MS = 20.0
 CSP_CYCLES = 500
@@ -96,7 +107,8 @@ class TestOneMasterSixteenDrives:
         assert not [e for e, _ in rig.events if e.is_fault]
         record_property("bringup_configure_s", f"{up.configure.duration_s:.2f}")
         record_property("bringup_start_enable_s", f"{up.start_s:.2f}")
-        print(f"configure {up.configure.writes} writes + {up.configure.reads} reads in {up.configure.duration_s:.2f} s; "
+        print(f"configure {up.configure.writes} writes + {up.configure.reads} reads in "
+              f"{up.configure.duration_s:.2f} s; "
               f"start + enable in {up.start_s:.2f} s ({up.enable.cycles} SYNCs)")
 
 
@@ -113,7 +125,8 @@ class TestOneMasterSixteenDrives:
         print("csp: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
         assert st.cycles == CSP_CYCLES
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-        assert st.missing == 0, f"{st.missing} TPDO1 missing over {CSP_CYCLES} cycles ({summary}; guest load {load:.2f})"
+        assert st.missing == 0, \
+            f"{st.missing} TPDO1 missing over {CSP_CYCLES} cycles ({summary}; guest load {load:.2f})"
         assert not st.faulted, f"drives left OPERATION ENABLED: {st.faulted}"
         assert st.max_travel_counts >= amp, "the axes did not move"
         period_s = PERIOD_MS / 1000.0
@@ -260,7 +273,8 @@ def test_master_killed_every_drive_stops_on_its_own(vcan_channel: str, record_pr
             record_property("kill_to_last_emcy_ms", f"{worst_kill * 1000:.0f}")
             record_property("master_last_heartbeat_to_last_emcy_ms", f"{worst_hb * 1000:.0f}")
             print(f"all 16 EMCY 0x8130 within {worst_kill * 1000:.0f} ms of kill -9 "
-                  f"({worst_hb * 1000:.0f} ms after the master's last heartbeat; consumer time {consumer_s * 1000:.0f} ms)")
+                  f"({worst_hb * 1000:.0f} ms after the master's last heartbeat; "
+                  f"consumer time {consumer_s * 1000:.0f} ms)")
             for n in NODES:
                 sw = _sdo_statusword(sdo, n)
                 st = decode_statusword(sw)

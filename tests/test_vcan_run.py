@@ -122,7 +122,8 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
             while (left := end - time.monotonic()) > 0:
                 msg = bus.recv(left)
                 if msg is not None and msg.arbitration_id == 0x580 + n and bytes(msg.data[1:4]) == req[1:4]:
-                    assert msg.data[0] == 0x60, f"node {n}: SDO write 0x{index:04X}:{sub} answered {bytes(msg.data).hex()}"
+                    assert msg.data[0] == 0x60, \
+                        f"node {n}: SDO write 0x{index:04X}:{sub} answered {bytes(msg.data).hex()}"
                     break
             else:
                 raise AssertionError(f"node {n}: no SDO answer to a write of 0x{index:04X}:{sub} within {timeout_s} s")
@@ -234,7 +235,7 @@ def kept_on_failure(test: str, out: Path) -> Iterator[None]:
     be explained afterwards."""
     try:
         yield
-    except BaseException as exc:  # noqa: BLE001 - pytest-timeout's Failed too; re-raised below
+    except BaseException as exc:  # pytest-timeout's Failed too; re-raised below
         dest = KEEP_DIR / f"{test}-{time.strftime('%Y%m%d-%H%M%S')}"
         dest.mkdir(parents=True, exist_ok=True)
         for f in out.iterdir():
@@ -344,7 +345,8 @@ def test_table1_poses_on_vcan_reached_at_the_end_of_each_dwell(vcan_channel: str
         worst = (0.0, 0.0)
         for k, (_, last) in at_pose:
             dp, da = pose_error(run.pose[last], run.target[last])
-            print(f"Table 1 pose {k + 1}: {dp:.5f} mm, {da:.5f} mrad at the end of its dwell (cycle {run.cycles[last]})")
+            print(f"Table 1 pose {k + 1}: {dp:.5f} mm, {da:.5f} mrad at the end of its dwell "
+                  f"(cycle {run.cycles[last]})")
             assert dp <= POS_TOL_MM and da <= ANG_TOL_RAD * 1e3, f"pose {k + 1}: {dp:.4f} mm, {da:.4f} mrad"
             worst = (max(worst[0], dp), max(worst[1], da))
         record_property("poses_settled_err_max_mm", f"{worst[0]:.5f}")

@@ -79,7 +79,8 @@ def _kill(proc: subprocess.Popen[str]) -> None:
 def test_python_can_round_trips_between_two_processes(bus: can.BusABC, vcan_channel: str, record_property) -> None:
     """Every frame sent to an echo peer in another process comes back once, in order, same data."""
     peer = subprocess.Popen(
-        [sys.executable, "-m", "tools.vcan.peer", "--channel", vcan_channel, "--count", str(ROUND_TRIPS), "--idle", "10"],
+        [sys.executable, "-m", "tools.vcan.peer", "--channel", vcan_channel, "--count", str(ROUND_TRIPS),
+         "--idle", "10"],
         cwd=ROOT, stdout=subprocess.PIPE, text=True,
     )
     try:
@@ -134,9 +135,11 @@ def _wait_listening(bus: can.BusABC, out: LineReader) -> None:
 def test_candump_sees_our_frames(bus: can.BusABC, vcan_channel: str) -> None:
     """Frames sent with python-can (standard, extended, remote, empty) appear in candump -L, in order."""
     frames = [
-        (can.Message(arbitration_id=0x201, data=bytes.fromhex("0F00A0860100"), is_extended_id=False), "201#0F00A0860100"),
+        (can.Message(arbitration_id=0x201, data=bytes.fromhex("0F00A0860100"), is_extended_id=False),
+         "201#0F00A0860100"),
         (can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), "080#"),
-        (can.Message(arbitration_id=0x1ABCDE01, data=bytes.fromhex("DEADBEEF"), is_extended_id=True), "1ABCDE01#DEADBEEF"),
+        (can.Message(arbitration_id=0x1ABCDE01, data=bytes.fromhex("DEADBEEF"), is_extended_id=True),
+         "1ABCDE01#DEADBEEF"),
         (can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=0, is_extended_id=False), "701#R"),
         (can.Message(arbitration_id=0x000, data=bytes([0x01, 0x00]), is_extended_id=False), "000#0100"),
     ]

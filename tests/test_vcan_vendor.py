@@ -22,9 +22,22 @@ from other_vendor import EDS, other_vendor_yaml
 
 from bridge.canlog import load_log
 from bridge.telemetry.readback import read_rrd
-from tests.test_vcan_run import (ANG_TOL_RAD, HOLD_MIN_S, PERIOD_MS, POS_TOL_MM, RUN_TIMEOUT_S, SIM_HEARTBEAT_MS,
-                                 SYNC_LOSS_PERIODS, constant_windows, kept_on_failure, pose_error, replay_to_rrd,
-                                 sdo_write_u8, summary_int, vcan_config)
+from tests.test_vcan_run import (
+    ANG_TOL_RAD,
+    HOLD_MIN_S,
+    PERIOD_MS,
+    POS_TOL_MM,
+    RUN_TIMEOUT_S,
+    SIM_HEARTBEAT_MS,
+    SYNC_LOSS_PERIODS,
+    constant_windows,
+    kept_on_failure,
+    pose_error,
+    replay_to_rrd,
+    sdo_write_u8,
+    summary_int,
+    vcan_config,
+)
 from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 STRIDE_S = 6.0

@@ -15,8 +15,7 @@ import canopen
 import numpy as np
 import pytest
 import yaml
-from other_vendor import EDS as OTHER_EDS
-from other_vendor import VendorSim, other_vendor_config
+from other_vendor import EDS as OTHER_EDS, VendorSim, other_vendor_config
 
 from bridge.canlog import CanRecord
 from bridge.config import ConfigError, load_config

@@ -25,8 +25,19 @@ from bridge.demo import run_on_rig
 from bridge.feedforward import FeedForward, response_coefficients
 from bridge.preflight import preflight
 from bridge.session import EXIT_FAULT, demo_stride, format_summary
-from bridge.windows import (PRIOR_WORST_MM, ROPE_EA_N, Caps, TimingCheck, WindowError, check_held_targets,
-                            derive_windows, mismatch_line, null_space_part, path_caps, reference_caps)
+from bridge.windows import (
+    PRIOR_WORST_MM,
+    ROPE_EA_N,
+    Caps,
+    TimingCheck,
+    WindowError,
+    check_held_targets,
+    derive_windows,
+    mismatch_line,
+    null_space_part,
+    path_caps,
+    reference_caps,
+)
 from drivers.drive_model import DriveModel
 from drivers.sim import FaultSpec
 from kinematics.geometry import Geometry
@@ -154,7 +165,8 @@ def test_other_drives_than_the_identified_ones_are_refused_before_motion(tmp_pat
     with pytest.raises(WindowError) as info:
         run_on_rig(cfg, demo_stride(cfg, 3.0, 0.01), can_log=log)
     log.close()
-    assert str(info.value) == f"node 7: serial number 7 read at boot, the drive model was identified on serial number 4711: {FIX}"
+    assert str(info.value) == (f"node 7: serial number 7 read at boot, the drive model was identified on serial number "
+                               f"4711: {FIX}")
     assert info.value.node == 7
     assert nothing_sent(tmp_path / "serials.log")
     # the right drives run
@@ -267,7 +279,8 @@ def test_preflight_checks_the_targets_as_sent() -> None:
         return out
     rep = preflight(SHIPPED, traj, 0.01, sent=spiked)
     assert not rep.ok and rep.failure is not None
-    assert rep.failure[1].startswith("t=1.490 s: carriage node 5 speed") or "carriage node 5" in rep.failure[1], rep.failure
+    assert (rep.failure[1].startswith("t=1.490 s: carriage node 5 speed")
+            or "carriage node 5" in rep.failure[1]), rep.failure
 
 
 def _held(models: list[DriveModel], T: float, fraction: float = 0.88) -> tuple[Any, Any, Any]:
@@ -309,8 +322,8 @@ def test_held_targets_of_unlike_drives_are_refused_naming_the_speed_that_passes(
         check_held_targets(rep.held, caps, leads)
     msg = str(ei.value)
     m = re.match(r"feed-forward leads 28.0–45.0 ms: on a master loss the drives' last targets are [0-9.]+ mm of rope "
-                 r"from one pose \(rope \d, t = [0-9.]+ s\), more than the [0-9.]+ mm a rope tolerates \(.*\): slow the "
-                 r"path to at most (\d+) % of its speed", msg)
+                 r"from one pose \(rope \d, t = [0-9.]+ s\), more than the [0-9.]+ mm a rope tolerates \(.*\): "
+                 r"slow the path to at most (\d+) % of its speed", msg)
     assert m, msg
     slower, _, _ = _held(models, T, 0.88 * int(m.group(1)) / 100)
     assert slower.held is not None and slower.held.inconsistency_mm <= caps.rope_mm, (slower.held, caps.rope_mm)

@@ -24,13 +24,14 @@ SUBCOMMAND_MODULES = (
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors and exit code 2 (argparse's own convention)."""
 
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> None:  # type: ignore[override]  # never returns (self.exit), as the NoReturn base
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full parser: every sub-command module registers itself."""
-    parser = _Parser(prog="cdpr", description="cdpr-bridge: kinematics, CANopen drives and motion supervision for the 8-rope skating robot")
+    parser = _Parser(prog="cdpr", description="cdpr-bridge: kinematics, CANopen drives and motion supervision for "
+                                              "the 8-rope skating robot")
     from tools import __version__
 
     parser.add_argument("--version", action="version", version=f"cdpr-bridge {__version__}")

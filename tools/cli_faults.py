@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pf.add_argument("--frames", type=int, default=1_000_000, metavar="N", help="frames per decoder (default 1,000,000)")
     pf.add_argument("--master-frames", type=int, default=None, metavar="N",
                     help="frames fed to a cycling master (default: --frames)")
-    pf.add_argument("--lines", type=int, default=1_000_000, metavar="N", help="log lines per reader (default 1,000,000)")
+    pf.add_argument("--lines", type=int, default=1_000_000, metavar="N",
+                    help="log lines per reader (default 1,000,000)")
     pf.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     pf.add_argument("--rate", type=float, default=9000.0, metavar="FPS",
                     help="frames/s fed to the cycling master (default 9000: a 1 Mbit/s bus)")
@@ -44,11 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps = fs.add_parser("soak", help="the demo rig (threaded, real time) for minutes: missed cycles, cycle work, memory")
     ps.add_argument("--minutes", type=float, default=10.0, metavar="M", help="soak length (default 10)")
     ps.add_argument("--sync-ms", type=float, default=10.0, metavar="MS", help="SYNC period (default 10)")
-    ps.add_argument("--out", default=None, metavar="DIR", help="folder for the .rrd and the CAN log (default: temporary)")
+    ps.add_argument("--out", default=None, metavar="DIR",
+                    help="folder for the .rrd and the CAN log (default: temporary)")
     ps.add_argument("--warm-up", type=float, default=60.0, metavar="S",
                     help="memory growth is counted after this many seconds (default 60)")
     ps.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
-                    help="SCHED_FIFO priority of the cycle and simulator threads, as `cdpr demo` (default %(default)s; 0 = off)")
+                    help="SCHED_FIFO priority of the cycle and simulator threads, as `cdpr demo` "
+                         "(default %(default)s; 0 = off)")
     ps.add_argument("--json", default=None, metavar="FILE", help="also write the samples as JSON")
     ps.set_defaults(func=_soak)
 

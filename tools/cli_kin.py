@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ik, fk and workspace sub-commands."""
     p = sub.add_parser("ik", help="rope lengths (mm) of a pose, or of every pose in a CSV file")
     _common(p)
-    p.add_argument("--pose", nargs=6, type=float, metavar=("X", "Y", "Z", "A", "B", "G"), help="x y z (mm) alpha beta gamma (rad)")
+    p.add_argument("--pose", nargs=6, type=float, metavar=("X", "Y", "Z", "A", "B", "G"),
+                   help="x y z (mm) alpha beta gamma (rad)")
     p.set_defaults(func=cmd_ik)
 
     p = sub.add_parser("fk", help="pose of 8 rope lengths (mm), or of every row in a CSV file")
@@ -115,8 +116,7 @@ def read_csv(path: str, columns: Sequence[str]) -> Any:
     """Rows of the named columns as an (N, k) float array; errors name file, row (line) and column."""
     import numpy as np
 
-    from bridge.errors import UserError
-    from bridge.errors import text as echo
+    from bridge.errors import UserError, text as echo
 
     try:
         fh = open(path, newline="", encoding="utf-8-sig")   # a byte-order mark before the header is fine
@@ -132,21 +132,24 @@ def read_csv(path: str, columns: Sequence[str]) -> Any:
         if missing:
             raise UserError(f"{path}: line 1: missing column {missing[0]!r} (header needs {','.join(columns)})", 1)
         idx = [header.index(c) for c in columns]
-        rows = []
+        rows: list[list[float]] = []
         for lineno, row in enumerate(reader, start=2):
             if not row or all(not cell.strip() for cell in row):
                 continue
             if len(row) != len(header):
-                raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}): expected {len(header)} fields, got {len(row)}", 1)
+                raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}): expected {len(header)} fields, "
+                                f"got {len(row)}", 1)
             values = []
             for c, i in zip(columns, idx):
                 cell = row[i].strip()
                 try:
                     v = float(cell)
                 except ValueError:
-                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a number, got {echo(cell)}", 1) from None
+                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a number, "
+                                    f"got {echo(cell)}", 1) from None
                 if not math.isfinite(v):
-                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: expected a finite number, got {echo(cell)}", 1)
+                    raise UserError(f"{path}: row {len(rows) + 1} (line {lineno}), column {c}: "
+                                    f"expected a finite number, got {echo(cell)}", 1)
                 values.append(v)
             rows.append(values)
     if not rows:
@@ -184,11 +187,10 @@ def _fmt(v: float) -> str:
 
 def cmd_ik(args: argparse.Namespace) -> int:
     """Inverse kinematics of one pose or a CSV of poses."""
-    from kinematics.inverse import inverse_kinematics
-
     import numpy as np
 
     from bridge.errors import UserError, num
+    from kinematics.inverse import inverse_kinematics
 
     batch = _batch_or_single(args, "--pose")
     _, geom = load_robot(args.config)
@@ -229,7 +231,8 @@ def cmd_fk(args: argparse.Namespace) -> int:
     if not batch:
         lengths = _finite(args.lengths, "--lengths")
         if min(lengths) <= 0:
-            raise UserError(f"--lengths: value {lengths.index(min(lengths)) + 1} is {min(lengths)}, expected a positive length in mm", 2)
+            raise UserError(f"--lengths: value {lengths.index(min(lengths)) + 1} is {min(lengths)}, "
+                            f"expected a positive length in mm", 2)
         with np.errstate(over="ignore", invalid="ignore"):   # absurd lengths: the refusal below, not a warning
             if seed is None:
                 res = forward_kinematics_cold(geom, np.array(lengths), workspace=cfg.workspace, residual_tol_mm=gate)
@@ -239,21 +242,24 @@ def cmd_fk(args: argparse.Namespace) -> int:
                     res = forward_kinematics_cold(geom, np.array(lengths), workspace=cfg.workspace,
                                                   residual_tol_mm=gate)
         if not res.converged:
-            raise UserError(f"no pose fits these lengths: rms residual {res.residual_mm:.4g} mm after {res.iterations} iterations "
+            raise UserError(f"no pose fits these lengths: rms residual {res.residual_mm:.4g} mm "
+                            f"after {res.iterations} iterations "
                             f"(converged needs <= {gate:g} mm)", 1)
         if args.json:
             print(json.dumps({"pose": [float(v) for v in res.pose], "residual_mm": float(res.residual_mm),
                               "iterations": int(res.iterations), "converged": True}))
         else:
             p = res.pose
-            print(f"pose: x {p[0]:.6f} y {p[1]:.6f} z {p[2]:.6f} mm  alpha {p[3]:.9f} beta {p[4]:.9f} gamma {p[5]:.9f} rad")
+            print(f"pose: x {p[0]:.6f} y {p[1]:.6f} z {p[2]:.6f} mm  "
+                  f"alpha {p[3]:.9f} beta {p[4]:.9f} gamma {p[5]:.9f} rad")
             print(f"residual_mm: {res.residual_mm:.3g}  iterations: {res.iterations}  converged: true")
         return 0
 
     rows = read_csv(args.input, LENGTH_COLUMNS)
     if (rows <= 0).any():
         r, c = np.argwhere(rows <= 0)[0]
-        raise UserError(f"{args.input}: row {r + 1}, column {LENGTH_COLUMNS[c]}: expected a positive length in mm, got {rows[r, c]}", 1)
+        raise UserError(f"{args.input}: row {r + 1}, column {LENGTH_COLUMNS[c]}: expected a positive length in mm, "
+                        f"got {rows[r, c]}", 1)
     from kinematics.forward import cold_start_seeds
 
     q0 = cold_start_seeds(geom, cfg.workspace)[0] if seed is None else seed
@@ -270,8 +276,8 @@ def cmd_fk(args: argparse.Namespace) -> int:
         out.append(cells + [_fmt(resid[n]), str(int(iters[n])), "true" if conv[n] else "false"])
     write_csv_atomic(args.output, POSE_COLUMNS + FK_EXTRA, out)
     bad = np.flatnonzero(~conv)
-    for n in bad:
-        print(f"cdpr fk: {args.input}: row {n + 1}: no pose fits (rms residual {resid[n]:.4g} mm)", file=sys.stderr)
+    for k in bad:
+        print(f"cdpr fk: {args.input}: row {k + 1}: no pose fits (rms residual {resid[k]:.4g} mm)", file=sys.stderr)
     print(f"cdpr fk: {len(rows) - len(bad)} of {len(rows)} rows solved -> {args.output}", file=sys.stderr)
     return 1 if len(bad) else 0
 

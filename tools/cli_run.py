@@ -59,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "refuses legs the ropes or carriages cannot follow")
     pr.add_argument("--rate", type=float, default=None, metavar="RAD_S",
                     help="poses only: peak angular rate of each leg, rad/s (default 0.3)")
-    pr.add_argument("--sync-ms", type=float, default=None, metavar="MS", help="SYNC period (default: bus.sync_period_ms)")
+    pr.add_argument("--sync-ms", type=float, default=None, metavar="MS",
+                    help="SYNC period (default: bus.sync_period_ms)")
     pr.add_argument("--rrd", default=None, metavar="FILE", help="write the Rerun recording to FILE")
     pr.add_argument("--can-log", default=None, metavar="FILE.log", help="write every frame to a candump -l log")
     pr.add_argument("--assume-homed", action="store_true", help="skip homing (drives without homing)")
@@ -305,7 +306,8 @@ def _close_telemetry(tel: Any, moved: bool) -> tuple[list[str], bool]:
         kept = f"; kept {part}" if part.exists() else ""
         why = st.write_error or st.first_error or "the writer did not finish"
         return [f"telemetry: no recording written: {why}{kept}"], True
-    lines = [f"telemetry: {st.cycles_dropped} cycles dropped ({st.first_error or 'queue full'})"] if st.cycles_dropped else []
+    lines = ([f"telemetry: {st.cycles_dropped} cycles dropped ({st.first_error or 'queue full'})"]
+             if st.cycles_dropped else [])
     return lines + [f"wrote {st.rrd}"], False
 
 
@@ -336,6 +338,13 @@ def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str) -> int:
     if result.reason is not None:
         _err(f"stopped: {result.reason}")
     return int(result.exit_code) or (1 if lost else 0)
+
+
+def _indented(display: Any) -> Callable[[str], None]:
+    """The session's `log`: each line indented, through the display."""
+    def log(s: str) -> None:
+        display.put(f"  {s}\n")
+    return log
 
 
 def _demo_identify(cfg: Any, rig: Any, period: float, display: Any, rt: int) -> Any:
@@ -386,7 +395,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
             display.put(f"  simulator thread: {rig.net.rt_status.note}\n")
         cfg = _demo_identify(cfg, rig, period, display, rt)
         sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
-                       telemetry=tel, progress=progress, log=lambda s: display.put(f"  {s}\n"), rt_priority=rt,
+                       telemetry=tel, progress=progress, log=_indented(display), rt_priority=rt,
                        handle_signals=False)
         signals.hold(sess)
         result = sess.run(traj)
@@ -442,7 +451,7 @@ def _run_in(args: argparse.Namespace, signals: StopSignals) -> int:
                 display.put(line + "\n")
         sess = Session(cfg, LoggedBus(raw, log), period_s=period, real_bus=not bus.virtual,
                        assume_homed=args.assume_homed, telemetry=tel, progress=progress,
-                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt, handle_signals=False)
+                       log=_indented(display), rt_priority=rt, handle_signals=False)
         signals.hold(sess)
         result = sess.run(traj, stop_after_s=stop_after)
     finally:

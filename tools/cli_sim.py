@@ -26,13 +26,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="CSP response of the drives instead of the YAML's drive model: ';'-separated groups "
                          "[NODES:]KEY=VALUE,... with NODES = N or N-M (default: all) and tau_ms=X or X..Y (0..100, "
                          "X..Y spread over the group's nodes), delay=0|1|2 (SYNC periods), interp=none|linear, "
-                         "vff=on|off; later groups win, e.g. 'tau_ms=8..25,delay=1;3:interp=none' (docs/drive-model.md)")
+                         "vff=on|off; later groups win, e.g. 'tau_ms=8..25,delay=1;3:interp=none' "
+                         "(docs/drive-model.md)")
     ps.add_argument("--heartbeat-ms", type=int, default=0, help="producer heartbeat after boot (0x1017; default 0)")
     ps.add_argument("--vendor", choices=("cdpr", "other"), default="cdpr",
                     help="drive type: cdpr (remappable PDOs, the identity of the YAML's drives.expect_identity) or "
                          "other (a second vendor: its own identity, fixed PDO maps in another field order, remap "
                          "refused with 0x06010002; its EDS: tests/data/other_vendor.eds); default %(default)s")
-    ps.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until signalled)")
+    ps.add_argument("--duration", type=float, default=None,
+                    help="stop after this many seconds (default: run until signalled)")
     ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
     ps.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
                     help="SCHED_FIFO priority of the simulator loop, if permitted (the drives stand in for hardware "
@@ -169,7 +171,7 @@ def run_sim(args: argparse.Namespace) -> int:
 
 def _ranges(nodes: list[int]) -> str:
     out, start, prev = [], nodes[0], nodes[0]
-    for n in nodes[1:] + [None]:  # type: ignore[list-item]
+    for n in nodes[1:] + [None]:
         if n is not None and n == prev + 1:
             prev = n
             continue

@@ -116,7 +116,8 @@ class ColumnSender:
 
     def send_meta(self, meta: Mapping[str, Any]) -> None:
         """Static `meta`: config hash, program version, drive identities (any JSON-able values)."""
-        flat = {k: (v if isinstance(v, (str, int, float, bool)) else json.dumps(v, sort_keys=True, default=str))
+        flat: dict[str, Any] = {k: (v if isinstance(v, (str, int, float, bool)) else json.dumps(v, sort_keys=True,
+                                                                                        default=str))
                 for k, v in meta.items()}
         lines = ["# cdpr-bridge recording", ""] + [f"- **{k}**: `{v}`" for k, v in flat.items()]
         with self._lock:

@@ -77,7 +77,8 @@ def child_main(conn: Connection, geometry: SceneGeometry, sinks: SinkSpec, kwarg
                 error = f"telemetry process: {type(exc).__name__}: {exc}"
 
 
-def _close_writer(writer: TelemetryWriter, finalise: bool, error: str | None) -> tuple[TelemetryStats | None, str | None]:
+def _close_writer(writer: TelemetryWriter, finalise: bool,
+                  error: str | None) -> tuple[TelemetryStats | None, str | None]:
     """The child's end: the events still held back, then the writer's close; (stats or None, first error)."""
     try:
         writer.write_drained(None, [], final=True)
@@ -118,6 +119,7 @@ class TelemetryProcess(LiveQueue):
         self._failed: str | None = None     # why the child cannot take data (then data is dropped)
         self._metas: deque[dict[str, Any]] = deque()   # set_meta's, sent by the feed thread
         self._finalise = True                # close()'s choice, sent by the feed thread
+        self._stats: TelemetryStats          # set by the first close()
         self._deadline = float("inf")        # set by close(): the feed thread stops waiting for the child then
         self._stop = threading.Event()
         self._wake = threading.Event()

@@ -210,10 +210,10 @@ class CycleColumns:
                 if v is not None:
                     col[k] = float(v)
                     seen[name] = True
+        optional: dict[str, Any] = {k: (v if seen[k] else None) for k, v in scalars.items()}
         return cls(cycle=cycle, time_s=time_s, pose=pose, pose_target=pose_target, lengths=lengths,
                    lengths_target=lengths_target, positions_mm=positions, targets_mm=targets,
-                   tensions=tensions, following_error_mm=ferr, drive_states=states,
-                   **{k: (v if seen[k] else None) for k, v in scalars.items()})
+                   tensions=tensions, following_error_mm=ferr, drive_states=states, **optional)
 
     @classmethod
     def concat(cls, parts: Sequence[CycleColumns]) -> CycleColumns:

@@ -144,7 +144,7 @@ class OpenRecording:
             return None
         try:
             self.stream.flush(timeout_sec=self.flush_timeout_s)
-        except Exception as exc:  # rerun raises on a timeout or a failed writer; the file is checked below
+        except Exception as exc:  # noqa: BLE001 - rerun raises on a timeout or a failed writer; the file is checked below
             self.flush_error = f"telemetry flush did not finish: {exc}"
         self.stream.disconnect()
         if not finalise or self.spec.rrd is None:

@@ -10,8 +10,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
+from typing import TYPE_CHECKING, TypeGuard, cast
 
 import can
+
+if TYPE_CHECKING:
+    from can.interfaces.socketcan import SocketcanBus
+    from can.interfaces.virtual import VirtualBus
 
 from drivers import protocol as p
 from drivers.events import SteppedClock
@@ -57,16 +62,16 @@ class SocketcanIO(BusIO):
     """Fast path on a python-can SocketcanBus: reads and writes `struct can_frame` on its raw socket
     directly (no Message objects; one syscall per frame)."""
 
-    def __init__(self, bus: can.BusABC) -> None:
+    def __init__(self, bus: SocketcanBus) -> None:
         super().__init__(bus)
-        self.sock = bus.socket  # type: ignore[attr-defined]
+        self.sock = bus.socket
         self.fd = self.sock.fileno()
         self._pack = _CAN_FRAME.pack
         self._unpack = _CAN_FRAME.unpack_from
 
     def send(self, cob_id: int, data: bytes) -> None:
         frame = self._pack(cob_id, len(data), data)
-        for attempt in range(50):
+        for _attempt in range(50):
             try:
                 self.sock.send(frame)
                 return
@@ -104,9 +109,11 @@ class VirtualIO(BusIO):
     """Fast send path on python-can's own VirtualBus: what `VirtualBus.send` does (one Message per
     listening queue, stamped with time, channel and is_rx), minus building a Message only to deepcopy it."""
 
-    def __init__(self, bus: can.BusABC) -> None:
+    bus: VirtualBus
+
+    def __init__(self, bus: VirtualBus) -> None:
         super().__init__(bus)
-        self._check_open = bus._check_if_open  # type: ignore[attr-defined]
+        self._check_open = bus._check_if_open
 
     def send(self, cob_id: int, data: bytes) -> None:
         bus = self.bus
@@ -116,11 +123,11 @@ class VirtualIO(BusIO):
             self.send_errors += 1
             return
         timestamp = time.time()
-        own = bus.queue  # type: ignore[attr-defined]
-        skip_own = not bus.receive_own_messages  # type: ignore[attr-defined]
-        channel_id = bus.channel_id  # type: ignore[attr-defined]
+        own = bus.queue
+        skip_own = not bus.receive_own_messages
+        channel_id = bus.channel_id
         all_sent = True
-        for bus_queue in bus.channel:  # type: ignore[attr-defined]
+        for bus_queue in bus.channel:
             if bus_queue is own and skip_own:
                 continue
             msg = _Message(timestamp=timestamp, arbitration_id=cob_id, is_extended_id=False,
@@ -141,7 +148,7 @@ class VirtualIO(BusIO):
 _Message = can.Message
 
 
-def _is_plain_virtual(bus: can.BusABC) -> bool:
+def _is_plain_virtual(bus: can.BusABC) -> TypeGuard[VirtualBus]:
     """A python-can VirtualBus with its own send (not a subclass, not patched, no preserved timestamps)."""
     from can.interfaces.virtual import VirtualBus
     return (type(bus) is VirtualBus and "send" not in vars(bus) and type(bus).send is _VIRTUAL_SEND
@@ -160,7 +167,7 @@ def make_io(bus: can.BusABC, fast: bool = True) -> BusIO:
     """The fastest I/O the bus allows: SocketcanIO on socketcan, VirtualIO on a plain VirtualBus,
     BusIO otherwise."""
     if fast and type(bus).__name__ == "SocketcanBus" and hasattr(bus, "socket"):
-        return SocketcanIO(bus)
+        return SocketcanIO(cast("SocketcanBus", bus))   # its class checked by name above
     if fast and _is_plain_virtual(bus):
         return VirtualIO(bus)
     return BusIO(bus)
@@ -253,9 +260,9 @@ class SimNetwork:
                     for d in self._drive_list:
                         d.on_nmt(cs)
                 else:
-                    d = self.drives.get(node)
-                    if d is not None:
-                        d.on_nmt(cs)
+                    drive = self.drives.get(node)
+                    if drive is not None:
+                        drive.on_nmt(cs)
             return
         if p.HEARTBEAT_BASE < cob_id <= p.HEARTBEAT_BASE + p.MAX_NODE_ID:
             for d in self._hb_watchers.get(cob_id - p.HEARTBEAT_BASE, ()):

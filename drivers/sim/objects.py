@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from typing import Any
 
 from drivers import protocol as p
 
@@ -64,7 +65,7 @@ def _var(index: int, name: str, dtype: int, access: str = "rw", default: int | s
                                           node_relative, low, high),))
 
 
-def _rec(index: int, name: str, kind: str, subs: list[tuple], sub0_access: str = "ro") -> Obj:
+def _rec(index: int, name: str, kind: str, subs: list[tuple[Any, ...]], sub0_access: str = "ro") -> Obj:
     """subs: (sub, name, dtype, access, default[, attr[, mappable[, node_relative]]])."""
     entries = [Entry(index, 0, "Highest sub-index supported", UNSIGNED8, sub0_access, max(s[0] for s in subs))]
     for s in subs:

@@ -192,7 +192,7 @@ class SdoServer:
         value, code = decode_value(entry, raw, size_known)
         if code:
             return code
-        return self.drive.write_value(entry, value)  # type: ignore[arg-type]
+        return self.drive.write_value(entry, value)  # type: ignore[arg-type]  # not None: code is 0
 
     def _finish_write(self, entry: ob.Entry, raw: bytes, size_known: bool) -> None:
         code = self._write(entry, raw, size_known)

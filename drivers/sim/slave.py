@@ -6,9 +6,9 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from operator import attrgetter
+from typing import Any
 
-from drivers import cia402 as c
-from drivers import protocol as p
+from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
 from drivers.drive_model import DriveModel
 from drivers.sim import objects as ob
@@ -95,16 +95,16 @@ def drive_params_from_mm(nodes: list[int] | range, *, counts_per_mm: float, max_
     product_code = kind.product_code if product_code is None else product_code
     out: dict[int, SimDriveParams] = {}
     for node in nodes:
-        o = dict((overrides or {}).get(node, {}))
+        o: dict[str, Any] = dict((overrides or {}).get(node, {}))   # values checked by float()/int() below
         cpm = float(o.pop("counts_per_mm", counts_per_mm))
         travel = o.pop("travel_mm", travel_mm)
-        lo, hi = float(travel[0]), float(travel[1])  # type: ignore[index]
+        lo, hi = float(travel[0]), float(travel[1])
         init = o.pop("initial_mm", initial_mm)
-        init_mm = (lo + hi) / 2.0 if init is None else float(init)  # type: ignore[arg-type]
-        vmax = float(o.pop("max_speed_mm_s", max_speed_mm_s)) * cpm  # type: ignore[arg-type]
-        amax = float(o.pop("max_accel_mm_s2", max_accel_mm_s2)) * cpm  # type: ignore[arg-type]
-        lag = float(o.pop("lag_s", lag_s))  # type: ignore[arg-type]
-        structure = {"delay_periods": int(o.pop("delay_periods", delay_periods)),  # type: ignore[call-overload]
+        init_mm = (lo + hi) / 2.0 if init is None else float(init)
+        vmax = float(o.pop("max_speed_mm_s", max_speed_mm_s)) * cpm
+        amax = float(o.pop("max_accel_mm_s2", max_accel_mm_s2)) * cpm
+        lag = float(o.pop("lag_s", lag_s))
+        structure: dict[str, Any] = {"delay_periods": int(o.pop("delay_periods", delay_periods)),
                      "interpolation": str(o.pop("interpolation", interpolation)),
                      "velocity_feed_forward": bool(o.pop("velocity_feed_forward", velocity_feed_forward))}
         if o:
@@ -145,7 +145,7 @@ class _Tpdo:
         self.valid = False
         self.ttype = 1
         self.codec: p.PdoCodec | None = None
-        self.getter: Callable[[object], tuple] | None = None
+        self.getter: Callable[[object], tuple[Any, ...]] | None = None
         self.count = 0
         self.last: bytes | None = None
         self.event_ms = 0
@@ -157,6 +157,35 @@ class SimDrive:
     `on_heartbeat`) and call `tick(now)`; it answers through `send(cob_id, data)`."""
 
     fast_sync = True  # False: every SYNC takes the general path (benchmark baseline, cross-checks)
+
+    # objects of the table that only `_boot_defaults` (setattr from `attr_entries`) and SDO writes set
+    abort_connection_option: int
+    cycle_period_us: int
+    disable_operation_option: int
+    error_behaviour: int
+    fault_reaction_option: int
+    following_error_timeout_ms: int
+    following_error_window: int
+    heartbeat_ms: int
+    home_offset: int
+    homing_acceleration: int
+    homing_method: int
+    homing_speed_switch: int
+    homing_speed_zero: int
+    interp_exponent: int
+    interp_mantissa: int
+    limit_max: int
+    limit_min: int
+    max_profile_velocity: int
+    mode: int
+    position_window: int
+    profile_acceleration: int
+    profile_deceleration: int
+    profile_velocity: int
+    quick_stop_deceleration: int
+    quick_stop_option: int
+    shutdown_option: int
+    sync_loss_periods: int
 
     def __init__(self, node: int, params: SimDriveParams, send: SendFn, clock: Callable[[], float],
                  on_event: EventFn | None = None, on_reroute: Callable[[], None] | None = None) -> None:
@@ -176,7 +205,7 @@ class SimDrive:
         self.axis = Axis(AxisLimits(params.vmax, params.amax, params.lag_s), params.initial_position,
                          delay_periods=params.delay_periods, linear=params.interpolation == "linear",
                          vff=params.velocity_feed_forward)
-        self.encoder_offset = 0  # position actual = physical + offset (homing, glitches)
+        self.encoder_offset: float = 0  # position actual = physical + offset (homing, glitches)
         self.stored: dict[tuple[int, int], int | str] | None = None  # 0x1010 "save"
         self.sdo = SdoServer(self)
         # fault-injection flags
@@ -275,7 +304,7 @@ class SimDrive:
         self.last_sync: float | None = None
         self.sync_lost = False
         self.last_motion_wall = now
-        self.consumers: list[list] = []  # [node, timeout_s, last_seen|None, expired]
+        self.consumers: list[list[Any]] = []  # [node, timeout_s, last_seen|None, expired]
         self._rebuild_consumers()
         self.hb_next = now + self.heartbeat_ms / 1000.0
         self.sdo.reset()
@@ -298,8 +327,9 @@ class SimDrive:
         if command == p.NMT_RESET_COMM:
             self.boot(comm_only=True)
             return
-        new = {p.NMT_START: p.NmtState.OPERATIONAL, p.NMT_STOP: p.NmtState.STOPPED,
-               p.NMT_PREOP: p.NmtState.PREOPERATIONAL}.get(command)
+        states: dict[int, p.NmtState] = {p.NMT_START: p.NmtState.OPERATIONAL, p.NMT_STOP: p.NmtState.STOPPED,
+                                         p.NMT_PREOP: p.NmtState.PREOPERATIONAL}
+        new = states.get(command)
         if new is None or new == self.nmt:
             return
         old = self.nmt
@@ -359,7 +389,7 @@ class SimDrive:
             self._apply_rpdo(slot, data)
 
     def _apply_rpdo(self, slot: _Rpdo, data: bytes) -> None:
-        values = slot.codec.unpack(data)  # type: ignore[union-attr]
+        values = slot.codec.unpack(data)  # type: ignore[union-attr]  # a valid RPDO has its codec
         cw_seen = False
         for attr, v in zip(slot.attrs, values):
             if attr == "controlword":
@@ -390,7 +420,7 @@ class SimDrive:
             if data is not None:
                 slot.pending = None
                 if fast and self.state is _OE and self.mode_display == 8 and not slot.has_mode:
-                    values = slot.codec.unpack(data)  # type: ignore[union-attr]
+                    values = slot.codec.unpack(data)  # type: ignore[union-attr]  # a valid RPDO has its codec
                     cw_at = slot.cw_at
                     if cw_at < 0 or values[cw_at] & 0x0F == 0x0F:
                         # enable operation kept in CSP: no transition, no mode bits (see write_controlword);
@@ -423,9 +453,9 @@ class SimDrive:
                 if t.count < tt:
                     continue
                 t.count = 0
-                data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]
+                data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]  # a valid TPDO has both
             else:
-                data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]
+                data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]  # a valid TPDO has both
                 if data == t.last:
                     continue
             t.last = data
@@ -507,7 +537,7 @@ class SimDrive:
         for t in self.tpdos:
             if not t.valid or t.ttype < 254:
                 continue
-            data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]
+            data = t.codec.pack(*t.getter(self))  # type: ignore[union-attr,misc]  # a valid TPDO has both
             timer_due = t.event_ms and now - t.last_sent >= t.event_ms / 1000.0
             if data != t.last or timer_due:
                 t.last = data
@@ -549,8 +579,13 @@ class SimDrive:
         slot.ttype = int(self.od[(comm, 2)])
         slot.event_ms = int(self.od[(comm, 5)])
         slot.codec, attrs = self._codec_for(self._mapping(p.tpdo_map_index(n)))
-        slot.getter = attrgetter(*attrs) if len(attrs) > 1 else (
-            (lambda obj, a=attrgetter(attrs[0]): (a(obj),)) if attrs else (lambda obj: ()))
+        if len(attrs) > 1:
+            slot.getter = attrgetter(*attrs)
+        elif attrs:
+            first = attrgetter(attrs[0])
+            slot.getter = lambda obj: (first(obj),)
+        else:
+            slot.getter = lambda obj: ()
         slot.valid = slot.valid and bool(attrs)
         slot.count = 0
         slot.last = None
@@ -560,7 +595,9 @@ class SimDrive:
         routes: dict[int, Callable[[bytes], None]] = {p.sdo_rx_cob_id(self.node): self.on_sdo}
         for slot in self.rpdos:
             if slot.valid:
-                routes[slot.cob_id] = (lambda data, n=slot.n: self.on_rpdo(n, data))
+                def route(data: bytes, n: int = slot.n) -> None:
+                    self.on_rpdo(n, data)
+                routes[slot.cob_id] = route
         return routes
 
     def on_sdo(self, data: bytes) -> None:
@@ -600,7 +637,8 @@ class SimDrive:
             self.pp_reached = True
             self.homing_phase = ""
             self.limit_active = False
-        elif old is State.OPERATION_ENABLED and new is not State.QUICK_STOP_ACTIVE and new is not State.FAULT_REACTION_ACTIVE:
+        elif (old is State.OPERATION_ENABLED and new is not State.QUICK_STOP_ACTIVE
+              and new is not State.FAULT_REACTION_ACTIVE):
             self.axis.freeze()
         elif new is State.SWITCH_ON_DISABLED and number == 15:
             self.error_code = 0
@@ -622,12 +660,12 @@ class SimDrive:
         self._emcy(code, register_bits, data=data, fault=True)
         moving = self.state in _ENABLED_LIKE and self.axis.velocity != 0.0
         self.state, n13 = c.on_fault(self.state)
-        self._event("402", c.transition_text(n13))  # type: ignore[arg-type]
+        self._event("402", c.transition_text(n13))  # type: ignore[arg-type]  # not in fault yet: a transition
         self._event("fault", f"0x{code:04X} {p.emcy_text(code)}")
         if not moving:
             self.axis.freeze()
             self.state, n14 = c.on_fault_reaction_complete(self.state)
-            self._event("402", c.transition_text(n14))  # type: ignore[arg-type]
+            self._event("402", c.transition_text(n14))  # type: ignore[arg-type]  # from FAULT_REACTION_ACTIVE: one
         self._update_outputs()
 
     def abort_connection(self, data: bytes) -> None:
@@ -785,7 +823,8 @@ class SimDrive:
             self._check_following_error()
         elif state is State.QUICK_STOP_ACTIVE:
             ramp = c.quick_stop_ramp(self.quick_stop_option)
-            decel = {"profile": float(self.profile_deceleration), "none": 0.0}.get(ramp, float(self.quick_stop_deceleration))
+            decel = {"profile": float(self.profile_deceleration), "none": 0.0}.get(
+                ramp, float(self.quick_stop_deceleration))
             if axis.stop_step(decel, dt) and not c.quick_stop_stays(self.quick_stop_option):
                 self.state, t12 = c.on_quick_stop_complete(state, self.quick_stop_option)
                 if t12 is not None:
@@ -794,10 +833,11 @@ class SimDrive:
         elif state is State.FAULT_REACTION_ACTIVE:
             # 0x605E: 0 torque off at once, 1 the slow-down ramp (0x6084), 2-4 the quick-stop ramp (0x6085)
             option = int(self.fault_reaction_option)
-            decel = 0.0 if option == 0 else float(self.profile_deceleration if option == 1 else self.quick_stop_deceleration)
+            decel = 0.0 if option == 0 else float(
+                self.profile_deceleration if option == 1 else self.quick_stop_deceleration)
             if axis.stop_step(decel, dt):
                 self.state, t14 = c.on_fault_reaction_complete(state)
-                self._event("402", c.transition_text(t14))  # type: ignore[arg-type]
+                self._event("402", c.transition_text(t14))  # type: ignore[arg-type]  # from FAULT_REACTION_ACTIVE: one
                 axis.freeze()
         else:
             axis.freeze()
@@ -851,7 +891,8 @@ class SimDrive:
             elif mode == 1:
                 if self.pp_ack:
                     extra |= c.SW_PP_SETPOINT_ACK
-                if self.pp_reached and abs(self.pp_target - pos) <= self.position_window or not self.pp_active and self.pp_reached:
+                if (self.pp_reached and abs(self.pp_target - pos) <= self.position_window
+                        or not self.pp_active and self.pp_reached):
                     extra |= c.SW_TARGET_REACHED
                 if self.fe_since is not None:
                     extra |= c.SW_PP_FOLLOWING_ERROR
@@ -905,7 +946,8 @@ class SimDrive:
         """Current value of OD entry `key` (attribute-backed entries read live)."""
         attr = self.attr_entries.get(key)
         if attr:
-            return getattr(self, attr)
+            value: int | str = getattr(self, attr)
+            return value
         return self.od[key]
 
     def write_value(self, entry: ob.Entry, value: int | str) -> int:

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import can
 
 from drivers import protocol as p
+from drivers.events import SteppedClock
 from drivers.sim.dynamics import DynamicsSpec
-from drivers.sim.network import SimNetwork, SteppedClock
-from drivers.sim.slave import SimDriveParams, drive_params_from_mm
+from drivers.sim.network import SimNetwork
+from drivers.sim.slave import SimDrive, SimDriveParams, drive_params_from_mm
 
 _channel_ids = itertools.count()
 
@@ -23,10 +25,10 @@ def default_params(nodes: Iterable[int] = range(1, 17), *, dynamics: str | None 
     """Drive params of the skatebot carriages (lead 10 mm, 131072 counts/rev, 250 mm/s, 5000 mm/s², τ 20 ms,
     delay 0, linear, no feed-forward); `dynamics` a `cdpr sim --dynamics` SPEC (drivers/sim/dynamics.py);
     `vendor="other"` (passed on to drive_params_from_mm) the second drive type, with fixed PDO maps."""
-    args: dict[str, object] = dict(counts_per_mm=COUNTS_PER_MM, max_speed_mm_s=250.0, max_accel_mm_s2=5000.0,
-                                   lag_s=0.02)
+    args: dict[str, Any] = dict(counts_per_mm=COUNTS_PER_MM, max_speed_mm_s=250.0, max_accel_mm_s2=5000.0,
+                                lag_s=0.02)
     args.update(kw)
-    params = drive_params_from_mm(list(nodes), **args)  # type: ignore[arg-type]
+    params = drive_params_from_mm(list(nodes), **args)
     if dynamics is not None:
         models = DynamicsSpec.parse(dynamics).apply({n: prm.model for n, prm in params.items()})
         for n, prm in params.items():
@@ -50,7 +52,7 @@ class Rig:
         self.sync_period = sync_period
 
     @property
-    def drives(self):  # type: ignore[no-untyped-def]
+    def drives(self) -> dict[int, SimDrive]:
         """node -> SimDrive."""
         return self.net.drives
 

@@ -26,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     unknown = [n for n in args.names if n not in available]
     if unknown:
-        print(f"python -m tools.bench: error: unknown bench {unknown[0]!r} (have: {', '.join(available)})", file=sys.stderr)
+        print(f"python -m tools.bench: error: unknown bench {unknown[0]!r} (have: {', '.join(available)})",
+              file=sys.stderr)
         return 2
     rc = 0
     for name in args.names or available:

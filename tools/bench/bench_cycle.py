@@ -19,9 +19,9 @@ import json
 import os
 import subprocess
 import sys
-from collections import deque
 import tempfile
 import time
+from collections import deque
 from pathlib import Path
 
 import can
@@ -29,13 +29,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bridge.config import load_config  # noqa: E402
-from bridge.cycle import CycleRunner  # noqa: E402
-from bridge.demo import LockstepBus, SimRig, run_on_rig  # noqa: E402
-from bridge.session import demo_stride  # noqa: E402
-from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter  # noqa: E402
-from bridge.telemetry.process import TelemetryProcess  # noqa: E402
-from drivers.pdo import RPDO1, TPDO1  # noqa: E402
+from bridge.config import load_config
+from bridge.cycle import CycleRunner
+from bridge.demo import LockstepBus, SimRig, run_on_rig
+from bridge.session import demo_stride
+from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
+from bridge.telemetry.process import TelemetryProcess
+from drivers.pdo import RPDO1, TPDO1
 
 
 class _DriveMeter:
@@ -47,16 +47,16 @@ class _DriveMeter:
         self._orig = LockstepBus._pump
         meter = self
 
-        def pump(bus: LockstepBus) -> None:
+        def pump(self: LockstepBus) -> None:
             t = time.thread_time()
-            meter._orig(bus)
+            meter._orig(self)
             meter.cpu_s += time.thread_time() - t
 
-        LockstepBus._pump = pump  # type: ignore[method-assign]
+        LockstepBus._pump = pump  # type: ignore[method-assign]  # metered while the bench runs, close() restores
 
     def close(self) -> None:
         """Put the original pump back."""
-        LockstepBus._pump = self._orig  # type: ignore[method-assign]
+        LockstepBus._pump = self._orig  # type: ignore[method-assign]  # the original back
 
 
 def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter) -> float:
@@ -75,12 +75,12 @@ def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter) -> float:
         bus.send(sync)
         got = 0
         while got < 16:
-            m = bus.recv(0.0)
-            if m is None:
+            rx = bus.recv(0.0)
+            if rx is None:
                 break
-            i = m.arbitration_id - 0x181
+            i = rx.arbitration_id - 0x181
             if 0 <= i < 16:
-                pos[i] = TPDO1.unpack_from(m.data)[1]
+                pos[i] = TPDO1.unpack_from(rx.data)[1]
                 got += 1
         rig.clock.advance(0.01)
     return ((time.thread_time() - t0) - (meter.cpu_s - d0)) / cycles
@@ -93,11 +93,11 @@ class _EnqueueOnly:
         self.cycles: deque = deque()
         self.events: deque = deque()
 
-    def log_cycle(self, sample) -> None:  # type: ignore[no-untyped-def]
+    def log_cycle(self, sample) -> None:
         """Enqueue a sample."""
         self.cycles.append(sample)
 
-    def log_event(self, event) -> None:  # type: ignore[no-untyped-def]
+    def log_event(self, event) -> None:
         """Enqueue an event."""
         self.events.append(event)
 
@@ -113,14 +113,14 @@ def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "") -> tuple[float, i
     box: dict[str, float] = {}
     orig = CycleRunner._loop
 
-    def loop(self, *a, **k):  # type: ignore[no-untyped-def]
+    def loop(self, *a, **k):
         d0, t0 = meter.cpu_s, time.thread_time()
         try:
             return orig(self, *a, **k)
         finally:
             box["cpu"] = (time.thread_time() - t0) - (meter.cpu_s - d0)
 
-    CycleRunner._loop = loop  # type: ignore[method-assign]
+    CycleRunner._loop = loop  # type: ignore[method-assign]  # metered for this run, restored below
     with tempfile.TemporaryDirectory() as tmp:
         kind = {"thread": TelemetryWriter, "process": TelemetryProcess}.get(writer)
         tel = (kind(SceneGeometry.from_config(cfg), SinkSpec(rrd=Path(tmp) / "bench.rrd"), node_ids=cfg.nodes,
@@ -128,7 +128,7 @@ def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "") -> tuple[float, i
         try:
             result, _, lines = run_on_rig(cfg, traj, handle_signals=False, telemetry=tel)
         finally:
-            CycleRunner._loop = orig  # type: ignore[method-assign]
+            CycleRunner._loop = orig  # type: ignore[method-assign]  # the original back
             tel.close()
     if result.stats is None or result.reason is not None:
         raise RuntimeError(f"bench run did not complete: {result.reason} {lines[-3:]}")
@@ -152,7 +152,8 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
         with_process = min(_loop_cpu(cfg, traj, meter, writer="process")[0] for _ in range(repeats))
         with SimRig(cfg, mode="lockstep") as rig2:
             rig2.start()
-            m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets), clock=rig2.clock)
+            m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets),  # type: ignore[arg-type]  # LoggedBus: duck-typed
+                       clock=rig2.clock)
             m.reset_communication()
             m.configure()
             m.start()  # drives operational: they answer SYNCs
@@ -251,7 +252,7 @@ def floor_result(proc: subprocess.Popen[str]) -> tuple[list[tuple[float, float]]
     return [(float(d), float(x)) for d, x in data["late"]], float(data["worst"])
 
 
-def missed_times(stats) -> np.ndarray:  # type: ignore[no-untyped-def]
+def missed_times(stats) -> np.ndarray:
     """Clock times of the run's missed cycles (the cycle's own flag: late SYNC, overrun, a TPDO1 missing,
     drives found ahead), s."""
     r = stats.record.arrays()
@@ -295,7 +296,8 @@ def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None
               f"missing TPDOs {s['missing_tpdo_cycles']}), work mean {s['work_mean_ms']:.2f} ms max "
               f"{s['work_max_ms']:.2f} ms{stolen}, result {'ok' if result.reason is None else result.reason}")
         print(f"  floor beside it (the rig's two threads, no work, same priority, same "
-              f"{t_end - result.stats.origin_s:.1f} s): {len(late)} missed cycles, latest wake-up {worst * 1e3:.2f} ms; "
+              f"{t_end - result.stats.origin_s:.1f} s): {len(late)} missed cycles, "
+              f"latest wake-up {worst * 1e3:.2f} ms; "
               f"{near} of the run's {len(missed)} missed cycles fall within 3 periods of one of those")
 
 

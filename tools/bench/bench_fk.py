@@ -65,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     base = []
     for k in range(nb):
         lk = lengths[k]
-        r = least_squares(lambda x: inverse_kinematics(geom, x) - lk, q0[k], jac=lambda x: length_jacobian(geom, x),
-                          method="lm", xtol=1e-12)
+        r = least_squares(lambda x, lk=lk: inverse_kinematics(geom, x) - lk, q0[k],
+                          jac=lambda x: length_jacobian(geom, x), method="lm", xtol=1e-12)
         base.append(r.x)
     base_us = (time.perf_counter() - t) / nb * 1e6
     base_err = np.abs(np.array(base) - q[:nb])
@@ -76,13 +76,15 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.abs(pos - q)[:, 3:].max():.2e} rad, iterations mean {iters.mean():.2f} max {iters.max()}")
     print(f"  batched (warm chain over random poses): converged {100 * batch.converged.mean():.2f} %, max error "
           f"{np.abs(batch.pose - q)[:, :3].max():.2e} mm, {np.abs(batch.pose - q)[:, 3:].max():.2e} rad")
-    print(f"  cold start: true pose found {100 * found.mean():.3f} %, converged at a wrong pose {int((cold.converged & ~found).sum())}, "
+    print(f"  cold start: true pose found {100 * found.mean():.3f} %, "
+          f"converged at a wrong pose {int((cold.converged & ~found).sum())}, "
           f"{cold_us:.2f} us/pose")
     print(f"  us per warm-start solve (Python call, validated): {warm_us:.2f}")
     print(f"  us per pose batched (N = {n}):                    {batch_us:.2f}   (target <= 10)")
     print(f"  baseline scipy least_squares(lm, analytic J, xtol 1e-12) on {nb} poses: {base_us:.1f} us/solve, "
           f"max error {base_err[:, :3].max():.2e} mm")
-    print(f"  ratio baseline / warm solve: {base_us / warm_us:.0f}x   (target >= 100x);  baseline / batched: {base_us / batch_us:.0f}x")
+    print(f"  ratio baseline / warm solve: {base_us / warm_us:.0f}x   (target >= 100x);  "
+          f"baseline / batched: {base_us / batch_us:.0f}x")
     return 0
 
 

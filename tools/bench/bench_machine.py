@@ -81,7 +81,8 @@ def report(res: dict, seconds: float, run_s: float) -> list[str]:
                 f"for {res['work_ms']:.2f} ms of work)" if slow else ""),
              f"  episodes                   {len(eps)} ({rate * 60:.2f} per minute)"
              + (f" at {', '.join(f'{a:.1f} s' for a, _ in eps[:8])}{' …' if len(eps) > 8 else ''}" if eps else ""),
-             f"  a {run_s:g} s run with no episode: {100 * p_clean(rate, run_s):.0f} % of runs (exp(-rate x {run_s:g} s))"]
+             f"  a {run_s:g} s run with no episode: {100 * p_clean(rate, run_s):.0f} % of runs "
+             f"(exp(-rate x {run_s:g} s))"]
     return lines
 
 
@@ -90,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_machine", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=120.0, help="run length (default 120)")
     ap.add_argument("--period-ms", type=float, default=10.0, help="period, ms (default 10: the demo's SYNC)")
-    ap.add_argument("--work-ms", type=float, default=1.0, help="fixed work per cycle, ms (default 1: about the bridge's)")
+    ap.add_argument("--work-ms", type=float, default=1.0,
+                    help="fixed work per cycle, ms (default 1: about the bridge's)")
     ap.add_argument("--rt-priority", type=int, default=20, help="SCHED_FIFO priority, 0 = normal (default 20)")
     ap.add_argument("--run-seconds", type=float, default=24.0,
                     help="run length for the clean-run chance (default 24: `cdpr demo`'s cyclic phase)")

@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from drivers.master import Master  # noqa: E402
-from drivers.settings import MasterSettings  # noqa: E402
+from drivers.master import Master
+from drivers.settings import MasterSettings
 
 NODES = tuple(range(1, 17))
 LIMITS = {n: (0, 5_242_880) for n in NODES}
@@ -120,8 +120,8 @@ def sustained(period_ms: float, cycles: int, use_sim: bool) -> tuple[int, int, f
     ch = f"bench-{uuid.uuid4().hex[:8]}"
     bus = can.Bus(interface="virtual", channel=ch)
     if use_sim:
-        from drivers.sim.network import SimNetwork  # noqa: PLC0415
-        from drivers.sim.testing import default_params  # noqa: PLC0415
+        from drivers.sim.network import SimNetwork
+        from drivers.sim.testing import default_params
 
         sim_bus = can.Bus(interface="virtual", channel=ch)
         net = SimNetwork(sim_bus, default_params(NODES))
@@ -133,7 +133,7 @@ def sustained(period_ms: float, cycles: int, use_sim: bool) -> tuple[int, int, f
                 sim_bus.shutdown()
         drives = _Sim()
     else:
-        drives = EchoDrives(ch)  # type: ignore[assignment]
+        drives = EchoDrives(ch)  # type: ignore[assignment]  # the other stand-in with close()
     try:
         m = Master(bus, settings(period_ms))
         m.nmt(0x01)  # start: the drives send TPDO1 on every SYNC (default mapping), not enabled
@@ -143,7 +143,7 @@ def sustained(period_ms: float, cycles: int, use_sim: bool) -> tuple[int, int, f
         p = period_ms / 1000
         nxt = time.perf_counter()
         worst = 0.0
-        for k in range(cycles):
+        for _ in range(cycles):
             t0 = time.perf_counter()
             m.exchange(cw, tg)
             worst = max(worst, time.perf_counter() - t0)
@@ -163,9 +163,9 @@ def sustained(period_ms: float, cycles: int, use_sim: bool) -> tuple[int, int, f
 
 def configure_time() -> tuple[float, float, int]:
     """Configure 16 canopen LocalNodes: our parallel engine vs canopen's SdoClient node by node (s, s, transfers)."""
-    import canopen  # noqa: PLC0415
+    import canopen
 
-    from drivers.pdo import config_plan  # noqa: PLC0415
+    from drivers.pdo import config_plan
 
     eds = str(Path(__file__).resolve().parents[2] / "drivers" / "eds" / "cdpr_drive.eds")
     ch = f"bench-{uuid.uuid4().hex[:8]}"

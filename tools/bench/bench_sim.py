@@ -9,7 +9,8 @@ import time
 import can
 
 from drivers import protocol as p
-from drivers.sim.network import BusIO, SimNetwork, SteppedClock, make_io
+from drivers.events import SteppedClock
+from drivers.sim.network import BusIO, SimNetwork, make_io
 from drivers.sim.slave import SimDrive
 from drivers.sim.testing import default_params
 
@@ -22,7 +23,7 @@ class _NullIO:
     def send(self, cob_id: int, data: bytes) -> None:
         pass
 
-    def send_many(self, frames) -> None:  # type: ignore[no-untyped-def]
+    def send_many(self, frames) -> None:
         pass
 
 
@@ -66,7 +67,7 @@ def main() -> int:
     results: dict[str, float] = {}
     for label, fast in (("general", False), ("fast", True)):
         SimDrive.fast_sync = fast
-        net.io = _NullIO()  # type: ignore[assignment]
+        net.io = _NullIO()  # type: ignore[assignment]  # a stand-in: sends nothing, to time the logic alone
         results[f"{label} logic"] = run_sim(a.cycles)
         net.io = real_io if fast else BusIO(bus)
         results[f"{label} with io"] = run_sim(a.cycles)

@@ -175,7 +175,8 @@ def synthetic_run(cfg: Config, n_cycles: int, *, t_start: float = 1_797_187_280.
         live.append(CycleSample(cycle=k + 1, time_s=tk, pose=fk.pose, pose_target=q_t,
                                 lengths=lengths, lengths_target=inverse_kinematics(geom, q_t), positions_mm=s_mm,
                                 targets_mm=alloc.counts_to_mm(tgt_counts), following_error_mm=ferr,
-                                drive_states=[sw] * len(nodes), cycle_time_s=period, fk_residual_mm=fk.residual_mm))
+                                drive_states=[sw] * len(nodes), cycle_time_s=period,
+                                fk_residual_mm=fk.residual_mm))  # type: ignore[arg-type]  # one row: an FKResult
     return recs, live
 
 
@@ -232,7 +233,7 @@ def _bench_replay(n_frames: int) -> None:
         replay_log(log, cfg, write=False, progress=False)  # warm-up: numba FK kernels, imports
         for label, kwargs in (("summary only (decode + FK)", {"write": False}),
                               ("to .rrd", {"sinks": SinkSpec(rrd=Path(tmp) / "replay.rrd")})):
-            res = replay_log(log, cfg, progress=False, **kwargs)  # type: ignore[arg-type]
+            res = replay_log(log, cfg, progress=False, **kwargs)
             print(f"replay {label}: {res.frames:,} frames, {res.cycles:,} cycles, {res.log_duration_s:.1f} s of log "
                   f"in {res.elapsed_s:.2f} s = {res.log_duration_s / res.elapsed_s:.0f}x real time (target >= 20x)")
 

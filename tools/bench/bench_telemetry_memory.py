@@ -113,8 +113,8 @@ def run_writer(mode: str, n: int, batch: int, every: int, period_s: float, tmp: 
         send_held()
         longest["batch_ms"] = max(longest["batch_ms"], 1e3 * (time.perf_counter() - t))
 
-    w.stream.send_columns = counting  # type: ignore[method-assign]
-    w._send_held = timed_held  # type: ignore[method-assign]
+    w.stream.send_columns = counting  # type: ignore[method-assign]  # counted for this bench
+    w._send_held = timed_held  # type: ignore[method-assign]  # timed for this bench
     feed = _Feed(batch, period_s)
     res: dict[str, Any] = {"mode": mode, "chunk_s": w.chunk_s, "rss": [], "max_held_rows": 0,
                            "max_pending_events": 0, "longest": longest}
@@ -187,7 +187,8 @@ def report(res: dict[str, Any], warmup: int, period_s: float) -> None:
     series = res["rss"]
     n = series[-1][0]
     slope, grown = growth_per_10k(series, warmup)
-    marks = "  ".join(f"{k // 1000}k {_at(series, k)[0]:6.1f}" for k in MARKS if _at(series, k))  # type: ignore[index]
+    marks = "  ".join(f"{k // 1000}k {_at(series, k)[0]:6.1f}"  # type: ignore[index]  # not None: filtered
+                      for k in MARKS if _at(series, k))
     chunk = "every drain" if res["chunk_s"] == 0 else (f"{res['chunk_s']:g} s" if res["chunk_s"] else "default")
     print(f"[{res['mode']}] chunk span {chunk}: {n:,} cycles in {res['wall_s']:.1f} s")
     print(f"  RSS MB at  {marks}")

@@ -12,6 +12,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
@@ -26,16 +27,16 @@ def trial(channel: str, period_ms: float, cycles: int, deadline_frac: float | No
 
     from tools.vcan.csp_master import bring_up, make_master, master_settings, run_csp, start_sim, stop_process
 
-    over = {} if deadline_frac is None else {"tpdo_deadline_ms": deadline_frac * period_ms}
+    over: dict[str, Any] = {} if deadline_frac is None else {"tpdo_deadline_ms": deadline_frac * period_ms}
     sim = start_sim(channel)
     bus = can.Bus(interface="socketcan", channel=channel)
     master = make_master(bus, master_settings(period_ms, **over))
     try:
         try:
             bring_up(master)
-        except Exception as exc:  # a drive faulting during bring-up is a result here, not a crash
+        except Exception as exc:  # noqa: BLE001 - a drive faulting during bring-up is a result here, not a crash
             return {"period_ms": period_ms, "cycles": 0, "missing": -1, "late": -1, "faulted": 16,
-                    "error": f"{type(exc).__name__}: {str(exc)[:120]}"}  # type: ignore[dict-item]
+                    "error": f"{type(exc).__name__}: {str(exc)[:120]}"}  # type: ignore[dict-item]  # the one text
         st = run_csp(master, cycles)
         out = st.summary()
         out["faulted"] = len(st.faulted)

@@ -134,7 +134,7 @@ def link_on(cfg: Config, raw_bus: Any, nodes: Sequence[int], extra_nodes: Sequen
     lockstep rig with its stepped `clock`); the Master is closed on exit, the bus is not."""
     bus = WatchBus(raw_bus)
     settings = commission_settings(cfg, nodes, extra_nodes)
-    m = Master(bus, settings, clock=clock)
+    m = Master(bus, settings, clock=clock)  # type: ignore[arg-type]  # WatchBus: a duck-typed bus
     lk = Link(cfg, bus, m, interface, channel, settings.sync_period_s)
     try:
         try:

@@ -29,9 +29,17 @@ from bridge.config import Config, default_config_path, parse_config, shipped_con
 from bridge.errors import UserError
 from drivers.cia402 import State
 from drivers.drive_model import DriveModel
+from drivers.identify import (
+    LEAD_PERIODS,
+    PRIOR_LAG_S,
+    SETTLE_S,
+    Excitation,
+    common_disturbances,
+    design_excitation,
+    fit_drives,
+    residuals,
+)
 from drivers.realtime import DEFAULT_RT_PRIORITY
-from drivers.identify import (LEAD_PERIODS, PRIOR_LAG_S, SETTLE_S, Excitation, common_disturbances,
-                              design_excitation, fit_drives, residuals)
 from tools.commission.configfile import HEADER_MARK, identified_text, model_entry, write_text
 from tools.commission.connect import Link, bring_up, leave, node_ranges
 from tools.commission.table import format_table, hex32
@@ -214,7 +222,7 @@ class Identification:
     late_syncs: int = 0
     rope_change_mm: float = 0.0    # the largest |K·(Δs₁ + Δs₂)| reported within a pair
     disturbed: int = 0             # moments many drives left their models together (left out of the fit)
-    at: _dt.datetime = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc))
+    at: _dt.datetime = field(default_factory=lambda: _dt.datetime.now(_dt.UTC))
 
     @property
     def refusals(self) -> list[str]:
@@ -504,9 +512,8 @@ def identify_in_process(cfg: Config, bus: Any, clock: Any, period_s: float, node
     identified models (validated, not written) and what was found; UserError (exit 1) if one is refused."""
     import dataclasses
 
-    from tools.commission.connect import link_on
-
     from drivers.realtime import fifo
+    from tools.commission.connect import link_on
 
     ns = list(cfg.nodes if nodes is None else nodes)
     run_cfg = dataclasses.replace(cfg, bus={**cfg.bus, "sync_period_ms": period_s * 1e3})

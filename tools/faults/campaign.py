@@ -152,7 +152,7 @@ class Env:
     t_fast_s: float
     out: Path
     rrd_rows: str = "all"          # all | fastest | none: which rows write a .rrd
-    residual_bound_mm: float = math.nan   # healthy ropes' FK residual allowed during a stop (set from the reference run)
+    residual_bound_mm: float = math.nan   # healthy ropes' FK residual allowed during a stop (from the reference run)
     caps: Any = None                      # the reference run's rope caps (bridge/windows.py)
 
     @classmethod
@@ -196,12 +196,12 @@ def _sick_log(path: Path, channel: str) -> tuple[Any, SickFile]:
     """A CanLogWriter whose file fails on demand (built with the module's open() replaced)."""
     import bridge.canlog as canlog
 
-    canlog.open = lambda *a, **kw: SickFile(builtins.open(*a, **kw))  # type: ignore[attr-defined]
+    canlog.open = lambda *a, **kw: SickFile(builtins.open(*a, **kw))  # type: ignore[attr-defined]  # shadows open()
     try:
         log = canlog.CanLogWriter(path, channel=channel)
     finally:
-        del canlog.open  # type: ignore[attr-defined]
-    return log, log._file  # type: ignore[attr-defined]
+        del canlog.open  # type: ignore[attr-defined]  # the builtin again
+    return log, log._file  # type: ignore[return-value]  # the SickFile the patched open() returned
 
 
 def _telemetry(cfg: Config, rrd: Path) -> Any:
@@ -273,7 +273,7 @@ def run_row(env: Env, row: Row) -> RowRun:
     lines: list[str] = []
     others: list[can.BusABC] = []
     stream = BlockedStream() if trig.needs == "stream" else None
-    display = Display(stream) if stream is not None else None   # type: ignore[arg-type]
+    display = Display(stream) if stream is not None else None  # type: ignore[arg-type]  # BlockedStream: a duck-typed text stream
     progress = Progress(display=display, every_s=0.0, tty=False) if display is not None else None
 
     def other_bus() -> can.BusABC:

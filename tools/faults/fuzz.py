@@ -123,7 +123,8 @@ class FrameGen:
         if fam in ("sdo_tx", "sdo_rx"):
             return Frame((0x580 if fam == "sdo_tx" else 0x600) + node, self.sdo_payload())
         if fam == "heartbeat":
-            return Frame(0x700 + node if r.random() < 0.9 else 0x77F, bytes((r.choice((0, 4, 5, 0x7F, 0x85, r.getrandbits(8))),)))
+            return Frame(0x700 + node if r.random() < 0.9 else 0x77F,
+                         bytes((r.choice((0, 4, 5, 0x7F, 0x85, r.getrandbits(8))),)))
         if fam == "error":
             cls = r.choice((0x004, 0x040, 0x100, 0x200 | 0x004, 0x020, 0x080, r.getrandbits(12)))
             data = bytes((0, r.choice((0x04, 0x08, 0x10, 0x20, 0x40, r.getrandbits(8))), 0, 0, 0, 0,
@@ -140,7 +141,8 @@ class FrameGen:
                        0x2B, 0x2F, 0x21, 0x22, 0x60, 0x80, r.getrandbits(8)))
         index = r.choice((0x1000, 0x1008, 0x1016, 0x1017, 0x1018, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6040, 0x6041,
                           0x6060, 0x6064, 0x607A, 0x6065, 0x2000, 0x603F, r.getrandbits(16)))
-        return struct.pack("<BHB4s", cs, index, r.randint(0, 5) if r.random() < 0.9 else r.getrandbits(8), self._bytes(4))
+        return struct.pack("<BHB4s", cs, index, r.randint(0, 5) if r.random() < 0.9 else r.getrandbits(8),
+                           self._bytes(4))
 
     def mutate(self, f: Frame) -> Frame:
         """Zero to three of the mutations of the module doc."""
@@ -179,7 +181,8 @@ class FrameGen:
 
 # =========================================================================== the decoders
 
-def _feed(tally: Tally, frames: Iterator[Frame], fn: Callable[[Frame], str], rejects: tuple[type, ...] = ()) -> Tally:
+def _feed(tally: Tally, frames: Iterator[Frame], fn: Callable[[Frame], str],
+          rejects: tuple[type[BaseException], ...] = ()) -> Tally:
     t0 = time.perf_counter()
     for f in frames:
         tally.cases += 1
@@ -255,8 +258,8 @@ def fuzz_sdo_client(gen: FrameGen, n: int) -> Tally:
             return node, f.data
         tog = tr.toggle << 4 if r.random() < 0.9 else (tr.toggle ^ 1) << 4
         if tr.phase.name == "INIT":
-            cs = r.choice((0x43, 0x47, 0x4B, 0x4F, 0x41, 0x40, 0x42) if tr.upload else (0x60, 0x61)) if r.random() < 0.85 \
-                else r.choice((0x80, r.getrandbits(8)))
+            cs = (r.choice((0x43, 0x47, 0x4B, 0x4F, 0x41, 0x40, 0x42) if tr.upload else (0x60, 0x61))
+                  if r.random() < 0.85 else r.choice((0x80, r.getrandbits(8))))
             body = struct.pack("<I", r.randint(0, 40)) if cs == 0x41 else gen._bytes(4)
             data = struct.pack("<BHB4s", cs, tr.index, tr.sub, body)
         elif tr.upload:
@@ -302,7 +305,7 @@ def _sim_drive() -> Any:
     sent: list[tuple[int, bytes]] = []
     d = SimDrive(1, params[1], lambda cob, data: sent.append((cob, bytes(data))), SteppedClock(0.0))
     d.boot()
-    d.sent = sent  # type: ignore[attr-defined]
+    d.sent = sent  # type: ignore[attr-defined]  # the fuzz target's frames, read by its checks
     return d
 
 
@@ -413,7 +416,8 @@ def fuzz_exchange(gen: FrameGen, n: int) -> Tally:
     ev = EventStream()
     ev.subscribe(lambda e: events.update([e.kind.value]))
     limits = {x: (-2**31, 2**31 - 1) for x in NODES}
-    cx = CyclicExchange(bus, NODES, limits, lambda msg, now: dispatched.__setitem__(0, dispatched[0] + 1), ev,
+    cx = CyclicExchange(bus, NODES, limits,  # type: ignore[arg-type]  # _ScriptBus: a duck-typed bus
+                        lambda msg, now: dispatched.__setitem__(0, dispatched[0] + 1), ev,
                         deadline_s=0.008)
     r = gen.r
     cw = np.full(16, 0x0F, dtype=np.int64)
@@ -471,8 +475,7 @@ def fuzz_sim_network(gen: FrameGen, n: int) -> Tally:
         return "dispatched"
 
     def frames() -> Iterator[Frame]:
-        for f in gen.frames(n):
-            yield f
+        yield from gen.frames(n)
     tally = _feed(Tally("sim network (drives)"), frames(), feed)
     tally.extra["stats"] = {k: v - stats0.get(k, 0) for k, v in net.stats.items()}
     for k, v in tally.extra["stats"].items():
@@ -576,8 +579,9 @@ class LineGen:
         f = self.frames.template()
         ts = r.uniform(0, 1e5)
         if r.random() < 0.05:
-            return r.choice(("date Mon Jan 1 00:00:00 2024", "base hex  timestamps absolute", "base dec timestamps relative",
-                             "// comment", "Begin Triggerblock", "End TriggerBlock", f"{ts:.6f} 1 ErrorFrame",
+            return r.choice(("date Mon Jan 1 00:00:00 2024", "base hex  timestamps absolute",
+                             "base dec timestamps relative", "// comment", "Begin Triggerblock", "End TriggerBlock",
+                             f"{ts:.6f} 1 ErrorFrame",
                              f"{ts:.6f} Start of measurement", "no internal events logged"))
         aid = f"{f.aid & 0x1FFFFFFF:X}x" if f.ext else f"{f.aid & 0x7FF:X}"
         if r.random() < 0.1:
@@ -741,7 +745,8 @@ def report(tallies: list[Tally]) -> str:
     if rm is not None:
         e = rm.extra
         lines.append(f"  running master: {rm.cases:,} frames in {rm.wall_s:.1f} s ({e['rate_fps']:,.0f} frames/s) over "
-                     f"{e['cycles']:,} SYNC cycles; events: " + ", ".join(f"{k} {v:,}" for k, v in sorted(e["events"].items())))
+                     f"{e['cycles']:,} SYNC cycles; events: "
+                     + ", ".join(f"{k} {v:,}" for k, v in sorted(e["events"].items())))
     escaped = sum(sum(t.escaped.values()) for t in tallies)
     for t in tallies:
         for k, v in t.escaped.items():

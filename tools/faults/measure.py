@@ -34,7 +34,7 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.jacobian import length_jacobian
 from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
-from tools.faults.campaign import T, Env, RowRun
+from tools.faults.campaign import Env, RowRun, T
 
 RAMP_BOUND_PERIODS = 2          # README, Safety: the synchronised ramp within 2 SYNC periods
 KILLED_BOUND_PERIODS = 2        # the drives' 0x1016 watch: within 2 periods of its deadline
@@ -266,10 +266,10 @@ def recover(run: RowRun, ropes: Ropes) -> tuple[bool, str]:
         m.fault_reset(faulted, check=False)
         m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
         rep = m.enable_all(check=False)
-        before = np.array(m.last_result.positions, dtype=np.int64)
+        before = np.array(m.last_result.positions, dtype=np.int64)  # type: ignore[union-attr]  # started: a result
         res = m.run_hold(20)
-        moved = int(np.max(np.abs(np.array(res.positions, dtype=np.int64) - before)))
-        enabled = all(s is State.OPERATION_ENABLED for s in res.states)
+        moved = int(np.max(np.abs(np.array(res.positions, dtype=np.int64) - before)))  # type: ignore[union-attr]  # 20 cycles
+        enabled = all(s is State.OPERATION_ENABLED for s in res.states)  # type: ignore[union-attr]  # 20 cycles
         m.disable_all(check=False)
         m.stop()
         m.release_heartbeat_watch()
@@ -448,7 +448,8 @@ def _killed(run: RowRun, ropes: Ropes, out: RowResult, env: Env) -> None:
     if out.periods is None or not 0.0 <= out.periods <= KILLED_BOUND_PERIODS:
         fail.append("reaction")
     out.notes.append(f"in-process kill: {1000 * (max(k['faulted'].values(), default=math.nan) - k['t_kill']):.0f} ms "
-                     f"from the kill and {1000 * (max(k['faulted'].values(), default=math.nan) - k['last_heartbeat']):.0f} ms "
+                     f"from the kill and "
+                     f"{1000 * (max(k['faulted'].values(), default=math.nan) - k['last_heartbeat']):.0f} ms "
                      f"from the master's last heartbeat to the last drive's 0x8130 (consumer "
                      f"{1000 * k['consumer_s']:.0f} ms); vcan (tests/test_vcan_master.py, separate processes, "
                      f"kill -9): 250–261 ms after the last heartbeat, 180–225 ms after the kill")

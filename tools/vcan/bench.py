@@ -57,7 +57,8 @@ def round_trips_raw(channel: str, frames: int) -> float:
     """Round trips per second, bare AF_CAN raw sockets on both ends (the baseline)."""
     peer = _start_peer(channel, frames, raw=True)
     s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", 0x124, 0x7FF | socket.CAN_EFF_FLAG | socket.CAN_RTR_FLAG))
+    s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
+                 struct.pack("=II", 0x124, 0x7FF | socket.CAN_EFF_FLAG | socket.CAN_RTR_FLAG))
     s.bind((channel,))
     s.settimeout(2.0)
     try:

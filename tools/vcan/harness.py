@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 VCAN_DIR = Path(__file__).resolve().parent
@@ -270,7 +271,8 @@ def xstate_preload(kernel: Path, echo: bool = False, build_dir: Path = BUILD_DIR
 
 def _mount_options(path: Path) -> tuple[str, set[str]]:
     """(mount point, options) of the filesystem holding `path`, from /proc/self/mountinfo."""
-    best, opts = "/", set()
+    best = "/"
+    opts: set[str] = set()
     real = str(path.resolve())
     try:
         lines = Path("/proc/self/mountinfo").read_text().splitlines()
@@ -328,7 +330,7 @@ def native_vcan(channel: str = "vcan0", create: bool = True) -> bool:
     modprobe, ip = shutil.which("modprobe"), shutil.which("ip")
     if not (modprobe and ip):
         return False
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    quiet: dict[str, Any] = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     if subprocess.call([modprobe, "-q", "vcan"], **quiet) != 0:
         return False
     if not Path(f"/sys/class/net/{channel}").exists():
@@ -413,7 +415,8 @@ def run_in_uml(
         rc_file = jobdir / "rc"
         if not rc_file.is_file():
             tail = " | ".join(output[-3:]) or "(no console output)"
-            raise HarnessError(f"guest gave no exit code after {wall:.1f} s (boot failed or timed out after {timeout_s:.0f} s): {tail}")
+            raise HarnessError(f"guest gave no exit code after {wall:.1f} s "
+                               f"(boot failed or timed out after {timeout_s:.0f} s): {tail}")
         exit_code = int(rc_file.read_text().strip() or "255")
         boot = None
         started = jobdir / "started"
@@ -471,7 +474,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vcan harness: error: {exc}", file=sys.stderr)
         return 2
     boot = f"{result.boot_s:.2f} s" if result.boot_s is not None else "unknown"
-    print(f"vcan harness: exit {result.exit_code}, boot-to-first-command {boot}, wall {result.wall_s:.2f} s", file=sys.stderr)
+    print(f"vcan harness: exit {result.exit_code}, boot-to-first-command {boot}, wall {result.wall_s:.2f} s",
+          file=sys.stderr)
     return result.exit_code
 
 

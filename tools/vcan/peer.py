@@ -40,7 +40,8 @@ CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: can_id, len, pad, data
 def echo_raw(channel: str, rx_id: int, tx_id: int, count: int, idle_s: float) -> int:
     """The same echo on a bare AF_CAN raw socket (no python-can): the baseline for benchmarks."""
     s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", rx_id, 0x7FF | socket.CAN_EFF_FLAG | socket.CAN_RTR_FLAG))
+    s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
+                 struct.pack("=II", rx_id, 0x7FF | socket.CAN_EFF_FLAG | socket.CAN_RTR_FLAG))
     s.bind((channel,))
     s.settimeout(idle_s)
     print("ready", flush=True)

@@ -119,7 +119,8 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
     native = not force_uml and harness.native_vcan(CHANNEL)
     where = "native" if native else "user-mode linux"
     if not native and harness.find_uml() is None:
-        msg = f"vcan: {len(expected)} vcan tests not run: host kernel has no vcan and linux.uml is missing (install Debian's user-mode-linux)"
+        msg = (f"vcan: {len(expected)} vcan tests not run: host kernel has no vcan and linux.uml is missing "
+               f"(install Debian's user-mode-linux)")
         print(msg + (" -- CI: failure" if ci else " -- skipped"))
         print(f"0 vcan tests passed, {len(expected)} did not run on {CHANNEL} (no user-mode linux)")
         return 1 if ci else 0
