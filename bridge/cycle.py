@@ -37,6 +37,7 @@ from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
 from bridge.feedforward import FeedForward
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
+from bridge.runstats import CycleRecord  # the per-cycle record: a bounded ring and running figures
 from bridge.safety import SafetyMonitor, faults_from_events, log_write_fault, sync_stall_fault
 from bridge.supervisor import Fault, State, Supervisor
 from bridge.windows import MIN_EXPLAINED, TimingCheck, Windows, mismatch_line
@@ -170,37 +171,9 @@ class Trajectory(Protocol):
 
 
 @dataclass
-class CycleRecord:
-    """Per-cycle history the summary and the tests read (row k = cycle k of this run)."""
-
-    time_s: list[float] = field(default_factory=list)
-    tau_s: list[float] = field(default_factory=list)
-    rate: list[float] = field(default_factory=list)
-    pose: list[np.ndarray] = field(default_factory=list)
-    pose_target: list[np.ndarray] = field(default_factory=list)
-    targets_mm: list[np.ndarray] = field(default_factory=list)
-    positions_mm: list[np.ndarray] = field(default_factory=list)
-    residual_mm: list[float] = field(default_factory=list)
-    residual_comp_mm: list[float] = field(default_factory=list)
-    margin_n: list[float] = field(default_factory=list)
-    tension_n: list[np.ndarray] = field(default_factory=list)  # [min, max] every 10th cycle, else NaN
-    following_mm: list[float] = field(default_factory=list)   # max |actual − lag model| over drives
-    controlwords: list[np.ndarray] = field(default_factory=list)
-    sent: list[bool] = field(default_factory=list)            # new targets went out this cycle
-    state: list[str] = field(default_factory=list)
-    work_s: list[float] = field(default_factory=list)
-    sync_late_s: list[float] = field(default_factory=list)    # SYNC send time − its deadline
-    all_in: list[bool] = field(default_factory=list)          # every TPDO1 fresh (none missing, late, stale)
-    missed: list[bool] = field(default_factory=list)          # counted in RunStats.missed_cycles
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Every column as a numpy array."""
-        return {k: np.asarray(v) for k, v in self.__dict__.items()}
-
-
-@dataclass
 class RunStats:
-    """Outcome of one `CycleRunner.run`: counts, the record, the reason if a fault stopped it."""
+    """Outcome of one `CycleRunner.run`: counts, the record (CycleRecord: the last RECORD_CAPACITY cycles'
+    rows and the whole run's running figures, bridge/runstats.py), the reason if a fault stopped it."""
 
     cycles: int
     missed_cycles: int
@@ -520,7 +493,8 @@ class CycleRunner:
         one common number of free periods explains, is the simulator's thread stalled between SYNCs;
         a deviation on a single carriage is left alone (a slip stays visible). A stall is one event:
         drives that seem to run ahead of their model on FREE_RUN_MAX_RUN SYNCs in a row (at most one
-        between) that came on time follow earlier than their model: that is a `model_mismatch` (`_check_model`; in the ramp-in the
+        between) that came on time follow earlier than their model: that is a `model_mismatch`
+        (`_check_model`; in the ramp-in the
         line `node N follows … ms earlier than its model`), and the search stays off for the run."""
         lag, T = self.lag, self.T
         m = fresh if following is None else fresh & following
@@ -880,7 +854,8 @@ class CycleRunner:
 
     def _record(self, st: CycleState) -> None:
         """Phase 6: this cycle's work and missed-cycle counts, its telemetry sample (enqueued only), its
-        CycleRecord row and the progress callback (which only queues a line): nothing here waits."""
+        CycleRecord row (written into the record's preallocated ring, the running figures updated: O(1))
+        and the progress callback (which only queues a line): nothing here waits."""
         T, res, rec, pc = self.T, st.res, st.rec, st.pc
         work = self.clock.now() - st.t_start + st.pre_work
         if work > T:
@@ -892,28 +867,13 @@ class CycleRunner:
         if self.telemetry is not None:
             self.sync_count = res.cycle
             self._log(res.cycle, t_rel, res, st.q_act, s_meas, st.s_sent, st.l_meas, st.residual_mm, work)
-        rec.time_s.append(t_rel)
-        rec.tau_s.append(pc.tau_s)
-        rec.rate.append(pc.rate)
-        rec.pose.append(st.q_act)
-        rec.pose_target.append(self._q_star)
-        rec.targets_mm.append(st.s_sent)
-        rec.positions_mm.append(s_meas)
-        rec.residual_mm.append(st.residual_mm)
-        rec.residual_comp_mm.append(st.residual_comp_mm)
-        rec.margin_n.append(st.margin)
-        rec.tension_n.append(st.tens_mm)
         if st.all_fresh:
-            rec.following_mm.append(float(np.abs(s_meas - s_pred).max()))
+            following = float(np.abs(s_meas - s_pred).max())
         else:
-            rec.following_mm.append(float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan)
-        rec.controlwords.append(st.cw)
-        rec.sent.append(st.new_targets)
-        rec.state.append(self.sup.state.value)
-        rec.work_s.append(work)
-        rec.sync_late_s.append(st.sync_late)
-        rec.all_in.append(st.all_fresh)
-        rec.missed.append(bool(is_missed))
+            following = float(np.max(np.abs(s_meas - s_pred)[fresh])) if fresh.any() else math.nan
+        rec.add(t_rel, pc.tau_s, pc.rate, st.q_act, self._q_star, st.s_sent, s_meas, st.residual_mm,
+                st.residual_comp_mm, st.margin, st.tens_mm, following, st.cw, st.new_targets, self.sup.state.value,
+                work, st.sync_late, st.all_fresh, bool(is_missed))
         if self.progress is not None:
             self.progress(st.k, pc.tau_s, st.duration, t_rel)
 

@@ -4,14 +4,25 @@ Every SYNC sample is checked, vectorised: pose finite and in the workspace box, 
 lengths within the carriages' travel, rope speed, carriage speed and acceleration (finite
 differences of the allocated targets, as the drives will see them), wrench feasibility of every
 gated load set and rope–rope clearance. The trajectory is refused with its FIRST failing time.
+
+The pass runs in blocks of BLOCK_SAMPLES samples (`_Pass`): each block is sampled, checked and folded into
+the figures, then dropped, so its memory is one block's (~10 kB a sample at its peak), whatever the
+path's length; the results (verdict, first failures, every figure) are those of checking the whole path
+at once. Each check looks only as far as the checks before it passed (its samples up to their first
+failure), as a whole-path pass would: the early checks run LOOKAHEAD samples ahead of the block, so the
+fed-forward targets' aims and the cut-off's tail are known in it. Two things only the whole path decides
+are settled at its end: the exact feasibility check at the path's smallest fast margin, and a fed-forward
+target outside its travel that a later rope length outside the travel would have pre-empted; where either
+would change what the blocks did, the pass runs again knowing it (`_Hints`). A `sent` that is not a
+FeedForward's `apply` gets the whole path at once (one block).
 """
 from __future__ import annotations
 
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,27 +34,27 @@ from bridge.windows import HeldTargets, held_targets
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.jacobian import length_jacobian
-from kinematics.tension import TensionCheck, TensionLimits, load_sets, wrench_feasibility, gated_load_set
+from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets, wrench_feasibility
 from kinematics.workspace import PAIRS, rope_clearances
 
 if TYPE_CHECKING:
     from bridge.config import Config
+    from bridge.feedforward import FeedForward
 
 REL_TOL = 1e-6                 # a limit is exceeded only beyond limit·(1 + REL_TOL) (+ the count rounding)
 EXACT_EVERY_S = 0.05           # exact linprog feasibility at least this often
 EXACT_BELOW_N = 1.0            # ... and at every sample whose fast margin is below this
 SENT_TAIL = 4                  # samples before a cut-off whose fed-forward targets aim past it (delay 2 + 2)
-BLOCK_SAMPLES = 1024           # samples per block of the per-sample temporaries (`_in_blocks`)
-# The pass holds the whole path at the SYNC period: ~1.2 kB a sample at its peak (measured: 33 MB for
-# 20,401 samples, 12 MB for 2,401; 10 kB a sample before the blocks). A path of more samples than this
-# is refused before anything is sampled (5.6 h at 10 ms, ~2.4 GB)
+BLOCK_SAMPLES = 1024           # samples per block of the pass (its memory: ~10 kB a sample of the block)
+FINAL_BLOCK = 4096             # samples per block of the held targets' and quick stop's figures (their own block)
+# The pass holds one block at a time: its peak is the block's, not the path's (measured, a 600 s stride at
+# 10 ms, 60,001 samples: +11 MB of resident memory over the call, +85 MB when it held the whole path). A path
+# of more samples than this is refused before anything is sampled (5.6 h at 10 ms): for the pass's time
 MAX_PATH_SAMPLES = 2_000_000
 _POSE_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 # check names in the order that breaks ties at the same first failing sample
 CHECKS = ("pose", "workspace", "ik", "travel", "rope_speed", "carriage_speed", "carriage_accel", "tension",
           "clearance")
-
-
 class Trajectory(Protocol):
     """What the pre-flight needs of a trajectory (kinematics.trajectory.SkatingStride, PosePath)."""
 
@@ -115,16 +126,19 @@ class PreflightReport:
         """Human-readable lines: verdict, then each figure against its limit."""
         verdict = "passed" if self.ok else f"FAILED: {self.failure[1] if self.failure else '?'}"
         lines = [f"pre-flight {verdict}",
-                 f"  {self.samples_checked}/{self.samples} samples at {self.period_s * 1e3:g} ms from t={self.t0:.3f} s "
+                 f"  {self.samples_checked}/{self.samples} samples at {self.period_s * 1e3:g} ms "
+                 f"from t={self.t0:.3f} s "
                  f"to {self.duration_s:.3f} s, {self.seconds:.2f} s"]
         if self.samples_checked == 0:
             return "\n".join(lines)
         lines += [
             f"  rope speed     peak {num(self.peak_rope_speed_mm_s, 1):>7} mm/s (rope {self.peak_rope_speed_rope}, "
             f"t={self.peak_rope_speed_t:.3f} s), limit {self.rope_speed_limit_mm_s:g} mm/s",
-            f"  carriage speed peak {num(self.peak_carriage_speed_mm_s, 1):>7} mm/s (node {self.peak_carriage_speed_node}), "
+            f"  carriage speed peak {num(self.peak_carriage_speed_mm_s, 1):>7} mm/s "
+            f"(node {self.peak_carriage_speed_node}), "
             f"{100 * self.peak_carriage_speed_fraction:.0f} % of its limit",
-            f"  carriage accel peak {num(self.peak_carriage_accel_mm_s2, 0):>7} mm/s² (node {self.peak_carriage_accel_node}), "
+            f"  carriage accel peak {num(self.peak_carriage_accel_mm_s2, 0):>7} mm/s² "
+            f"(node {self.peak_carriage_accel_node}), "
             f"{100 * self.peak_carriage_accel_fraction:.0f} % of its limit",
             "  tension margin " + ", ".join(
                 f"{k} {v:.1f} N{'' if k in self.gated_sets else ' (info)'}" for k, v in self.min_margin_n.items())
@@ -148,25 +162,20 @@ def path_limit_text(period_s: float) -> str:
             f"{max_path_s(period_s):.0f} s at {period_s * 1e3:g} ms")
 
 
-def _times(trajectory: Trajectory, period_s: float, t0: float) -> NDArray[np.float64]:
-    """SYNC sample times t0, t0+T, … up to the first one at or past the end (clamped to duration)."""
-    duration = float(trajectory.duration)
+def _sample_count(duration: float, period_s: float, t0: float) -> int:
+    """SYNC samples t0, t0+T, … up to the first one at or past the end."""
     n = int(math.floor((duration - t0) / period_s + 1e-9)) + 1
     if t0 + (n - 1) * period_s < duration - 1e-9:
         n += 1
-    return np.minimum(t0 + period_s * np.arange(n), duration)
+    return n
 
 
-def _in_blocks(fn: Callable[[slice], NDArray[np.float64]], n: int, width: int) -> NDArray[np.float64]:
-    """fn over samples [0, n) in blocks of BLOCK_SAMPLES, stacked to (n, width): the temporaries of the
-    clearances (~8 kB a sample) and the Jacobian (~2 kB) stay one block's size, not the path's."""
-    out = np.empty((n, width))
-    for a in range(0, n, BLOCK_SAMPLES):
-        out[a:a + BLOCK_SAMPLES] = fn(slice(a, min(n, a + BLOCK_SAMPLES)))
-    return out
+def _block_times(t0: float, period_s: float, duration: float, a: int, b: int) -> NDArray[np.float64]:
+    """Sample times a … b−1 (clamped to the duration): the same numbers as those of the whole path."""
+    return np.minimum(t0 + period_s * np.arange(a, b), duration)
 
 
-def _first(mask: NDArray[np.bool_]) -> int | None:
+def _first(mask: Any) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
 
@@ -175,30 +184,17 @@ def _fmt_interval(lo: float, hi: float) -> str:
     return f"[{num(lo)}, {num(hi)}]"
 
 
-class _Verdicts:
-    """Collects each check's first failing sample; `limit` is how far later checks still need to look."""
-
-    def __init__(self, times: NDArray[np.float64]) -> None:
-        self.times = times
-        self.first: dict[str, tuple[int, str]] = {}
-
-    @property
-    def limit(self) -> int:
-        return min((k for k, _ in self.first.values()), default=len(self.times))
-
-    def add(self, check: str, k: int | None, reason: Callable[[int], str]) -> None:
-        if k is not None and check not in self.first:
-            self.first[check] = (k, reason(k))
-
-    def earliest(self) -> tuple[float, str] | None:
-        if not self.first:
-            return None
-        check = min(self.first, key=lambda c: (self.first[c][0], CHECKS.index(c)))
-        k, why = self.first[check]
-        return float(self.times[k]), f"t={self.times[k]:.3f} s: {why}"
+def _nan_min(m: float, x: float) -> float:
+    """np.min's rule over a stream of values: NaN once any is NaN."""
+    return x if x < m or (x != x and m == m) else m
 
 
-def _carriage_velocity_analytic(alloc: Allocator, s: NDArray[np.float64], l_dot: NDArray[np.float64]) -> NDArray[np.float64]:
+def _nan_max(m: float, x: float) -> float:
+    return x if x > m or (x != x and m == m) else m
+
+
+def _carriage_velocity_analytic(alloc: Allocator, s: NDArray[np.float64],
+                                l_dot: NDArray[np.float64]) -> NDArray[np.float64]:
     """ds/dt (N,16) from the rope speeds: each rope's d' = −l'/2 split equally, or all to the partner
     of a carriage sitting at its travel limit."""
     d_dot = -0.5 * l_dot
@@ -214,6 +210,572 @@ def _carriage_velocity_analytic(alloc: Allocator, s: NDArray[np.float64], l_dot:
     return out
 
 
+def _feed_forward_of(sent: Callable[..., Any] | None) -> FeedForward | None:
+    """The FeedForward whose `apply` `sent` is (the pass steps it block by block), else None."""
+    from bridge.feedforward import FeedForward
+
+    owner = getattr(sent, "__self__", None)
+    if isinstance(owner, FeedForward) and getattr(sent, "__func__", None) is FeedForward.apply:
+        return owner
+    return None
+
+
+class _Extreme:
+    """np.argmax (or argmin) of |values| over the blocks: the first extreme in row-major order, a NaN first of all."""
+
+    def __init__(self, largest: bool) -> None:
+        self.largest = largest
+        self.value = math.nan      # (meaningful once `seen`)
+        self.seen = False
+        self.k = 0                 # sample index
+        self.j = 0                 # column
+        self.t = math.nan          # the sample's time
+
+    def add(self, a: NDArray[np.float64], a0: int, times: NDArray[np.float64]) -> None:
+        if a.size == 0:
+            return
+        flat = int(np.argmax(a) if self.largest else np.argmin(a))
+        k, j = np.unravel_index(flat, a.shape)
+        v = float(a[k, j])
+        cur = self.value
+        if not self.seen or (cur == cur and (v != v or (v > cur if self.largest else v < cur))):
+            self.value, self.k, self.j, self.t, self.seen = v, a0 + int(k), int(j), float(times[k]), True
+
+
+@dataclass(frozen=True)
+class _Hints:
+    """What a pass learnt of the whole path that changes the blocks (module doc): the smallest fast
+    margin's sample (its exact check then runs in order), and fed-forward travel not to be counted."""
+
+    argmin: int | None = None
+    no_sent_travel: bool = False
+
+
+#: each check's stage: a check looks at the samples before the first failure of the earlier stages
+_STAGE = {"pose": 1, "workspace": 2, "ik": 3, "travel": 4, "rope_speed": 5, "travel_sent": 6, "carriage_speed": 6,
+          "carriage_accel": 6, "tension": 7, "clearance": 8}
+_ORDER = ("pose", "workspace", "ik", "travel", "rope_speed", "travel_sent", "carriage_speed", "carriage_accel",
+          "tension", "clearance")
+
+
+class _Pass:
+    """One pass over the path in blocks (module doc). `run()` returns None, or the hints to run again with."""
+
+    def __init__(self, cfg: Config, trajectory: Trajectory, period_s: float, t0: float, n: int, geom: Geometry,
+                 alloc: Allocator, from_rest: bool, exact_every_s: float, sent: Callable[..., Any] | None,
+                 ff: FeedForward | None, block: int, hints: _Hints, sent_lead_s: float = 0.0) -> None:
+        self.cfg, self.traj, self.T, self.t0, self.n = cfg, trajectory, period_s, t0, n
+        self.sent_lead_s = float(sent_lead_s)
+        self.duration = float(trajectory.duration)
+        self.geom, self.alloc, self.nodes = geom, alloc, alloc.nodes
+        self.from_rest, self.sent, self.ff, self.block, self.hints = from_rest, sent, ff, block, hints
+        self.lookahead = max(SENT_TAIL + 2, (int(ff.ahead.max()) if ff is not None else 0) + 3)
+        ws = cfg.workspace
+        self.ws = ws
+        self.ws_lo = np.array([ws["x_mm"][0], ws["y_mm"][0], ws["z_mm"][0]] + [-ws["angle_rad"]] * 3)
+        self.ws_hi = np.array([ws["x_mm"][1], ws["y_mm"][1], ws["z_mm"][1]] + [ws["angle_rad"]] * 3)
+        self.feas = alloc.feasible_lengths_mm()
+        self.rope_limit = float(cfg.ropes["max_speed_mm_s"])
+        cl = cfg.carriage_list
+        self.v_lim = np.array([c.max_speed_mm_s for c in cl])
+        self.a_lim = np.array([c.max_accel_mm_s2 for c in cl])
+        count_mm = 1.0 / np.array([c.counts_per_mm for c in cl])   # the drives get whole counts
+        self.v_tol = self.v_lim * REL_TOL + count_mm / period_s
+        self.a_tol = self.a_lim * REL_TOL + 2 * count_mm / period_s ** 2
+        self.limits = TensionLimits.from_dict(cfg.tension)
+        self.sets = load_sets(geom, cfg.loads)
+        self.checks = {name: TensionCheck(geom, ls, self.limits) for name, ls in self.sets.items()}
+        self.gated = tuple(name for name, ls in self.sets.items() if ls.gate)
+        self.gate_set = gated_load_set(self.sets)
+        self.every = max(1, int(round(exact_every_s / period_s)))
+        self.clear_lim = float(cfg.clearance_mm)
+        nn = len(self.nodes)
+        # the checks' first failures: check → (sample, its time, reason)
+        self.first: dict[str, tuple[int, Any, str]] = {}
+        # carried from block to block: the rows before the block's first
+        self.l_prev: Any = None           # rope lengths
+        self.s_prev: Any = None           # targets as sent
+        self.nom_prev: Any = None         # allocated (nominal) targets
+        self.sdot_prev: Any = None        # their analytic speed
+        self.ff_state: tuple[Any, Any] | None = None
+        # the tension check's whole-path quantities
+        # the smallest fast margin so far: (its argmin key, sample, margin, pose)
+        self.cand: tuple[float, int, float, NDArray[np.float64]] | None = None
+        self.k_sure: int | None = None        # first clearly infeasible fast margin
+        self.broken_at: int | None = None     # the exact check that found a negative margin (no more after it)
+        self.exact_calls = 0
+        self.gap: float = 0.0
+        # the figures over the checked span [0, m)
+        self.m_seen = 0
+        self.rope_peak = _Extreme(True)
+        self.vel_peak = _Extreme(True)
+        self.acc_peak = _Extreme(True)
+        self.clr_min = _Extreme(False)
+        self.v_node = np.full(nn, -np.inf)
+        self.a_node = np.full(nn, -np.inf)
+        self.vnom_peak = np.full(nn, -np.inf)
+        self.s_lo = np.full(nn, np.inf)
+        self.s_hi = np.full(nn, -np.inf)
+        self.fd_gap: float = 0.0
+        self.margin_min = {name: math.inf for name in self.sets}
+        self.gate_min = math.inf              # min of the gate margins (exact where checked)
+        self.gate_min_exact = math.inf        # ... of those checked exactly
+        self.gate_two: list[tuple[float, int]] = []   # the two smallest of those not checked exactly
+        self.single: dict[str, NDArray[np.float64]] | None = None   # one block: its arrays for the final figures
+
+    # -- limits ---------------------------------------------------------------------------------
+    def lim(self, stage: int) -> int:
+        """How far the checks of `stage` look: the first failure of an earlier stage (else the path's end)."""
+        return min((k for c, (k, _, _) in self.first.items() if _STAGE[c] < stage), default=self.n)
+
+    def _fail(self, check: str, k: int | None, a: int, times: NDArray[np.float64],
+              reason: Callable[[int], str]) -> None:
+        """Record check's first failure at block row k (if any and none yet)."""
+        if k is not None and check not in self.first:
+            self.first[check] = (a + k, times[k], reason(k))
+
+    # -- the pass -------------------------------------------------------------------------------
+    def run(self) -> _Hints | None:
+        ff = self.ff
+        saved = (ff.u_prev, ff.aim_prev) if ff is not None else None
+        try:
+            a = 0
+            while a < self.n and a < self.lim(2):   # after the pose check's first failure nothing looks further
+                b = min(self.n, a + self.block)
+                self._block(a, b)
+                a = b
+        finally:
+            if ff is not None and saved is not None:
+                ff.u_prev, ff.aim_prev = saved
+        if "travel_sent" in self.first and "travel" in self.first:
+            return replace(self.hints, no_sent_travel=True)   # the whole path's travel check pre-empts it
+        return self._deferred_exact()
+
+    def _block(self, a: int, b: int) -> None:
+        n, T, alloc = self.n, self.T, self.alloc
+        E = min(n, b + self.lookahead)
+        times = _block_times(self.t0, T, self.duration, a, E)
+        with np.errstate(over="ignore", invalid="ignore"):   # an absurd pose is the refusal below, not a warning
+            q = np.asarray(self.traj.sample(times), dtype=float).reshape(E - a, 6)
+            q_dot = np.asarray(self.traj.sample_velocity(times), dtype=float).reshape(E - a, 6)
+
+        # 1. pose finite, 2. inside the workspace box
+        if "pose" not in self.first:
+            bad = ~np.isfinite(q).all(axis=1) | ~np.isfinite(q_dot).all(axis=1)
+            self._fail("pose", _first(bad), a, times,
+                       lambda k: f"pose {q[k].tolist()} / rate {q_dot[k].tolist()} is not finite")
+        hi = min(E, self.lim(2))
+        if "workspace" not in self.first and hi > a:
+            out = (q[:hi - a] < self.ws_lo - 1e-9) | (q[:hi - a] > self.ws_hi + 1e-9)
+            ws = self.ws
+
+            def ws_reason(k: int) -> str:
+                j = int(np.flatnonzero(out[k])[0])
+                if j < 3:
+                    key = ("x_mm", "y_mm", "z_mm")[j]
+                    return (f"pose {_POSE_NAMES[j]}={num(q[k, j], 1)} mm outside workspace {key} "
+                            f"{_fmt_interval(*ws[key])}")
+                return (f"pose {_POSE_NAMES[j]}={num(q[k, j], 3)} rad outside workspace angle_rad "
+                        f"[{-ws['angle_rad']:g}, {ws['angle_rad']:g}]")
+            self._fail("workspace", _first(out.any(axis=1)), a, times, ws_reason)
+
+        # 3. IK finite, 4. lengths within the carriages' travel
+        hi3 = max(a, min(E, self.lim(3)))
+        lengths = inverse_kinematics(self.geom, q[:hi3 - a]) if hi3 > a else np.empty((0, 8))
+        if "ik" not in self.first and hi3 > a:
+            bad = ~np.isfinite(lengths) | (lengths <= 0)
+            self._fail("ik", _first(bad.any(axis=1)), a, times, lambda k: (
+                f"IK gave rope {int(np.flatnonzero(bad[k])[0]) + 1} length {lengths[k, np.flatnonzero(bad[k])[0]]}"))
+        hi = min(E, self.lim(4))
+        if "travel" not in self.first and hi > a:
+            feas, tol_mm = self.feas, 1e-9
+            off = (lengths[:hi - a] < feas[:, 0] - tol_mm) | (lengths[:hi - a] > feas[:, 1] + tol_mm)
+            nodes = self.nodes
+
+            def travel_reason(k: int) -> str:
+                i = int(np.flatnonzero(off[k])[0])
+                ca, cb = nodes[alloc.col_a[i]], nodes[alloc.col_b[i]]
+                return (f"rope {i + 1} length {num(lengths[k, i], 1)} mm outside the range "
+                        f"{_fmt_interval(*np.round(feas[i], 1))} mm that the travel of carriages {ca} and {cb} allows")
+            self._fail("travel", _first(off.any(axis=1)), a, times, travel_reason)
+
+        # 5. rope speed: analytic J·q̇ at each sample and the finite difference the cycle will command
+        hi5 = max(a, min(E, self.lim(5)))
+        r5 = hi5 - a
+        L = lengths[:r5]
+        l_dot = np.einsum("nij,nj->ni", length_jacobian(self.geom, q[:r5]), q_dot[:r5]) if r5 else np.empty((0, 8))
+        l_fd = np.zeros_like(L)
+        if r5:
+            if a == 0:
+                if r5 > 1:
+                    l_fd[1:] = np.diff(L, axis=0) / T
+            else:
+                l_fd[:] = np.diff(np.vstack([self.l_prev, L]), axis=0) / T
+        rope_speed = np.maximum(np.abs(l_dot), np.abs(l_fd))
+        if "rope_speed" not in self.first and r5:
+            fast = rope_speed > self.rope_limit * (1 + REL_TOL)
+            lim_r = self.rope_limit
+
+            def rope_reason(k: int) -> str:
+                i = int(np.flatnonzero(fast[k])[0])
+                return f"rope {i + 1} speed {num(rope_speed[k, i], 1)} mm/s > {lim_r:g} mm/s"
+            self._fail("rope_speed", _first(fast.any(axis=1)), a, times, rope_reason)
+
+        # 6./7. carriage speed and acceleration: finite differences of the allocated targets at the SYNC period
+        m5 = self.lim(6)                  # exact where it matters in this block (the lookahead)
+        hi6 = max(a, min(E, m5))
+        c6 = max(a, min(b + 1, m5))        # rows checked here (one ahead: the tension check's range is known)
+        s_nom = alloc.allocate(lengths[:hi6 - a]) if hi6 > a else np.empty((0, len(self.nodes)))
+        r_end = max(a, min(c6 + 1, hi6))   # rows of targets needed (the acceleration's centred difference)
+        s = self._sent(a, b, s_nom, m5, r_end)
+        cut = n if m5 >= n else max(0, m5 - SENT_TAIL)   # fed forward: the last targets aim past a cut-off
+        tol_mm = 1e-9
+        rc = c6 - a
+        if (self.sent is not None and rc and not self.hints.no_sent_travel and "travel" not in self.first
+                and "travel_sent" not in self.first):
+            st_ = s[:rc]
+            off_travel = (st_ < alloc.lo - tol_mm) | (st_ > alloc.hi + tol_mm)
+            if m5 < n:
+                off_travel[max(0, cut - a):] = False
+            nodes = self.nodes
+            self._fail("travel_sent", _first(off_travel.any(axis=1)), a, times, lambda k: (
+                f"carriage node {nodes[int(np.flatnonzero(off_travel[k])[0])]} target "
+                f"{num(float(st_[k, np.flatnonzero(off_travel[k])[0]]), 3)} mm (fed forward) outside its travel"))
+        vel, acc = self._differences(a, s[:r_end - a], m5, rc)
+        if rc:
+            too_fast = np.abs(vel) > self.v_lim + self.v_tol
+            too_hard = np.abs(acc) > self.a_lim + self.a_tol
+            if self.sent is not None and m5 < n:
+                too_fast[max(0, cut - a):] = False
+                too_hard[max(0, cut - a):] = False
+            nodes, v_lim, a_lim = self.nodes, self.v_lim, self.a_lim
+
+            def speed_reason(k: int) -> str:
+                j = int(np.flatnonzero(too_fast[k])[0])
+                return f"carriage node {nodes[j]} speed {num(abs(vel[k, j]), 1)} mm/s > {v_lim[j]:g} mm/s"
+
+            def accel_reason(k: int) -> str:
+                j = int(np.flatnonzero(too_hard[k])[0])
+                return f"carriage node {nodes[j]} accel {num(abs(acc[k, j]), 0)} mm/s² > {a_lim[j]:g} mm/s²"
+            self._fail("carriage_speed", _first(too_fast.any(axis=1)), a, times, speed_reason)
+            self._fail("carriage_accel", _first(too_hard.any(axis=1)), a, times, accel_reason)
+        # the nominal targets' step against the mean analytic speed at its two ends (a cross-check), rows < b
+        rb = max(0, min(b, m5) - a)
+        vel_nom = np.zeros((rb, len(self.nodes)))
+        if rb:
+            s_dot = _carriage_velocity_analytic(alloc, s_nom[:rb], l_dot[:rb])
+            if a == 0:
+                if rb > 1:
+                    vel_nom[1:] = np.diff(s_nom[:rb], axis=0) / T
+                    gap = np.abs(vel_nom[1:] - 0.5 * (s_dot[1:] + s_dot[:-1]))
+                    self.fd_gap = _nan_max(self.fd_gap, float(np.max(gap)))
+            else:
+                vel_nom[:] = np.diff(np.vstack([self.nom_prev, s_nom[:rb]]), axis=0) / T
+                gap = np.abs(vel_nom - 0.5 * (s_dot + np.vstack([self.sdot_prev, s_dot[:-1]])))
+                self.fd_gap = _nan_max(self.fd_gap, float(np.max(gap)))
+            if b - 1 - a < rb:
+                self.nom_prev, self.sdot_prev = s_nom[b - 1 - a], s_dot[b - 1 - a]
+
+        # 8. wrench feasibility: fast exact margins every sample, linprog on a subsample and near zero
+        c7 = max(a, min(b, self.lim(7)))
+        gate, margins, exact_rows = self._tension(a, c7, q, times)
+
+        # 9. rope-rope clearance
+        c8 = max(a, min(b, self.lim(8)))
+        clr = np.empty((0, len(PAIRS)))
+        if c8 > a and self.lim(9) > a:
+            clr = rope_clearances(self.geom, q[:c8 - a])
+            if "clearance" not in self.first:
+                close = clr < self.clear_lim
+                lim_c = self.clear_lim
+
+                def clear_reason(k: int) -> str:
+                    p = int(np.flatnonzero(close[k])[0])
+                    return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {num(clr[k, p], 1)} mm apart "
+                            f"< clearance_mm {lim_c:g} mm")
+                self._fail("clearance", _first(close.any(axis=1)), a, times, clear_reason)
+
+        # figures over the checked span: the samples before the first failure of any check
+        r = max(0, min(b, self.lim(9)) - a)
+        if r:
+            if self.m_seen != a:
+                raise AssertionError(f"pre-flight pass: figures of samples {self.m_seen}…{a} missing")
+            self.m_seen = a + r
+            self.rope_peak.add(np.abs(rope_speed[:r]), a, times)
+            self.vel_peak.add(np.abs(vel[:r]), a, times)
+            self.acc_peak.add(np.abs(acc[:r]), a, times)
+            self.v_node = np.maximum(self.v_node, np.abs(vel[:r]).max(axis=0))
+            self.a_node = np.maximum(self.a_node, np.abs(acc[:r]).max(axis=0))
+            self.vnom_peak = np.maximum(self.vnom_peak, np.abs(vel_nom[:r]).max(axis=0))
+            self.s_lo = np.minimum(self.s_lo, s[:r].min(axis=0))
+            self.s_hi = np.maximum(self.s_hi, s[:r].max(axis=0))
+            for name, x in margins.items():
+                self.margin_min[name] = _nan_min(self.margin_min[name], float(np.min(x[:r])))
+            g, ov = gate[:r], exact_rows[:r]
+            self.gate_min = _nan_min(self.gate_min, float(np.min(g)))
+            if ov.any():
+                self.gate_min_exact = _nan_min(self.gate_min_exact, float(np.min(g[ov])))
+            rest = np.flatnonzero(~ov)
+            if rest.size:
+                vals = g[rest]
+                i1 = int(np.argmin(vals))
+                pair = [(float(vals[i1]), a + int(rest[i1]))]
+                if rest.size > 1:
+                    others = np.delete(np.arange(rest.size), i1)
+                    i2 = int(others[np.argmin(vals[others])])
+                    pair.append((float(vals[i2]), a + int(rest[i2])))
+                self.gate_two = sorted(self.gate_two + pair)[:2]
+            self.clr_min.add(clr[:r], a, times)
+            if a == 0 and b >= n:          # the only block: the final figures take its arrays
+                self.single = {"q": q[:r], "s_nom": s_nom[:r], "s": s[:r], "vel_nom": vel_nom[:r], "times": times[:r]}
+        # carry the block's last rows
+        if b - 1 - a < len(L):
+            self.l_prev = L[b - 1 - a]
+        if b - 1 - a < r_end - a:
+            self.s_prev = s[b - 1 - a]
+
+    def _sent(self, a: int, b: int, s_nom: NDArray[np.float64], m5: int, r_end: int) -> NDArray[np.float64]:
+        """The targets as sent for rows a … r_end−1: the nominal ones, or fed forward (the inverse stepped on
+        from the block before; rows past b on a copy of its state), or a callable's of the whole path."""
+        rows = r_end - a
+        if self.sent is None:
+            return s_nom
+        ff = self.ff
+        if ff is None:                    # a callable of its own: one block, the whole path at once
+            return np.asarray(self.sent(s_nom), dtype=float) if len(s_nom) else s_nom
+        if rows == 0:
+            return s_nom[:0]
+        out = np.empty((rows, s_nom.shape[1]))
+        cols = np.arange(s_nom.shape[1])
+        if a == 0:
+            ff.reset(s_nom[0])
+        else:
+            ff.u_prev, ff.aim_prev = self.ff_state   # type: ignore[misc]
+        last = m5 - 1
+        for i in range(rows):
+            out[i] = ff.step(s_nom[np.minimum(a + i + ff.ahead, last) - a, cols])
+            if a + i == b - 1:
+                self.ff_state = (ff.u_prev, ff.aim_prev)
+        return out
+
+    def _differences(self, a: int, s: NDArray[np.float64], m5: int,
+                     rows: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """vel, acc at rows a … a+rows−1 of the targets sent (m5 of them): vel[k] the step s[k−1] → s[k] per
+        SYNC period, acc[k] the centred second difference at s[k]; from rest before the first and after the
+        last (if it is the path's last) when `from_rest`."""
+        T, n = self.T, self.n
+        nn = len(self.nodes)
+        vel = np.zeros((rows, nn))
+        acc = np.zeros((rows, nn))
+        if rows == 0 or m5 <= 1:
+            return vel, acc
+        x = s if a == 0 else np.vstack([self.s_prev, s])
+        g0 = 0 if a == 0 else a - 1                  # global index of x[0]
+        d1 = np.diff(x, axis=0)                      # d1[i] = s[g0+i+1] − s[g0+i]
+        v_all = d1 / T                               # the step into g0+i+1
+        for_k = np.arange(a, a + rows)
+        has_v = for_k >= 1
+        vel[has_v] = v_all[for_k[has_v] - 1 - g0]
+        if m5 > 2:
+            d2 = np.diff(d1, axis=0)                 # d2[i]: centred at g0+i+1
+            mid = (for_k >= 1) & (for_k <= m5 - 2)
+            acc[mid] = d2[for_k[mid] - 1 - g0] / T ** 2
+        if self.from_rest:
+            if a == 0:
+                acc[0] = v_all[0] / T                  # vel[1] / T
+            if m5 == n and a <= m5 - 1 < a + rows:
+                acc[m5 - 1 - a] = -vel[m5 - 1 - a] / T
+        return vel, acc
+
+    def _tension(self, a: int, c7: int, q: NDArray[np.float64], times: NDArray[np.float64]) -> tuple[
+            NDArray[np.float64], dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+        """The wrench feasibility of rows a … c7−1: (gate margins, every load set's fast margins, rows checked
+        exactly). Exact checks in sample order: every `every`-th, every fast margin below EXACT_BELOW_N, the
+        check's last sample, none past the first clearly infeasible one, none after a negative one."""
+        rows = c7 - a
+        if rows <= 0:
+            return np.empty(0), {name: np.empty(0) for name in self.sets}, np.zeros(0, dtype=bool)
+        qq = q[:rows]
+        margins = {name: tc.margins(qq) for name, tc in self.checks.items()}
+        gate_fast = np.min([margins[g] for g in self.gated], axis=0)
+        w = np.where(np.isfinite(gate_fast), gate_fast, -np.inf)
+        j = int(np.argmin(w))
+        if self.cand is None or w[j] < self.cand[0]:
+            self.cand = (float(w[j]), a + j, float(gate_fast[j]), qq[j].copy())
+        if self.k_sure is None:
+            ks = _first(~(gate_fast >= -EXACT_BELOW_N))
+            self.k_sure = None if ks is None else a + ks
+        idx = np.arange(a, c7)
+        exact = (idx % self.every == 0) | (gate_fast < EXACT_BELOW_N)
+        m6 = self.lim(7)
+        if a < m6 <= c7:
+            exact[m6 - 1 - a] = True
+        if self.hints.argmin is not None and a <= self.hints.argmin < c7:
+            exact[self.hints.argmin - a] = True
+        if self.k_sure is not None:
+            if self.k_sure >= a:
+                if self.k_sure < c7:
+                    exact[self.k_sure - a] = True
+                exact[max(0, self.k_sure + 1 - a):] = False
+            else:
+                exact[:] = False
+        gate = gate_fast.copy()
+        checked = np.zeros(rows, dtype=bool)
+        if self.broken_at is None:
+            for k in np.flatnonzero(exact):
+                self.exact_calls += 1
+                ex = wrench_feasibility(self.geom, qq[k], self.gate_set, self.limits).margin_n
+                if math.isfinite(ex) and math.isfinite(gate_fast[k]):
+                    self.gap = max(self.gap, abs(ex - gate_fast[k]))
+                gate[k] = ex
+                checked[k] = True
+                if ex < 0:
+                    self.broken_at = a + int(k)
+                    break
+        if "tension" not in self.first:
+            infeasible = ~(gate >= 0.0)
+            gated, limits = self.gated, self.limits
+
+            def tension_reason(k: int) -> str:
+                worst = min(gated, key=lambda g: margins[g][k] if math.isfinite(margins[g][k]) else -math.inf)
+                return (f"load set {worst} not wrench-feasible: tension margin {num(gate[k], 2)} N "
+                        f"(tensions {limits.min_n:g}-{limits.max_n:g} N)")
+            self._fail("tension", _first(infeasible), a, times, tension_reason)
+        return gate, margins, checked
+
+    def _deferred_exact(self) -> _Hints | None:
+        """The exact check at the smallest fast margin, which a whole-path pass makes in sample order: here
+        at the end. If it finds the sample infeasible, the blocks after it were checked too far: run again."""
+        c = self.cand
+        if c is None or self.hints.argmin is not None or self.k_sure is not None:
+            return None
+        _, k, fast, qk = c
+        m6 = self.lim(7)
+        if k % self.every == 0 or fast < EXACT_BELOW_N or k == m6 - 1:
+            return None                   # checked in its block (or not, after a negative one: as in order)
+        if self.broken_at is not None and self.broken_at < k:
+            return None
+        ex = wrench_feasibility(self.geom, qk, self.gate_set, self.limits).margin_n
+        if not ex >= 0:
+            return replace(self.hints, argmin=k)
+        self.exact_calls += 1
+        if math.isfinite(ex) and math.isfinite(fast):
+            self.gap = max(self.gap, abs(ex - fast))
+        if k < self.lim(9):               # its margin in the figures is the exact one
+            others = next((v for v, i in self.gate_two if i != k), math.inf)
+            self.gate_min = min(self.gate_min_exact, others, ex)
+        return None
+
+    # -- the report -----------------------------------------------------------------------------
+    def report(self, started: float) -> PreflightReport:
+        n, m, nodes, nan = self.n, self.lim(9), self.nodes, math.nan
+        if self.m_seen != m:
+            raise AssertionError(f"pre-flight pass: figures over {self.m_seen} samples, checked {m}")
+        first = {}
+        for c in _ORDER:
+            if c in self.first:
+                k, t, why = self.first[c]
+                first["travel" if c == "travel_sent" else c] = (k, t, why)
+        failure = None
+        if first:
+            c = min(first, key=lambda c: (first[c][0], CHECKS.index(c)))
+            _, t, why = first[c]
+            failure = (float(t), f"t={t:.3f} s: {why}")
+        v_node = self.v_node if m else np.full(len(nodes), nan)
+        a_node = self.a_node if m else np.full(len(nodes), nan)
+        rs = self.rope_peak
+        vp, ap, cm = self.vel_peak, self.acc_peak, self.clr_min
+        held, qs = self._final(m)
+        return PreflightReport(
+            ok=failure is None, failure=failure,
+            first_failures={c: (float(t), f"t={t:.3f} s: {why}") for c, (_, t, why) in first.items()},
+            samples=n, samples_checked=m, period_s=self.T, t0=self.t0, duration_s=self.duration,
+            seconds=time.perf_counter() - started,
+            rope_speed_limit_mm_s=self.rope_limit,
+            peak_rope_speed_mm_s=rs.value if m else nan, peak_rope_speed_rope=(rs.j if m else 0) + 1,
+            peak_rope_speed_t=rs.t if m else nan,
+            peak_carriage_speed_mm_s=vp.value if m else nan, peak_carriage_speed_node=nodes[vp.j if m else 0],
+            peak_carriage_speed_fraction=float(np.max(v_node / self.v_lim)) if m else nan,
+            carriage_speed_by_node={nd: float(x) for nd, x in zip(nodes, v_node)},
+            carriage_speed_fraction_by_node={nd: float(x / lim) for nd, x, lim in zip(nodes, v_node, self.v_lim)},
+            peak_carriage_accel_mm_s2=ap.value if m else nan, peak_carriage_accel_node=nodes[ap.j if m else 0],
+            peak_carriage_accel_fraction=float(np.max(a_node / self.a_lim)) if m else nan,
+            carriage_accel_by_node={nd: float(x) for nd, x in zip(nodes, a_node)},
+            carriage_speed_fd_vs_analytic_mm_s=self.fd_gap if self.lim(6) > 1 else 0.0,
+            min_margin_n={k: float(x) if m else nan for k, x in self.margin_min.items()},
+            gated_sets=self.gated, min_gate_margin_n=float(self.gate_min) if m else nan,
+            exact_checks=self.exact_calls, exact_vs_fast_n=self.gap,
+            min_clearance_mm=cm.value if m else nan,
+            min_clearance_ropes=(int(PAIRS[cm.j, 0]) + 1, int(PAIRS[cm.j, 1]) + 1) if m else (0, 0),
+            min_clearance_t=cm.t if m else nan, clearance_limit_mm=self.clear_lim,
+            travel_used_mm={nd: (float(self.s_lo[j]), float(self.s_hi[j])) for j, nd in enumerate(nodes)} if m else {},
+            held=held, quick_stop=qs,
+        )
+
+    # -- the figures that need the whole checked span: in blocks of their own -------------------
+    def _final_blocks(self, m: int) -> Any:
+        """(times, q, nominal targets, their steps per period, targets as sent) of samples 0 … m−1 in blocks
+        of FINAL_BLOCK (the block held_targets and stop_inconsistency use themselves), recomputed."""
+        if self.single is not None:
+            sg = self.single
+            yield sg["times"], sg["q"], sg["s_nom"], sg["vel_nom"], sg["s"]
+            return
+        T, alloc, ff = self.T, self.alloc, self.ff
+        m5 = self.lim(6)
+        ahead = int(ff.ahead.max()) if ff is not None else 0
+        nom_prev: Any = None
+        saved = (ff.u_prev, ff.aim_prev) if ff is not None else None
+        try:
+            for a in range(0, m, FINAL_BLOCK):
+                b = min(m, a + FINAL_BLOCK)
+                e = min(m5, b + ahead)
+                times = _block_times(self.t0, T, self.duration, a, e)
+                q = np.asarray(self.traj.sample(times), dtype=float).reshape(e - a, 6)
+                s_nom = alloc.allocate(inverse_kinematics(self.geom, q))
+                vel = np.zeros((b - a, s_nom.shape[1]))
+                if a == 0:
+                    vel[1:] = np.diff(s_nom[:b - a], axis=0) / T
+                else:
+                    vel[:] = np.diff(np.vstack([nom_prev, s_nom[:b - a]]), axis=0) / T
+                nom_prev = s_nom[b - 1 - a]
+                s = s_nom[:b - a]
+                if ff is not None:
+                    s = np.empty((b - a, s_nom.shape[1]))
+                    cols = np.arange(s_nom.shape[1])
+                    if a == 0:
+                        ff.reset(s_nom[0])
+                    for i in range(b - a):
+                        s[i] = ff.step(s_nom[np.minimum(a + i + ff.ahead, m5 - 1) - a, cols])
+                yield times[:b - a], q[:b - a], s_nom[:b - a], vel, s
+        finally:
+            if ff is not None and saved is not None:
+                ff.u_prev, ff.aim_prev = saved
+
+    def _final(self, m: int) -> tuple[HeldTargets | None, QuickStop | None]:
+        """The held targets (with `sent`) and the quick stop (the carriages' decelerations from their peak
+        nominal speeds on the path, and the ropes' inconsistency of a stop from any sample of it) over
+        samples 0 … m−1, block by block as those functions go themselves; the worst of each is the first."""
+        want_held, want_qs = self.sent is not None and m > 0, m > 1
+        held: HeldTargets | None = None
+        qs: QuickStop | None = None
+        if not (want_held or want_qs):
+            return held, qs
+        decel, stop_s = quick_stop_decels(self.cfg, dict(zip(self.alloc.nodes, self.vnom_peak.tolist())))
+        worst, t_worst, rope = 0.0, 0.0, 0
+        for times, q, s_nom, vel, s in self._final_blocks(m):
+            if want_held:
+                h = held_targets(self.geom, self.alloc, self.traj, times, s, self.sent_lead_s)
+                if held is None or h.inconsistency_mm > held.inconsistency_mm:
+                    held = h
+            if want_qs:
+                w, t, r = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s)
+                if w > worst:
+                    worst, t_worst, rope = w, t, r
+        if want_qs:
+            qs = QuickStop(decel, stop_s, worst, t_worst, rope)
+        return held, qs
+
+
 # --------------------------------------------------------------------------- the pass
 
 def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geometry | None = None,
@@ -226,7 +788,7 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
     last steps count for the carriage acceleration. `sent`: the carriage targets the cycle sends for
     the allocated positions (the feed-forward, bridge/feedforward.py): their travel, speed and
     acceleration are the ones checked, and how far they are from one pose (`held`, against the path's
-    pose `sent_lead_s` ahead: the leads' mean)."""
+    pose `sent_lead_s` ahead: the leads' mean). In blocks of BLOCK_SAMPLES (module doc)."""
     started = time.perf_counter()
     period_s = float(period_s)
     if not (math.isfinite(period_s) and period_s > 0):
@@ -241,214 +803,17 @@ def preflight(cfg: Config, trajectory: Trajectory, period_s: float, *, geom: Geo
         raise UserError(f"pre-flight: t0 = {t0!r} s is outside the trajectory [0, {duration:g}] s", 2)
     geom = Geometry.from_dict(cfg.geometry) if geom is None else geom
     alloc = Allocator.from_config(cfg)
-    nodes = alloc.nodes
-    times = _times(trajectory, period_s, t0)
-    n = len(times)
-    v = _Verdicts(times)
-
-    with np.errstate(over="ignore", invalid="ignore"):   # an absurd pose is the refusal below, not a warning
-        q = np.asarray(trajectory.sample(times), dtype=float).reshape(n, 6)
-        q_dot = np.asarray(trajectory.sample_velocity(times), dtype=float).reshape(n, 6)
-
-    # 1. pose finite, 2. inside the workspace box
-    bad = ~np.isfinite(q).all(axis=1) | ~np.isfinite(q_dot).all(axis=1)
-    v.add("pose", _first(bad), lambda k: f"pose {q[k].tolist()} / rate {q_dot[k].tolist()} is not finite")
-    m = v.limit
-    ws = cfg.workspace
-    lo = np.array([ws["x_mm"][0], ws["y_mm"][0], ws["z_mm"][0]] + [-ws["angle_rad"]] * 3)
-    hi = np.array([ws["x_mm"][1], ws["y_mm"][1], ws["z_mm"][1]] + [ws["angle_rad"]] * 3)
-    out = (q[:m] < lo - 1e-9) | (q[:m] > hi + 1e-9)
-
-    def ws_reason(k: int) -> str:
-        j = int(np.flatnonzero(out[k])[0])
-        if j < 3:
-            key = ("x_mm", "y_mm", "z_mm")[j]
-            return f"pose {_POSE_NAMES[j]}={num(q[k, j], 1)} mm outside workspace {key} {_fmt_interval(*ws[key])}"
-        return (f"pose {_POSE_NAMES[j]}={num(q[k, j], 3)} rad outside workspace angle_rad "
-                f"[{-ws['angle_rad']:g}, {ws['angle_rad']:g}]")
-    v.add("workspace", _first(out.any(axis=1)), ws_reason)
-
-    # 3. IK finite, 4. lengths within the carriages' travel
-    m = v.limit
-    lengths = _in_blocks(lambda b: inverse_kinematics(geom, q[b]), m, 8)
-    bad = ~np.isfinite(lengths) | (lengths <= 0)
-    v.add("ik", _first(bad.any(axis=1)),
-          lambda k: f"IK gave rope {int(np.flatnonzero(bad[k])[0]) + 1} length {lengths[k, np.flatnonzero(bad[k])[0]]}")
-    m = v.limit
-    feas = alloc.feasible_lengths_mm()
-    tol_mm = 1e-9
-    off = (lengths[:m] < feas[:, 0] - tol_mm) | (lengths[:m] > feas[:, 1] + tol_mm)
-
-    def travel_reason(k: int) -> str:
-        i = int(np.flatnonzero(off[k])[0])
-        a, b = nodes[alloc.col_a[i]], nodes[alloc.col_b[i]]
-        return (f"rope {i + 1} length {num(lengths[k, i], 1)} mm outside the range {_fmt_interval(*np.round(feas[i], 1))} mm "
-                f"that the travel of carriages {a} and {b} allows")
-    v.add("travel", _first(off.any(axis=1)), travel_reason)
-
-    # 5. rope speed: analytic J·q̇ at each sample and the finite difference the cycle will command
-    m = v.limit
-    L, Qd = lengths[:m], q_dot[:m]
-    l_dot = _in_blocks(lambda b: np.einsum("nij,nj->ni", length_jacobian(geom, q[b]), Qd[b]), m, 8)
-    l_fd = np.zeros_like(L)
-    if m > 1:
-        l_fd[1:] = np.diff(L, axis=0) / period_s
-    rope_speed = np.maximum(np.abs(l_dot), np.abs(l_fd))
-    rope_limit = float(cfg.ropes["max_speed_mm_s"])
-    fast = rope_speed > rope_limit * (1 + REL_TOL)
-
-    def rope_reason(k: int) -> str:
-        i = int(np.flatnonzero(fast[k])[0])
-        return f"rope {i + 1} speed {num(rope_speed[k, i], 1)} mm/s > {rope_limit:g} mm/s"
-    v.add("rope_speed", _first(fast.any(axis=1)), rope_reason)
-
-    # 6./7. carriage speed and acceleration: finite differences of the allocated targets at the SYNC period
-    m = v.limit
-    s = s_nominal = alloc.allocate(L[:m]) if m else np.empty((0, len(nodes)))
-    if sent is not None and m:
-        s = sent(s_nominal)
-        off_travel = (s < alloc.lo - tol_mm) | (s > alloc.hi + tol_mm)
-        off_travel[max(0, m - SENT_TAIL) if m < n else m:] = False   # aimed past a cut-off (below)
-        v.add("travel", _first(off_travel.any(axis=1)), lambda k: (
-            f"carriage node {nodes[int(np.flatnonzero(off_travel[k])[0])]} target "
-            f"{num(float(s[k, np.flatnonzero(off_travel[k])[0]]), 3)} mm (fed forward) outside its travel"))
-    cl = cfg.carriage_list
-    v_lim = np.array([c.max_speed_mm_s for c in cl])
-    a_lim = np.array([c.max_accel_mm_s2 for c in cl])
-    count_mm = 1.0 / np.array([c.counts_per_mm for c in cl])   # the drives get whole counts
-    vel = np.zeros_like(s)                        # vel[k]: the step s[k-1] → s[k] per SYNC period
-    if m > 1:
-        vel[1:] = np.diff(s, axis=0) / period_s
-    acc = np.zeros_like(s)                        # acc[k]: centred second difference at s[k]
-    if m > 2:
-        acc[1:-1] = np.diff(s, 2, axis=0) / period_s ** 2
-    if from_rest and m > 1:                       # at rest before t0 (s[-1] = s[0]) and after the end
-        acc[0] = vel[1] / period_s
-        if m == n:
-            acc[-1] = -vel[-1] / period_s
-    v_tol = v_lim * REL_TOL + count_mm / period_s
-    a_tol = a_lim * REL_TOL + 2 * count_mm / period_s ** 2
-    too_fast = np.abs(vel) > v_lim + v_tol
-    too_hard = np.abs(acc) > a_lim + a_tol
-    if sent is not None and m < n:   # cut off at a failure: the last fed-forward targets aim past the cut
-        too_fast[max(0, m - SENT_TAIL):] = False
-        too_hard[max(0, m - SENT_TAIL):] = False
-
-    def speed_reason(k: int) -> str:
-        j = int(np.flatnonzero(too_fast[k])[0])
-        return f"carriage node {nodes[j]} speed {num(abs(vel[k, j]), 1)} mm/s > {v_lim[j]:g} mm/s"
-
-    def accel_reason(k: int) -> str:
-        j = int(np.flatnonzero(too_hard[k])[0])
-        return f"carriage node {nodes[j]} accel {num(abs(acc[k, j]), 0)} mm/s² > {a_lim[j]:g} mm/s²"
-    v.add("carriage_speed", _first(too_fast.any(axis=1)), speed_reason)
-    v.add("carriage_accel", _first(too_hard.any(axis=1)), accel_reason)
-    # cross-check: the step k-1 → k against the mean analytic speed at its two ends
-    s_dot = _carriage_velocity_analytic(alloc, s_nominal, l_dot[:m]) if m else s
-    vel_nominal = vel if s is s_nominal else np.diff(s_nominal, axis=0, prepend=s_nominal[:1]) / period_s
-    fd_gap = float(np.max(np.abs(vel_nominal[1:] - 0.5 * (s_dot[1:] + s_dot[:-1])), initial=0.0)) if m > 1 else 0.0
-
-    # 8. wrench feasibility: fast exact margins every sample, linprog on a subsample and near zero
-    m = v.limit
-    limits = TensionLimits.from_dict(cfg.tension)
-    sets = load_sets(geom, cfg.loads)
-    margins = {name: TensionCheck(geom, ls, limits).margins(q[:m]) if m else np.empty(0) for name, ls in sets.items()}
-    gated = tuple(name for name, ls in sets.items() if ls.gate)
-    gate_fast = np.min([margins[g] for g in gated], axis=0) if m else np.empty(0)
-    gate = gate_fast.copy()
-    exact_idx = np.zeros(m, dtype=bool)
-    every = max(1, int(round(exact_every_s / period_s)))
-    exact_idx[::every] = True
-    exact_idx[gate_fast < EXACT_BELOW_N] = True
-    if m:
-        exact_idx[int(np.argmin(np.where(np.isfinite(gate_fast), gate_fast, -np.inf)))] = True
-        exact_idx[m - 1] = True
-    # only the first failure matters: no exact checks past the first clearly infeasible sample
-    k_sure = _first(~(gate_fast >= -EXACT_BELOW_N))
-    if k_sure is not None:
-        exact_idx[k_sure] = True
-        exact_idx[k_sure + 1:] = False
-    gate_set = gated_load_set(sets)
-    gap, exact_calls = 0.0, 0
-    for k in np.flatnonzero(exact_idx):
-        exact_calls += 1
-        exact = wrench_feasibility(geom, q[k], gate_set, limits).margin_n
-        if math.isfinite(exact) and math.isfinite(gate_fast[k]):
-            gap = max(gap, abs(exact - gate_fast[k]))
-        gate[k] = exact
-        if exact < 0:
+    n = _sample_count(duration, period_s, t0)
+    ff = _feed_forward_of(sent)
+    block = max(1, BLOCK_SAMPLES) if sent is None or ff is not None else max(n, 1)
+    hints = _Hints()
+    for _ in range(3):   # at most: the travel of fed-forward targets settled, then the smallest margin's check
+        p = _Pass(cfg, trajectory, period_s, t0, n, geom, alloc, from_rest, exact_every_s, sent, ff, block, hints,
+                  sent_lead_s)
+        again = p.run()
+        if again is None:
             break
-    infeasible = ~(gate >= 0.0)
-
-    def tension_reason(k: int) -> str:
-        worst = min(gated, key=lambda g: margins[g][k] if math.isfinite(margins[g][k]) else -math.inf)
-        return (f"load set {worst} not wrench-feasible: tension margin {num(gate[k], 2)} N "
-                f"(tensions {limits.min_n:g}-{limits.max_n:g} N)")
-    v.add("tension", _first(infeasible), tension_reason)
-
-    # 9. rope-rope clearance
-    m = v.limit
-    clr = _in_blocks(lambda b: rope_clearances(geom, q[b]), m, len(PAIRS))
-    clear_lim = float(cfg.clearance_mm)
-    close = clr < clear_lim
-
-    def clear_reason(k: int) -> str:
-        p = int(np.flatnonzero(close[k])[0])
-        return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {num(clr[k, p], 1)} mm apart "
-                f"< clearance_mm {clear_lim:g} mm")
-    v.add("clearance", _first(close.any(axis=1)), clear_reason)
-
-    # ------------------------------------------------------------------ figures over the checked span
-    m = v.limit
-    failure = v.earliest()
-    nan = float("nan")
-
-    def peak(a: NDArray[np.float64]) -> tuple[float, int, int]:
-        if a[:m].size == 0:
-            return nan, 0, 0
-        k, j = np.unravel_index(int(np.argmax(np.abs(a[:m]))), a[:m].shape)
-        return float(abs(a[k, j])), int(k), int(j)
-
-    rs, rk, rj = peak(rope_speed)
-    cs, _, cj = peak(vel)
-    ca, _, aj = peak(acc)
-    v_node = np.abs(vel[:m]).max(axis=0) if m else np.full(len(nodes), nan)
-    a_node = np.abs(acc[:m]).max(axis=0) if m else np.full(len(nodes), nan)
-    if m:
-        ck, cp = np.unravel_index(int(np.argmin(clr[:m])), clr[:m].shape)
-        min_clr, pair, clr_t = float(clr[ck, cp]), (int(PAIRS[cp, 0]) + 1, int(PAIRS[cp, 1]) + 1), float(times[ck])
+        hints = again
     else:
-        min_clr, pair, clr_t = nan, (0, 0), nan
-    return PreflightReport(
-        ok=failure is None, failure=failure,
-        first_failures={c: (float(times[k]), f"t={times[k]:.3f} s: {why}") for c, (k, why) in v.first.items()},
-        samples=n, samples_checked=m, period_s=period_s, t0=t0, duration_s=duration,
-        seconds=time.perf_counter() - started,
-        rope_speed_limit_mm_s=rope_limit,
-        peak_rope_speed_mm_s=rs, peak_rope_speed_rope=rj + 1, peak_rope_speed_t=float(times[rk]) if m else nan,
-        peak_carriage_speed_mm_s=cs, peak_carriage_speed_node=nodes[cj],
-        peak_carriage_speed_fraction=float(np.max(v_node / v_lim)) if m else nan,
-        carriage_speed_by_node={nd: float(x) for nd, x in zip(nodes, v_node)},
-        carriage_speed_fraction_by_node={nd: float(x / lim) for nd, x, lim in zip(nodes, v_node, v_lim)},
-        peak_carriage_accel_mm_s2=ca, peak_carriage_accel_node=nodes[aj],
-        peak_carriage_accel_fraction=float(np.max(a_node / a_lim)) if m else nan,
-        carriage_accel_by_node={nd: float(x) for nd, x in zip(nodes, a_node)},
-        carriage_speed_fd_vs_analytic_mm_s=fd_gap,
-        min_margin_n={k: float(np.min(x[:m])) if m else nan for k, x in margins.items()},
-        gated_sets=gated, min_gate_margin_n=float(np.min(gate[:m])) if m else nan,
-        exact_checks=exact_calls, exact_vs_fast_n=gap,
-        min_clearance_mm=min_clr, min_clearance_ropes=pair, min_clearance_t=clr_t, clearance_limit_mm=clear_lim,
-        travel_used_mm={nd: (float(s[:m, j].min()), float(s[:m, j].max())) for j, nd in enumerate(nodes)} if m else {},
-        held=held_targets(geom, alloc, trajectory, times[:m], s[:m], sent_lead_s) if sent is not None and m else None,
-        quick_stop=_quick_stop(cfg, geom, alloc, q[:m], s_nominal[:m], vel_nominal[:m], times[:m]) if m > 1 else None,
-    )
-
-
-def _quick_stop(cfg: Config, geom: Geometry, alloc: Allocator, q: NDArray[np.float64], s: NDArray[np.float64],
-                vel: NDArray[np.float64], times: NDArray[np.float64]) -> QuickStop:
-    """The carriages' quick-stop decelerations from their peak speeds on the path, and the ropes'
-    inconsistency of a stop from any sample of it."""
-    peaks = dict(zip(alloc.nodes, np.abs(vel).max(axis=0).tolist()))
-    decel, stop_s = quick_stop_decels(cfg, peaks)
-    worst, t, rope = stop_inconsistency(geom, alloc, q, s, vel, times, decel, stop_s)
-    return QuickStop(decel, stop_s, worst, t, rope)
+        raise AssertionError("pre-flight: the pass did not settle")
+    return p.report(started)

@@ -22,21 +22,29 @@ from typing import Any
 import numpy as np
 
 from bridge.allocation import Allocator
+from bridge.canbus import check_holding_brake
 from bridge.config import Config
 from bridge.cycle import CycleRunner, RunStats
 from bridge.display import CLOSE_TIMEOUT_S, Display
-from bridge.canbus import HOLDING_BRAKE_REFUSAL, check_holding_brake
-from bridge.errors import UserError, num
-from bridge.errors import text as echo
+from bridge.errors import UserError, num, text as echo
 from bridge.feedforward import FeedForward
 from bridge.homing import home_offsets_counts
 from bridge.preflight import MAX_PATH_SAMPLES, max_path_s, path_limit_text
 from bridge.residual import LagModel
-from bridge.safety_ranges import describe_overrides
 from bridge.safety import SafetyLimits, SafetyMonitor
+from bridge.safety_ranges import describe_overrides
 from bridge.supervisor import Fault, State, Supervisor
-from bridge.windows import (WindowError, Windows, check_identified_drives, check_identified_period, check_held_targets,
-                            derive_windows, identification_of, path_caps, tighter)
+from bridge.windows import (
+    WindowError,
+    Windows,
+    check_held_targets,
+    check_identified_drives,
+    check_identified_period,
+    derive_windows,
+    identification_of,
+    path_caps,
+    tighter,
+)
 from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
@@ -193,7 +201,8 @@ def load_csv_path(path: str | Path, max_t_s: float | None = None) -> TimedPath:
             try:
                 v = float(cell)
             except ValueError:
-                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not a number", 2) from None
+                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not a number",
+                                2) from None
             if not math.isfinite(v):
                 raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not finite", 2)
             vals.append(v)
@@ -204,7 +213,8 @@ def load_csv_path(path: str | Path, max_t_s: float | None = None) -> TimedPath:
             raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is negative", 2)
         if max_t_s is not None and vals[0] > max_t_s:
             raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is past the longest path, {num(max_t_s)} s "
-                            f"(the pre-flight holds the whole path in memory, at most {MAX_PATH_SAMPLES:,} SYNC samples)", 2)
+                            f"(the pre-flight holds the whole path in memory, at most {MAX_PATH_SAMPLES:,} SYNC "
+                            "samples)", 2)
         data.append(vals)
     if not data:
         raise UserError(f"{p}: no poses after the header", 2)
@@ -311,7 +321,8 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     from drivers.settings import MasterSettings
 
     cl = cfg.carriage_list
-    limits = {c.node: (int(math.ceil(c.travel_mm[0] * c.counts_per_mm)), int(math.floor(c.travel_mm[1] * c.counts_per_mm)))
+    limits = {c.node: (int(math.ceil(c.travel_mm[0] * c.counts_per_mm)),
+                       int(math.floor(c.travel_mm[1] * c.counts_per_mm)))
               for c in cl}
     lag_counts = max(c.max_speed_mm_s * c.lag_s * c.counts_per_mm for c in cl)
     drives = dict(cfg.drives)
@@ -465,7 +476,8 @@ class Session:
             self.sup.go(State.PREOP, "drives booted")
             rep = m.configure()
             self._check_serials(rep.identities)
-            self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, {rep.duration_s * 1e3:.0f} ms)")
+            self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, "
+                     f"{rep.duration_s * 1e3:.0f} ms)")
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             for line in unknown_reaction_lines(m):
                 self.log(line)
@@ -481,7 +493,8 @@ class Session:
             if not self.assume_homed:
                 hr = m.home_all()
                 self.log(f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
-                self._note("INFO", f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
+                self._note("INFO", f"homed {len(hr.ok)} drives (method {settings.homing_method}) in "
+                                   f"{hr.duration_s:.2f} s")
             self._check_signal("homing")
             m.run_hold(3)
         except DriverError as exc:
@@ -721,39 +734,39 @@ class Session:
             self.sup.go(State.FAULT, str(self.sup.reason))
 
     def _summary(self, stats: RunStats, traj: Any, pre: Any) -> dict[str, Any]:
-        r = stats.record.arrays()
-        pose, tgt = r["pose"], r["pose_target"]
-        dp = np.linalg.norm(pose[:, :3] - tgt[:, :3], axis=1)
-        da = np.linalg.norm(pose[:, 3:] - tgt[:, 3:], axis=1) * 1e3
+        """The end-of-run figures. Those of the record come from its running statistics, updated every
+        cycle (`CycleRecord.figures`, bridge/runstats.py): the whole run even where the record's ring
+        kept only its last cycles. Pose tracking error: |pose − target| of every cycle; FK residuals only
+        of cycles with every TPDO1 fresh (in the others a model estimate stood in for the missing
+        positions, and the residual of that mix means nothing). The record's ring shrinks to the rows it
+        holds (after the shut-down: the copy is no time the drives wait for)."""
+        stats.record.trim()
+        f = stats.record.figures()
         vmax, wmax = pose_speed_peaks(traj, self.T)
         tau = max(c.lag_s for c in self.cfg.carriage_list)
         # lag behind the target at constant speed: τ + (d + 1)·T at most (drivers/drive_model.py ramp_lag_s)
         lag = max(c.lag_s + (c.delay_periods + 1) * self.T for c in self.cfg.carriage_list)
-        tens = r["tension_n"]
-        tens = tens[np.isfinite(tens).all(axis=1)] if len(tens) else np.zeros((0, 2))
-        # FK residuals only of cycles with every TPDO1 fresh: in the others a model estimate stood in
-        # for the missing positions, and the residual of that mix means nothing
-        ok = r["all_in"].astype(bool) if len(r["all_in"]) else np.ones(len(r["residual_mm"]), dtype=bool)
-        raw, comp = r["residual_mm"][ok], r["residual_comp_mm"][ok]
         return {
-            "cycles": stats.cycles, "missed_cycles": stats.missed_cycles, "missing_tpdo_cycles": stats.missing_tpdo_cycles,
-            "overruns": stats.overruns, "late_starts": stats.late_starts,
+            "cycles": stats.cycles, "missed_cycles": stats.missed_cycles,
+            "missing_tpdo_cycles": stats.missing_tpdo_cycles, "overruns": stats.overruns,
+            "late_starts": stats.late_starts,
             "drives_ahead_cycles": stats.drives_ahead_cycles, "stale_tpdos": stats.stale_tpdos,
-            "track_max_mm": float(dp.max()), "track_rms_mm": float(np.sqrt(np.mean(dp ** 2))),
-            "track_max_mrad": float(da.max()), "track_rms_mrad": float(np.sqrt(np.mean(da ** 2))),
+            "track_max_mm": f["track_max_mm"], "track_rms_mm": f["track_rms_mm"],
+            "track_max_mrad": f["track_max_mrad"], "track_rms_mrad": f["track_rms_mrad"],
             "bound_mm": lag * vmax, "bound_mrad": lag * wmax * 1e3,
             "v_pose_max_mm_s": vmax, "w_pose_max_rad_s": wmax, "tau_s": tau,
-            "residual_max_mm": float(np.max(raw)) if raw.size else math.nan,
-            "residual_comp_max_mm": float(np.max(comp)) if comp.size else math.nan,
-            "residual_comp_p99_mm": float(np.percentile(comp, 99)) if comp.size else math.nan,
-            "residual_excluded_cycles": int(len(ok) - np.count_nonzero(ok)),
-            "following_max_mm": float(np.nanmax(r["following_mm"])),
-            "tension_min_n": float(tens[:, 0].min()) if tens.size else math.nan,
-            "tension_max_n": float(tens[:, 1].max()) if tens.size else math.nan,
-            "margin_min_n": float(np.nanmin(r["margin_n"])),
+            "residual_max_mm": f["residual_max_mm"],
+            "residual_comp_max_mm": f["residual_comp_max_mm"],
+            "residual_comp_p99_mm": f["residual_comp_p99_mm"],
+            "residual_excluded_cycles": f["residual_excluded_cycles"],
+            "following_max_mm": f["following_max_mm"],
+            "tension_min_n": f["tension_min_n"],
+            "tension_max_n": f["tension_max_n"],
+            "margin_min_n": f["margin_min_n"],
             "bus_load": float(self.load.fraction) if self.load is not None else math.nan,
             "peak_carriage_fraction": float(pre.peak_carriage_speed_fraction),
-            "work_max_ms": float(np.max(r["work_s"]) * 1e3), "work_mean_ms": float(np.mean(r["work_s"]) * 1e3),
+            "work_max_ms": f["work_max_ms"], "work_mean_ms": f["work_mean_ms"],
+            "record_rows_dropped": stats.record.dropped,   # > 0: the record kept the last cycles only
             "rt_note": stats.rt_note,
             "safety_overrides": describe_overrides(self.cfg.overrides_safety_notes),
             "bus_errors": self.master.errors.health.text() if self.master is not None else "",
@@ -769,7 +782,8 @@ class Session:
         rows: dict[str, Any] = {"feed_forward": self.ff is not None,
                                 "window_following": w.describe_following(v), "window_residual": w.describe_residual()}
         if self.ff is not None:
-            rows["feed_forward_text"] = (f"exact inverse of each drive model, leads {1e3 * float(np.min(self.ff.leads_s)):.1f}"
+            lead_lo = 1e3 * float(np.min(self.ff.leads_s))
+            rows["feed_forward_text"] = (f"exact inverse of each drive model, leads {lead_lo:.1f}"
                                          f"–{1e3 * float(np.max(self.ff.leads_s)):.1f} ms; held targets "
                                          f"{self.held_mm:.4f} mm of rope from one pose on a master loss "
                                          f"(cap {w.caps.rope_mm:.4f} mm)")
@@ -809,7 +823,8 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
                                           f"({bound}bound (τ+(d+1)·T)·ω = {s['bound_mrad']:.3f} mrad)"),
         ("FK residual (raw)", (f"max {s['residual_max_mm']:.4f} mm" if math.isfinite(s['residual_max_mm'])
                                else "none: no cycle with all TPDOs") + excluded),
-        ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, p99 {s['residual_comp_p99_mm']:.5f} mm"
+        ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, "
+                                           f"p99 {s['residual_comp_p99_mm']:.5f} mm"
                                            if math.isfinite(s['residual_comp_max_mm'])
                                            else "none: no cycle with all TPDOs") + excluded),
         ("following error vs lag model", f"max {s['following_max_mm']:.4f} mm"),

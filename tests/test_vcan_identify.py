@@ -1,9 +1,9 @@
 """Drives the project did not write, on a real SocketCAN vcan0, each program in its own process:
 `cdpr sim --dynamics MIXED` (a response that differs per axis and from the YAML's guess), then
 `cdpr commission identify --sync-ms 20 --write-config`, then `cdpr run` on the identified copy at a
-20 ms SYNC: a clean stride (0 missing TPDOs). Then a second run, into whose stride a 1 mm encoder jump
-is injected on node 7 over SDO (object 0x2F00, as tests/test_vcan_master.py injects faults): it stops
-with `fk_residual` or `following_error` on node 7, naming its rope.
+20 ms SYNC: a clean stride (0 missing TPDOs). Then a second run on a fresh `cdpr sim` that jumps
+node 7's encoder by 1 mm on its own, 15 s after its start (in the run's stride, where the guest's
+timing puts it): it stops with `fk_residual` or `following_error` on node 7, naming its rope.
 
 The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master consumer time) are
 test_vcan_run.py's, for the same reasons (one guest CPU for all processes).
@@ -14,11 +14,8 @@ from __future__ import annotations
 
 import re
 import subprocess
-import threading
-import time
 from pathlib import Path
 
-import canopen
 import pytest
 
 from tests.test_vcan_run import (
@@ -39,7 +36,9 @@ from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, star
 MIXED = "tau_ms=8..25,delay=1,interp=linear,vff=on;9-12:tau_ms=0,interp=none,vff=off;13-16:tau_ms=0,vff=off"
 JUMP_NODE = 7                  # τ 14.8 ms: e^(−20/14.8) = 26 % of a jump is left at the next SYNC
 JUMP_COUNTS = 13107            # 1 mm of carriage
-JUMP_AFTER_S = 3.5             # after the first progress line: past the ramp-in (≈ 1.6 s), inside the stride
+JUMP_AT_S = 15.0               # after the simulator's start: the run's start in the guest (imports, pre-flight,
+                               # boot, configure, homing: 8-12 s) and its ramp-in (1.6 s) come before
+JUMP_STRIDE_S = 12.0           # the jump run's stride: room for where the guest's timing puts the jump
 STRIDE_S = 6.0
 IDENTIFY_TIMEOUT_S = 120.0
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(int(IDENTIFY_TIMEOUT_S + 2 * RUN_TIMEOUT_S + 120))]
@@ -57,58 +56,35 @@ def _identify(channel: str, config: Path, out: Path) -> Path:
     return ident
 
 
-def _run_cmd(channel: str, config: Path, log: Path, progress: bool) -> list[str]:
+def _run_cmd(channel: str, config: Path, log: Path, progress: bool, stride_s: float = STRIDE_S) -> list[str]:
     return [*cdpr_command(), "run", "--config", str(config), "--interface", "socketcan", "--channel", channel,
-            "--trajectory", "stride", "--duration", f"{STRIDE_S:g}", "--sync-ms", f"{PERIOD_MS:g}",
+            "--trajectory", "stride", "--duration", f"{stride_s:g}", "--sync-ms", f"{PERIOD_MS:g}",
             "--can-log", str(log), *([] if progress else ["--no-progress"])]
 
 
-def _inject_jump(channel: str) -> None:
-    """The jump over SDO, from a second CANopen client (the run's master does no SDO while cycling)."""
-    net = canopen.Network()
-    net.connect(interface="socketcan", channel=channel)
+def _run_with_jump(channel: str, config: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    """A second `cdpr sim` with the jump scheduled JUMP_AT_S after its start (the run's start-up, its
+    ramp-in and the first of the stride come before), then `cdpr run`. The jump comes from the
+    simulator itself: an SDO from this process during the run would be a second master, and stop it."""
+    jump = f"node={JUMP_NODE},kind=jump,counts={JUMP_COUNTS},at={JUMP_AT_S:g}"
+    sim = start_sim(channel, config=config, heartbeat_ms=SIM_HEARTBEAT_MS, extra=("--dynamics", MIXED, "--fault", jump))
     try:
-        node = net.add_node(JUMP_NODE, canopen.ObjectDictionary())
-        node.sdo.download(0x2F00, 0, f"kind=jump,counts={JUMP_COUNTS}".encode())
+        sdo_write_u8(channel, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS)
+        return subprocess.run(_run_cmd(channel, config, out / "jump.log", False, JUMP_STRIDE_S), cwd=ROOT,
+                              capture_output=True,
+                              text=True, timeout=RUN_TIMEOUT_S)
     finally:
-        net.disconnect()
-
-
-def _run_with_jump(channel: str, config: Path, out: Path) -> tuple[int, str, str]:
-    """`cdpr run` with progress on stderr; the jump JUMP_AFTER_S after its first progress line."""
-    p = subprocess.Popen(_run_cmd(channel, config, out / "jump.log", True), cwd=ROOT, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    err: list[str] = []
-    started = threading.Event()
-
-    def read_err() -> None:
-        assert p.stderr is not None
-        for line in p.stderr:
-            err.append(line)
-            if line.startswith("cycle "):
-                started.set()
-    reader = threading.Thread(target=read_err, daemon=True)
-    reader.start()
-    try:
-        t_end = time.monotonic() + RUN_TIMEOUT_S
-        while not started.wait(0.2) and p.poll() is None and time.monotonic() < t_end:
-            pass
-        if started.is_set():
-            time.sleep(JUMP_AFTER_S)
-            _inject_jump(channel)
-        stdout, _ = p.communicate(timeout=RUN_TIMEOUT_S)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-    reader.join(5.0)
-    return p.returncode, stdout, "".join(err)
+        stop_process(sim)
 
 
 def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_channel: str, tmp_path: Path,
                                                                       record_property) -> None:
     with kept_on_failure("identify", tmp_path):
         config = vcan_config(tmp_path)
+        text = config.read_text()
+        assert "\n    sdo: 100\n" in text
+        # SDO answers wait for the guest's one CPU
+        config.write_text(text.replace("\n    sdo: 100\n", "\n    sdo: 300\n"))
         sim = start_sim(vcan_channel, config=config, heartbeat_ms=SIM_HEARTBEAT_MS, extra=("--dynamics", MIXED))
         try:
             sdo_write_u8(vcan_channel, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS)
@@ -117,11 +93,12 @@ def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_chann
                                capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
             (tmp_path / "clean.stdout").write_text(p.stdout)
             (tmp_path / "clean.stderr").write_text(p.stderr)
-            code, stdout, stderr = _run_with_jump(vcan_channel, ident, tmp_path)
-            (tmp_path / "jump.stdout").write_text(stdout)
-            (tmp_path / "jump.stderr").write_text(stderr)
         finally:
             sim_rc = stop_process(sim)
+        j = _run_with_jump(vcan_channel, ident, tmp_path)
+        code, stdout, stderr = j.returncode, j.stdout, j.stderr
+        (tmp_path / "jump.stdout").write_text(stdout)
+        (tmp_path / "jump.stderr").write_text(stderr)
         assert p.returncode == 0, f"cdpr run exit {p.returncode}:\n{p.stdout[-2500:]}\n{p.stderr[-2500:]}"
         assert "result                           ok" in p.stdout or re.search(r"^\s+result\s+ok", p.stdout, re.M)
         missing = re.search(r"missing TPDOs (\d+)", p.stdout)

@@ -6,8 +6,10 @@ child and whatever else it started. Memory must be flat: less than 5 MB of growt
 A host stall that stops the run (`sync_stall`: no SYNC for more than 4.5 periods) is reported with its time;
 the soak then starts a new segment (a fresh rig, session and files) for the time that is left, and the
 memory figures cover every segment. Any other stop is reported the same way and restarted too, but makes
-the soak fail. Growth is counted per process from its first sample after the warm-up (a process that
-starts later, the next segment's telemetry child, from its own warm-up) to its last sample.
+the soak fail. Growth is counted per process over each segment's run: from its first sample `--warm-up`
+seconds after the run's first SYNC cycle to its last sample before the run's last cycle (not the pre-flight
+and start-up before it, nor the shut-down and summary after it); a process's growth is the sum over the
+segments, and the soak's the sum over the processes.
 """
 from __future__ import annotations
 
@@ -102,24 +104,36 @@ class MemorySampler:
             snap = {p: v for p in pids if (v := rss_mb(p)) is not None}
             self.samples.append((now - self._t0, snap))
 
-    def report(self, warm_up_s: float) -> dict[str, Any]:
-        """Per process: first, after its warm-up, last, max, growth after its warm-up; the sum of the growths."""
+    def since_start(self, t_monotonic: float) -> float:
+        """A time.monotonic() as the samples' time (s since `start`)."""
+        return t_monotonic - self._t0
+
+    def report(self, warm_up_s: float, runs: list[tuple[float, float]] | None = None) -> dict[str, Any]:
+        """Per process: first, after the warm-up, last, max, and the growth over each run (`runs`: (first,
+        last cycle) in the samples' time) from `warm_up_s` after its first cycle to its last, summed over the
+        runs (without runs: from `warm_up_s` after the process's first sample to its last); the sum of the growths."""
         procs: dict[str, Any] = {}
         growth = 0.0
         for pid, name in self.names.items():
             series = [(t, s[pid]) for t, s in self.samples if pid in s]
             if not series:
                 continue
-            t_warm = max(warm_up_s, series[0][0] + (warm_up_s if pid != os.getpid() else 0.0))
-            after = [(t, v) for t, v in series if t >= t_warm]
-            g = (after[-1][1] - after[0][1]) if after else None
+            if runs is None:
+                t_warm = max(warm_up_s, series[0][0] + (warm_up_s if pid != os.getpid() else 0.0))
+                windows = [[(t, v) for t, v in series if t >= t_warm]]
+            else:
+                windows = [[(t, v) for t, v in series if a + warm_up_s <= t <= b] for a, b in runs]
+            windows = [w for w in windows if w]
+            after = [x for w in windows for x in w]
+            g = sum(w[-1][1] - w[0][1] for w in windows) if windows else None
             growth += g or 0.0
             procs[f"{name} ({pid})"] = {"first_mb": series[0][1], "warm_mb": after[0][1] if after else None,
                                         "last_mb": series[-1][1], "max_mb": max(v for _, v in series),
-                                        "growth_mb": g, "slope_mb_per_min": _slope(after),
+                                        "growth_mb": g, "slope_mb_per_min": _slope(windows[0]) if windows else 0.0,
+                                        "counted_s": sum(w[-1][0] - w[0][0] for w in windows),
                                         "seconds": series[-1][0] - series[0][0]}
         totals = [(t, sum(s.values())) for t, s in self.samples]
-        return {"processes": procs, "growth_mb": growth, "samples": len(self.samples),
+        return {"processes": procs, "growth_mb": growth, "samples": len(self.samples), "runs_s": runs,
                 "total_max_mb": max((v for _, v in totals), default=0.0)}
 
 
@@ -134,25 +148,37 @@ def _slope(series: list[tuple[float, float]]) -> float:
     return float(np.polyfit(t, v, 1)[0] * 60.0)
 
 
-def record_bytes(stats: Any) -> tuple[int, float]:
-    """(cycles, bytes held per cycle) of a run's CycleRecord: the per-cycle lists and their numpy rows."""
+def record_bytes(stats: Any) -> dict[str, Any]:
+    """A run's CycleRecord (bridge/runstats.py): the rows it kept of how many cycles, its ring's capacity
+    and bytes a row (the ring, preallocated, was capacity × row bytes while the run went on)."""
     rec = stats.record
-    total = 0
-    for v in rec.__dict__.values():
-        total += sys.getsizeof(v)
-        for x in v:
-            total += sys.getsizeof(x)
-    n = len(rec.time_s)
-    return n, total / max(n, 1)
+    return {"record_cycles": rec.rows, "record_bytes_per_cycle": float(rec.row_bytes), "record_run_cycles": rec.cycles,
+            "record_dropped": rec.dropped, "record_capacity": rec.capacity,
+            "record_ring_mb": rec.capacity * rec.row_bytes / 1e6}
+
+
+class RunWindow:
+    """The session's progress callback: when the run's first and last SYNC cycles were (time.monotonic())."""
+
+    def __init__(self) -> None:
+        self.first: float | None = None
+        self.last: float | None = None
+
+    def __call__(self, k: int, tau: float, duration: float, t: float) -> None:
+        now = time.monotonic()
+        if self.first is None:
+            self.first = now
+        self.last = now
 
 
 def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int, display: Any,
             rt_priority: int) -> dict[str, Any]:
-    """One session on a fresh threaded rig with its .rrd and CAN log; what it did."""
+    """One session on a fresh threaded rig with its .rrd and CAN log; what it did (`run_from`/`run_to`: the
+    run's first and last cycle, time.monotonic())."""
     from bridge.canlog import CanLogWriter
     from bridge.demo import SimRig
-    from bridge.session import Session, demo_stride
     from bridge.errors import UserError
+    from bridge.session import Session, demo_stride
     from tools.cli_run import DEMO_CHANNEL, _close_outputs, _telemetry
 
     traj = demo_stride(cfg, duration_s, period_s)
@@ -163,10 +189,11 @@ def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int,
     t0 = time.monotonic()
     result = None
     refused: str | None = None
+    window = RunWindow()
     try:
         rig.start(rt_priority)
         sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets, telemetry=tel,
-                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt_priority)
+                       log=lambda s: display.put(f"  {s}\n"), rt_priority=rt_priority, progress=window)
         result = sess.run(traj)
     except UserError as exc:          # start-up refused (e.g. drives that faulted in a host stall)
         refused = str(exc)
@@ -175,18 +202,20 @@ def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int,
         lines, lost = _close_outputs(tel, log, result is not None and result.stats is not None)
     wall = time.monotonic() - t0
     st = result.stats if result is not None else None
-    cycles, per_cycle = record_bytes(st) if st is not None else (0, 0.0)
+    record = record_bytes(st) if st is not None else {"record_cycles": 0, "record_bytes_per_cycle": 0.0}
+    run = {"run_from": window.first, "run_to": window.last}
     reason = result.reason if result is not None else None
     if refused is not None:
         return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": 0, "missed_cycles": None,
                 "work_max_ms": None, "reason": refused, "cause": "start_up", "stopped_at_s": 0.0, "files": lines,
-                "files_lost": False, "record_cycles": 0, "record_bytes_per_cycle": 0.0, "exit_code": 1}
+                "files_lost": False, "record_cycles": 0, "record_bytes_per_cycle": 0.0, "exit_code": 1, **run}
     return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": st.cycles if st else 0,
             "missed_cycles": st.missed_cycles if st else None,
             "work_max_ms": result.summary.get("work_max_ms") if result is not None and result.summary else None,
             "reason": str(reason) if reason is not None else None, "cause": reason.cause if reason else None,
             "stopped_at_s": reason.time_s if reason else None, "files": lines, "files_lost": lost,
-            "record_cycles": cycles, "record_bytes_per_cycle": per_cycle, "exit_code": result.exit_code if result else None,
+            **record, **run,
+            "exit_code": result.exit_code if result else None,
             "rt": st.rt_note if st else "", "sim_rt": rig.net.rt_status.note if rig.net.rt_status is not None else ""}
 
 
@@ -231,8 +260,11 @@ def main(args: argparse.Namespace) -> int:
     finally:
         mem.stop()
         display.close()
-    memory = mem.report(args.warm_up)
-    flat = memory["growth_mb"] < GROWTH_LIMIT_MB
+    runs = [(mem.since_start(s["run_from"]), mem.since_start(s["run_to"])) for s in segments
+            if s.get("run_from") is not None and s.get("run_to") is not None]
+    memory = mem.report(args.warm_up, runs)
+    counted = any(m["counted_s"] > 0 for m in memory["processes"].values())
+    flat = memory["growth_mb"] < GROWTH_LIMIT_MB and counted   # nothing counted (runs within the warm-up): no verdict
     _print(segments, memory, args, time.monotonic() - t0, flat)
     if args.json:
         Path(args.json).write_text(json.dumps({"segments": segments, "memory": memory,
@@ -249,17 +281,24 @@ def _print(segments: list[dict[str, Any]], memory: dict[str, Any], args: argpars
         print(f"  segment {s['index']}: from {s['started_s']:.0f} s, {s['wall_s']:.0f} s, {s['cycles']:,} cycles, "
               f"missed {s['missed_cycles']}, max cycle work {work}, "
               f"{'ended ok' if s['reason'] is None else 'stopped: ' + s['reason']}")
-        print(f"    CycleRecord: {s['record_cycles']:,} cycles x {s['record_bytes_per_cycle']:.0f} B = "
-              f"{s['record_cycles'] * s['record_bytes_per_cycle'] / 1e6:.1f} MB held for the summary")
+        if s.get("record_capacity"):
+            print(f"    CycleRecord: ring of {s['record_capacity']:,} rows x {s['record_bytes_per_cycle']:.0f} B "
+                  f"({s['record_ring_mb']:.1f} MB, preallocated), kept the last {s['record_cycles']:,} of "
+                  f"{s['record_run_cycles']:,} cycles ({s['record_dropped']:,} dropped); the summary from running "
+                  f"figures")
         if s.get("rt") or s.get("sim_rt"):
             print(f"    scheduling: cycle thread {s.get('rt') or '—'}; simulator thread {s.get('sim_rt') or '—'}")
         for line in s["files"]:
             print(f"    {line}")
-    print(f"  memory (RSS, sampled every 1 s; growth counted after {args.warm_up:g} s of each process):")
+    print(f"  memory (RSS, sampled every 1 s; growth counted over each run, from {args.warm_up:g} s after its first "
+          f"cycle to its last):")
     for name, m in memory["processes"].items():
-        print(f"    {name:40s} first {m['first_mb']:.1f} MB, after warm-up {_mb(m['warm_mb'])}, last {m['last_mb']:.1f} MB, "
+        print(f"    {name:40s} first {m['first_mb']:.1f} MB, after warm-up {_mb(m['warm_mb'])}, "
+              f"last {m['last_mb']:.1f} MB, "
               f"max {m['max_mb']:.1f} MB, growth {_mb(m['growth_mb'])} ({m['slope_mb_per_min']:+.2f} MB/min) over "
-              f"{m['seconds']:.0f} s")
+              f"{m['counted_s']:.0f} s of run ({m['seconds']:.0f} s sampled)")
+    if not any(m["counted_s"] > 0 for m in memory["processes"].values()):
+        print(f"  memory: nothing counted (no run lasted more than the {args.warm_up:g} s warm-up)")
     print(f"  memory {'flat' if flat else 'NOT flat'}: growth {memory['growth_mb']:+.1f} MB summed over the processes "
           f"(limit {GROWTH_LIMIT_MB:g} MB); all processes together at most {memory['total_max_mb']:.0f} MB")
 
