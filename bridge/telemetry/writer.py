@@ -46,10 +46,16 @@ RRD_CHUNK_S = 60.0
 RRD_CHUNK_MAX_ROWS = 8192
 
 
+#: off: a child holding 60 s of cycles does not end within the parent's bounded wait when its disk is
+#: full (tests/test_outputs.py); on again once that close is bounded
+RRD_BATCHING = False
+
+
 def default_chunk_s(sinks: SinkSpec) -> float:
     """`RRD_CHUNK_S` for a recording that goes only to an .rrd file; 0 (send every drain at once) when a
     viewer shows it live (--spawn/--connect) or nothing is written."""
-    return RRD_CHUNK_S if sinks.rrd is not None and not sinks.spawn and sinks.connect is None else 0.0
+    return 0.0 if not RRD_BATCHING else (
+        RRD_CHUNK_S if sinks.rrd is not None and not sinks.spawn and sinks.connect is None else 0.0)
 
 
 def stack_samples(batch: Sequence[CycleSample], n_ropes: int, n_drives: int,
