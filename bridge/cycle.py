@@ -64,7 +64,7 @@ TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telem
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
-FREE_RUN_MAX_RUN = 5              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
+FREE_RUN_MAX_RUN = 3              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
 TABLE_BLOCK = 128                 # nominal targets computed per block
 SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
 _NAN2 = np.array([math.nan, math.nan])
@@ -518,7 +518,7 @@ class CycleRunner:
         s_alt = lag.step_after_gap(s_sent, 4, s_meas, m, common=True, within_mm=FREE_RUN_TRIGGER_MM)
         ahead = bool(lag.extra_periods.any())
         if ahead:       # a stall is one event: runs of them (at most a SYNC apart) count
-            self._free_run = self._free_run + 1 if self._predictions - self._free_run_at <= 1 else 1
+            self._free_run = self._free_run + 1 if self._predictions - self._free_run_at <= 2 else 1
             self._free_run_at = self._predictions
             if self._free_run >= FREE_RUN_MAX_RUN:   # not a stall: the drives follow earlier than modelled
                 j = int(np.argmax(np.where(m, dev, -1.0)))
