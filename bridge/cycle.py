@@ -1,4 +1,4 @@
-"""The SYNC cycle (DESIGN §2): path time → pose → IK → limits → allocation → counts → RPDOs/SYNC/TPDOs
+"""The SYNC cycle (docs/design.md): path time → pose → IK → limits → allocation → counts → RPDOs/SYNC/TPDOs
 → carriages → rope lengths → warm FK → residual, tensions → safety checks → telemetry.
 
 One thread runs it and owns the bus (through the Master). Timing uses deadlines next = t0 + k·T on

@@ -1,4 +1,4 @@
-"""Telemetry in Rerun (DESIGN §9): one writer for live runs and replay, same entities and timelines.
+"""Telemetry in Rerun (docs/telemetry.md): one writer for live runs and replay, same entities and timelines.
 
 Public API: `TelemetryWriter`, `CycleSample`, `Event`, `CycleColumns`, `SceneGeometry`, `SinkSpec`,
 `add_sink_arguments`, `read_rrd`, `length_error_scale_mm`.

@@ -68,7 +68,7 @@ def _index(cycle: np.ndarray, time_s: np.ndarray) -> list[rr.TimeColumn]:
 
 
 class ColumnSender:
-    """Turns columns of cycles into Rerun entities (DESIGN §9) on one RecordingStream."""
+    """Turns columns of cycles into Rerun entities (docs/telemetry.md) on one RecordingStream."""
 
     def __init__(self, stream: rr.RecordingStream, geometry: SceneGeometry, node_ids: Sequence[int], *,
                  scene_hz: float = 30.0, tension_range_n: tuple[float, float] = (20.0, 2000.0),

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-# CiA 402 statusword (mask, value) → state name, DESIGN §7. Kept here (not imported from drivers)
+# CiA 402 statusword (mask, value) → state name (CiA 402). Kept here (not imported from drivers)
 # so that telemetry accepts raw statuswords without depending on the drivers' API.
 STATUSWORD_STATES: tuple[tuple[int, int, str], ...] = (
     (0x4F, 0x00, "not ready to switch on"),
@@ -254,7 +254,7 @@ class CycleColumns:
 class SceneGeometry:
     """The fixed geometry drawn in 3D: frame anchors A_i, platform points a_i (mm), box size (mm).
 
-    The platform frame's origin is the centre of the box's lower face (DESIGN §5), so the box is
+    The platform frame's origin is the centre of the box's lower face (docs/kinematics.md), so the box is
     centred at (0, 0, h/2) in the platform frame.
     """
 

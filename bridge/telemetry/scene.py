@@ -9,7 +9,7 @@ import numpy as np
 
 
 def rotation_matrices(angles: np.ndarray) -> np.ndarray:
-    """R = Rz(γ)·Ry(β)·Rx(α) for rows of [α, β, γ] (n, 3) → (n, 3, 3), DESIGN's convention."""
+    """R = Rz(γ)·Ry(β)·Rx(α) for rows of [α, β, γ] (n, 3) → (n, 3, 3), the project's pose convention."""
     a, b, g = angles[:, 0], angles[:, 1], angles[:, 2]
     ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
     r = np.empty((angles.shape[0], 3, 3))

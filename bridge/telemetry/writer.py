@@ -187,7 +187,7 @@ class HeldColumns:
 
 
 class TelemetryWriter(LiveQueue):
-    """Writes CycleSamples and Events as Rerun entities (DESIGN §9) to the sinks of a SinkSpec.
+    """Writes CycleSamples and Events as Rerun entities (docs/telemetry.md) to the sinks of a SinkSpec.
 
     Use as a context manager or call `close()`; geometry is given once (plain arrays). Live cycles are
     sent `chunk_s` of cycle time at a time (None: `default_chunk_s`, see the module's note on memory).
