@@ -19,9 +19,10 @@ BATCH = 10   # cycles per drain: a 0.1 s flush period at a 10 ms cycle, as the t
 def test_default_chunk_span_follows_the_sinks(tmp_path: Path, geometry, monkeypatch) -> None:  # noqa: F811
     import bridge.telemetry.writer as wr
 
+    assert default_chunk_s(SinkSpec(rrd=tmp_path / "a.rrd")) == RRD_CHUNK_S > 1.0
+    monkeypatch.setattr(wr, "RRD_BATCHING", False)
     assert default_chunk_s(SinkSpec(rrd=tmp_path / "a.rrd")) == 0.0     # batching off (RRD_BATCHING)
     monkeypatch.setattr(wr, "RRD_BATCHING", True)
-    assert default_chunk_s(SinkSpec(rrd=tmp_path / "a.rrd")) == RRD_CHUNK_S > 1.0
     assert default_chunk_s(SinkSpec(rrd=tmp_path / "a.rrd", spawn=True)) == 0.0      # a viewer watches live
     assert default_chunk_s(SinkSpec(rrd=tmp_path / "a.rrd", connect="rerun+http://127.0.0.1:1/proxy")) == 0.0
     assert default_chunk_s(SinkSpec()) == 0.0

@@ -189,23 +189,39 @@ def _wait_for(q: queue.Queue[dict], kind: str, timeout_s: float, seen: list[dict
     pytest.fail(f"master process: no {kind!r} within {timeout_s:.0f} s; it said {seen[-5:]}")
 
 
-def _sdo_statusword(bus: can.BusABC, node: int, timeout_s: float = 1.0) -> int:
-    """A plain expedited SDO upload of 0x6041 from `node` (no master involved)."""
-    bus.send(can.Message(arbitration_id=0x600 + node, data=bytes([0x40, 0x41, 0x60, 0, 0, 0, 0, 0]),
-                         is_extended_id=False))
+def _sdo_upload(bus: can.BusABC, node: int, index: int, sub: int, fmt: str, timeout_s: float = 1.0) -> int:
+    """A plain expedited SDO upload of index:sub from `node` (no master involved)."""
+    key = struct.pack("<HB", index, sub)
+    bus.send(can.Message(arbitration_id=0x600 + node, data=bytes([0x40]) + key + bytes(4), is_extended_id=False))
     end = time.monotonic() + timeout_s
     while (left := end - time.monotonic()) > 0:
         msg = bus.recv(left)
-        if msg is not None and msg.arbitration_id == 0x580 + node and bytes(msg.data[1:4]) == b"\x41\x60\x00":
-            assert msg.data[0] & 0xE0 == 0x40, f"node {node}: SDO answer {bytes(msg.data).hex()} is no upload response"
-            return struct.unpack_from("<H", msg.data, 4)[0]
-    raise AssertionError(f"node {node}: no SDO answer for 0x6041 within {timeout_s} s")
+        if msg is not None and msg.arbitration_id == 0x580 + node and bytes(msg.data[1:4]) == key:
+            assert msg.data[0] & 0xE0 == 0x40, \
+                f"node {node}: SDO answer {bytes(msg.data).hex()} for 0x{index:04X}:{sub} is no upload response"
+            return int(struct.unpack_from(fmt, msg.data, 4)[0])
+    raise AssertionError(f"node {node}: no SDO answer for 0x{index:04X}:{sub} within {timeout_s} s")
+
+
+def _sdo_statusword(bus: can.BusABC, node: int, timeout_s: float = 1.0) -> int:
+    """0x6041 read by SDO from `node`."""
+    return _sdo_upload(bus, node, 0x6041, 0, "<H", timeout_s)
+
+
+# What CiA 402 says a drive does on a lost master, by its 0x6007 (abort connection option code); a quick
+# stop ends in SWITCH ON DISABLED when 0x605A asks for it, so both count.
+ABORT_CONNECTION_STATES = {
+    1: (State.FAULT, State.FAULT_REACTION_ACTIVE),
+    2: (State.SWITCH_ON_DISABLED,),
+    3: (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED),
+}
 
 
 def test_master_killed_every_drive_stops_on_its_own(vcan_channel: str, record_property) -> None:
     """kill -9 the master process mid-CSP: every drive's 0x1016 consumer (watching the master's heartbeat)
     expires, it sends EMCY 0x8130 naming node 127 within its consumer time of the master's last heartbeat,
-    and its statusword then shows FAULT, not OPERATION ENABLED (the SYNC-loss watch is off to isolate 0x1016)."""
+    and its statusword then shows what its 0x6007 asks for (the master sets 3, quick stop), never
+    OPERATION ENABLED (the SYNC-loss watch is off to isolate 0x1016)."""
     sim = start_sim(vcan_channel)
     master = None
     try:
@@ -279,7 +295,10 @@ def test_master_killed_every_drive_stops_on_its_own(vcan_channel: str, record_pr
                 sw = _sdo_statusword(sdo, n)
                 st = decode_statusword(sw)
                 assert st is not State.OPERATION_ENABLED, f"node {n}: still operation enabled (0x{sw:04X})"
-                assert st in (State.FAULT, State.FAULT_REACTION_ACTIVE), f"node {n}: {st.value} (0x{sw:04X})"
+                option = _sdo_upload(sdo, n, 0x6007, 0, "<h")
+                assert option in ABORT_CONNECTION_STATES, f"node {n}: 0x6007 = {option}: no stop on a lost master"
+                assert st in ABORT_CONNECTION_STATES[option], \
+                    f"node {n}: {st.value} (0x{sw:04X}) with 0x6007 = {option}"
         finally:
             watch.shutdown()
             sdo.shutdown()

@@ -40,7 +40,10 @@ POS_TOL_MM = 0.1
 ANG_TOL_RAD = 1e-4
 DWELL_S = 0.5           # dwell at each Table 1 pose in the test's CSV path (drive lag tau = 20 ms: 25 tau)
 DWELL_MIN_S = 0.3       # a dwell: pose_target constant for at least this long
-LEG_SPEED_FRACTION = 0.7  # each CSV leg sized so that its peak carriage speed is this fraction of the limit
+# each CSV leg sized so that its peak carriage speed is this fraction of the limit. The pre-flight's held-target
+# check bounds it: at 0.7 a master loss mid-leg would leave the fed-forward targets 0.33 mm of rope from one pose
+# (the cap at these poses is 0.163 mm); at 0.4, 0.12 mm.
+LEG_SPEED_FRACTION = 0.4
 LEG_PROBE_S = 2.0       # leg length at which that fraction is measured (peak speed scales as 1/length)
 HOLD_MIN_S = 0.1        # the stride ends at rest; the cycle then holds for settle_s (0.15 s) before stopping
 # pose_target is rebuilt by the replay from the RPDO target counts (FK of quantised rope lengths): equal
@@ -97,8 +100,10 @@ class CliRun:
     def describe(self) -> str:
         """The last lines of the process's output, for assertion messages."""
         err = [line for line in self.stderr.strip().splitlines() if "NMT stopped" not in line][-12:]
-        return (f"cdpr run exit {self.exit_code} after {self.wall_s:.1f} s:\n" + self.stdout.strip()[-2500:]
-                + "\n" + "\n".join(err))
+        why = [line.strip() for line in (self.stdout + self.stderr).splitlines()
+               if re.search(r"error|stopped:|refused|failed|no recording|FAULT", line)][:4]
+        return (f"cdpr run exit {self.exit_code} after {self.wall_s:.1f} s: " + " | ".join(why) + "\n"
+                + self.stdout.strip()[-2500:] + "\n" + "\n".join(err))
 
 
 def summary_int(stdout: str, row: str) -> int:
@@ -150,7 +155,7 @@ def vcan_config(out: Path) -> Path:
 
 def table1_csv(out: Path, config: Path) -> Path:
     """The five Table 1 poses as a `t,x,y,z,alpha,beta,gamma` CSV for `cdpr run --trajectory`: a DWELL_S
-    dwell at each, every leg as short as LEG_SPEED_FRACTION of the carriage speed limit allows (≈ 8 s of
+    dwell at each, every leg as short as LEG_SPEED_FRACTION of the carriage speed limit allows (≈ 11 s of
     path instead of `--trajectory poses`' 26.5 s, which has a fixed 1 s dwell and 200 mm/s legs)."""
     cfg = load_config(config)
     legs = []

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,10 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: bound on the wait for the file sink at close: finite, because Rerun 0.41's wait without a bound
 #: never returns once its file writer has failed (a full disk); with one it reports the failure
 FILE_FLUSH_TIMEOUT_S = 60.0
+#: ... and a file that has not grown for this long while the flush is not done has a failed writer (a full
+#: disk): Rerun 0.41 then waits out the whole bound, longer than the parent process waits for its child
+FILE_STALL_S = 1.5
+FLUSH_POLL_S = 0.25
 NETWORK_FLUSH_TIMEOUT_S = 3.0   # a viewer that is gone must not hold up the end of a run
 #: bound on `OpenRecording.settle`'s wait after each batch the writer sends (the child has its parent's
 #: queue of cycles behind it: 100 s at a 10 ms cycle)
@@ -91,10 +96,12 @@ class OpenRecording:
         self.stream.set_log_time_enabled(False)
         self._closed = False
         network = spec.spawn or spec.connect is not None
+        self._file_only = spec.rrd is not None and not network   # a file alone: its flush is watched for progress
         self.flush_timeout_s = NETWORK_FLUSH_TIMEOUT_S if network else FILE_FLUSH_TIMEOUT_S
         self.flush_error: str | None = None    # the flush did not finish (a viewer gone, a failed file write)
         self.error: str | None = None          # why FILE was not written (FILE.part kept)
         self._settle_failed = False            # a `settle` did not finish: it is not tried again
+        self._writer_failed: str | None = None  # the file stopped growing before a flush was done
         if not spec.enabled:
             return
         sinks: list[rr.FileSink | rr.GrpcSink] = []
@@ -110,6 +117,38 @@ class OpenRecording:
         except RuntimeError as exc:   # Rerun opens the file here: e.g. a read-only disk
             raise UserError(f"--rrd {spec.rrd}: cannot write the recording: {exc}") from None
 
+    def _flush(self, timeout_s: float) -> str | None:
+        """One bounded flush; None when everything sent is written, else why not."""
+        try:
+            self.stream.flush(timeout_sec=timeout_s)
+        except Exception as exc:  # noqa: BLE001 - rerun raises on a timeout or a failed writer; the file is checked after
+            return f"telemetry flush did not finish: {exc}"
+        return None
+
+    def _wait_written(self, bound_s: float) -> str | None:
+        """Wait until everything sent is written, at most `bound_s`; None when it is, else why not. A file
+        alone is watched: short waits while FILE.part grows; one that stops growing for FILE_STALL_S before
+        the flush is done has a failed writer (a full disk), which Rerun only logs, so a plain wait would
+        last its whole bound. That verdict stands: later waits return it at once."""
+        if self._writer_failed is not None or not self._file_only:
+            return self._writer_failed or self._flush(bound_s)
+        part = self.spec.part_path
+        assert part is not None
+        deadline = time.monotonic() + bound_s
+        size, grown = -1, time.monotonic()
+        while (why := self._flush(min(FLUSH_POLL_S, bound_s))) is not None:
+            now = time.monotonic()
+            now_size = part.stat().st_size if part.exists() else 0
+            if now_size != size:
+                size, grown = now_size, now
+            elif now - grown >= FILE_STALL_S:
+                self._writer_failed = (f"the file stopped growing at {size} bytes for {FILE_STALL_S:g} s before "
+                                       f"the flush was done (a full disk or a failed write)")
+                return self._writer_failed
+            if now >= deadline:
+                return why
+        return None
+
     def settle(self, timeout_s: float = SETTLE_TIMEOUT_S) -> None:
         """Wait, bounded, until what was sent so far is written, so that a large batch is encoded and
         freed before the next one piles up behind it in Rerun's queues (a peak of memory that stays
@@ -117,9 +156,7 @@ class OpenRecording:
         out and reports it, as it always did."""
         if self._settle_failed or self._closed or not self.spec.enabled:
             return
-        try:
-            self.stream.flush(timeout_sec=timeout_s)
-        except Exception:  # noqa: BLE001 - rerun raises on a timeout or a failed writer; close() reports
+        if self._wait_written(timeout_s) is not None:
             self._settle_failed = True
 
     def _file_sink(self) -> rr.FileSink:
@@ -142,11 +179,9 @@ class OpenRecording:
         self._closed = True
         if not self.spec.enabled:
             return None
-        try:
-            self.stream.flush(timeout_sec=self.flush_timeout_s)
-        except Exception as exc:  # noqa: BLE001 - rerun raises on a timeout or a failed writer; the file is checked below
-            self.flush_error = f"telemetry flush did not finish: {exc}"
-        self.stream.disconnect()
+        self.flush_error = self._wait_written(self.flush_timeout_s)
+        if self.flush_error is None:
+            self.stream.disconnect()   # after a failed flush it would wait, unbounded, on the failed writer
         if not finalise or self.spec.rrd is None:
             return None
         part = self.spec.part_path

@@ -46,9 +46,9 @@ RRD_CHUNK_S = 60.0
 RRD_CHUNK_MAX_ROWS = 8192
 
 
-#: off: a child holding 60 s of cycles does not end within the parent's bounded wait when its disk is
-#: full (tests/test_outputs.py); on again once that close is bounded
-RRD_BATCHING = False
+#: the switch for that batching (off: every drain is sent at once, for a measurement against it); a full
+#: disk under a held-back batch is found at close by the file sink's watched flush (sinks.FILE_STALL_S)
+RRD_BATCHING = True
 
 
 def default_chunk_s(sinks: SinkSpec) -> float:
