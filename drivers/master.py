@@ -26,9 +26,10 @@ from drivers.errors import BootError, ConfigMismatchError, DriverError, Identity
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
 from drivers.identity import identity_problems
+from drivers.lss import LssMaster
 from drivers.nmt import NmtCommand, NmtState, nmt_frame
 from drivers.pdo import Entries, NodePlan, ObjectWrite, config_plan
-from drivers.protocol import STORE_SIGNATURE, Kind, classify
+from drivers.protocol import LSS_SLAVE_COB_ID, STORE_SIGNATURE, Kind, classify
 from drivers.sdo import SdoEngine, SdoTransfer
 from drivers.settings import MasterSettings
 
@@ -94,6 +95,7 @@ class Master:
         self.sdo = SdoEngine(self._send_raw, self.clock, settings.sdo_timeout_s, settings.sdo_retries)
         self.heartbeat = HeartbeatConsumer(self.nodes, settings.heartbeat_timeout_s, self.events)
         self.emcy = EmcyConsumer(self.nodes, self.events)
+        self.lss = LssMaster(self._send_raw, self.wait)   # CiA 305, fed the slaves' 0x7E4 frames below
         self.producer = HeartbeatProducer(settings.master_node_id, settings.master_heartbeat_s, self._send_raw,
                                           NmtState.PREOPERATIONAL)
         self.cycle = CyclicExchange(bus, self.nodes, settings.soft_limits, self._dispatch, self.events,
@@ -177,6 +179,8 @@ class Master:
                 self.emcy.on_frame(node, data, now)
             else:
                 st.foreign += 1
+        elif kind is Kind.LSS and msg.arbitration_id == LSS_SLAVE_COB_ID:
+            self.lss.on_frame(data)
         elif kind is Kind.NMT:
             self._second_master(msg, "NMT commands", now)
         elif kind is Kind.SYNC:

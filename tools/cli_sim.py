@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="drive type: cdpr (remappable PDOs, the identity of the YAML's drives.expect_identity) or "
                          "other (a second vendor: its own identity, fixed PDO maps in another field order, remap "
                          "refused with 0x06010002; its EDS: tests/data/other_vendor.eds); default %(default)s")
+    ps.add_argument("--factory-node-id", type=int, default=None, metavar="ID",
+                    help="start every drive at node id ID (1..127, or 255: unconfigured, LSS only), as from the "
+                         "factory, each with the serial number drives.nodes gives its carriage (else the carriage's "
+                         "node id): `cdpr commission lss assign` gives them their ids")
     ps.add_argument("--duration", type=float, default=None,
                     help="stop after this many seconds (default: run until signalled)")
     ps.add_argument("--verbose", "-v", action="store_true", help="print NMT, 402, EMCY and fault events")
@@ -131,6 +135,8 @@ def run_sim(args: argparse.Namespace) -> int:
         raise UserError(f"--heartbeat-ms {args.heartbeat_ms}: must be 0..65535", 2)
     if args.duration is not None and not args.duration >= 0:
         raise UserError(f"--duration {args.duration}: must be >= 0 seconds", 2)
+    if args.factory_node_id is not None and not (1 <= args.factory_node_id <= 127 or args.factory_node_id == 255):
+        raise UserError(f"--factory-node-id {args.factory_node_id}: must be 1..127, or 255 (unconfigured)", 2)
     cfg, choice = resolve_bus(cfg, args)
     bus = open_bus(choice)
 
@@ -146,10 +152,16 @@ def run_sim(args: argparse.Namespace) -> int:
 
     try:
         params = _params(cfg, nodes, args.heartbeat_ms, dynamics, args.vendor)
-        net = SimNetwork(bus, params, on_event=_print_event if args.verbose else None)
+        try:
+            fleet = params if args.factory_node_id is None else factory_fleet(cfg, params, args.factory_node_id)
+        except ValueError as exc:
+            raise UserError(f"--factory-node-id: {exc}", 2) from None
+        net = SimNetwork(bus, fleet, on_event=_print_event if args.verbose else None)
         for spec in faults:
             net.schedule(spec)
         kind = "" if args.vendor == "cdpr" else f" of vendor {args.vendor} (fixed PDO maps)"
+        if args.factory_node_id is not None:
+            kind += f", all at node id {args.factory_node_id}{' (unconfigured)' if args.factory_node_id == 255 else ''}"
         print(f"cdpr sim: {len(nodes)} drives{kind} (nodes {_ranges(nodes)}) on {choice.describe()}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         if dynamics is not None or args.verbose:
@@ -167,6 +179,17 @@ def run_sim(args: argparse.Namespace) -> int:
             signal.signal(s_, h)
         bus.shutdown()
     return 0
+
+
+def factory_fleet(cfg: Any, params: dict, node_id: int) -> list:
+    """The drives of `params` (carriage node → params) all at `node_id`, each with the serial and revision
+    number drives.nodes gives its carriage (drivers/sim/lss_slave.py `at_one_node_id`)."""
+    from drivers.sim.lss_slave import at_one_node_id
+
+    table = cfg.drives.get("nodes", {})
+    serials = {n: table[n]["serial_number"] for n in params if "serial_number" in table.get(n, {})}
+    revisions = {n: table[n]["revision_number"] for n in params if "revision_number" in table.get(n, {})}
+    return at_one_node_id(params, node_id, serials, revisions)
 
 
 def _ranges(nodes: list[int]) -> str:

@@ -9,7 +9,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, TypeGuard, cast
 
 import can
@@ -173,12 +173,28 @@ def make_io(bus: can.BusABC, fast: bool = True) -> BusIO:
     return BusIO(bus)
 
 
+def _fan_out(handlers: list[Callable[[bytes], None]]) -> Callable[[bytes], None]:
+    """One route for the drives that consume one COB-ID (drives sharing a node id all answer)."""
+    if len(handlers) == 1:
+        return handlers[0]
+
+    def route(data: bytes) -> None:
+        for h in handlers:
+            h(data)
+    return route
+
+
 class SimNetwork:
     """Simulated drives sharing one bus. Threaded: `start()`/`stop()`. Manual (tests): `poll()`
-    processes received frames, `tick()` runs timers, `step(dt)` advances a SteppedClock and does both."""
+    processes received frames, `tick()` runs timers, `step(dt)` advances a SteppedClock and does both.
 
-    def __init__(self, bus: can.BusABC, params: Mapping[int, SimDriveParams], *, clock: Clock | None = None,
-                 on_event: EventFn | None = None, fast_io: bool = True, boot: bool = True) -> None:
+    `params` is node → params, or a list of (node id, params) where drives may share a node id or be
+    unconfigured (0xFF), as from the factory (drivers/sim/lss_slave.py `at_one_node_id`). `fleet` is
+    every drive; `drives` maps each active node id to its drive (the first of those sharing it)."""
+
+    def __init__(self, bus: can.BusABC, params: Mapping[int, SimDriveParams] | Sequence[tuple[int, SimDriveParams]],
+                 *, clock: Clock | None = None, on_event: EventFn | None = None, fast_io: bool = True,
+                 boot: bool = True) -> None:
         self.bus = bus
         self.io = make_io(bus, fast_io)
         self.clock: Clock = clock or time.monotonic
@@ -189,17 +205,20 @@ class SimNetwork:
         self._active_faults: list[tuple[float, FaultSpec]] = []
         self._inject_queue: deque[FaultSpec] = deque()
         self._routes: dict[int, Callable[[bytes], None]] = {}
+        self._by_node: dict[int, list[SimDrive]] = {}
         self._hb_watchers: dict[int, list[SimDrive]] = {}
         self._sync_out: list[tuple[int, bytes]] = []
         self._thread: threading.Thread | None = None
         self._running = False
         self.rt_status: RtStatus | None = None   # the simulator thread's scheduling (threaded mode)
         self._last_tick = -1.0
+        pairs = sorted(params.items()) if isinstance(params, Mapping) else list(params)
+        self.fleet: list[SimDrive] = [SimDrive(node, prm, self._send, self.clock, on_event=on_event,
+                                               on_reroute=self._reroute) for node, prm in pairs]
+        self._drive_list = self.fleet
         self.drives: dict[int, SimDrive] = {}
-        for node in sorted(params):
-            self.drives[node] = SimDrive(node, params[node], self._send, self.clock, on_event=on_event,
-                                         on_reroute=self._reroute)
-        self._drive_list = list(self.drives.values())
+        self._index()
+        self._ready = True
         if boot:
             self.boot()
 
@@ -223,16 +242,27 @@ class SimNetwork:
         self._reroute()
 
     def _reroute(self) -> None:
-        if getattr(self, "_booting", False) or len(self.drives) != len(self._drive_list):
+        if getattr(self, "_booting", False) or not getattr(self, "_ready", False):
             return
-        routes: dict[int, Callable[[bytes], None]] = {}
+        routes: dict[int, list[Callable[[bytes], None]]] = {}
         watchers: dict[int, list[SimDrive]] = {}
         for d in self._drive_list:
-            routes.update(d.rx_cob_ids())
+            for cob_id, handler in d.rx_cob_ids().items():
+                routes.setdefault(cob_id, []).append(handler)
             for node in d.consumer_nodes():
                 watchers.setdefault(node, []).append(d)
-        self._routes = routes
+        self._routes = {cob_id: _fan_out(hs) for cob_id, hs in routes.items()}
         self._hb_watchers = watchers
+        self._index()
+
+    def _index(self) -> None:
+        """The drives by active node id (LSS may change it at a reset communication)."""
+        by_node: dict[int, list[SimDrive]] = {}
+        for d in self._drive_list:
+            if d.configured:
+                by_node.setdefault(d.node, []).append(d)
+        self._by_node = by_node
+        self.drives = {node: ds[0] for node, ds in sorted(by_node.items())}
 
     # --- frames ----------------------------------------------------------------------------------
     def dispatch(self, cob_id: int, data: bytes) -> None:
@@ -256,19 +286,28 @@ class SimNetwork:
             if len(data) >= 2:
                 self.stats["nmt"] += 1
                 cs, node = data[0], data[1]
-                if node == 0:
-                    for d in self._drive_list:
-                        d.on_nmt(cs)
-                else:
-                    drive = self.drives.get(node)
-                    if drive is not None:
-                        drive.on_nmt(cs)
+                for d in self._drive_list if node == 0 else self._by_node.get(node, ()):
+                    d.on_nmt(cs)
+            return
+        if cob_id == p.LSS_MASTER_COB_ID:
+            self._on_lss(data)
             return
         if p.HEARTBEAT_BASE < cob_id <= p.HEARTBEAT_BASE + p.MAX_NODE_ID:
             for d in self._hb_watchers.get(cob_id - p.HEARTBEAT_BASE, ()):
                 d.on_heartbeat(cob_id - p.HEARTBEAT_BASE, data)
             return
         self.stats["ignored"] += 1
+
+    def _on_lss(self, data: bytes) -> None:
+        """An LSS request: every drive's LSS slave sees it; identical answers go out as one frame (on a
+        wire, identical frames sent at once by several nodes are one frame)."""
+        answers: list[bytes] = []
+        for d in self._drive_list:
+            answer = d.lss.on_request(data)
+            if answer is not None and answer not in answers:
+                answers.append(answer)
+        for answer in answers:
+            self._send(p.LSS_SLAVE_COB_ID, answer)
 
     def poll(self, max_frames: int = 100_000) -> int:
         """Manual mode: dispatch every frame already received; returns how many."""

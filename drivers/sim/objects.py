@@ -323,7 +323,7 @@ def eds_text(v: Vendor = CDPR) -> str:
         f"ProductName={v.product_name}", f"ProductNumber=0x{v.product_code:08X}", "RevisionNumber=0x00010000",
         "OrderCode=sim", "BaudRate_125=1", "BaudRate_250=1", "BaudRate_500=1", "BaudRate_1000=1",
         "SimpleBootUpMaster=0", "SimpleBootUpSlave=1", "Granularity=8", "DynamicChannelsSupported=0",
-        "GroupMessaging=0", "NrOfRXPDO=4", "NrOfTXPDO=4", "LSS_Supported=0", "",
+        "GroupMessaging=0", "NrOfRXPDO=4", "NrOfTXPDO=4", "LSS_Supported=1", "",
         "[DummyUsage]", "Dummy0001=0", "Dummy0002=1", "Dummy0003=1", "Dummy0004=1", "Dummy0005=1",
         "Dummy0006=1", "Dummy0007=1", "",
     ]

@@ -12,6 +12,7 @@ from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
 from drivers.drive_model import DriveModel
 from drivers.sim import objects as ob
+from drivers.sim.lss_slave import LssSlave
 from drivers.sim.motion import Axis, AxisLimits
 from drivers.sim.sdo_server import SdoServer
 
@@ -35,6 +36,7 @@ _SW_INTERNAL_LIMIT = c.SW_INTERNAL_LIMIT
 _SW_CSP_FE = c.SW_CSP_FOLLOWING_ERROR
 _SW_TARGET_REACHED = c.SW_TARGET_REACHED
 _OE_STATUSWORD: dict[int, int] = {}  # extra bits -> encode_statusword(OPERATION_ENABLED, extra)
+NODE_ID_UNCONFIGURED = 0xFF  # drivers.lss: no node id, LSS only
 
 
 @dataclass
@@ -189,9 +191,11 @@ class SimDrive:
 
     def __init__(self, node: int, params: SimDriveParams, send: SendFn, clock: Callable[[], float],
                  on_event: EventFn | None = None, on_reroute: Callable[[], None] | None = None) -> None:
-        if not 1 <= node <= p.MAX_NODE_ID:
-            raise ValueError(f"node id {node} outside 1..127")
+        if not (1 <= node <= p.MAX_NODE_ID or node == NODE_ID_UNCONFIGURED):
+            raise ValueError(f"node id {node} outside 1..127 (and not 0xFF, unconfigured)")
         self.node = node
+        self.lss = LssSlave(self, node)      # LSS (CiA 305): the stored and pending node ids
+        self.default_serial = node           # 0x1018:4 when params.serial is 0: the first node id, kept
         self.params = params
         kind = ob.vendor(params.vendor)
         self.vendor = kind
@@ -232,7 +236,7 @@ class SimDrive:
         values[(0x1018, 1)] = prm.vendor_id
         values[(0x1018, 2)] = prm.product_code
         values[(0x1018, 3)] = prm.revision
-        values[(0x1018, 4)] = prm.serial or node
+        values[(0x1018, 4)] = prm.serial or self.default_serial
         if not comm_only:
             values[(0x1017, 0)] = prm.heartbeat_ms
             values[(0x607F, 0)] = int(prm.vmax)
@@ -284,9 +288,16 @@ class SimDrive:
         self.homing_attained = False
         self.homing_error = False
 
+    @property
+    def configured(self) -> bool:
+        """False at node id 0xFF: the drive waits for LSS and sends nothing."""
+        return self.node != NODE_ID_UNCONFIGURED
+
     def boot(self, comm_only: bool = False) -> None:
-        """Power-up / reset node (or reset communication): defaults (plus stored values), 402
-        transitions 0 and 1, NMT pre-operational, boot-up frame 0x700+n [0x00]."""
+        """Power-up / reset node (or reset communication): the node id LSS says (drivers/sim/lss_slave.py),
+        defaults (plus stored values), 402 transitions 0 and 1, NMT pre-operational, boot-up frame
+        0x700+n [0x00] (none while unconfigured)."""
+        self.node = self.lss.reset(power_up=not comm_only)
         self._boot_defaults(comm_only=comm_only)
         if not comm_only:
             self.state, t0 = c.on_power_up()
@@ -309,8 +320,11 @@ class SimDrive:
         self.hb_next = now + self.heartbeat_ms / 1000.0
         self.sdo.reset()
         self._update_outputs()
-        self.send(p.heartbeat_cob_id(self.node), b"\x00")
-        self._event("nmt", "boot-up")
+        if self.configured:
+            self.send(p.heartbeat_cob_id(self.node), b"\x00")
+            self._event("nmt", "boot-up")
+        else:
+            self._event("nmt", "unconfigured (node id 0xFF): LSS only")
         if self.on_reroute:
             self.on_reroute()
 
@@ -326,6 +340,8 @@ class SimDrive:
             return
         if command == p.NMT_RESET_COMM:
             self.boot(comm_only=True)
+            return
+        if not self.configured:
             return
         states: dict[int, p.NmtState] = {p.NMT_START: p.NmtState.OPERATIONAL, p.NMT_STOP: p.NmtState.STOPPED,
                                          p.NMT_PREOP: p.NmtState.PREOPERATIONAL}
@@ -591,7 +607,10 @@ class SimDrive:
         slot.last = None
 
     def rx_cob_ids(self) -> dict[int, Callable[[bytes], None]]:
-        """COB-IDs this drive consumes (valid RPDOs and its SDO request id) with their handlers."""
+        """COB-IDs this drive consumes (valid RPDOs and its SDO request id) with their handlers; none while
+        unconfigured (LSS frames reach every drive through the network)."""
+        if not self.configured:
+            return {}
         routes: dict[int, Callable[[bytes], None]] = {p.sdo_rx_cob_id(self.node): self.on_sdo}
         for slot in self.rpdos:
             if slot.valid:
@@ -909,7 +928,7 @@ class SimDrive:
     def tick(self, now: float) -> None:
         """Timers at clock time `now`: heartbeat producer, 0x1016 consumers, SYNC-loss watch,
         motion between SYNCs (PP, homing, stop ramps without a SYNC), event TPDOs, delayed SDO."""
-        if not self.powered:
+        if not self.powered or not self.configured:
             return
         if self.heartbeat_ms and now >= self.hb_next:
             period = self.heartbeat_ms / 1000.0

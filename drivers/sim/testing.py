@@ -3,7 +3,7 @@ bare 'master' bus to send raw frames and collect the answers (no threads)."""
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import can
@@ -38,9 +38,11 @@ def default_params(nodes: Iterable[int] = range(1, 17), *, dynamics: str | None 
 
 class Rig:
     """Drives + master bus on a fresh virtual channel. `sync()` sends SYNC and returns the frames
-    the drives answered; `send`/`frames` for anything else; `step(dt)` moves the clock."""
+    the drives answered; `send`/`frames` for anything else; `step(dt)` moves the clock. `params` as
+    SimNetwork takes them: node → params, or (node id, params) pairs (drives sharing an id: LSS)."""
 
-    def __init__(self, params: Mapping[int, SimDriveParams] | None = None, *, sync_period: float = 0.01,
+    def __init__(self, params: Mapping[int, SimDriveParams] | Sequence[tuple[int, SimDriveParams]] | None = None, *,
+                 sync_period: float = 0.01,
                  channel: str | None = None) -> None:
         self.channel = channel or f"rig-{next(_channel_ids)}"
         self.clock = SteppedClock(100.0)

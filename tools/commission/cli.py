@@ -1,5 +1,6 @@
 """`cdpr commission SUBCOMMAND`: field commissioning of the 16 drives — scan, check, write, home, jog,
-enable, disable, fault-reset, verify, monitor, identify (docs/commissioning.md)."""
+enable, disable, fault-reset, verify, monitor, identify, and lss scan/assign for drives that come from
+the factory without their node ids (docs/commissioning.md)."""
 from __future__ import annotations
 
 import argparse
@@ -32,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pc = sub.add_parser("commission", help="field commissioning of the drives (scan, check, write, home, jog, ...)",
                         description=__doc__)
     cs = pc.add_subparsers(dest="commission_command", metavar="SUBCOMMAND", parser_class=type(pc))
-    pc.set_defaults(func=_no_subcommand(pc))
+    pc.set_defaults(func=_no_subcommand(pc, [*COMMANDS, "bus-restart", "lss"]))
     for name, (_, _, _, has_nodes, text) in COMMANDS.items():
         p = cs.add_parser(name, help=text, description=text)
         p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
@@ -45,6 +46,58 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
     add_bus_arguments(p)
     p.set_defaults(func=_bus_restart)
+    _register_lss(cs, type(pc))
+
+
+#: `commission lss` sub-command -> (function in tools/commission/lss.py, help)
+LSS_COMMANDS: dict[str, tuple[str, str]] = {
+    "scan": ("run_lss_scan", "LSS Fastscan: every unconfigured drive's address (0x1018:1-4) and the node id "
+                             "drives.nodes gives its serial number"),
+    "assign": ("run_lss_assign", "LSS: give each unconfigured drive the node id drives.nodes gives its serial "
+                                 "number, store it, and check the new ids answer"),
+    "unconfigure": ("run_lss_unconfigure", "LSS: make every drive at node id N unconfigured (volatile), when "
+                                           "no other node id is on the bus, so that `lss assign` can find them"),
+}
+LSS_HELP = ("LSS (CiA 305) for drives from the factory, unconfigured (node id 0xFF) or all at one node id: "
+            "scan, assign, unconfigure")
+
+
+def _register_lss(cs: argparse._SubParsersAction, parser_class: type) -> None:
+    """`commission lss scan|assign`."""
+    pl = cs.add_parser("lss", help=LSS_HELP, description=LSS_HELP)
+    ls = pl.add_subparsers(dest="lss_command", metavar="LSS_COMMAND", parser_class=parser_class)
+    pl.set_defaults(func=_no_subcommand(pl, list(LSS_COMMANDS)))
+    for name, (func, text) in LSS_COMMANDS.items():
+        p = ls.add_parser(name, help=text, description=text)
+        p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
+        add_bus_arguments(p)
+        p.add_argument("--timeout-ms", type=float, default=None, metavar="MS",
+                       help="wait this long for a Fastscan answer before taking it as none (default 25 ms; "
+                            "every bit no drive answers costs it)")
+        if name == "unconfigure":
+            p.add_argument("--node", type=int, required=True, metavar="N", help="the node id the drives share (1..127)")
+        p.set_defaults(func=_lss_command(name, func))
+
+
+def _lss_command(name: str, func: str) -> Callable[[argparse.Namespace], int]:
+    def fn(args: argparse.Namespace) -> int:
+        from bridge.canbus import resolve_bus
+        from bridge.config import load_config
+        from bridge.errors import UserError
+        from tools.commission import lss
+        from tools.commission.connect import link
+
+        cfg = load_config(args.config)
+        lss.fast_scan_timeout_s(args.timeout_ms)     # bad input: exit 2 before the bus is opened
+        if name == "assign":
+            lss.serial_table(cfg)
+        if name == "unconfigure" and not 1 <= args.node <= 127:
+            raise UserError(f"--node {args.node}: a node id is 1..127", 2)
+        cfg, choice = resolve_bus(cfg, args)
+        print(f"bus: {choice.describe()}", flush=True)
+        with link(cfg, choice, cfg.nodes, release=False) as lk:
+            return int(getattr(lss, func)(args, lk))
+    return fn
 
 
 BUS_RESTART_HELP = ("restart the CAN controller after bus-off (socketcan: ip link … restart, needs CAP_NET_ADMIN); "
@@ -62,7 +115,11 @@ def _bus_restart(args: argparse.Namespace) -> int:
 
 
 def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
-    if name == "write":
+    if name == "scan":
+        p.add_argument("--write-config", default=None, metavar="FILE",
+                       help="write a copy of the config with each node's serial and revision number (0x1018:4/3) in "
+                            "drives.nodes, when every drive is there and right (FILE must not exist)")
+    elif name == "write":
         p.add_argument("--store", action="store_true", help="also save to non-volatile memory (0x1010:1 'save')")
         p.add_argument("--dcf-out", default=None, metavar="DIR",
                        help="also write one DCF per node to DIR (node_NN.dcf: the EDS with the values configured)")
@@ -88,12 +145,12 @@ def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
         p.add_argument("--json", action="store_true", help="the result as JSON on stdout (other lines on stderr)")
 
 
-def _no_subcommand(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace], int]:
+def _no_subcommand(parser: argparse.ArgumentParser, names: list[str]) -> Callable[[argparse.Namespace], int]:
     def fn(args: argparse.Namespace) -> int:
         parser.print_usage()
         from bridge.errors import UserError
 
-        raise UserError(f"a sub-command is needed: {', '.join(COMMANDS)}", 2)
+        raise UserError(f"a sub-command is needed: {', '.join(names)}", 2)
     return fn
 
 

@@ -1,6 +1,7 @@
 """A copy of a robot YAML with identified drive models written in: `carriages.overrides.N` (the four
 drive-model keys) and the top-level `identification` section, under a comment header saying what was
-identified when.
+identified when; or with the identities a scan read (`drives.nodes.N` serial and revision numbers,
+`node_table_text`).
 
 The rest of the file stays as it was: the edit is made on the text (comments kept) and accepted only
 when the result reads back as exactly the data wanted; otherwise the data is dumped whole
@@ -267,6 +268,88 @@ def identified_text(src_text: str, src: Path, dst: Path, overrides: Mapping[int,
     return head + yaml.safe_dump(want, sort_keys=False, default_flow_style=None, width=WIDTH), False
 
 
+def node_table_data(data: dict, table: Mapping[int, Mapping[str, int]], rebase: Callable[[str], str]) -> dict:
+    """The source document with `table` (node → serial_number/revision_number) merged into
+    `drives.nodes` (other keys of an entry, nodes not in `table` kept), paths rebased."""
+    out = copy.deepcopy(data)
+    drives = out.setdefault("drives", {})
+    nodes = {int(k) if isinstance(k, str) and k.strip().isdigit() else k: dict(v or {})
+             for k, v in (drives.get("nodes") or {}).items()}
+    for node, ident in table.items():
+        nodes.setdefault(node, {}).update(ident)
+    drives["nodes"] = dict(sorted(nodes.items(), key=lambda kv: (not isinstance(kv[0], int), kv[0])))
+    return rebase_paths(out, rebase)
+
+
+def _after_comments(text: str, i: int, col: int) -> int:
+    """From the end of a line at `i`: past the comment-only lines after it indented more than `col` (the
+    rest of a comment that runs on below its value)."""
+    while i < len(text):
+        nxt = _line_end(text, i + 1)
+        line = text[i + 1:nxt]
+        if not line.lstrip().startswith("#") or len(line) - len(line.lstrip()) <= col:
+            return i
+        i = nxt
+    return i
+
+
+def _node_table_edits(text: str, lines: list[str], rebase: Callable[[str], str]) -> list[tuple[int, int, str]]:
+    """(start, end, replacement) spans: `drives.nodes` replaced by `lines` (or added), other paths rebased."""
+    root = yaml.compose(text, Loader=yaml.SafeLoader)
+    if not isinstance(root, yaml.MappingNode) or root.flow_style:
+        raise ValueError("the document is not a block mapping")
+    drv = _find(root, "drives")
+    if drv is None or not isinstance(drv[1], yaml.MappingNode) or drv[1].flow_style or not drv[1].value:
+        raise ValueError("drives is not a block mapping")
+    dnode = drv[1]
+    found = _find(dnode, "nodes")
+    if found is None:
+        col = dnode.value[0][0].start_mark.column
+        end = _after_comments(text, _line_end(text, _content_end(dnode)), col)
+        span = (end, end)
+        edit = "\n" + " " * col + "nodes:" + "".join("\n" + " " * (col + 2) + ln for ln in lines)
+    else:
+        key, val = found
+        if isinstance(val, yaml.MappingNode) and not val.flow_style and val.value:
+            span = (val.start_mark.index, _line_end(text, _content_end(val)))
+            edit = ("\n" + " " * val.start_mark.column).join(lines)
+        else:   # `nodes: {}` or a flow mapping on the key's line: the block goes on the lines after
+            if val.start_mark.line != key.start_mark.line:
+                raise ValueError("drives.nodes: a flow value on its own line")
+            span = (key.start_mark.index, _line_end(text, val.end_mark.index))
+            col = key.start_mark.column
+            edit = "nodes:" + "".join("\n" + " " * (col + 2) + ln for ln in lines)
+    edits = [(span[0], span[1], edit)]
+    for dotted in PATH_KEYS:
+        level: list[yaml.Node] = [root]
+        for k in dotted.split("."):
+            level = [v for n in level if isinstance(n, yaml.MappingNode)
+                     for kn, v in n.value if isinstance(kn, yaml.ScalarNode) and (k == "*" or kn.value == k)]
+        for node in level:
+            edits += [e for e in _path_edits(node, rebase) if not span[0] <= e[0] < max(span[1], span[0] + 1)]
+    return edits
+
+
+def node_table_text(src_text: str, src: Path, dst: Path, table: Mapping[int, Mapping[str, int]],
+                    note: str) -> tuple[str, bool]:
+    """The copy's text with `table` merged into `drives.nodes` (see node_table_data) and the comment
+    `note` above the entries: (text, comments kept). As `identified_text`, the edit is made on the text
+    and kept only when it reads back as exactly the data wanted; else the data is dumped whole."""
+    data = yaml.safe_load(src_text)
+    rebase = rebaser(src, dst)
+    want = node_table_data(data, table, rebase)
+    lines = [f"# {note}"] + [f"{flow(n)}: {flow(e)}" for n, e in want["drives"]["nodes"].items()]
+    try:
+        out = src_text
+        for start, end, new in sorted(_node_table_edits(src_text, lines, rebase), reverse=True):
+            out = out[:start] + new + out[end:]
+        if yaml.safe_load(out) == want:
+            return out, True
+    except (ValueError, yaml.YAMLError):
+        pass
+    return yaml.safe_dump(want, sort_keys=False, default_flow_style=None, width=WIDTH), False
+
+
 def write_text(path: Path, text: str) -> Path:
     """Write `text` to path.part, flush it to disk, rename it onto path; UserError (exit 1) if the disk
     refuses (the .part is removed)."""
@@ -287,5 +370,6 @@ def write_text(path: Path, text: str) -> Path:
     return path
 
 
-__all__ = ["HEADER_MARK", "MODEL_KEYS", "PATH_KEYS", "flow", "identified_text", "model_entry", "rebase_paths",
-           "rebaser", "section_lines", "strip_header", "wanted_data", "write_text", "yaml_number"]
+__all__ = ["HEADER_MARK", "MODEL_KEYS", "PATH_KEYS", "flow", "identified_text", "model_entry", "node_table_data",
+           "node_table_text", "rebase_paths", "rebaser", "section_lines", "strip_header", "wanted_data", "write_text",
+           "yaml_number"]

@@ -1,9 +1,12 @@
 """`scan`: NMT reset communication, who booted (expected and unexpected node ids), and each node's
-identity 0x1018 (vendor, product, revision, serial) and device type 0x1000 against the YAML."""
+identity 0x1018 (vendor, product, revision, serial) and device type 0x1000 against the YAML.
+`--write-config FILE`: the serial and revision numbers found, in a copy of the YAML's drives.nodes."""
 from __future__ import annotations
 
 import argparse
+import datetime
 import struct
+from pathlib import Path
 
 from bridge.errors import UserError
 from drivers.errors import BootError
@@ -45,9 +48,48 @@ def _identities(lk: Link, nodes: list[int], extra: list[int]) -> dict[int, list[
     return out
 
 
+def output_config(args: argparse.Namespace, cfg_path: Path) -> Path | None:
+    """--write-config FILE checked before any frame: UserError exit 2 if it is the config itself, exists,
+    or cannot be created."""
+    from bridge.outfiles import check_creatable, same_file
+
+    name = getattr(args, "write_config", None)
+    if name is None:
+        return None
+    dst = check_creatable("--write-config", name)
+    if same_file(dst, cfg_path):
+        raise UserError(f"--write-config {dst} is the input config: refusing to rewrite it (write a copy)", 2)
+    if dst.exists():
+        raise UserError(f"--write-config {dst} exists: refusing to overwrite it (choose a new name)", 2)
+    return dst
+
+
+def write_node_table(lk: Link, dst: Path, ids: dict[int, list[int | None]], nodes: list[int]) -> None:
+    """The copy of the config with `drives.nodes.N` serial_number/revision_number as read; UserError exit 1
+    when two nodes report one serial number (nothing written)."""
+    from tools.commission.configfile import node_table_text, write_text
+
+    table = {n: {"serial_number": int(ids[n][4] or 0), "revision_number": int(ids[n][3] or 0)} for n in nodes}
+    seen: dict[int, int] = {}
+    for n, e in table.items():
+        if e["serial_number"] in seen:
+            raise UserError(f"--write-config {dst}: not written: nodes {seen[e['serial_number']]} and {n} both report "
+                            f"serial number {e['serial_number']}", 1)
+        seen[e["serial_number"]] = n
+    src = lk.cfg.path
+    stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+    text, kept = node_table_text(src.read_text(), src, dst, table,
+                                 f"0x1018:4/3 read by `cdpr commission scan` on {lk.where}, {stamp}")
+    write_text(dst, text)
+    print(f"wrote {dst}: drives.nodes {node_ranges(nodes)} with serial and revision numbers"
+          + ("" if kept else " (comments of the input not kept)"))
+
+
 def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
-    """Print the scan table; exit 1 if an expected node is missing or has the wrong identity."""
+    """Print the scan table; exit 1 if an expected node is missing or has the wrong identity. With
+    --write-config, a copy of the config with the identities found (only when nothing is wrong)."""
     s = lk.master.settings
+    dst = output_config(args, lk.cfg.path)
     missing = _boot(lk)
     booted = [n for n in nodes if n not in missing]
     extra = sorted(n for n in lk.bus.bootups if n not in lk.cfg.nodes and n != s.master_node_id)
@@ -86,4 +128,9 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     tail = f"; {len(extra)} unexpected node(s) {node_ranges(extra)}" if extra else ""
     worse = f", {bad} missing or wrong" if bad else ""
     print(f"{ok} of {len(nodes)} expected drives ok on {lk.where}{worse}{tail}")
+    if dst is not None:
+        if bad or extra:
+            raise UserError(f"--write-config {dst}: not written: the node ids are not right yet "
+                            f"({bad} missing or wrong, {len(extra)} unexpected)", 1)
+        write_node_table(lk, dst, ids, nodes)
     return 1 if bad else 0
