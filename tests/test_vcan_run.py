@@ -35,6 +35,9 @@ from bridge.telemetry.readback import read_rrd
 from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 PERIOD_MS = 20.0
+#: the SDO timeout of the vcan runs (shipped: 100 ms): 16 simulated drives in one Python process in the
+#: emulated kernel have missed 3 × 100 ms at start-up on a loaded host, which a real drive's SDO server does not
+SDO_TIMEOUT_MS = 300
 STRIDE_S = 6.0
 POS_TOL_MM = 0.1
 ANG_TOL_RAD = 1e-4
@@ -138,7 +141,7 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
 
 def vcan_config(out: Path) -> Path:
     """config/skatebot.yaml with `bus.tpdo_deadline_ms` and `drives.master_consumer_ms` added and
-    `bus.missing_tpdo_limit` replaced (line edits, so every other line, comment and key stays as it is)."""
+    `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line, comment and key stays as it is)."""
     text = CONFIG.read_text()
     assert text.count("\nbus:\n") == 1, f"{CONFIG}: no single top-level `bus:` section"
     limit = re.compile(r"^  missing_tpdo_limit: *\d+", re.MULTILINE)
@@ -148,6 +151,9 @@ def vcan_config(out: Path) -> Path:
         f"{CONFIG}: no single top-level `drives:` section, or it sets master_consumer_ms already"
     text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_MS:g}\n")
     text = text.replace("\ndrives:\n", f"\ndrives:\n  master_consumer_ms: {MASTER_CONSUMER_MS}\n")
+    sdo = re.compile(r"^    sdo: *\d+", re.MULTILINE)
+    assert len(sdo.findall(text)) == 1, f"{CONFIG}: no single `drives.timeouts_ms.sdo` line"
+    text = sdo.sub(f"    sdo: {SDO_TIMEOUT_MS}", text)
     path = out / "skatebot-vcan.yaml"
     path.write_text(text)
     return path
