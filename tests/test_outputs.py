@@ -275,6 +275,43 @@ def test_telemetry_process_on_a_full_disk_reports_the_recording_not_written(tmp_
     assert (tmp_path / "demo.rrd.part").exists()
 
 
+def test_a_viewer_that_is_gone_does_not_cost_the_file(tmp_path: Path, geometry) -> None:  # noqa: F811
+    """--rrd and --connect to nothing: the viewer's flush times out, the file is still finished whole."""
+    from bridge.telemetry.rrdfile import incomplete_reason
+    from bridge.telemetry.writer import TelemetryWriter
+
+    out = tmp_path / "both.rrd"
+    w = TelemetryWriter(geometry, SinkSpec(rrd=out, connect="rerun+http://127.0.0.1:1/proxy"), node_ids=NODES,
+                        threaded=False)
+    w.write_batch(make_samples(50))
+    st = w.close()
+    assert st.rrd == out and out.exists() and incomplete_reason(out, None) is None, st
+
+
+def test_a_file_that_stops_growing_is_found_at_close_without_waiting_out_the_bound(tmp_path: Path) -> None:
+    """60 s batching holds the cycles back until close; a "full disk" then shows only there. The file
+    sink's watched flush says so within the parent's wait (not Rerun's 60 s bound)."""
+    from bridge.telemetry.process import CLOSE_TIMEOUT_S
+
+    out = tmp_path / "held.rrd"
+    script = CHILD_SCRIPT.format(root=str(ROOT), out=str(out)) + textwrap.dedent("""
+        from bridge.telemetry.writer import RRD_BATCHING
+        assert RRD_BATCHING
+        for s in make_samples(600):
+            p.log_cycle(s)
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        st = p.close()
+        print(json.dumps({"why": st.write_error, "took": time.monotonic() - t0}))
+    """)
+    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=180,
+                       preexec_fn=_limited_file_size)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["why"] and "stopped growing" in res["why"], res
+    assert res["took"] < CLOSE_TIMEOUT_S, res
+
+
 # --------------------------------------------------------------------------- a hung telemetry child
 
 def test_hung_child_close_is_bounded_and_leaves_no_process(tmp_path: Path, geometry) -> None:  # noqa: F811

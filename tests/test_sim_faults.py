@@ -158,3 +158,18 @@ def test_random_frames_crash_nothing() -> None:
                 r.step(0.01)
         r.step(0.01)
         assert r.net.stats["rx"] >= 3000
+
+
+def test_a_fault_from_motion_counts_from_the_first_move_in_operation_enabled(rig: Rig) -> None:
+    f = FaultSpec.parse("node=4,kind=emcy,code=0x8611,at=0.05,from=motion")
+    assert f.since == "motion" and FaultSpec.parse(str(f)) == f
+    with pytest.raises(ValueError, match="from='enable' unknown"):
+        FaultSpec.parse("kind=stuck,from=enable")
+    rig.net.schedule(f)
+    cycle(rig, 30)                       # enabled, holding: long past 0.05 s after the start, no motion yet
+    assert rig.drives[4].state is State.OPERATION_ENABLED and rig.drives[4].error_code == 0
+    rig.pos[4] += 200                    # node 4 moves
+    cycle(rig, 2)
+    assert rig.drives[4].error_code == 0, "fired before `at` had passed since the motion"
+    cycle(rig, 6)
+    assert rig.drives[4].error_code == 0x8611

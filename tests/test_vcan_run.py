@@ -141,7 +141,8 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
 
 def vcan_config(out: Path) -> Path:
     """config/skatebot.yaml with `bus.tpdo_deadline_ms` and `drives.master_consumer_ms` added and
-    `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line, comment and key stays as it is)."""
+    `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line, comment
+    and key stays as it is)."""
     text = CONFIG.read_text()
     assert text.count("\nbus:\n") == 1, f"{CONFIG}: no single top-level `bus:` section"
     limit = re.compile(r"^  missing_tpdo_limit: *\d+", re.MULTILINE)

@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(ps)
     ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
     ps.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                    help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable)")
+                    help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable); at= counts from the "
+                         "simulator's start, or with from=motion from the node's first move in operation enabled")
     ps.add_argument("--dynamics", default=None, metavar="SPEC",
                     help="CSP response of the drives instead of the YAML's drive model: ';'-separated groups "
                          "[NODES:]KEY=VALUE,... with NODES = N or N-M (default: all) and tau_ms=X or X..Y (0..100, "

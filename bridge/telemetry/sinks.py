@@ -27,8 +27,9 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 FILE_FLUSH_TIMEOUT_S = 60.0
 #: ... and a file that has not grown for this long while the flush is not done has a failed writer (a full
 #: disk): Rerun 0.41 then waits out the whole bound, longer than the parent process waits for its child
-FILE_STALL_S = 1.5
+FILE_STALL_S = 3.0
 FLUSH_POLL_S = 0.25
+STALL_RECHECK_S = 0.75   # ... and a file still at the size an earlier wait saw it stall at gets this long
 NETWORK_FLUSH_TIMEOUT_S = 3.0   # a viewer that is gone must not hold up the end of a run
 #: bound on `OpenRecording.settle`'s wait after each batch the writer sends (the child has its parent's
 #: queue of cycles behind it: 100 s at a 10 ms cycle)
@@ -101,7 +102,7 @@ class OpenRecording:
         self.flush_error: str | None = None    # the flush did not finish (a viewer gone, a failed file write)
         self.error: str | None = None          # why FILE was not written (FILE.part kept)
         self._settle_failed = False            # a `settle` did not finish: it is not tried again
-        self._writer_failed: str | None = None  # the file stopped growing before a flush was done
+        self._stalled_at: int | None = None     # FILE.part's size when a wait last saw it stall
         if not spec.enabled:
             return
         sinks: list[rr.FileSink | rr.GrpcSink] = []
@@ -125,29 +126,31 @@ class OpenRecording:
             return f"telemetry flush did not finish: {exc}"
         return None
 
-    def _wait_written(self, bound_s: float) -> str | None:
-        """Wait until everything sent is written, at most `bound_s`; None when it is, else why not. A file
-        alone is watched: short waits while FILE.part grows; one that stops growing for FILE_STALL_S before
-        the flush is done has a failed writer (a full disk), which Rerun only logs, so a plain wait would
-        last its whole bound. That verdict stands: later waits return it at once."""
-        if self._writer_failed is not None or not self._file_only:
-            return self._writer_failed or self._flush(bound_s)
+    def _wait_written(self, bound_s: float) -> tuple[str | None, bool]:
+        """Wait until everything sent is written, at most `bound_s`: (None, False) when it is, else (why not,
+        whether the writer stalled). A file alone is watched: short waits while FILE.part grows; one that
+        stops growing for FILE_STALL_S before the flush is done has stalled (a full disk, which Rerun only
+        logs: a plain wait would last its whole bound)."""
+        if not self._file_only:
+            return self._flush(bound_s), False
         part = self.spec.part_path
         assert part is not None
         deadline = time.monotonic() + bound_s
         size, grown = -1, time.monotonic()
-        while (why := self._flush(min(FLUSH_POLL_S, bound_s))) is not None:
+        if self._stalled_at is not None:   # an earlier wait saw it stall here: still there, sooner a verdict
+            size, grown = self._stalled_at, grown - (FILE_STALL_S - STALL_RECHECK_S)
+        while (why := self._flush(min(FLUSH_POLL_S, max(deadline - time.monotonic(), 0.0)))) is not None:
             now = time.monotonic()
             now_size = part.stat().st_size if part.exists() else 0
             if now_size != size:
                 size, grown = now_size, now
             elif now - grown >= FILE_STALL_S:
-                self._writer_failed = (f"the file stopped growing at {size} bytes for {FILE_STALL_S:g} s before "
-                                       f"the flush was done (a full disk or a failed write)")
-                return self._writer_failed
+                self._stalled_at = size
+                return (f"the file stopped growing at {size} bytes for {FILE_STALL_S:g} s before the flush was "
+                        f"done (a full disk or a failed write)"), True
             if now >= deadline:
-                return why
-        return None
+                return why, False
+        return None, False
 
     def settle(self, timeout_s: float = SETTLE_TIMEOUT_S) -> None:
         """Wait, bounded, until what was sent so far is written, so that a large batch is encoded and
@@ -156,7 +159,7 @@ class OpenRecording:
         out and reports it, as it always did."""
         if self._settle_failed or self._closed or not self.spec.enabled:
             return
-        if self._wait_written(timeout_s) is not None:
+        if self._wait_written(timeout_s)[0] is not None:
             self._settle_failed = True
 
     def _file_sink(self) -> rr.FileSink:
@@ -179,9 +182,9 @@ class OpenRecording:
         self._closed = True
         if not self.spec.enabled:
             return None
-        self.flush_error = self._wait_written(self.flush_timeout_s)
-        if self.flush_error is None:
-            self.stream.disconnect()   # after a failed flush it would wait, unbounded, on the failed writer
+        self.flush_error, stalled = self._wait_written(self.flush_timeout_s)
+        if not stalled:   # a stalled file writer would hold disconnect (which writes the footer) unbounded
+            self.stream.disconnect()
         if not finalise or self.spec.rrd is None:
             return None
         part = self.spec.part_path

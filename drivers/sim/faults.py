@@ -2,7 +2,9 @@
 
 `FaultSpec.parse("node=3,kind=emcy,code=0x8611,at=2.5")`; kinds: heartbeat_stop, emcy, stuck,
 jump (counts=N), reboot, silence, slow_sdo (ms=N), power_off; optional `for=S` ends the fault
-after S seconds (heartbeat_stop, stuck, silence, slow_sdo, power_off).
+after S seconds (heartbeat_stop, stuck, silence, slow_sdo, power_off). `at` counts from the simulator's
+start, or with `from=motion` from the moment the node (any node, without `node=`) first moves in
+operation enabled: a fault at a point of the master's path, wherever its start-up puts that.
 """
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ if TYPE_CHECKING:
 KINDS = ("heartbeat_stop", "emcy", "stuck", "jump", "reboot", "silence", "slow_sdo", "power_off")
 _ALIASES = {"hb_stop": "heartbeat_stop", "heartbeat": "heartbeat_stop", "glitch": "jump",
             "position_jump": "jump", "no_tpdo": "silence", "reset": "reboot"}
-_KEYS = ("node", "kind", "at", "code", "counts", "ms", "for")
+_KEYS = ("node", "kind", "at", "code", "counts", "ms", "for", "from")
+SINCE = ("start", "motion")   # what `at` counts from
 
 
 def _int(key: str, text: str, spec: str) -> int:
@@ -48,6 +51,7 @@ class FaultSpec:
     counts: int = 0
     ms: int = 0
     duration: float | None = None  # the `for=` key
+    since: str = "start"           # the `from=` key: what `at` counts from (SINCE)
 
     @classmethod
     def parse(cls, text: str) -> FaultSpec:
@@ -86,7 +90,10 @@ class FaultSpec:
             raise ValueError(f"fault spec {spec!r}: kind=slow_sdo needs ms=N > 0")
         duration = _float("for", fields["for"], spec) if "for" in fields else None
         at = _float("at", fields["at"], spec) if "at" in fields else 0.0
-        return cls(kind=kind, node=node, at=at, code=code, counts=counts, ms=ms, duration=duration)
+        since = fields.get("from", "start")
+        if since not in SINCE:
+            raise ValueError(f"fault spec {spec!r}: from={since!r} unknown (one of {', '.join(SINCE)})")
+        return cls(kind=kind, node=node, at=at, code=code, counts=counts, ms=ms, duration=duration, since=since)
 
     def __str__(self) -> str:
         parts = [f"kind={self.kind}"]
@@ -94,6 +101,8 @@ class FaultSpec:
             parts.insert(0, f"node={self.node}")
         if self.at:
             parts.append(f"at={self.at:g}")
+        if self.since != "start":
+            parts.append(f"from={self.since}")
         if self.kind == "emcy":
             parts.append(f"code=0x{self.code:04X}")
         if self.kind == "jump":

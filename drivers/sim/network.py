@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     from can.interfaces.virtual import VirtualBus
 
 from drivers import protocol as p
+from drivers.cia402 import State
 from drivers.events import SteppedClock
 from drivers.realtime import RtStatus, check_priority, set_fifo
 from drivers.sim.faults import FaultSpec, apply_fault, clear_fault
@@ -202,6 +203,7 @@ class SimNetwork:
         self.t0 = self.clock()
         self.stats = {"rx": 0, "tx": 0, "sync": 0, "ignored": 0, "nmt": 0}
         self._pending_faults: list[FaultSpec] = []
+        self._motion_t0: dict[int, float] = {}   # node → when it first moved in operation enabled
         self._active_faults: list[tuple[float, FaultSpec]] = []
         self._inject_queue: deque[FaultSpec] = deque()
         self._routes: dict[int, Callable[[bytes], None]] = {}
@@ -327,9 +329,10 @@ class SimNetwork:
         while self._inject_queue:
             self._apply(self._inject_queue.popleft(), now)
         if self._pending_faults:
-            due = [f for f in self._pending_faults if self.t0 + f.at <= now]
+            self._note_motion(now)
+            due = [f for f in self._pending_faults if self._due(f, now)]
             if due:
-                self._pending_faults = [f for f in self._pending_faults if self.t0 + f.at > now]
+                self._pending_faults = [f for f in self._pending_faults if f not in due]
                 for f in due:
                     self._apply(f, now)
         if self._active_faults:
@@ -358,6 +361,20 @@ class SimNetwork:
             return list(self._drive_list)
         d = self.drives.get(spec.node)
         return [d] if d else []
+
+    def _note_motion(self, now: float) -> None:
+        """Remember when each drive first moves in operation enabled (the base of `from=motion` faults)."""
+        for d in self._drive_list:
+            if d.node not in self._motion_t0 and d.state is State.OPERATION_ENABLED and d.axis.velocity != 0.0:
+                self._motion_t0[d.node] = now
+
+    def _due(self, spec: FaultSpec, now: float) -> bool:
+        """Whether `spec`'s time has come: `at` after the start, or after its node's (any node's) motion."""
+        if spec.since == "start":
+            return self.t0 + spec.at <= now
+        t0s = [self._motion_t0[d.node] for d in self._targets(spec) if d.node in self._motion_t0] \
+            if spec.node is not None else list(self._motion_t0.values())
+        return bool(t0s) and min(t0s) + spec.at <= now
 
     def _apply(self, spec: FaultSpec, now: float) -> None:
         for d in self._targets(spec):

@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 
 from bridge.config import Config
 from bridge.errors import UserError, num
-from drivers.errors import BootError
+from drivers.errors import BootError, SdoAbortError
 from drivers.lss import CONFIGURATION_STATE, NODE_ID_UNCONFIGURED, WAITING_STATE, LssAddress, LssError
 from drivers.master import Master
 from drivers.nmt import NmtCommand
@@ -116,13 +116,15 @@ def run_lss_scan(args: argparse.Namespace, lk: Link) -> int:
 
 
 def _taken(lk: Link, nodes: Sequence[int]) -> dict[int, int | None]:
-    """node → serial (0x1018:4) of the configured drives already answering SDO at `nodes`."""
+    """node → serial (0x1018:4; None when its server refused the read) of the configured drives already
+    answering SDO at `nodes`: an abort is an answer too, so a drive is there."""
     m = Master(lk.bus, commission_settings(lk.cfg, nodes))  # type: ignore[arg-type]  # WatchBus: duck-typed
     try:
         trs = m.sdo_batch(uploads=[(n, 0x1018, 4) for n in nodes])
     finally:
         m.close()
-    return {t.node: struct.unpack("<I", t.payload.ljust(4, b"\0")[:4])[0] for t in trs if t.error is None}
+    return {t.node: (struct.unpack("<I", t.payload.ljust(4, b"\0")[:4])[0] if t.error is None else None)
+            for t in trs if t.error is None or isinstance(t.error, SdoAbortError)}
 
 
 def refusals(lk: Link, found: Sequence[LssAddress], table: Mapping[int, int]) -> list[str]:
@@ -137,7 +139,8 @@ def refusals(lk: Link, found: Sequence[LssAddress], table: Mapping[int, int]) ->
         if len(both) > 1:
             out.append(f"{len(both)} drives would get node id {node}: " + " and ".join(map(str, both)))
     for node, serial in sorted((_taken(lk, sorted(by_node)) if by_node else {}).items()):
-        out.append(f"node id {node} is taken: a drive (serial {serial}) already answers there")
+        who = f"serial {serial}" if serial is not None else "its 0x1018:4 refused"
+        out.append(f"node id {node} is taken: a drive ({who}) already answers there")
     return out
 
 
@@ -187,6 +190,7 @@ def run_lss_assign(args: argparse.Namespace, lk: Link) -> int:
         assign_one(lk, a, table[a.serial_number])
         print(f"serial {a.serial_number}: node id {table[a.serial_number]} configured and stored", flush=True)
     expected = {table[a.serial_number]: a.serial_number for a in found}
+    left = scan(lk, fast_scan_timeout_s(args.timeout_ms))    # none may be left unconfigured
     wrong = confirm(lk, expected)
     rows = [_row(a, table[a.serial_number], wrong.get(table[a.serial_number], "ok")) for a in found]
     print(format_table(HEADER, rows))
@@ -194,7 +198,13 @@ def run_lss_assign(args: argparse.Namespace, lk: Link) -> int:
     ok = [n for n in expected if n not in wrong]
     print(f"{len(ok)} of {len(found)} drive(s) answer at the node id drives.nodes of {where} gives their serial "
           f"(nodes {node_ranges(ok)})" + (f"; {len(wrong)} do not: {node_ranges(sorted(wrong))}" if wrong else ""))
-    return 1 if wrong else 0
+    for a in left:
+        print(f"still unconfigured after the assignment: {a} (run `lss assign` again)")
+    missing = sorted(n for s, n in table.items() if s not in {a.serial_number for a in found} and n not in ok)
+    if missing:
+        print(f"not found on the bus, in the table: node(s) {node_ranges(missing)} (their serials did not answer "
+              f"Fastscan: configured already, or not powered)")
+    return 1 if wrong or left else 0
 
 
 def run_lss_unconfigure(args: argparse.Namespace, lk: Link) -> int:

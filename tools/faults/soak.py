@@ -8,8 +8,9 @@ the soak then starts a new segment (a fresh rig, session and files) for the time
 memory figures cover every segment. Any other stop is reported the same way and restarted too, but makes
 the soak fail. Growth is counted per process over each segment's run: from its first sample `--warm-up`
 seconds after the run's first SYNC cycle to its last sample before the run's last cycle (not the pre-flight
-and start-up before it, nor the shut-down and summary after it); a process's growth is the sum over the
-segments, and the soak's the sum over the processes.
+and start-up before it, nor the shut-down and summary after it), as the peak of its last minute against the
+peak of its first (`window_growth`: the telemetry child's held-back batch is a bounded saw-tooth); a
+process's growth is the sum over the segments, and the soak's the sum over the processes.
 """
 from __future__ import annotations
 
@@ -24,7 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bridge.telemetry.writer import RRD_CHUNK_S
+
 GROWTH_LIMIT_MB = 5.0
+HELD_SPAN_S = RRD_CHUNK_S   # growth compares peaks over this span (`window_growth`)
 MIN_SEGMENT_S = 10.0      # a restart needs at least this much time left
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -125,7 +129,7 @@ class MemorySampler:
                 windows = [[(t, v) for t, v in series if a + warm_up_s <= t <= b] for a, b in runs]
             windows = [w for w in windows if w]
             after = [x for w in windows for x in w]
-            g = sum(w[-1][1] - w[0][1] for w in windows) if windows else None
+            g = sum(window_growth(w, HELD_SPAN_S) for w in windows) if windows else None
             growth += g or 0.0
             procs[f"{name} ({pid})"] = {"first_mb": series[0][1], "warm_mb": after[0][1] if after else None,
                                         "last_mb": series[-1][1], "max_mb": max(v for _, v in series),
@@ -135,6 +139,23 @@ class MemorySampler:
         totals = [(t, sum(s.values())) for t, s in self.samples]
         return {"processes": procs, "growth_mb": growth, "samples": len(self.samples), "runs_s": runs,
                 "total_max_mb": max((v for _, v in totals), default=0.0)}
+
+
+def window_growth(series: list[tuple[float, float]], span_s: float) -> float:
+    """Growth of (t, MB) samples, never below 0 (a process that shrank does not offset another's growth): the
+    peak of the last 1.25 spans against the peak of the first. The telemetry child holds up to one batch span
+    of cycles before it writes them (bridge/telemetry/writer.RRD_CHUNK_S, plus a drain), a bounded saw-tooth
+    of a few MB that last-minus-first would count as growth or loss depending on where in a batch the run
+    ended; peaks over more than a whole period compare like with like. Shorter than 2.5 spans: last − first."""
+    if not series:
+        return 0.0
+    window = 1.25 * span_s
+    t0, t1 = series[0][0], series[-1][0]
+    if t1 - t0 < 2 * window:
+        return max(0.0, series[-1][1] - series[0][1])
+    first = max(v for t, v in series if t <= t0 + window)
+    last = max(v for t, v in series if t >= t1 - window)
+    return max(0.0, last - first)
 
 
 def _slope(series: list[tuple[float, float]]) -> float:
