@@ -77,6 +77,17 @@ def _run_with_jump(channel: str, config: Path, out: Path) -> subprocess.Complete
         stop_process(sim)
 
 
+def _guest_stall(p: subprocess.CompletedProcess[str], record_property, which: str) -> bool:
+    """Whether run `which` stopped on `sync_stall` (the guest stalled the master for 4.5 SYNC periods: the
+    master's stop worked, the run says nothing of the drives); said, so that the test runs it once more."""
+    stop = next((x for x in (p.stdout + p.stderr).splitlines() if x.startswith("stopped: ")), "")
+    if p.returncode != 3 or not stop.startswith("stopped: sync_stall"):
+        return False
+    print(f"vcan: the {which} run stopped on a guest stall ({stop[:120]}): once more")
+    record_property(f"identify_{which}_guest_stall", stop[:120])
+    return True
+
+
 def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_channel: str, tmp_path: Path,
                                                                       record_property) -> None:
     with kept_on_failure("identify", tmp_path):
@@ -87,11 +98,16 @@ def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_chann
             ident = _identify(vcan_channel, config, tmp_path)
             p = subprocess.run(_run_cmd(vcan_channel, ident, tmp_path / "clean.log", False), cwd=ROOT,
                                capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+            if _guest_stall(p, record_property, "clean"):
+                p = subprocess.run(_run_cmd(vcan_channel, ident, tmp_path / "clean.log", False), cwd=ROOT,
+                                   capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
             (tmp_path / "clean.stdout").write_text(p.stdout)
             (tmp_path / "clean.stderr").write_text(p.stderr)
         finally:
             sim_rc = stop_process(sim)
         j = _run_with_jump(vcan_channel, ident, tmp_path)
+        if _guest_stall(j, record_property, "jump"):
+            j = _run_with_jump(vcan_channel, ident, tmp_path)
         code, stdout, stderr = j.returncode, j.stdout, j.stderr
         (tmp_path / "jump.stdout").write_text(stdout)
         (tmp_path / "jump.stderr").write_text(stderr)
