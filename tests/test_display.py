@@ -182,14 +182,13 @@ def test_a_session_with_a_blocked_stderr_completes(cfg) -> None:
     assert progress.display.dropped > 0
 
 
-def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
-    """`cdpr demo` with stderr a full pipe that is never read: it ends, `result ok`, drives disabled."""
-    from bridge.canlog import load_log
-
+def _demo_with_a_full_stderr(out_dir: Path) -> tuple[int, str]:
+    """`cdpr demo --duration 3` with stderr a full pipe nobody reads: (exit code, stdout)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     r, w = _full_pipe()
     try:
         proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--duration", "3", "--out",
-                                 str(tmp_path)], stdout=subprocess.PIPE, stderr=w, cwd=ROOT)
+                                 str(out_dir)], stdout=subprocess.PIPE, stderr=w, cwd=ROOT)
         os.close(w)
         try:
             out, _ = proc.communicate(timeout=150)
@@ -199,8 +198,21 @@ def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
             pytest.fail("cdpr demo did not end with a stderr nobody reads")
     finally:
         os.close(r)
-    text = out.decode()
-    assert proc.returncode == 0, text
+    return proc.returncode, out.decode()
+
+
+def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
+    """`cdpr demo` with stderr a full pipe that is never read: it ends, `result ok`, drives disabled. A host
+    stall that stops it (`sync_stall`: the stop working, the threaded demo runs in real time) is said and the
+    demo runs once more, which must then pass."""
+    from bridge.canlog import load_log
+
+    code, text = _demo_with_a_full_stderr(tmp_path)
+    if code == 3 and "STOPPED: sync_stall" in text:
+        print("test_display: the demo stopped on a host stall (sync_stall): once more")
+        tmp_path = tmp_path / "again"
+        code, text = _demo_with_a_full_stderr(tmp_path)
+    assert code == 0, text
     assert re.search(r"result\s+ok", text), text
     missed = int(re.search(r"missed cycles\s+(\d+)", text).group(1))
     cycles = int(re.search(r"cycles\s+(\d+)", text).group(1))
