@@ -107,9 +107,9 @@ def compare(live_rrd: Path, replay_rrd: Path, cfg: Config) -> Comparison:
                       max_ang_rad=float(d[:, 3:].max()) if d.size else float("nan"), compared=int(use.sum()))
 
 
-def check(c: Comparison, *, max_estimated: float) -> None:
+def check(c: Comparison, *, max_estimated: float, min_cycles: int = 300) -> None:
     """The acceptance figures; the numbering convention is checked last (see LIVE_CHANGE)."""
-    assert c.run_cycles > 300, c
+    assert c.run_cycles > min_cycles, c
     assert c.live_cycles >= 0.95 * c.run_cycles, c
     assert c.replay_cycles >= 0.95 * c.run_cycles, c
     assert c.disturbed <= max_estimated * c.run_cycles, c
@@ -140,7 +140,9 @@ def test_cdpr_demo_log_replays_to_the_live_pose(tmp_path: Path, cfg: Config) -> 
     assert cli.main(["replay", str(tmp_path / "demo.log"), "-o", str(tmp_path / "replay.rrd"),
                      "--no-progress"]) == 0
     check_events_on_the_run_timeline(tmp_path / "demo.rrd", required=code != 0)
-    check(compare(tmp_path / "demo.rrd", tmp_path / "replay.rrd", cfg), max_estimated=0.05)
+    # a demo a fault stopped early (a host stall: real time) replays what it ran: fewer cycles, same figures
+    check(compare(tmp_path / "demo.rrd", tmp_path / "replay.rrd", cfg), max_estimated=0.05,
+          min_cycles=300 if code == 0 else 100)
 
 
 def test_lockstep_run_with_a_fault_replays_to_the_live_pose_at_every_cycle(tmp_path: Path, cfg: Config) -> None:
