@@ -215,14 +215,21 @@ def _edits(text: str, root: yaml.MappingNode, override_lines: list[str], section
         edits.append((end, end, ("" if text.endswith("\n") else "\n") + "\n" + "\n".join(section) + "\n"))
     else:
         edits.append((ident[0].start_mark.index, _content_end(ident[1]), "\n".join(section)))
+    for node in _path_key_nodes(root):
+        edits += _path_edits(node, rebase)
+    return edits
+
+
+def _path_key_nodes(root: yaml.Node) -> list[yaml.Node]:
+    """The value nodes of every PATH_KEYS key in the document (`*` matches any key at its level)."""
+    out: list[yaml.Node] = []
     for dotted in PATH_KEYS:
         level: list[yaml.Node] = [root]
         for k in dotted.split("."):
             level = [v for n in level if isinstance(n, yaml.MappingNode)
                      for kn, v in n.value if isinstance(kn, yaml.ScalarNode) and (k == "*" or kn.value == k)]
-        for node in level:
-            edits += _path_edits(node, rebase)
-    return edits
+        out += level
+    return out
 
 
 def _path_edits(node: yaml.Node, rebase: Callable[[str], str]) -> list[tuple[int, int, str]]:
@@ -320,13 +327,8 @@ def _node_table_edits(text: str, lines: list[str], rebase: Callable[[str], str])
             col = key.start_mark.column
             edit = "nodes:" + "".join("\n" + " " * (col + 2) + ln for ln in lines)
     edits = [(span[0], span[1], edit)]
-    for dotted in PATH_KEYS:
-        level: list[yaml.Node] = [root]
-        for k in dotted.split("."):
-            level = [v for n in level if isinstance(n, yaml.MappingNode)
-                     for kn, v in n.value if isinstance(kn, yaml.ScalarNode) and (k == "*" or kn.value == k)]
-        for node in level:
-            edits += [e for e in _path_edits(node, rebase) if not span[0] <= e[0] < max(span[1], span[0] + 1)]
+    for node in _path_key_nodes(root):
+        edits += [e for e in _path_edits(node, rebase) if not span[0] <= e[0] < max(span[1], span[0] + 1)]
     return edits
 
 
