@@ -7,8 +7,9 @@ more than T/2 late, that overruns its period, misses a TPDO or finds the drives 
 ran on their own through a host stall) counts as missed; a late SYNC re-bases the schedule (no burst
 of catch-up SYNCs). None of these is a fault by itself: the lag model re-identifies how many periods
 the drives ran (`LagModel.step_after_gap`) and a TPDO that answers the previous SYNC is recognised.
-A SYNC gap the model cannot explain, or longer than SYNC_STALL_PERIODS while moving, is one fault of
-its own (`sync_stall`): the lag-model checks are off from then on, so the reason names the stall.
+A SYNC gap the model cannot explain, longer than SYNC_STALL_PERIODS while moving, or (at rest too) long
+enough that the drives' watch of the master heartbeat runs out, is one fault of its own (`sync_stall`):
+the lag-model checks are off from then on, so the reason names the stall, not its consequences.
 A sink of the run's record (CAN log, telemetry) that failed or cannot keep up is one too
 (`log_write_failed`): the cycle polls its flag (`sink_failure`, never blocking) and a sink never raises into it.
 Nothing here writes to a stream: progress only queues a line for a display thread (bridge/display.py).
@@ -44,6 +45,7 @@ from bridge.windows import MIN_EXPLAINED, TimingCheck, Windows, mismatch_line
 from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.errors import TargetError
+from drivers.events import EventKind
 from drivers.realtime import fifo
 from kinematics.forward import forward_kinematics
 from kinematics.geometry import Geometry
@@ -63,6 +65,8 @@ BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_off"})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
+HEARTBEAT_SILENCE_FRACTION = 0.9  # ... and at rest, one that kept our heartbeat silent this share of 0x1016's time
+STALL_CONSEQUENCE_CYCLES = 5      # ... or one a drive's communication EMCY follows within this many cycles
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
 FREE_RUN_MAX_RUN = 3              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
 TABLE_BLOCK = 128                 # nominal targets computed per block
@@ -334,6 +338,7 @@ class CycleRunner:
         self.sync_stall_periods = SYNC_STALL_PERIODS
         self._prepared: tuple[Any, TargetTable] | None = None   # prepare()'s result for run()
         self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
+        self._rest_gap: tuple[int, float] | None = None   # (cycle, s) of the last long SYNC gap at rest
         self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
         self._free_run = 0                # on-time SYNCs in a row before which the drives seemed to run alone
         self._free_run_at = -10           # ... the last of them (a count of `_predictions`)
@@ -776,6 +781,8 @@ class CycleRunner:
         model holds, its following windows and the lag-compensated FK residual (`_check_model`)."""
         k, t_rel, res = st.k, st.t_rel, st.res
         stall = self._stall(st)
+        if stall is None and self._rest_gap is not None and res.events:
+            stall = self._stall_consequence(st)
         faults = faults_from_events(res.events, k, t_rel) if res.events else []
         if stall is not None:
             faults.insert(0, stall)
@@ -799,16 +806,52 @@ class CycleRunner:
         """`sync_stall` for a SYNC gap the lag model cannot explain, or longer than sync_stall_periods while
         moving; the model checks are off from then on (model_ok), so the reason names the stall."""
         T, gap = self.T, st.res.sync_gap_s
+        silent = self._heartbeat_silence()   # every cycle: the silence since the previous one
         if not (st.model_ok and gap > 1.5 * T):
             return None
+        if not st.moving and gap > self.sync_stall_periods * T:
+            self._rest_gap = (st.k, gap)   # harmless at rest, unless the drives' own watch ran out in it
         if st.moving and gap > self.sync_stall_periods * T:
             why = f"bound {self.sync_stall_periods:g} periods"
+        elif silent is not None:
+            why = (f"at rest, but our heartbeat was silent for {silent[0] * 1e3:.0f} ms and the drives' "
+                   f"watch of it (0x1016) allows {silent[1]} ms")
         elif self._gap_dev > st.window_min:
             why = f"the lag model cannot explain it: {self._gap_dev:.3f} mm off"
         else:
             return None
         st.model_ok = False
         return sync_stall_fault(gap, T, st.k, st.t_rel, why)
+
+    def _stall_consequence(self, st: CycleState) -> Fault | None:
+        """`sync_stall` when, within STALL_CONSEQUENCE_CYCLES of a long SYNC gap at rest, a drive reports
+        that its own communication watch ran out (EMCY 0x81xx: SYNC loss, heartbeat or life guard) or
+        its heartbeat is lost: the stall is the cause, the reports are what it caused."""
+        k0, gap = self._rest_gap or (0, 0.0)
+        if not st.model_ok or st.k - k0 > STALL_CONSEQUENCE_CYCLES:
+            self._rest_gap = None
+            return None
+        for ev in st.res.events:
+            code = int(ev.data.get("code", 0)) if ev.kind is EventKind.EMCY else 0
+            if 0x8100 <= code <= 0x81FF or ev.kind is EventKind.HEARTBEAT_LOST:
+                self._rest_gap = None
+                st.model_ok = False
+                what = f"EMCY 0x{code:04X}" if code else "its heartbeat lost"
+                return sync_stall_fault(gap, self.T, st.k, st.t_rel,
+                                        f"at rest; then node {ev.node}'s own watch ran out: {what}")
+        return None
+
+    def _heartbeat_silence(self) -> tuple[float, int] | None:
+        """(silence s, consumer ms) when the stall also kept our heartbeat silent for nearly as long as
+        the drives' 0x1016 entry allows (HEARTBEAT_SILENCE_FRACTION): they drop out whether or not the
+        platform moves, and the stop names the stall, not the heartbeat EMCYs it causes. Else None."""
+        s, producer = getattr(self.master, "settings", None), getattr(self.master, "producer", None)
+        if s is None or producer is None or not producer.enabled:
+            return None
+        silent = producer.take_silence(self.clock.now())
+        if silent <= HEARTBEAT_SILENCE_FRACTION * s.master_consumer_ms / 1e3:
+            return None
+        return silent, s.master_consumer_ms
 
     def _check_model(self, st: CycleState, expect: np.ndarray) -> list[Fault]:
         """The drives against their lag model (following windows) and the lag-compensated FK residual

@@ -99,6 +99,8 @@ class HeartbeatProducer:
         self.next_due: float | None = None
         self.enabled = period_s > 0
         self.sent = 0
+        self.last_sent_at: float | None = None
+        self._longest_silence_s = 0.0   # since the last take_silence()
 
     def service(self, now: float) -> bool:
         """Send one heartbeat if due (no burst catch-up after a stall); True if one was sent."""
@@ -108,6 +110,16 @@ class HeartbeatProducer:
             return False
         self._send(self.cob_id, bytes((self.state,)))
         self.sent += 1
+        if self.last_sent_at is not None:
+            self._longest_silence_s = max(self._longest_silence_s, now - self.last_sent_at)
+        self.last_sent_at = now
         nd = (self.next_due or now) + self.period_s
         self.next_due = nd if nd > now else now + self.period_s
         return True
+
+    def take_silence(self, now: float) -> float:
+        """The longest time without our heartbeat since the previous call, the one still open at `now`
+        included (0 before the first heartbeat): what the drives' 0x1016 consumers have had to bear."""
+        open_s = now - self.last_sent_at if self.enabled and self.last_sent_at is not None else 0.0
+        longest, self._longest_silence_s = max(self._longest_silence_s, open_s), 0.0
+        return longest

@@ -23,7 +23,8 @@ from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.cycle import CycleResult
 from drivers.errors import TargetError
-from drivers.events import SteppedClock
+from drivers.events import Event, EventKind, SteppedClock
+from drivers.heartbeat import HeartbeatProducer
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.trajectory import smoothstep5
@@ -365,6 +366,75 @@ def test_check_a_long_sync_gap_while_moving_is_a_sync_stall_and_ends_the_model_c
     st.residual_comp_mm = 5 * ALARM_MM
     runner._check(st)
     assert st.faults == []                    # the model checks stay off: the reason names the stall
+
+
+def _emcy(node: int, code: int) -> Event:
+    return Event(0.0, node, EventKind.EMCY, f"EMCY 0x{code:04X} (test)", {"code": code})
+
+
+def test_check_a_drive_watchdog_after_a_long_gap_at_rest_names_the_stall() -> None:
+    """At rest a long gap is harmless by itself; when a drive's own communication watch then runs out
+    (EMCY 0x8130) within a few cycles, the stop names the master's stall, not the drive's report."""
+    runner, st, _, _ = make()
+    settled_state(runner, st, 10)
+    _ready_for_check(runner, st)
+    st.res.sync_gap_s = 13 * T
+    st.moving = False
+    runner._check(st)
+    assert st.faults == [] and st.model_ok                  # at rest: a gap alone stops nothing
+    st.k += 2
+    _ready_for_check(runner, st)
+    st.res.events = [_emcy(7, 0x8130)]
+    runner._check(st)
+    assert [f.cause for f in st.faults] == ["sync_stall", "emcy"] and not st.model_ok
+    assert "13.0 periods" in st.faults[0].detail and "node 7's own watch ran out: EMCY 0x8130" in st.faults[0].detail
+
+
+def test_check_a_drive_watchdog_long_after_a_gap_or_another_emcy_is_the_drives_own() -> None:
+    for later, code in ((cycle_mod.STALL_CONSEQUENCE_CYCLES + 1, 0x8130), (1, 0x2310)):
+        runner, st, _, _ = make()
+        settled_state(runner, st, 10)
+        _ready_for_check(runner, st)
+        st.res.sync_gap_s = 13 * T
+        runner._check(st)
+        for _ in range(later):                 # clean cycles, one SYNC period apart
+            st.k += 1
+            _ready_for_check(runner, st)
+            if _ < later - 1:
+                runner._check(st)
+        st.res.events = [_emcy(3, code)]
+        runner._check(st)
+        assert [f.cause for f in st.faults] == ["emcy"], (later, code)
+
+
+def test_check_a_gap_at_rest_that_silenced_our_heartbeat_near_the_drives_watch_is_a_stall() -> None:
+    """Our heartbeat silent for more than HEARTBEAT_SILENCE_FRACTION of the drives' 0x1016 time: they
+    drop out whatever the platform does, so the stall is named at once."""
+    for silent_s, stalled in ((0.240, True), (0.150, False)):
+        runner, st, master, _ = make()
+        master.producer = HeartbeatProducer(127, 0.1, lambda cob, data: None)
+        master.settings = SimpleNamespace(master_consumer_ms=250)
+        settled_state(runner, st, 10)
+        master.producer.service(runner.clock.now())
+        runner.clock.advance(silent_s)
+        _ready_for_check(runner, st)
+        st.res.sync_gap_s = silent_s
+        runner._check(st)
+        assert [f.cause for f in st.faults] == (["sync_stall"] if stalled else []), silent_s
+        if stalled:
+            detail = st.faults[0].detail
+            assert f"silent for {silent_s * 1e3:.0f} ms" in detail and "allows 250 ms" in detail
+
+
+def test_heartbeat_producer_reports_the_longest_silence_once() -> None:
+    hb = HeartbeatProducer(127, 0.1, lambda cob, data: None)
+    assert hb.take_silence(5.0) == 0.0                   # nothing sent yet: no silence to bear
+    for t in (0.0, 0.1, 0.45, 0.55):
+        hb.service(t)
+    assert hb.take_silence(0.6) == pytest.approx(0.35)   # the 0.1 → 0.45 stall
+    assert hb.take_silence(0.62) == pytest.approx(0.07)  # only the one still open
+    hb.enabled = False
+    assert hb.take_silence(9.0) == 0.0
 
 
 def test_check_a_short_gap_the_model_explains_is_no_fault() -> None:
