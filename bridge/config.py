@@ -66,6 +66,7 @@ class Carriage:
     delay_periods: int = 0          # SYNC periods before a latched target is interpolated
     interpolation: str = "linear"   # of the target over its period: "linear" | "none"
     velocity_feed_forward: bool = False
+    polarity: int = 0               # 0x607E as the drive must have it (bit 7 position, bit 6 velocity inverted)
 
     @property
     def drive(self) -> DriveModel:
@@ -406,6 +407,8 @@ def _looks_numeric(s: str) -> bool:
 _CARRIAGE_KEYS = ("travel_mm", "lead_mm", "counts_per_rev", "max_speed_mm_s", "max_accel_mm_s2", "lag_s")
 # the drive model beyond lag_s (drivers/drive_model.py): optional, these defaults when not given
 _DRIVE_MODEL_DEFAULTS: dict[str, Any] = {"delay_periods": 0, "interpolation": "linear", "velocity_feed_forward": False}
+# optional per-carriage keys: the drive model beyond lag_s, and the drive's polarity (0x607E) the YAML expects
+_OPTIONAL_CARRIAGE: dict[str, Any] = {**_DRIVE_MODEL_DEFAULTS, "polarity": 0}
 _DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
 _LOAD_POINTS = ("top_face", "com")
 
@@ -423,6 +426,8 @@ def _carriage_field(v: _V, key: str, value: Any, path: str) -> Any:
         return v.string(value, path, INTERPOLATIONS)
     if key == "velocity_feed_forward":
         return v.boolean(value, path)
+    if key == "polarity":
+        return v.integer(value, path, lo=0, hi=255)
     return v.number(value, path, lo=0.0, lo_open=True)
 
 
@@ -526,9 +531,9 @@ def _carriages(v: _V, c: Any) -> dict:
     p = "carriages"
     v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True, "home_pose": False})
     d = v.mapping(c["defaults"], f"{p}.defaults", {**{k: True for k in _CARRIAGE_KEYS},
-                                                      **{k: False for k in _DRIVE_MODEL_DEFAULTS}})
-    d = {**_DRIVE_MODEL_DEFAULTS, **d}
-    defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in (*_CARRIAGE_KEYS, *_DRIVE_MODEL_DEFAULTS)}
+                                                      **{k: False for k in _OPTIONAL_CARRIAGE}})
+    d = {**_OPTIONAL_CARRIAGE, **d}
+    defaults = {k: _carriage_field(v, k, d[k], f"{p}.defaults.{k}") for k in (*_CARRIAGE_KEYS, *_OPTIONAL_CARRIAGE)}
 
     ron = c["rope_of_node"]
     if not isinstance(ron, dict):
@@ -558,7 +563,7 @@ def _carriages(v: _V, c: Any) -> dict:
             raise v.fail(op, f"node {node} is not in carriages.rope_of_node")
         if node in overrides:
             raise v.fail(op, f"duplicate node id {node}")
-        v.mapping(ov, op, {k: False for k in (*_CARRIAGE_KEYS, *_DRIVE_MODEL_DEFAULTS)})
+        v.mapping(ov, op, {k: False for k in (*_CARRIAGE_KEYS, *_OPTIONAL_CARRIAGE)})
         overrides[node] = {k: _carriage_field(v, k, ov[k], f"{op}.{k}") for k in ov}
     home_pose = v.vector(c.get("home_pose", [0.0, 0.0, 1400.0, 0.0, 0.0, 0.0]), f"{p}.home_pose", 6)
     return {"defaults": defaults, "overrides": dict(sorted(overrides.items())), "rope_of_node": rope_of_node,
@@ -817,7 +822,7 @@ def _carriage_views(c: dict) -> tuple[Carriage, ...]:
                             counts_per_mm=s["counts_per_rev"] / s["lead_mm"],
                             max_speed_mm_s=s["max_speed_mm_s"], max_accel_mm_s2=s["max_accel_mm_s2"],
                             lag_s=s["lag_s"], delay_periods=s["delay_periods"], interpolation=s["interpolation"],
-                            velocity_feed_forward=s["velocity_feed_forward"]))
+                            velocity_feed_forward=s["velocity_feed_forward"], polarity=s["polarity"]))
     return tuple(out)
 
 

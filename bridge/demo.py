@@ -23,6 +23,7 @@ from drivers.drive_model import DriveModel
 from drivers.events import MonotonicClock, SteppedClock
 from drivers.sim import SimNetwork, drive_params_from_mm
 from drivers.sim.dynamics import apply_dynamics
+from drivers.sim.objects import scaling_defaults
 
 _channels = itertools.count()
 
@@ -140,6 +141,8 @@ class SimRig:
                                       max_accel_mm_s2=d.max_accel_mm_s2, lag_s=d.lag_s, overrides=overrides,
                                       vendor_id=ident.get("vendor_id"), product_code=ident.get("product_code"),
                                       vendor=vendor)
+        for c in cfg.carriage_list:   # polarity and factor group as the YAML expects them (drivers/scaling.py)
+            params[c.node].extra_defaults.update(scaling_defaults(c.counts_per_rev, c.polarity))
         if mode == "threaded":
             # the simulator shares the host's CPUs with everything else: its SYNC-loss watchdog (0x2000)
             # allows 10 periods instead of 3, so a host stall does not read as a dead master

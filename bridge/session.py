@@ -9,6 +9,7 @@ stride (scaled to 80–95 % of the carriage speed limit), the paper's Table 1 po
 from __future__ import annotations
 
 import csv
+import dataclasses
 import gc
 import math
 import signal
@@ -302,11 +303,14 @@ def safety_limits(cfg: Config) -> SafetyLimits:
 
 def unknown_reaction_lines(master: Any) -> list[str]:
     """One line per thing the drives decide on their own that their EDS does not let the master set
-    (drivers/reactions.py), the nodes sharing it named together."""
+    (drivers/reactions.py) or check (their polarity and position unit: drivers/scaling.py), the nodes
+    sharing it named together."""
     from drivers import od as odlib
     from drivers.reactions import unknown_reactions
+    from drivers.scaling import missing_scaling
 
-    probs = [(n, t) for n in master.nodes for t in unknown_reactions(odlib.load_od(master.settings.eds_file(n)))]
+    ods = {n: odlib.load_od(master.settings.eds_file(n)) for n in master.nodes}
+    probs = [(n, t) for n, od in ods.items() for t in (*unknown_reactions(od), *missing_scaling(od))]
     return odlib.group(probs)
 
 
@@ -330,8 +334,9 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     bus = dict(cfg.bus)
     bus["sync_period_ms"] = period_s * 1000.0
     decel = quick_stop.decel_mm_s2 if quick_stop is not None else quick_stop_decels(cfg)[0]
-    return MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets,
-                                        quick_stop_decel=decel_counts(cfg, decel))
+    settings = MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets,
+                                            quick_stop_decel=decel_counts(cfg, decel))
+    return dataclasses.replace(settings, position_units={c.node: (c.counts_per_rev, c.polarity) for c in cl})
 
 
 class Session:

@@ -22,7 +22,15 @@ from drivers.canerror import BusErrorState, TierChange
 from drivers.cia402 import Mode, State
 from drivers.cycle import CycleResult, CyclicExchange
 from drivers.emcy import EmcyConsumer
-from drivers.errors import BootError, ConfigMismatchError, DriverError, IdentityError, SdoAbortError, StateError
+from drivers.errors import (
+    BootError,
+    ConfigMismatchError,
+    DriverError,
+    EdsError,
+    IdentityError,
+    SdoAbortError,
+    StateError,
+)
 from drivers.events import Clock, Event, EventKind, EventStream, MonotonicClock
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
 from drivers.identity import identity_problems
@@ -412,6 +420,30 @@ class Master:
             raise IdentityError("identity check failed: " + "; ".join(problems))
         return ids
 
+    def read_scaling(self, nodes: Sequence[int] | None = None
+                     ) -> tuple[dict[int, dict[tuple[int, int], int]], list[str]]:
+        """Each drive's polarity and factor group where its EDS has them (drivers/scaling.py), read in
+        parallel: (node → {(index, sub): value}, one line per mismatch with `settings.position_units`).
+        Nodes without an expectation there are not read."""
+        from drivers.scaling import Expected, scaling_objects, scaling_problems
+
+        want = self.settings.position_units
+        ns = [n for n in (self.nodes if nodes is None else nodes) if n in want]
+        keys = [(n, i, k) for n in ns for i, k in scaling_objects(odlib.load_od(self.settings.eds_file(n)))]
+        trs = self.sdo_batch(uploads=keys)
+        self._raise_first(trs)
+        values: dict[int, dict[tuple[int, int], int]] = {n: {} for n in ns}
+        for (n, i, k), t in zip(keys, trs):
+            values[n][(i, k)] = int.from_bytes(t.payload[:4], "little")
+        return values, [line for n in ns for line in scaling_problems(n, values[n], Expected(*want[n]))]
+
+    def check_scaling(self) -> dict[int, dict[tuple[int, int], int]]:
+        """`read_scaling`, and EdsError naming every mismatch (before anything is written)."""
+        values, problems = self.read_scaling()
+        if problems:
+            raise EdsError(problems, "refused the drives' position scaling before any write")
+        return values
+
     def read_maps(self, nodes: Sequence[int]) -> dict[int, dict[tuple[bool, int], Entries]]:
         """The PDO maps of `nodes` read back by SDO (0x1600–0x1603, 0x1A00–0x1A03: sub0, then the
         entries): node → {(rx, n): entries}; a map the drive does not have counts as empty."""
@@ -499,6 +531,7 @@ class Master:
         self.producer.state = NmtState.PREOPERATIONAL
         self.producer.enabled = self.producer.period_s > 0   # again after a release_heartbeat_watch
         ids = self.check_identity()
+        self.check_scaling()
         plans = self.plan(store=store, identities=ids)
         fixed = {n: "read-only PDO maps in its EDS " + p.eds for n, p in plans.items() if p.fixed}
         downs = [(n, w.index, w.sub, w.data()) for n in self.nodes for w in plans[n].writes]

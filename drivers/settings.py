@@ -117,6 +117,8 @@ class MasterSettings:
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
     socketcan_errors: bool = True         # error frames carry SocketCAN's meanings (socketcan, virtual)
     eds: dict[int, str] = field(default_factory=dict)   # node → EDS/DCF path ('' or absent: drivers/od.DEFAULT_EDS)
+    #: node → (counts_per_rev, polarity) the YAML's carriage expects of the drive (drivers/scaling.py; none: unchecked)
+    position_units: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     @classmethod
     def from_sections(cls, bus: Mapping[str, Any], drives: Mapping[str, Any], nodes: Sequence[int],

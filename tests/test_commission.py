@@ -326,3 +326,31 @@ def test_monitor_refreshes_on_a_terminal_and_ends_on_ctrl_c(sim: SimBus, capsys:
     assert re.search(r"monitor ended after 1\.0 s", out)
     frame = out.split("\x1b[H\x1b[J")[-1]
     assert len([ln for ln in frame.splitlines() if re.match(r"^[123]\s+operational", ln)]) == 3
+
+
+def _sdo_write(sim: SimBus, node: int, index: int, value: int, fmt: str) -> None:
+    """An SDO download from another master on the same bus (someone changing a drive behind our back)."""
+    other = can.Bus(interface="virtual", channel=sim.channel)
+    try:
+        m = Master(other, commission_settings(CFG, [node]))
+        m.write(node, index, 0, value, fmt)
+        m.close()
+    finally:
+        other.shutdown()
+
+
+def test_check_shows_each_drives_scaling_and_refuses_an_inverted_one(sim: SimBus,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """`check` prints polarity and factor group as read (drivers/scaling.py); a drive set to invert its
+    position (0x607E bit 7, behind our back) is named and the exit is 1; put back, 0."""
+    code, out, _ = run(capsys, *sim.args("write"))
+    assert code == 0
+    code, out, _ = run(capsys, *sim.args("check"))
+    assert code == 0
+    assert "position scaling of nodes 1-16: 0x607E 0x00, 0x608F 131072/1, 0x6091 1/1, 0x6092 131072/1" in out
+    _sdo_write(sim, 7, 0x607E, 0x80, "B")
+    code, out, _ = run(capsys, *sim.args("check"))
+    assert code == 1 and "refused: node 7: 0x607E polarity 0x80, the YAML expects 0x00" in out
+    _sdo_write(sim, 7, 0x607E, 0, "B")
+    code, out, _ = run(capsys, *sim.args("check"))
+    assert code == 0

@@ -78,6 +78,7 @@ def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None,
     from bridge.homing import home_positions_mm
     from drivers.sim import drive_params_from_mm
     from drivers.sim.dynamics import apply_dynamics
+    from drivers.sim.objects import scaling_defaults
 
     # the default drive takes the YAML's identity; another vendor's drive has its own
     ident = cfg.drives.get("expect_identity", {}) if vendor == "cdpr" else {}
@@ -95,6 +96,7 @@ def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None,
                                    vendor_id=ident.get("vendor_id"), product_code=ident.get("product_code"),
                                    vendor=vendor)[node]
         prm.heartbeat_ms = heartbeat_ms
+        prm.extra_defaults.update(scaling_defaults(car.counts_per_rev, car.polarity))
         out[node] = prm
     return out
 

@@ -106,6 +106,16 @@ def _pdo_map(index: int, name: str, entries: list[int]) -> Obj:
 
 
 SAVE = p.STORE_SIGNATURE
+#: the factor group's default (0x608F increments per revolution, 0x6092 feed): one count is one increment;
+#: a rig sets each drive's from its carriage's counts_per_rev (`scaling_defaults`)
+SIM_COUNTS_PER_REV = 131072
+
+
+def scaling_defaults(counts_per_rev: int, polarity: int = 0) -> dict[tuple[int, int], int]:
+    """OD values that make a simulated drive's polarity and factor group what a YAML carriage expects
+    (drivers/scaling.py): 0x607E, 0x608F = counts_per_rev/1, 0x6091 = 1/1, 0x6092 = counts_per_rev/1."""
+    return {(0x607E, 0): polarity, (0x608F, 1): counts_per_rev, (0x608F, 2): 1, (0x6091, 1): 1, (0x6091, 2): 1,
+            (0x6092, 1): counts_per_rev, (0x6092, 2): 1}
 I8, I16, I32, U8, U16, U32, VS = INTEGER8, INTEGER16, INTEGER32, UNSIGNED8, UNSIGNED16, UNSIGNED32, VISIBLE_STRING
 
 OBJECTS: tuple[Obj, ...] = (
@@ -177,11 +187,24 @@ OBJECTS: tuple[Obj, ...] = (
         (1, "Min position limit", I32, "rw", 0, "limit_min"),
         (2, "Max position limit", I32, "rw", 0, "limit_max"),
     ]),
+    _var(0x607E, "Polarity", U8, "rw", 0),
     _var(0x607F, "Max profile velocity", U32, "rw", 3276800, attr="max_profile_velocity"),
     _var(0x6081, "Profile velocity", U32, "rw", 1310720, attr="profile_velocity", mappable=True),
     _var(0x6083, "Profile acceleration", U32, "rw", 13107200, attr="profile_acceleration"),
     _var(0x6084, "Profile deceleration", U32, "rw", 13107200, attr="profile_deceleration"),
     _var(0x6085, "Quick stop deceleration", U32, "rw", 65536000, attr="quick_stop_deceleration"),
+    _rec(0x608F, "Position encoder resolution", "ARRAY", [
+        (1, "Encoder increments", U32, "rw", SIM_COUNTS_PER_REV),
+        (2, "Motor revolutions", U32, "rw", 1),
+    ]),
+    _rec(0x6091, "Gear ratio", "ARRAY", [
+        (1, "Motor revolutions", U32, "rw", 1),
+        (2, "Shaft revolutions", U32, "rw", 1),
+    ]),
+    _rec(0x6092, "Feed constant", "ARRAY", [
+        (1, "Feed", U32, "rw", SIM_COUNTS_PER_REV),
+        (2, "Shaft revolutions", U32, "rw", 1),
+    ]),
     _var(0x6098, "Homing method", I8, "rw", 35, attr="homing_method"),
     _rec(0x6099, "Homing speeds", "ARRAY", [
         (1, "Speed during search for switch", U32, "rw", 131072, "homing_speed_switch"),

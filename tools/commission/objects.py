@@ -160,6 +160,22 @@ def reaction_lines(lk: Link, nodes: Sequence[int]) -> list[str]:
     return out
 
 
+def scaling_lines(lk: Link, nodes: Sequence[int]) -> tuple[list[str], bool]:
+    """What each drive makes of a count (drivers/scaling.py), nodes alike together, and whether any is
+    refused: polarity and factor group as read, the mismatches, and what the EDS does not let us check."""
+    from drivers.scaling import describe, missing_scaling
+
+    values, problems = lk.master.read_scaling(nodes)
+    by: dict[str, list[int]] = {}
+    for n, v in values.items():
+        by.setdefault(describe(v), []).append(n)
+    out = [f"position scaling of node{'s' if len(ns) > 1 else ''} {node_ranges(ns)}: {what}" for what, ns in by.items()]
+    s = lk.master.settings
+    unknown = [(n, t) for n in nodes for t in missing_scaling(odlib.load_od(s.eds_file(n)))]
+    out += odlib.group(unknown)
+    return out + [f"refused: {p}" for p in problems], bool(problems)
+
+
 def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     """`check`: diff of drive values against the YAML; exit 1 if any differ or a node is silent."""
     silent = probe(lk, nodes)
@@ -172,9 +188,12 @@ def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         print(note)
     for line in reaction_lines(lk, live):
         print(line)
+    lines, refused = scaling_lines(lk, live)
+    for line in lines:
+        print(line)
     if silent:
         print(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out)")
-    return 1 if diffs or silent else 0
+    return 1 if diffs or silent or refused else 0
 
 
 def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
