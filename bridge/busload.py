@@ -1,5 +1,8 @@
 """CAN bus budget of one SYNC cycle: bits per cycle from the PDO maps, load at the bitrate.
 
+Before the drives are read the maps are the default ones (what the remap writes); once configured, the
+start-up checks again with each node's own layout (`layouts`): a vendor's fixed maps may be longer.
+
 Standard 11-bit frames take 47 + 8·n bits (n data bytes), plus up to ⌊(34 + 8·n − 1)/4⌋ stuff bits in
 the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus, naming where
 the SYNC period and the bitrate came from; on python-can `virtual` (no wire) only reported, with a
@@ -8,11 +11,12 @@ one-line warning above 100 % (benchmarks run there on purpose).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from bridge.errors import UserError
-from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, frame_bits
+from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, NodeLayout, frame_bits
 
 if TYPE_CHECKING:
     from bridge.config import Config
@@ -94,30 +98,49 @@ def _period(cfg: Config, sync_period_s: float | None) -> float:
     return p
 
 
-def bus_load(cfg: Config, *, sync_period_s: float | None = None) -> BusLoad:
-    """The bus budget of the configured drives and PDO maps at cfg.bus.bitrate and the SYNC period
-    (default cfg.bus.sync_period_ms)."""
+def _bits(data_bytes: int) -> tuple[int, int]:
+    return frame_bits(data_bytes), frame_bits(data_bytes, worst_case=True)
+
+
+def _pdo_traffic(layouts: Sequence[NodeLayout] | None, n: int) -> list[tuple[str, int, float]]:
+    """(role, data bytes, transmission type) of every cyclic PDO of the bus, one per node and role:
+    from each node's layout (the maps the drives run on, read back or written) or, without them, the
+    default maps for `n` nodes. Type 1..240: every type-th SYNC."""
+    if layouts is None:
+        return [("RPDO1", pdo_bytes(RPDO1_MAP), 1), ("TPDO1", pdo_bytes(TPDO1_MAP), TPDO1_TYPE),
+                ("TPDO2", pdo_bytes(TPDO2_MAP), TPDO2_TYPE)] * n
+    out: list[tuple[str, int, float]] = []
+    for lay in layouts:
+        out += [("RPDO1", pdo_bytes(lay.rpdo.entries), 1),
+                ("TPDO1", pdo_bytes(lay.tpdo.entries), max(1, min(lay.tpdo.trans_type, 240)))]
+        if lay.aux is not None:
+            out.append(("TPDO2", pdo_bytes(lay.aux.entries), max(1, min(lay.aux.trans_type, 240))))
+    return out
+
+
+def bus_load(cfg: Config, *, sync_period_s: float | None = None,
+             layouts: Mapping[int, NodeLayout] | None = None) -> BusLoad:
+    """The bus budget of the configured drives at cfg.bus.bitrate and the SYNC period (default
+    cfg.bus.sync_period_ms): from each node's PDO layout where given (`layouts`, the maps the master
+    configured or read back: a vendor's fixed maps may be longer), else from the default maps."""
     period = _period(cfg, sync_period_s)
     bitrate = int(cfg.bus["bitrate"])
     n = len(cfg.nodes)
-    frames = {"SYNC": SYNC_BYTES, "RPDO1": pdo_bytes(RPDO1_MAP), "TPDO1": pdo_bytes(TPDO1_MAP),
-              "TPDO2": pdo_bytes(TPDO2_MAP), "heartbeat": HEARTBEAT_BYTES}
-    fb = {k: (frame_bits(b), frame_bits(b, worst_case=True)) for k, b in frames.items()}
-    # frames per cycle: SYNC once, RPDO1 every SYNC, TPDOk every type-th SYNC (per drive)
-    per_cycle = {"SYNC": 1.0, "RPDO1": float(n), "TPDO1": n / TPDO1_TYPE, "TPDO2": n / TPDO2_TYPE}
-    peak = {"SYNC": 1.0, "RPDO1": float(n), "TPDO1": float(n), "TPDO2": float(n)}
+    traffic = _pdo_traffic(None if layouts is None else [layouts[x] for x in cfg.nodes if x in layouts], n)
+    fb: dict[str, tuple[int, int]] = {"SYNC": _bits(SYNC_BYTES), "heartbeat": _bits(HEARTBEAT_BYTES)}
+    for role, size, _ in traffic:     # one frame of each role (the longest, where layouts differ)
+        fb[role] = max(fb.get(role, (0, 0)), _bits(size))
+    sync = fb["SYNC"]
+    per_cycle = [sync[w] + sum(_bits(size)[w] / tt for _, size, tt in traffic) for w in (0, 1)]
+    peak = [sync[w] + sum(_bits(size)[w] for _, size, _ in traffic) for w in (0, 1)]
     # heartbeats: every drive at drives.heartbeat_ms, the master at bus.master_heartbeat_ms
     hb_per_cycle = n * period / (cfg.drives["heartbeat_ms"] / 1e3) + period / (cfg.bus["master_heartbeat_ms"] / 1e3)
-
-    def total(counts: dict[str, float], w: int) -> float:
-        return sum(c * fb[k][w] for k, c in counts.items())
-
     return BusLoad(
         bitrate=bitrate, sync_period_s=period, nodes=n,
-        frames_per_cycle=sum(per_cycle.values()) + hb_per_cycle,
-        cycle_bits=total(per_cycle, 0), cycle_bits_worst=total(per_cycle, 1),
+        frames_per_cycle=1.0 + sum(1.0 / tt for _, _, tt in traffic) + hb_per_cycle,
+        cycle_bits=per_cycle[0], cycle_bits_worst=per_cycle[1],
         heartbeat_bits=hb_per_cycle * fb["heartbeat"][0], heartbeat_bits_worst=hb_per_cycle * fb["heartbeat"][1],
-        peak_cycle_bits=total(peak, 0), peak_cycle_bits_worst=total(peak, 1),
+        peak_cycle_bits=peak[0], peak_cycle_bits_worst=peak[1],
         pdo_frame_bits=fb, virtual=str(cfg.bus.get("interface", "virtual")) == "virtual",
     )
 
@@ -133,11 +156,12 @@ def load_warning(load: BusLoad, period_from: str = "--sync-ms", bitrate_from: st
 
 
 def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None = None,
-                   period_from: str = "--sync-ms", bitrate_from: str = "bus.bitrate") -> BusLoad:
+                   period_from: str = "--sync-ms", bitrate_from: str = "bus.bitrate",
+                   layouts: Mapping[int, NodeLayout] | None = None) -> BusLoad:
     """`bus_load`, refused with UserError (exit 2) on a real bus above 80 % worst case, or when the
     busiest cycle (every TPDO due) does not fit in one SYNC period; on a virtual bus it is only
     reported (`load_warning`). `period_from`, `bitrate_from`: where the two came from, for the message."""
-    load = replace(bus_load(cfg, sync_period_s=sync_period_s), virtual=not real_bus)
+    load = replace(bus_load(cfg, sync_period_s=sync_period_s, layouts=layouts), virtual=not real_bus)
     if not real_bus:
         return load
     if load.fraction_worst > MAX_LOAD_REAL_BUS or load.peak_cycle_time_worst_s > load.sync_period_s:

@@ -427,6 +427,18 @@ class Session:
             for sig, h in old.items():
                 signal.signal(sig, h)
 
+    def _recheck_load(self, master: Any) -> None:
+        """The bus load again with the maps the drives run on (drivers with fixed maps may send longer
+        PDOs than the default ones the first check assumed); refused on a real bus like the first."""
+        from bridge.busload import check_bus_load
+        from drivers.pdo import default_layout
+
+        layouts = getattr(getattr(master, "cycle", None), "layouts", None)
+        if not layouts or all(lay.maps == default_layout(n).maps for n, lay in layouts.items()):
+            return
+        self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts)
+        self.log(f"bus load with the drives' own PDO maps: {self.load.describe()}")
+
     def _run(self, trajectory: Any, stop_after_s: float | None) -> SessionResult:
         from bridge.busload import check_bus_load
         from bridge.preflight import preflight
@@ -486,6 +498,7 @@ class Session:
             self._note("INFO", f"configured {len(rep.identities)} drives, identities checked")
             for line in unknown_reaction_lines(m):
                 self.log(line)
+            self._recheck_load(m)
             self._check_signal("configure")
             # 3. operational, CSP, enable, home
             m.start()

@@ -111,3 +111,44 @@ def test_busiest_cycle_must_fit_in_the_period() -> None:
     with pytest.raises(UserError, match="busiest cycle"):
         check_bus_load(cfg, real_bus=True, sync_period_s=0.005)
     assert check_bus_load(cfg, real_bus=False, sync_period_s=0.005).virtual
+
+
+def _layouts(tpdo_extra_bits: int = 0, aux_type: int = 10) -> dict:
+    """Every node on a layout like the default one, TPDO1 longer by `tpdo_extra_bits` of a vendor
+    object, TPDO2 sent every `aux_type`-th SYNC."""
+    from drivers.pdo import NodeLayout, PdoMap, default_layout
+
+    out = {}
+    for n in range(1, 17):
+        d = default_layout(n)
+        tpdo = d.tpdo.entries + (((0x2100, 0, tpdo_extra_bits),) if tpdo_extra_bits else ())
+        assert d.aux is not None
+        out[n] = NodeLayout(n, d.rpdo, PdoMap(False, d.tpdo.n, d.tpdo.cob_id, d.tpdo.trans_type, tpdo),
+                            PdoMap(False, d.aux.n, d.aux.cob_id, aux_type, d.aux.entries))
+    return out
+
+
+def test_the_load_from_each_nodes_layout_is_the_default_load_for_the_default_maps() -> None:
+    cfg = load_config()
+    a, b = bus_load(cfg), bus_load(cfg, layouts=_layouts())
+    assert (a.cycle_bits, a.cycle_bits_worst, a.peak_cycle_bits, a.frames_per_cycle) == pytest.approx(
+        (b.cycle_bits, b.cycle_bits_worst, b.peak_cycle_bits, b.frames_per_cycle))
+
+
+def test_longer_fixed_maps_and_another_transmission_type_count() -> None:
+    cfg = load_config()
+    base = bus_load(cfg)
+    longer = bus_load(cfg, layouts=_layouts(tpdo_extra_bits=16))       # TPDO1 of 8 bytes: 111 bits
+    assert longer.pdo_frame_bits["TPDO1"] == (111, 135)
+    assert longer.cycle_bits == pytest.approx(base.cycle_bits + 16 * 16)
+    every = bus_load(cfg, layouts=_layouts(aux_type=1))                # TPDO2 on every SYNC
+    assert every.cycle_bits == pytest.approx(47 + 48 * 95)
+
+
+def test_the_gate_refuses_what_only_the_drives_own_maps_push_over_the_limit(tmp_path: Path) -> None:
+    """The default maps fit a 6 ms SYNC at 1 Mbit/s on a real bus; TPDO1s of 8 bytes and TPDO2 on every
+    SYNC do not: refused, with the same message as the first check."""
+    cfg = load_config()
+    check_bus_load(cfg, real_bus=True, sync_period_s=0.006)
+    with pytest.raises(UserError, match="above the 80 % limit"):
+        check_bus_load(cfg, real_bus=True, sync_period_s=0.006, layouts=_layouts(tpdo_extra_bits=16, aux_type=1))

@@ -82,6 +82,8 @@ def test_cdpr_run_stride_on_the_other_vendor_and_its_replay(other_cfg: Path, tmp
     out, err = capsys.readouterr()
     assert code == 0, err[-2000:]
     assert "cdpr run summary:" in out and re.search(r"result\s+ok", out), out[-2000:]
+    # the bus load checked again with the drives' own (fixed, reordered) maps, once they were read back
+    assert "bus load with the drives' own PDO maps: bus load 33.3-40.3 %" in err, err[-2000:]
     recs, stats = load_log(log)
     assert stats.bad_lines == 0
     cols, _, res = LogReplayer(cfg).run(iter(recs))
