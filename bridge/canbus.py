@@ -242,3 +242,30 @@ def restart_link(choice: BusChoice, run: Callable[..., Any] = subprocess.run) ->
             if "not permitted" in why.lower() or "permission" in why.lower() else ""
         raise UserError(f"{choice.name}: restart refused: {why}{hint}", 2)
     return f"{choice.name}: controller restarted (ip link set {choice.channel} type can restart)"
+
+
+def set_link_bitrate(choice: BusChoice, bitrate: int, run: Callable[..., Any] = subprocess.run,
+                     read_link: Callable[[str], dict[str, Any]] = ip_link_details) -> str:
+    """The master's own link to `bitrate` (an LSS bit timing change: the drives switch at once). On a
+    socketcan CAN link `ip link set CHANNEL down; … type can bitrate B; … up` (CAP_NET_ADMIN); a
+    virtual bus or a vcan link has no bitrate, which the line says. UserError (exit 1) if refused."""
+    if choice.virtual:
+        return f"{choice.name}: a virtual bus has no bitrate to set"
+    if choice.interface != "socketcan":
+        raise UserError(f"{choice.name}: python-can cannot set the bitrate of interface {choice.interface}: set it "
+                        f"with the adapter's own tool", 1)
+    if (read_link(choice.channel).get("linkinfo") or {}).get("info_kind") == "vcan":
+        return f"{choice.name}: a vcan link has no bitrate to set"
+    ch = choice.channel
+    for cmd in (["ip", "link", "set", "dev", ch, "down"],
+                ["ip", "link", "set", "dev", ch, "type", "can", "bitrate", str(bitrate)],
+                ["ip", "link", "set", "dev", ch, "up"]):
+        try:
+            proc = run(cmd, capture_output=True, text=True, timeout=5.0)
+        except FileNotFoundError:
+            raise UserError(f"{choice.name}: cannot set the bitrate: `ip` (iproute2) is not installed", 1) from None
+        if proc.returncode != 0:
+            why = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+            raise UserError(f"{choice.name}: `{' '.join(cmd)}` refused: {why} (needs CAP_NET_ADMIN)", 1)
+    return f"{choice.name}: link set to {bitrate} bit/s (ip link … type can bitrate {bitrate})"
+

@@ -19,13 +19,15 @@ from typing import NamedTuple
 from drivers.errors import DriverError
 from drivers.protocol import LSS_MASTER_COB_ID, LSS_SLAVE_COB_ID, MAX_NODE_ID
 
-__all__ = ["CONFIGURATION_STATE", "LSS_MASTER_COB_ID", "LSS_SLAVE_COB_ID", "NODE_ID_UNCONFIGURED", "WAITING_STATE",
+__all__ = ["BIT_TIMING_TABLE", "CONFIGURATION_STATE",
+           "LSS_MASTER_COB_ID", "LSS_SLAVE_COB_ID", "NODE_ID_UNCONFIGURED", "WAITING_STATE",
            "LssAddress", "LssError", "LssMaster"]
 
 # command specifiers (canopen.lss names)
 CS_SWITCH_STATE_GLOBAL = 0x04
 CS_CONFIGURE_NODE_ID = 0x11
 CS_CONFIGURE_BIT_TIMING = 0x13
+CS_ACTIVATE_BIT_TIMING = 0x15
 CS_STORE_CONFIGURATION = 0x17
 CS_SWITCH_STATE_SELECTIVE_VENDOR_ID = 0x40
 CS_SWITCH_STATE_SELECTIVE_PRODUCT_CODE = 0x41
@@ -46,7 +48,11 @@ NODE_ID_UNCONFIGURED = 0xFF     # "no node id": the slave answers LSS only
 FASTSCAN_CONFIRM = 0x80         # Fastscan bit_checked that resets every slave's scan to the vendor id
 ERROR_NONE = 0
 CONFIGURE_ERRORS = {CS_CONFIGURE_NODE_ID: {1: "node id out of range"},
+                    CS_CONFIGURE_BIT_TIMING: {1: "bit timing not supported"},
                     CS_STORE_CONFIGURATION: {1: "storing not supported", 2: "storage media access error"}}
+#: CiA 305 bit timing table 0, the standard one: bit/s → table index (5: reserved, 9: auto)
+BIT_TIMING_TABLE = {1_000_000: 0, 800_000: 1, 500_000: 2, 250_000: 3, 125_000: 4, 50_000: 6, 20_000: 7,
+                    10_000: 8}
 SELECTIVE_CS = (CS_SWITCH_STATE_SELECTIVE_VENDOR_ID, CS_SWITCH_STATE_SELECTIVE_PRODUCT_CODE,
                 CS_SWITCH_STATE_SELECTIVE_REVISION_NUMBER, CS_SWITCH_STATE_SELECTIVE_SERIAL_NUMBER)
 INQUIRE_CS = (CS_INQUIRE_VENDOR_ID, CS_INQUIRE_PRODUCT_CODE, CS_INQUIRE_REVISION_NUMBER, CS_INQUIRE_SERIAL_NUMBER)
@@ -54,6 +60,7 @@ INQUIRE_CS = (CS_INQUIRE_VENDOR_ID, CS_INQUIRE_PRODUCT_CODE, CS_INQUIRE_REVISION
 _U32 = struct.Struct("<BI3x")       # cs, one 32-bit part of the address
 _BYTES = struct.Struct("<BBB5x")    # cs, two bytes (node id / error code, spec error)
 _FAST_SCAN = struct.Struct("<BIBBB")  # cs, id_number, bit_checked, lss_sub, lss_next
+_ACTIVATE = struct.Struct("<BH5x")      # cs, switch delay (ms)
 
 
 class LssError(DriverError):
@@ -127,6 +134,35 @@ def encode_configure_node_id(node_id: int) -> bytes:
     """Configure node id (0x11): the pending node id of the slaves in configuration state."""
     check_node_id(node_id)
     return encode_bytes(CS_CONFIGURE_NODE_ID, node_id)
+
+
+def encode_configure_bit_timing(bitrate: int) -> bytes:
+    """Configure bit timing (0x13): table 0, the index of `bitrate`; ValueError if the table lacks it."""
+    if bitrate not in BIT_TIMING_TABLE:
+        raise ValueError(f"LSS bit timing: {bitrate} bit/s is not in the CiA 305 table "
+                         f"({', '.join(str(b) for b in BIT_TIMING_TABLE)})")
+    return encode_bytes(CS_CONFIGURE_BIT_TIMING, 0, BIT_TIMING_TABLE[bitrate])
+
+
+def decode_configure_bit_timing(data: bytes) -> int | None:
+    """The bit/s a configure bit timing request asks for (None: another table, or an index it lacks)."""
+    _, table, index = decode_bytes(data)
+    return next((b for b, i in BIT_TIMING_TABLE.items() if i == index), None) if table == 0 else None
+
+
+def encode_activate_bit_timing(delay_ms: int) -> bytes:
+    """Activate bit timing (0x15), not answered: every slave in configuration state waits `delay_ms`,
+    switches to its pending bit timing and waits `delay_ms` again before it sends."""
+    if not 1 <= delay_ms <= 0xFFFF:
+        raise ValueError(f"LSS activate bit timing: switch delay {delay_ms} ms outside 1..65535")
+    return _ACTIVATE.pack(CS_ACTIVATE_BIT_TIMING, delay_ms)
+
+
+def decode_activate_bit_timing(data: bytes) -> int:
+    """The switch delay (ms) of an activate bit timing request."""
+    if len(data) < 3:
+        raise ValueError(f"LSS activate bit timing needs 3 bytes, got {len(data)}")
+    return int(_ACTIVATE.unpack(bytes(data[:8]).ljust(8, b"\0"))[1])
 
 
 def encode_fast_scan(id_number: int, bit_checked: int, lss_sub: int, lss_next: int) -> bytes:
@@ -220,6 +256,17 @@ class LssMaster:
         """Pending node id of the slave in configuration state (0x11); it takes effect at the next NMT
         reset communication (an unconfigured slave: when switched to waiting)."""
         self._configure(encode_configure_node_id(node_id), f"configure node id {node_id}")
+
+    def configure_bit_timing(self, bitrate: int) -> None:
+        """Pending bit timing of the slave in configuration state (0x13, table 0): it takes effect at
+        `activate_bit_timing`, for every slave in configuration state at once."""
+        self._configure(encode_configure_bit_timing(bitrate), f"configure bit timing {bitrate} bit/s")
+
+    def activate_bit_timing(self, delay_ms: int) -> None:
+        """Every slave in configuration state switches to its pending bit timing (0x15, not answered):
+        silent for `delay_ms`, switched, silent for `delay_ms` again. The master's own link must switch
+        within the first delay."""
+        self._request(encode_activate_bit_timing(delay_ms))
 
     def store_configuration(self) -> None:
         """The slave in configuration state saves its pending node id (0x17): it keeps it across resets."""

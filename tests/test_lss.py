@@ -319,3 +319,89 @@ def test_cdpr_sim_factory_fleet_takes_the_table(tmp_path: Path, capsys: pytest.C
     code = main(["sim", "--factory-node-id", "128", "--interface", "virtual", "--channel", "unused", "--duration", "0"])
     err = capsys.readouterr().err
     assert code == 2 and "--factory-node-id 128: must be 1..127, or 255" in err
+
+
+# -- bit timing ---------------------------------------------------------------------------------------
+def test_bit_timing_codecs() -> None:
+    assert lss.encode_configure_bit_timing(500_000) == bytes([0x13, 0, 2, 0, 0, 0, 0, 0])
+    assert lss.decode_configure_bit_timing(lss.encode_configure_bit_timing(125_000)) == 125_000
+    assert lss.decode_configure_bit_timing(bytes([0x13, 1, 2])) is None          # another table
+    assert lss.encode_activate_bit_timing(100) == bytes([0x15, 100, 0, 0, 0, 0, 0, 0])
+    assert lss.decode_activate_bit_timing(lss.encode_activate_bit_timing(1000)) == 1000
+    with pytest.raises(ValueError, match="not in the CiA 305 table"):
+        lss.encode_configure_bit_timing(400_000)
+    with pytest.raises(ValueError, match="switch delay 0 ms"):
+        lss.encode_activate_bit_timing(0)
+
+
+def _bitrates(sim: object) -> dict[int, tuple[int, int, int]]:
+    """node → (active, pending, stored) bit timing of each simulated drive."""
+    return {n: (d.lss.bitrate, d.lss.pending_bitrate, d.lss.stored_bitrate)
+            for n, d in sim.net.drives.items()}  # type: ignore[attr-defined]
+
+
+def test_lss_bitrate_changes_every_drive_together_and_stores_it(capsys: pytest.CaptureFixture[str]) -> None:
+    from test_commission import SimBus
+
+    sim = SimBus()
+    try:
+        code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
+        assert code == 0, err
+        assert "16 drive(s) at node(s) 1-16 and the link run at 500000 bit/s, stored in each drive" in out
+        assert "a virtual bus has no bitrate to set" in out and "set bus.bitrate: 500000 in skatebot.yaml" in out
+        assert set(_bitrates(sim).values()) == {(500_000, 500_000, 500_000)}
+    finally:
+        sim.close()
+
+
+def test_lss_bitrate_one_drive_refuses_nothing_changes(capsys: pytest.CaptureFixture[str]) -> None:
+    """Node 9 does not support 250 kbit/s: it refuses configure bit timing, the drives that had taken it
+    get 1 Mbit/s pending again, nothing is activated or stored; exit 1 naming the node."""
+    from test_commission import SimBus
+
+    sim = SimBus()
+    try:
+        sim.net.drives[9].lss.bitrates = (1_000_000, 500_000)
+        code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "250000", "--delay-ms", "20"))
+        assert code == 1
+        assert "node 9: LSS configure bit timing 250000 bit/s: refused by the slave with error 1 (bit timing not " \
+               "supported); nothing changed (the 8 drive(s) that had taken it have 1000000 bit/s pending again)" in err
+        assert set(_bitrates(sim).values()) == {(1_000_000, 1_000_000, 1_000_000)}
+    finally:
+        sim.close()
+
+
+def test_lss_bitrate_arguments_are_checked_before_the_bus_opens(capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(capsys, "lss", "bitrate", "--to", "400000", "--interface", "virtual", "--channel", "x")
+    assert code == 2 and "--to 400000: not a bitrate of the CiA 305 table" in err
+    code, _, err = run(capsys, "lss", "bitrate", "--to", "500000", "--delay-ms", "0", "--interface", "virtual",
+                       "--channel", "x")
+    assert code == 2 and "--delay-ms 0: expected 1 to 10000 ms" in err
+
+
+def test_lss_bitrate_a_drive_lost_at_the_new_rate_brings_all_back(capsys: pytest.CaptureFixture[str]) -> None:
+    """Node 5 takes the bit timing but is not heard after the switch (here: it goes silent, as a drive
+    whose transceiver cannot run the new rate would): all the others and the link go back to 1 Mbit/s,
+    nothing is stored, exit 1 naming node 5 at both rates."""
+    from test_commission import SimBus
+
+    sim = SimBus()
+    try:
+        d5 = sim.net.drives[5]
+        answer = d5.lss.on_request
+
+        def lost_after_switch(data: bytes) -> bytes | None:
+            out = answer(data)
+            if data and data[0] == lss.CS_ACTIVATE_BIT_TIMING:
+                d5.powered = False
+            return out
+        d5.lss.on_request = lost_after_switch  # type: ignore[method-assign]
+        code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
+        assert code == 1
+        assert "node(s) 5 did not answer at 500000 bit/s; all switched back to 1000000 bit/s" in err
+        assert "node(s) 5 silent at 1000000 too; nothing stored" in err
+        rates = _bitrates(sim)
+        assert all(rates[n] == (1_000_000, 1_000_000, 1_000_000) for n in rates if n != 5), rates
+        assert rates[5][2] == 1_000_000                    # not stored on the lost one either
+    finally:
+        sim.close()

@@ -7,7 +7,9 @@ communication makes the pending id active; power-up and NMT reset node load the 
 a configured id that was not stored (0x17) is lost at the next reset node. A drive at 0xFF is
 unconfigured: it sends nothing and answers LSS only, and Fastscan only; given an id, it starts with it
 when switched back to waiting state (CiA 305). As in CANopenNode, only unconfigured slaves answer
-Fastscan, so one that was given an id drops out of the next scan.
+Fastscan, so one that was given an id drops out of the next scan. Bit timing likewise: configure bit
+timing (0x13) sets the pending bitrate (refused, error 1, for one outside `SimDriveParams.bitrates`),
+activate (0x15) makes it the active one, store (0x17) the one the drive powers up with.
 """
 from __future__ import annotations
 
@@ -34,12 +36,16 @@ class LssSlave:
         self.state = WAITING_STATE
         self._selective: list[int | None] = [None] * 4
         self._fast_scan_sub = 0
+        prm = drive.params
+        self.stored_bitrate = self.bitrate = self.pending_bitrate = int(prm.bitrate)
+        self.bitrates = tuple(prm.bitrates or lss.BIT_TIMING_TABLE)
 
     def reset(self, power_up: bool) -> int:
         """Reset communication (or, `power_up`, reset node / power on): back to waiting state; returns
         the node id to become active."""
         if power_up:
             self.pending_node_id = self.stored_node_id
+            self.bitrate = self.pending_bitrate = self.stored_bitrate
         self.state = WAITING_STATE
         self._selective = [None] * 4
         self._fast_scan_sub = 0
@@ -121,10 +127,21 @@ class LssSlave:
             return lss.encode_bytes(cs, lss.ERROR_NONE)
         if cs == lss.CS_STORE_CONFIGURATION:
             self.stored_node_id = self.pending_node_id
-            self.drive._event("lss", f"node id {self.stored_node_id} stored")
+            self.stored_bitrate = self.pending_bitrate
+            self.drive._event("lss", f"node id {self.stored_node_id}, {self.stored_bitrate} bit/s stored")
             return lss.encode_bytes(cs, lss.ERROR_NONE)
         if cs == lss.CS_CONFIGURE_BIT_TIMING:
-            return lss.encode_bytes(cs, 1)      # one bitrate: the bus's
+            bitrate = lss.decode_configure_bit_timing(data)
+            if bitrate is None or bitrate not in self.bitrates:
+                return lss.encode_bytes(cs, 1)  # bit timing not supported
+            self.pending_bitrate = bitrate
+            self.drive._event("lss", f"pending bit timing {bitrate} bit/s")
+            return lss.encode_bytes(cs, lss.ERROR_NONE)
+        if cs == lss.CS_ACTIVATE_BIT_TIMING:
+            # a virtual wire has no bit timing: the switch is immediate (the delays are the master's to keep)
+            self.bitrate = self.pending_bitrate
+            self.drive._event("lss", f"bit timing {self.bitrate} bit/s active")
+            return None
         if cs in lss.INQUIRE_CS:
             return lss.encode_u32(cs, self.address[lss.INQUIRE_CS.index(cs)])
         if cs == lss.CS_INQUIRE_NODE_ID:

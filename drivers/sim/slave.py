@@ -62,6 +62,8 @@ class SimDriveParams:
     heartbeat_ms: int = 0  # 0x1017 after boot (the master normally configures it)
     extra_defaults: dict[tuple[int, int], int] = field(default_factory=dict)  # other OD values after boot
     vendor: str = "cdpr"   # the drive type (object table, PDO maps): drivers/sim/objects.py VENDORS
+    bitrate: int = 1_000_000            # the bit timing it powers up with (LSS: stored)
+    bitrates: tuple[int, ...] | None = None   # what LSS configure bit timing accepts (None: CiA 305's table)
 
     def __post_init__(self) -> None:
         self.model  # noqa: B018 - validates the structure (ValueError)
@@ -194,9 +196,9 @@ class SimDrive:
         if not (1 <= node <= p.MAX_NODE_ID or node == NODE_ID_UNCONFIGURED):
             raise ValueError(f"node id {node} outside 1..127 (and not 0xFF, unconfigured)")
         self.node = node
-        self.lss = LssSlave(self, node)      # LSS (CiA 305): the stored and pending node ids
-        self.default_serial = node           # 0x1018:4 when params.serial is 0: the first node id, kept
         self.params = params
+        self.lss = LssSlave(self, node)      # LSS (CiA 305): the stored and pending node ids and bit timing
+        self.default_serial = node           # 0x1018:4 when params.serial is 0: the first node id, kept
         kind = ob.vendor(params.vendor)
         self.vendor = kind
         self.entries = kind.entries          # the object table the SDO server serves

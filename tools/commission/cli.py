@@ -57,6 +57,8 @@ LSS_COMMANDS: dict[str, tuple[str, str]] = {
                                  "number, store it, and check the new ids answer"),
     "unconfigure": ("run_lss_unconfigure", "LSS: make every drive at node id N unconfigured (volatile), when "
                                            "no other node id is on the bus, so that `lss assign` can find them"),
+    "bitrate": ("run_lss_bitrate", "LSS: every drive of the YAML and the master's link to --bitrate together, "
+                                   "checked and stored, or nothing changed"),
 }
 LSS_HELP = ("LSS (CiA 305) for drives from the factory, unconfigured (node id 0xFF) or all at one node id: "
             "scan, assign, unconfigure")
@@ -76,6 +78,13 @@ def _register_lss(cs: argparse._SubParsersAction, parser_class: type) -> None:
                             "every bit no drive answers costs it)")
         if name == "unconfigure":
             p.add_argument("--node", type=int, required=True, metavar="N", help="the node id the drives share (1..127)")
+        if name == "bitrate":
+            p.add_argument("--to", dest="new_bitrate", type=int, required=True, metavar="BIT_S",
+                           help="the new bitrate, bit/s (CiA 305 table: 1000000, 800000, 500000, 250000, 125000, "
+                                "50000, 20000, 10000)")
+            p.add_argument("--delay-ms", type=int, default=None, metavar="MS",
+                           help="activate bit timing's switch delay (default 100 ms): silent this long before "
+                                "and after the switch")
         p.set_defaults(func=_lss_command(name, func))
 
 
@@ -93,6 +102,8 @@ def _lss_command(name: str, func: str) -> Callable[[argparse.Namespace], int]:
             lss.serial_table(cfg)
         if name == "unconfigure" and not 1 <= args.node <= 127:
             raise UserError(f"--node {args.node}: a node id is 1..127", 2)
+        if name == "bitrate":
+            lss.check_bitrate_arguments(args)
         cfg, choice = resolve_bus(cfg, args)
         print(f"bus: {choice.describe()}", flush=True)
         with link(cfg, choice, cfg.nodes, release=False) as lk:

@@ -83,6 +83,13 @@ class Link:
     interface: str
     channel: str
     period_s: float
+    choice: BusChoice | None = None      # the bus as chosen (None: a bus object the caller opened)
+
+    @property
+    def bus_choice(self) -> BusChoice:
+        """The bus as chosen, or (a bus the caller opened) its interface and channel at the YAML's bitrate."""
+        return self.choice or BusChoice(self.interface, self.channel, int(self.cfg.bus["bitrate"]),
+                                        (("bitrate", "bus.bitrate"),))
 
     @property
     def where(self) -> str:
@@ -122,6 +129,7 @@ def link(cfg: Config, choice: BusChoice, nodes: Sequence[int],
     try:
         with link_on(cfg, raw, nodes, extra_nodes, release=release, interface=choice.interface,
                      channel=choice.channel) as lk:
+            lk.choice = choice
             yield lk
     finally:
         raw.shutdown()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from bridge.config import Config
 from bridge.errors import UserError, num
@@ -235,3 +235,92 @@ def run_lss_unconfigure(args: argparse.Namespace, lk: Link) -> int:
     print(f"{len(found)} drive(s) that were at node id {node} are unconfigured now (not stored: a power cycle "
           f"brings {node} back); `cdpr commission lss assign` gives them their ids")
     return 0 if found else 1
+
+
+# -- bitrate ------------------------------------------------------------------------------------------
+SWITCH_DELAY_MS = 100     # activate bit timing: silent this long before and after the switch
+
+
+def _each(lk: Link, addresses: Mapping[int, LssAddress], service: Callable[[], None]) -> None:
+    """`service` to each drive alone, selected by its address (its answer is its own); LssError names the
+    node that did not answer or refused. Every drive is back in waiting state afterwards."""
+    lss = lk.master.lss
+    try:
+        for node, address in addresses.items():
+            lss.switch_state_global(WAITING_STATE)
+            if not lss.switch_state_selective(address):
+                raise LssError(f"node {node} ({address}) did not answer switch state selective")
+            try:
+                service()
+            except LssError as exc:
+                raise LssError(f"node {node}: {exc}") from None
+    finally:
+        lss.switch_state_global(WAITING_STATE)
+
+
+def _switch_all(lk: Link, bitrate: int, delay_ms: int) -> tuple[str, list[int]]:
+    """Every drive (all have `bitrate` pending) and the master's link to `bitrate` at once: activate bit
+    timing to all in configuration state, the link set within the first delay, then the nodes that do
+    not answer SDO 0x1000 after the second. Returns (what the link did, the silent nodes)."""
+    from bridge.canbus import set_link_bitrate
+
+    m, lss = lk.master, lk.master.lss
+    lss.switch_state_global(CONFIGURATION_STATE)
+    lss.activate_bit_timing(delay_ms)
+    note = set_link_bitrate(lk.bus_choice, bitrate)
+    m.wait(lambda: False, 2.5 * delay_ms / 1000.0)
+    lss.switch_state_global(WAITING_STATE)
+    trs = m.sdo_batch(uploads=[(n, 0x1000, 0) for n in m.nodes])
+    return note, sorted(t.node for t in trs if t.error is not None and not isinstance(t.error, SdoAbortError))
+
+
+def check_bitrate_arguments(args: argparse.Namespace) -> None:
+    """--to and --delay-ms, before the bus is opened: UserError exit 2 naming the bad one."""
+    from drivers.lss import BIT_TIMING_TABLE
+
+    if args.new_bitrate not in BIT_TIMING_TABLE:
+        raise UserError(f"--to {args.new_bitrate}: not a bitrate of the CiA 305 table "
+                        f"({', '.join(str(b) for b in BIT_TIMING_TABLE)})", 2)
+    if args.delay_ms is None:
+        args.delay_ms = SWITCH_DELAY_MS
+    if not 1 <= args.delay_ms <= 10_000:
+        raise UserError(f"--delay-ms {args.delay_ms}: expected 1 to 10000 ms", 2)
+
+
+def run_lss_bitrate(args: argparse.Namespace, lk: Link) -> int:
+    """Every drive of the YAML and the master's link to `--bitrate`, together or not at all: configure bit
+    timing on each drive alone (one that refuses: the others get the old one back, nothing changed, exit
+    1), activate it on all and switch the link, check every drive answers at the new rate (one that does
+    not: all and the link back to the old one, exit 1), then store it on each. `bus.bitrate` in the YAML
+    is the user's to change (the line says so)."""
+    new, old = int(args.new_bitrate), int(lk.bus_choice.bitrate)
+    delay = int(args.delay_ms)
+    if new == old:
+        print(f"{lk.where} runs at {new} bit/s already: nothing to change")
+        return 0
+    ids = lk.master.check_identity()
+    addresses = {n: LssAddress(*ids[n]) for n in lk.master.nodes}
+    lss = lk.master.lss
+    done: dict[int, LssAddress] = {}
+    try:
+        for n, a in addresses.items():
+            _each(lk, {n: a}, lambda: lss.configure_bit_timing(new))
+            done[n] = a
+    except LssError as exc:
+        _each(lk, done, lambda: lss.configure_bit_timing(old))
+        raise UserError(f"lss bitrate {new} on {lk.where}: {exc}; nothing changed (the {len(done)} drive(s) "
+                        f"that had taken it have {old} bit/s pending again)", 1) from None
+    note, silent = _switch_all(lk, new, delay)
+    print(note, flush=True)
+    if silent:
+        reachable = {n: a for n, a in addresses.items() if n not in silent}
+        _each(lk, reachable, lambda: lss.configure_bit_timing(old))
+        back, still = _switch_all(lk, old, delay)
+        raise UserError(f"lss bitrate {new} on {lk.where}: node(s) {node_ranges(silent)} did not answer at {new} "
+                        f"bit/s; all switched back to {old} bit/s ({back})"
+                        + (f", node(s) {node_ranges(still)} silent at {old} too" if still else "")
+                        + "; nothing stored", 1)
+    _each(lk, addresses, lss.store_configuration)
+    print(f"{len(addresses)} drive(s) at node(s) {node_ranges(sorted(addresses))} and the link run at {new} "
+          f"bit/s, stored in each drive (0x17); set bus.bitrate: {new} in {lk.cfg.path.name}")
+    return 0
