@@ -161,6 +161,41 @@ def test_sim_error_behaviour_goes_pre_operational() -> None:
     assert rig.drives[4].nmt == p.NmtState.PREOPERATIONAL
 
 
+@pytest.mark.parametrize("index", [0x605B, 0x605C])
+def test_sim_shutdown_and_disable_operation_ramp_first_with_option_1(index: int) -> None:
+    """A moving carriage told shutdown (0x06, transition 8) or disable operation (0x07, transition 5):
+    with 0x605B / 0x605C = 1 the drive stays operation enabled on its slow-down ramp (0x6084) until it
+    stands, then takes the transition; with 0 it takes it at once and the carriage stops where it is."""
+    cw = 0x06 if index == 0x605B else 0x07
+    after = State.READY_TO_SWITCH_ON if index == 0x605B else State.SWITCHED_ON
+    stops = {}
+    for option in (1, 0):
+        rig = Rig()
+        assert sdo_write(rig, 4, index, 0, "<h", option)[0] == 0x60
+        assert sdo_write(rig, 4, 0x6084, 0, "<I", 1_310_720)[0] == 0x60   # 100 mm/s² at 13107.2 counts/mm
+        pos = enable_csp(rig, [4])[4]
+        d = rig.drives[4]
+        for k in range(1, 41):                                           # 40 SYNCs at 2621 counts/period
+            rig.sync({4: (0x0F, pos + 2621 * k)})
+        v0 = d.axis.velocity
+        assert v0 > 200_000
+        start = d.axis.demand
+        rig.sync({4: (cw, pos + 2621 * 41)})
+        if option == 0:
+            assert d.state is after and d.axis.velocity == 0.0
+        else:
+            assert d.state is State.OPERATION_ENABLED and d.slow_down is not None
+            k = 0
+            while d.state is State.OPERATION_ENABLED and k < 400:
+                rig.sync({4: (cw, pos + 2621 * 41)})
+                k += 1
+            assert d.state is after and d.axis.velocity == 0.0
+            # v²/(2a) of slow-down travel of the demand, within a period's travel
+            assert d.axis.demand - start == pytest.approx(v0 ** 2 / (2 * 1_310_720), abs=2621)
+        stops[option] = d.axis.demand - start
+    assert stops[1] > 10 * max(stops[0], 1)
+
+
 # --------------------------------------------------------------------------- the quick stop
 
 def test_quick_stop_decelerations_stop_every_carriage_in_one_time() -> None:

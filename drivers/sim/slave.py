@@ -281,6 +281,7 @@ class SimDrive:
         self.axis.freeze()
         self.motion_time = 0.0
         self.fe_since: float | None = None
+        self.slow_down: tuple[State, int] | None = None   # a shutdown/disable operation waiting for its ramp
         self.limit_active = False
         self.pp_active = False
         self.pp_target = 0.0
@@ -432,7 +433,7 @@ class SimDrive:
         now = self.clock()
         self.last_sync = now
         self.sync_lost = False
-        fast = self.fast_sync
+        fast = self.fast_sync and self.slow_down is None   # a slow-down ramp is the general path's
         for slot in self.rpdos:
             data = slot.pending
             if data is not None:
@@ -455,7 +456,7 @@ class SimDrive:
         dt = self.interp_mantissa * 10.0 ** self.interp_exponent
         if not dt > 0:
             dt = self.cycle_period_us / 1e6 if self.cycle_period_us > 0 else 0.01
-        if fast and self.state is _OE and self.mode_display == 8:
+        if fast and self.state is _OE and self.mode_display == 8 and self.slow_down is None:   # set by an RPDO
             self._csp_sync(dt)
         else:
             self._integrate(dt)
@@ -633,9 +634,14 @@ class SimDrive:
         is 'switch on + enable operation': 3 then 4), then the mode-specific bits."""
         prev = self.prev_controlword
         self.controlword = cw
+        self.slow_down = None          # a new command ends a slow-down in progress (enable again: it goes on)
         for _ in range(2):
             new, number = c.apply_controlword(self.state, cw, prev, quick_stop_option=self.quick_stop_option)
             if number is None:
+                break
+            if self._slows_down(number):
+                self.slow_down = (new, number)
+                self._event("402", f"{c.transition_text(number)}: after the slow-down ramp (0x6084)")
                 break
             self._take(new, number)
             prev = cw  # the fault-reset edge is consumed
@@ -643,6 +649,13 @@ class SimDrive:
             self._mode_bits(cw, self.prev_controlword)
         self.prev_controlword = cw
         self._update_outputs()
+
+    def _slows_down(self, number: int) -> bool:
+        """Transition 8 (shutdown, 0x605B) or 5 (disable operation, 0x605C) from a moving axis with
+        option 1: the slow-down ramp (0x6084) first, then the transition (`_integrate`); 0 takes it at
+        once, torque off."""
+        option = {8: self.shutdown_option, 5: self.disable_operation_option}.get(number)
+        return option is not None and int(option) == 1 and self.axis.velocity != 0.0
 
     def _take(self, new: State, number: int) -> None:
         old = self.state
@@ -823,7 +836,11 @@ class SimDrive:
         axis = self.axis
         state = self.state
         self.motion_time += dt
-        if state is State.OPERATION_ENABLED:
+        if state is State.OPERATION_ENABLED and self.slow_down is not None:
+            if axis.stop_step(float(self.profile_deceleration), dt):
+                self._take(*self.slow_down)
+                self.slow_down = None
+        elif state is State.OPERATION_ENABLED:
             mode = self.mode_display
             if mode == 8:
                 axis.csp_step(self._clamp(float(self.target_position)), dt)
