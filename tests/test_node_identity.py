@@ -80,6 +80,24 @@ def test_the_right_drives_pass_and_a_wrong_revision_is_named(tmp_path: Path,
         s.close()
 
 
+def test_run_refuses_a_drive_of_another_revision_before_motion(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """Node 11 has another firmware revision than drives.nodes.11 says: `cdpr run` refuses at start-up,
+    naming node, object and both values, and nothing is enabled."""
+    s = SimBus()
+    try:
+        s.net.drives[11].params.revision = 0x00010002                  # 0x1018:3 after the next boot
+        code = main(["run", "--config", table_config(tmp_path, revision_number=0x00010000), "--interface",
+                     "virtual", "--channel", s.channel, "--trajectory", "stride", "--duration", "3", "--no-progress"])
+        out, err = capsys.readouterr()
+        assert code != 0 and "Traceback" not in err
+        assert "node 11: 0x1018:3 revision 0x00010002, the YAML expects 0x00010000" in out + err
+        assert "node 10:" not in out + err                                # only the one that differs
+        assert all(d.state.value != "operation enabled" for d in s.net.drives.values())
+    finally:
+        s.close()
+
+
 def test_the_table_is_validated(tmp_path: Path) -> None:
     from bridge.config import ConfigError, load_config
 
