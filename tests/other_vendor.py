@@ -3,31 +3,15 @@
 written by tests/data/make_other_vendor_eds.py) as `drives.eds`, relative to the YAML's folder."""
 from __future__ import annotations
 
-import re
-import shutil
 from pathlib import Path
 
 from drivers.sim.objects import OTHER
+from tools.vendor_config import other_vendor_config, other_vendor_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 EDS = ROOT / "tests" / "data" / OTHER.eds_file
 CONFIG = ROOT / "config" / "skatebot.yaml"
-
-
-def other_vendor_yaml(text: str, eds: str) -> str:
-    """skatebot.yaml text with the other vendor's identity and `drives.eds: EDS` (line edits)."""
-    text, n1 = re.subn(r"(?m)^(    vendor_id:\s*)0x[0-9A-Fa-f]+", rf"\g<1>0x{OTHER.vendor_id:08X}", text)
-    text, n2 = re.subn(r"(?m)^(    product_code:\s*)0x[0-9A-Fa-f]+", rf"\g<1>0x{OTHER.product_code:08X}", text)
-    assert n1 == n2 == 1 and text.count("\ndrives:\n") == 1, "skatebot.yaml: no single drives.expect_identity"
-    return text.replace("\ndrives:\n", f"\ndrives:\n  eds: {eds}\n")
-
-
-def other_vendor_config(folder: Path, base: Path = CONFIG) -> Path:
-    """A copy of `base` for the other vendor's drives in `folder`, with the EDS beside it."""
-    shutil.copy2(EDS, folder / EDS.name)
-    path = folder / f"{base.stem}-other.yaml"
-    path.write_text(other_vendor_yaml(base.read_text(), EDS.name))
-    return path
+__all__ = ["CONFIG", "EDS", "ROOT", "VendorSim", "other_vendor_config", "other_vendor_yaml"]
 
 
 class VendorSim:

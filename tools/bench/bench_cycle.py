@@ -5,6 +5,9 @@
    on the lockstep rig (start-up and pre-flight excluded) with the drives' share (time inside the
    lockstep pump) subtracted, against the bare frame-I/O floor (16 RPDO1 + SYNC out, 16 TPDO1 in on
    the same rig, no bridge work, drives' share subtracted the same way). Target: ratio ≤ 2×.
+   1b. The same cycle on the other vendor's drives (fixed PDO maps in another field order, their codecs
+   built from the maps read back) against the default drives, interleaved: the ratio shows what the
+   layout-built codecs cost the hot path.
 2. Sustained SYNC rate with 16 simulated drives on `virtual` (simulator on its own thread, real
    time): the shortest period with 0 missed cycles over `--seconds` (default 60; target ≥ 250 Hz).
    Baseline in the same run: beside each run, a process with the rig's two threads and none of its
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -105,7 +109,7 @@ class _EnqueueOnly:
         """Nothing to flush."""
 
 
-def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "") -> tuple[float, int, dict]:
+def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "", vendor: str = "cdpr") -> tuple[float, int, dict]:
     """Bridge CPU s per cycle of CycleRunner's loop on the lockstep rig (start-up and pre-flight
     excluded, drives' share taken out), the cycle count and the run's summary. Telemetry goes to
     an enqueue-only sink, or to a real writer of an .rrd: `writer="thread"` the TelemetryWriter on
@@ -126,7 +130,7 @@ def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "") -> tuple[float, i
         tel = (kind(SceneGeometry.from_config(cfg), SinkSpec(rrd=Path(tmp) / "bench.rrd"), node_ids=cfg.nodes,
                     flush_period_s=0.1) if kind is not None else _EnqueueOnly())
         try:
-            result, _, lines = run_on_rig(cfg, traj, handle_signals=False, telemetry=tel)
+            result, _, lines = run_on_rig(cfg, traj, handle_signals=False, telemetry=tel, vendor=vendor)
         finally:
             CycleRunner._loop = orig  # type: ignore[method-assign]  # the original back
             tel.close()
@@ -170,6 +174,31 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
           f"{with_process * 1e6:.0f} us/cycle ({with_process / floor:.2f}x); on a thread of this process "
           f"(TelemetryWriter) {with_thread * 1e6:.0f} us/cycle ({with_thread / floor:.2f}x: its GIL and cache "
           f"interference, not enqueue work)")
+    return ratio
+
+
+def vendor_cost(cycles: int, repeats: int = 3) -> float:
+    """Part 1b: the cycle on the other vendor's drives (fixed PDO maps in another field order: TPDO1
+    position first, RPDO1 target first; decoded by the codecs built from the read-back maps) against the
+    default drives, best of `repeats` each, interleaved; returns the ratio."""
+    from tools.vendor_config import other_vendor_config
+
+    cfg = load_config(None)
+    meter = _DriveMeter()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            other = load_config(other_vendor_config(Path(tmp)))
+            traj = demo_stride(cfg, max(3.0, cycles * 0.01), 0.01)
+            _loop_cpu(other, demo_stride(other, 3.0, 0.01), meter, vendor="other")   # warm-up
+            best = {"cdpr": math.inf, "other": math.inf}
+            for _ in range(repeats):
+                best["cdpr"] = min(best["cdpr"], _loop_cpu(cfg, traj, meter)[0])
+                best["other"] = min(best["other"], _loop_cpu(other, traj, meter, vendor="other")[0])
+    finally:
+        meter.close()
+    ratio = best["other"] / best["cdpr"]
+    print(f"fixed vendor PDO maps (lockstep, best of {repeats}, interleaved): bridge {best['other'] * 1e6:.0f} "
+          f"us/cycle vs {best['cdpr'] * 1e6:.0f} us/cycle on the default maps; ratio {ratio:.2f}x")
     return ratio
 
 
@@ -314,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--rt-priority {args.rt_priority}: must be 0 (off) to 98")
     if args.cycles > 0:
         cpu_cost(args.cycles)
+        vendor_cost(args.cycles)
     if args.seconds > 0 and args.periods.strip():
         sustained(args.seconds, [float(x) for x in args.periods.split(",")], args.rt_priority)
     return 0
