@@ -440,41 +440,83 @@ class Session:
         self.log(f"bus load with the drives' own PDO maps: {self.load.describe()}")
 
     def _run(self, trajectory: Any, stop_after_s: float | None) -> SessionResult:
+        """The sequence: pre-flight (nothing sent yet), the cycle built, the drives brought up, the ramp
+        from the encoders' pose to the start, the run, the shut-down and the summary."""
+        pre = self._preflight(trajectory)
+        settings = self._build(pre)
+        unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]  # built just now
+        self._bring_up(settings, unsub)
+        ramp, chain, offset, q_now = self._ramp_to_start(trajectory, pre)
+        # 5. run
+        runner = self.runner
+        runner.set_split_blend(offset, ramp.duration)
+        self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
+        self._while_holding(lambda: runner.prepare(chain))  # first target block: SYNC keeps going
+        unsub()  # during the run the cycle logs the bus events with their cycle
+        try:
+            stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
+        finally:
+            unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]
+        # 6. stop, disable, report
+        self._shutdown(stats)
+        unsub()
+        summary = self._summary(stats, chain, pre)
+        return SessionResult(self._exit_code(), self.sup.reason, stats, summary, pre, ramp.duration, cfg=self.cfg)
+
+    def _exit_code(self) -> int:
+        """0 for a run that ended as planned, 130/143 for SIGINT/SIGTERM, EXIT_FAULT for any other stop."""
+        reason = self.sup.reason
+        if reason is None:
+            return 0
+        if reason.cause == "interrupted":
+            return 130 if "SIGINT" in reason.detail else 143
+        return EXIT_FAULT
+
+    def _preflight(self, trajectory: Any) -> Any:
+        """1. Bus load, the identified period, the holding brake, the feed-forward and the pre-flight of
+        the trajectory with its model windows: all refused before any frame is sent. Returns the report."""
         from bridge.busload import check_bus_load
         from bridge.preflight import preflight
-        from drivers.cia402 import Mode
-        from drivers.errors import DriverError
-        from drivers.master import Master
 
         cfg, T = self.cfg, self.T
-        # 1. bus load and pre-flight of the trajectory: refused before any frame is sent
         self.load = check_bus_load(cfg, real_bus=self.real_bus, sync_period_s=T)
         self.log(f"bus load: {self.load.describe()}")
         check_identified_period(cfg, T)
         check_holding_brake(cfg, self.real_bus)
         cl = cfg.carriage_list
-        models = [c.drive for c in cl]
         if self.feed_forward:
-            self.ff = FeedForward(models, T, [c.travel_mm[0] for c in cl], [c.travel_mm[1] for c in cl],
-                                  [c.max_speed_mm_s for c in cl], [c.max_accel_mm_s2 for c in cl])
-        sent = self.ff.apply if self.ff is not None else None
-        pre = preflight(cfg, trajectory, T, geom=self.geom, sent=sent, sent_lead_s=self._mean_lead())
+            self.ff = FeedForward([c.drive for c in cl], T, [c.travel_mm[0] for c in cl],
+                                  [c.travel_mm[1] for c in cl], [c.max_speed_mm_s for c in cl],
+                                  [c.max_accel_mm_s2 for c in cl])
+        pre = preflight(cfg, trajectory, T, geom=self.geom, sent=self._sent, sent_lead_s=self._mean_lead())
         pre.raise_if_failed()
-        self._check_windows(models, pre, trajectory)
+        self._check_windows([c.drive for c in cl], pre, trajectory)
         self.log(f"pre-flight passed: peak carriage speed {pre.peak_carriage_speed_mm_s:.0f} mm/s "
                  f"({100 * pre.peak_carriage_speed_fraction:.0f} % of the limit), min tension margin "
                  f"{pre.min_gate_margin_n:.0f} N, min rope clearance {pre.min_clearance_mm:.0f} mm")
         self._warm_up()
         self._check_signal("pre-flight")
-        # 2. boot, identity, configure (everything the cycle needs is built first: once the drives
-        # are cyclic, nothing may stall the bus thread for more than a SYNC period or two)
+        return pre
+
+    @property
+    def _sent(self) -> Any:
+        """What the pre-flight checks as sent: the feed-forward's targets, or the path itself."""
+        return self.ff.apply if self.ff is not None else None
+
+    def _build(self, pre: Any) -> Any:
+        """2a. Everything the cycle needs, before any drive is cyclic (then nothing may stall the bus
+        thread for more than a SYNC period or two): the master, the lag model, the tension check, the
+        CycleRunner with its compiled kernels loaded. Returns the master's settings."""
+        from drivers.master import Master
+
+        cfg, T, cl = self.cfg, self.T, self.cfg.carriage_list
         settings = master_settings(cfg, T, self.home_offsets, pre.quick_stop)
         self.quick_stop = pre.quick_stop
         self.master = m = Master(self.bus, settings, clock=self.clock)
         lag = LagModel.for_drives([c.drive for c in cl], T, np.array([c.max_speed_mm_s for c in cl]),
                                   np.array([c.max_accel_mm_s2 for c in cl]))
-        sets = load_sets(self.geom, cfg.loads)
-        tension = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(cfg.tension))
+        tension = TensionCheck(self.geom, gated_load_set(load_sets(self.geom, cfg.loads)),
+                               TensionLimits.from_dict(cfg.tension))
         self.runner = CycleRunner(
             m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
             safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T, ropes=[c.rope for c in cl]), lag=lag,
@@ -486,7 +528,16 @@ class Session:
         gc.collect()
         self._origin = self.clock.now()    # the run's t = 0: just before the first frame
         self.runner.time_origin = self._origin
-        unsub = m.events.subscribe(self._to_telemetry)
+        return settings
+
+    def _bring_up(self, settings: Any, unsub: Callable[[], None]) -> None:
+        """2b-3. Boot, identity, configure, operational, CSP, enable, home, a few hold cycles. A driver
+        error trips `start_up`, shuts down and becomes one UserError (exit 1)."""
+        from drivers.cia402 import Mode
+        from drivers.errors import DriverError
+
+        m = self.master
+        assert m is not None
         try:
             m.reset_communication()
             self._check_signal("boot")
@@ -500,7 +551,6 @@ class Session:
                 self.log(line)
             self._recheck_load(m)
             self._check_signal("configure")
-            # 3. operational, CSP, enable, home
             m.start()
             m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
             self.sup.go(State.READY, "operational, CSP")
@@ -521,7 +571,15 @@ class Session:
             self._shutdown(None)
             unsub()
             raise UserError(f"start-up failed: {exc}", 1) from None
-        # 4. pose from the encoders (cold FK), ramp to the start, pre-flight the ramp
+
+    def _ramp_to_start(self, trajectory: Any, pre: Any) -> tuple[Any, Any, np.ndarray, np.ndarray]:
+        """4. The pose from the encoders (cold FK), the ramp from it to the trajectory's start (long enough
+        for the carriages' split to blend out), its pre-flight and the windows over it; a refusal trips,
+        shuts down and raises. Returns (ramp, ramp + trajectory, the split offset, the pose)."""
+        from bridge.preflight import preflight
+
+        cfg, T, m = self.cfg, self.T, self.master
+        assert m is not None
         res = m.last_result
         s_now = self.alloc.counts_to_mm(res.positions.astype(np.int64))
         l_now = self.alloc.lengths_from_carriages(s_now)
@@ -545,45 +603,24 @@ class Session:
         if split_s > ramp.duration - sum(dwell):
             ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
                             max_rate_rad_s=RAMP_RATE_RAD_S, min_leg_s=split_s)
-        chain = ChainedPath(ramp, trajectory)
-        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=sent,
+        pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=self._sent,
                                                                  sent_lead_s=self._mean_lead()))
         if not pre_ramp.ok:
             self.sup.trip(Fault("preflight", f"start-up ramp refused: {pre_ramp.failure}"))
             self._shutdown(None)
             pre_ramp.raise_if_failed()
         try:   # the caps hold over the ramp too (its margin and ropes), before it moves
-            self._check_windows(models, pre, trajectory, pre_ramp, ramp)
+            self._check_windows([c.drive for c in cfg.carriage_list], pre, trajectory, pre_ramp, ramp)
         except WindowError as exc:
             self.sup.trip(Fault("windows", str(exc), node=exc.node))
             self._shutdown(None)
             raise
-        self.runner.windows = self.windows
-        self.runner.ramp_in_until_s = ramp.duration - dwell[1]   # the ramp's motion is over: the verdict
-        self.runner.ramp_in_speed_mm_s = self.peak_speeds
-        self.log(f"pose from encoders {np.array2string(q_now, precision=3)}; ramp to the start {ramp.duration:.2f} s")
-        # 5. run
         runner = self.runner
-        runner.set_split_blend(offset, ramp.duration)
-        self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
-        self._while_holding(lambda: runner.prepare(chain))  # first target block: SYNC keeps going
-        unsub()  # during the run the cycle logs the bus events with their cycle
-        try:
-            stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
-        finally:
-            unsub = m.events.subscribe(self._to_telemetry)
-        # 6. stop, disable, report
-        self._shutdown(stats)
-        unsub()
-        summary = self._summary(stats, chain, pre)
-        reason = self.sup.reason
-        if reason is None:
-            code = 0
-        elif reason.cause == "interrupted":
-            code = 130 if "SIGINT" in reason.detail else 143
-        else:
-            code = EXIT_FAULT
-        return SessionResult(code, reason, stats, summary, pre, ramp.duration, cfg=cfg)
+        runner.windows = self.windows
+        runner.ramp_in_until_s = ramp.duration - dwell[1]   # the ramp's motion is over: the verdict
+        runner.ramp_in_speed_mm_s = self.peak_speeds
+        self.log(f"pose from encoders {np.array2string(q_now, precision=3)}; ramp to the start {ramp.duration:.2f} s")
+        return ramp, ChainedPath(ramp, trajectory), offset, q_now
 
     def _check_windows(self, models: list[Any], pre: Any, trajectory: Any, pre_ramp: Any = None,
                        ramp: Any = None) -> None:
