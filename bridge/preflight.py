@@ -258,6 +258,34 @@ _ORDER = ("pose", "workspace", "ik", "travel", "rope_speed", "travel_sent", "car
           "tension", "clearance")
 
 
+@dataclass
+class _Rows:
+    """One block of the pre-flight pass: samples a … E−1 (b: the block's end, E: with the lookahead),
+    their poses and what each check computes from them for the later ones and the figures."""
+
+    a: int
+    b: int
+    E: int
+    times: NDArray[np.float64]
+    q: NDArray[np.float64]
+    q_dot: NDArray[np.float64]
+    lengths: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 8)))
+    L: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 8)))
+    l_dot: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 8)))
+    rope_speed: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 8)))
+    m5: int = 0
+    r_end: int = 0
+    s_nom: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+    s: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+    vel: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+    acc: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+    vel_nom: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+    gate: Any = None
+    margins: dict[str, Any] = field(default_factory=dict)
+    exact_rows: Any = None
+    clr: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 0)))
+
+
 class _Pass:
     """One pass over the path in blocks (module doc). `run()` returns None, or the hints to run again with."""
 
@@ -352,14 +380,33 @@ class _Pass:
         return self._deferred_exact()
 
     def _block(self, a: int, b: int) -> None:
-        n, T, alloc = self.n, self.T, self.alloc
+        """Samples a … b−1 through every check in order (each check up to the first failure of an earlier
+        one: `lim`), with `lookahead` rows more where a check needs them; then the block's figures."""
+        n, T = self.n, self.T
         E = min(n, b + self.lookahead)
         times = _block_times(self.t0, T, self.duration, a, E)
         with np.errstate(over="ignore", invalid="ignore"):   # an absurd pose is the refusal below, not a warning
             q = np.asarray(self.traj.sample(times), dtype=float).reshape(E - a, 6)
             q_dot = np.asarray(self.traj.sample_velocity(times), dtype=float).reshape(E - a, 6)
+        blk = _Rows(a, b, E, times, q, q_dot)
+        self._check_poses(blk)
+        self._check_lengths(blk)
+        self._check_rope_speed(blk)
+        self._check_carriages(blk)
+        self._cross_check_nominal(blk)
+        # 8. wrench feasibility: fast exact margins every sample, linprog on a subsample and near zero
+        blk.gate, blk.margins, blk.exact_rows = self._tension(a, max(a, min(b, self.lim(7))), q, times)
+        self._check_clearance(blk)
+        self._figures(blk)
+        # carry the block's last rows
+        if b - 1 - a < len(blk.L):
+            self.l_prev = blk.L[b - 1 - a]
+        if b - 1 - a < blk.r_end - a:
+            self.s_prev = blk.s[b - 1 - a]
 
-        # 1. pose finite, 2. inside the workspace box
+    def _check_poses(self, blk: _Rows) -> None:
+        """1. Every pose and rate finite; 2. every pose inside the workspace box."""
+        a, E, q, q_dot, times = blk.a, blk.E, blk.q, blk.q_dot, blk.times
         if "pose" not in self.first:
             bad = ~np.isfinite(q).all(axis=1) | ~np.isfinite(q_dot).all(axis=1)
             self._fail("pose", _first(bad), a, times,
@@ -379,9 +426,11 @@ class _Pass:
                         f"[{-ws['angle_rad']:g}, {ws['angle_rad']:g}]")
             self._fail("workspace", _first(out.any(axis=1)), a, times, ws_reason)
 
-        # 3. IK finite, 4. lengths within the carriages' travel
+    def _check_lengths(self, blk: _Rows) -> None:
+        """3. IK finite and positive; 4. every rope length within what its carriages' travel allows."""
+        a, E, times, alloc = blk.a, blk.E, blk.times, self.alloc
         hi3 = max(a, min(E, self.lim(3)))
-        lengths = inverse_kinematics(self.geom, q[:hi3 - a]) if hi3 > a else np.empty((0, 8))
+        blk.lengths = lengths = inverse_kinematics(self.geom, blk.q[:hi3 - a]) if hi3 > a else np.empty((0, 8))
         if "ik" not in self.first and hi3 > a:
             bad = ~np.isfinite(lengths) | (lengths <= 0)
             self._fail("ik", _first(bad.any(axis=1)), a, times, lambda k: (
@@ -399,11 +448,13 @@ class _Pass:
                         f"{_fmt_interval(*np.round(feas[i], 1))} mm that the travel of carriages {ca} and {cb} allows")
             self._fail("travel", _first(off.any(axis=1)), a, times, travel_reason)
 
-        # 5. rope speed: analytic J·q̇ at each sample and the finite difference the cycle will command
-        hi5 = max(a, min(E, self.lim(5)))
-        r5 = hi5 - a
-        L = lengths[:r5]
-        l_dot = np.einsum("nij,nj->ni", length_jacobian(self.geom, q[:r5]), q_dot[:r5]) if r5 else np.empty((0, 8))
+    def _check_rope_speed(self, blk: _Rows) -> None:
+        """5. Rope speed: the analytic J·q̇ at each sample and the finite difference the cycle will command."""
+        a, T = blk.a, self.T
+        r5 = max(a, min(blk.E, self.lim(5))) - a
+        blk.L = L = blk.lengths[:r5]
+        blk.l_dot = (np.einsum("nij,nj->ni", length_jacobian(self.geom, blk.q[:r5]), blk.q_dot[:r5]) if r5
+                     else np.empty((0, 8)))
         l_fd = np.zeros_like(L)
         if r5:
             if a == 0:
@@ -411,7 +462,7 @@ class _Pass:
                     l_fd[1:] = np.diff(L, axis=0) / T
             else:
                 l_fd[:] = np.diff(np.vstack([self.l_prev, L]), axis=0) / T
-        rope_speed = np.maximum(np.abs(l_dot), np.abs(l_fd))
+        blk.rope_speed = rope_speed = np.maximum(np.abs(blk.l_dot), np.abs(l_fd))
         if "rope_speed" not in self.first and r5:
             fast = rope_speed > self.rope_limit * (1 + REL_TOL)
             lim_r = self.rope_limit
@@ -419,120 +470,135 @@ class _Pass:
             def rope_reason(k: int) -> str:
                 i = int(np.flatnonzero(fast[k])[0])
                 return f"rope {i + 1} speed {num(rope_speed[k, i], 1)} mm/s > {lim_r:g} mm/s"
-            self._fail("rope_speed", _first(fast.any(axis=1)), a, times, rope_reason)
+            self._fail("rope_speed", _first(fast.any(axis=1)), a, blk.times, rope_reason)
 
-        # 6./7. carriage speed and acceleration: finite differences of the allocated targets at the SYNC period
-        m5 = self.lim(6)                  # exact where it matters in this block (the lookahead)
+    def _check_carriages(self, blk: _Rows) -> None:
+        """6./7. Carriage travel (targets fed forward), speed and acceleration: finite differences of the
+        allocated targets as sent, at the SYNC period."""
+        a, b, E, n, alloc = blk.a, blk.b, blk.E, self.n, self.alloc
+        blk.m5 = m5 = self.lim(6)          # exact where it matters in this block (the lookahead)
         hi6 = max(a, min(E, m5))
         c6 = max(a, min(b + 1, m5))        # rows checked here (one ahead: the tension check's range is known)
-        s_nom = alloc.allocate(lengths[:hi6 - a]) if hi6 > a else np.empty((0, len(self.nodes)))
-        r_end = max(a, min(c6 + 1, hi6))   # rows of targets needed (the acceleration's centred difference)
-        s = self._sent(a, b, s_nom, m5, r_end)
+        blk.s_nom = alloc.allocate(blk.lengths[:hi6 - a]) if hi6 > a else np.empty((0, len(self.nodes)))
+        blk.r_end = r_end = max(a, min(c6 + 1, hi6))   # rows of targets needed (the acceleration's centred difference)
+        blk.s = s = self._sent(a, b, blk.s_nom, m5, r_end)
         cut = n if m5 >= n else max(0, m5 - SENT_TAIL)   # fed forward: the last targets aim past a cut-off
-        tol_mm = 1e-9
         rc = c6 - a
         if (self.sent is not None and rc and not self.hints.no_sent_travel and "travel" not in self.first
                 and "travel_sent" not in self.first):
-            st_ = s[:rc]
-            off_travel = (st_ < alloc.lo - tol_mm) | (st_ > alloc.hi + tol_mm)
-            if m5 < n:
-                off_travel[max(0, cut - a):] = False
-            nodes = self.nodes
-            self._fail("travel_sent", _first(off_travel.any(axis=1)), a, times, lambda k: (
-                f"carriage node {nodes[int(np.flatnonzero(off_travel[k])[0])]} target "
-                f"{num(float(st_[k, np.flatnonzero(off_travel[k])[0]]), 3)} mm (fed forward) outside its travel"))
-        vel, acc = self._differences(a, s[:r_end - a], m5, rc)
-        if rc:
-            too_fast = np.abs(vel) > self.v_lim + self.v_tol
-            too_hard = np.abs(acc) > self.a_lim + self.a_tol
-            if self.sent is not None and m5 < n:
-                too_fast[max(0, cut - a):] = False
-                too_hard[max(0, cut - a):] = False
-            nodes, v_lim, a_lim = self.nodes, self.v_lim, self.a_lim
+            self._check_sent_travel(blk, s[:rc], cut)
+        blk.vel, blk.acc = vel, acc = self._differences(a, s[:r_end - a], m5, rc)
+        if not rc:
+            return
+        too_fast = np.abs(vel) > self.v_lim + self.v_tol
+        too_hard = np.abs(acc) > self.a_lim + self.a_tol
+        if self.sent is not None and m5 < n:
+            too_fast[max(0, cut - a):] = False
+            too_hard[max(0, cut - a):] = False
+        nodes, v_lim, a_lim = self.nodes, self.v_lim, self.a_lim
 
-            def speed_reason(k: int) -> str:
-                j = int(np.flatnonzero(too_fast[k])[0])
-                return f"carriage node {nodes[j]} speed {num(abs(vel[k, j]), 1)} mm/s > {v_lim[j]:g} mm/s"
+        def speed_reason(k: int) -> str:
+            j = int(np.flatnonzero(too_fast[k])[0])
+            return f"carriage node {nodes[j]} speed {num(abs(vel[k, j]), 1)} mm/s > {v_lim[j]:g} mm/s"
 
-            def accel_reason(k: int) -> str:
-                j = int(np.flatnonzero(too_hard[k])[0])
-                return f"carriage node {nodes[j]} accel {num(abs(acc[k, j]), 0)} mm/s² > {a_lim[j]:g} mm/s²"
-            self._fail("carriage_speed", _first(too_fast.any(axis=1)), a, times, speed_reason)
-            self._fail("carriage_accel", _first(too_hard.any(axis=1)), a, times, accel_reason)
-        # the nominal targets' step against the mean analytic speed at its two ends (a cross-check), rows < b
-        rb = max(0, min(b, m5) - a)
-        vel_nom = np.zeros((rb, len(self.nodes)))
-        if rb:
-            s_dot = _carriage_velocity_analytic(alloc, s_nom[:rb], l_dot[:rb])
-            if a == 0:
-                if rb > 1:
-                    vel_nom[1:] = np.diff(s_nom[:rb], axis=0) / T
-                    gap = np.abs(vel_nom[1:] - 0.5 * (s_dot[1:] + s_dot[:-1]))
-                    self.fd_gap = _nan_max(self.fd_gap, float(np.max(gap)))
-            else:
-                vel_nom[:] = np.diff(np.vstack([self.nom_prev, s_nom[:rb]]), axis=0) / T
-                gap = np.abs(vel_nom - 0.5 * (s_dot + np.vstack([self.sdot_prev, s_dot[:-1]])))
+        def accel_reason(k: int) -> str:
+            j = int(np.flatnonzero(too_hard[k])[0])
+            return f"carriage node {nodes[j]} accel {num(abs(acc[k, j]), 0)} mm/s² > {a_lim[j]:g} mm/s²"
+        self._fail("carriage_speed", _first(too_fast.any(axis=1)), a, blk.times, speed_reason)
+        self._fail("carriage_accel", _first(too_hard.any(axis=1)), a, blk.times, accel_reason)
+
+    def _check_sent_travel(self, blk: _Rows, st_: NDArray[np.float64], cut: int) -> None:
+        """Fed forward, the targets as sent within each carriage's travel (not past the cut-off)."""
+        a, alloc, tol_mm = blk.a, self.alloc, 1e-9
+        off_travel = (st_ < alloc.lo - tol_mm) | (st_ > alloc.hi + tol_mm)
+        if blk.m5 < self.n:
+            off_travel[max(0, cut - a):] = False
+        nodes = self.nodes
+        self._fail("travel_sent", _first(off_travel.any(axis=1)), a, blk.times, lambda k: (
+            f"carriage node {nodes[int(np.flatnonzero(off_travel[k])[0])]} target "
+            f"{num(float(st_[k, np.flatnonzero(off_travel[k])[0]]), 3)} mm (fed forward) outside its travel"))
+
+    def _cross_check_nominal(self, blk: _Rows) -> None:
+        """The nominal targets' step against the mean analytic speed at its two ends (a cross-check of the
+        finite differences: `fd_gap`), rows < b."""
+        a, b, T, s_nom = blk.a, blk.b, self.T, blk.s_nom
+        rb = max(0, min(b, blk.m5) - a)
+        blk.vel_nom = vel_nom = np.zeros((rb, len(self.nodes)))
+        if not rb:
+            return
+        s_dot = _carriage_velocity_analytic(self.alloc, s_nom[:rb], blk.l_dot[:rb])
+        if a == 0:
+            if rb > 1:
+                vel_nom[1:] = np.diff(s_nom[:rb], axis=0) / T
+                gap = np.abs(vel_nom[1:] - 0.5 * (s_dot[1:] + s_dot[:-1]))
                 self.fd_gap = _nan_max(self.fd_gap, float(np.max(gap)))
-            if b - 1 - a < rb:
-                self.nom_prev, self.sdot_prev = s_nom[b - 1 - a], s_dot[b - 1 - a]
+        else:
+            vel_nom[:] = np.diff(np.vstack([self.nom_prev, s_nom[:rb]]), axis=0) / T
+            gap = np.abs(vel_nom - 0.5 * (s_dot + np.vstack([self.sdot_prev, s_dot[:-1]])))
+            self.fd_gap = _nan_max(self.fd_gap, float(np.max(gap)))
+        if b - 1 - a < rb:
+            self.nom_prev, self.sdot_prev = s_nom[b - 1 - a], s_dot[b - 1 - a]
 
-        # 8. wrench feasibility: fast exact margins every sample, linprog on a subsample and near zero
-        c7 = max(a, min(b, self.lim(7)))
-        gate, margins, exact_rows = self._tension(a, c7, q, times)
+    def _check_clearance(self, blk: _Rows) -> None:
+        """9. Rope-rope clearance."""
+        a = blk.a
+        c8 = max(a, min(blk.b, self.lim(8)))
+        blk.clr = np.empty((0, len(PAIRS)))
+        if not (c8 > a and self.lim(9) > a):
+            return
+        blk.clr = clr = rope_clearances(self.geom, blk.q[:c8 - a])
+        if "clearance" not in self.first:
+            close = clr < self.clear_lim
+            lim_c = self.clear_lim
 
-        # 9. rope-rope clearance
-        c8 = max(a, min(b, self.lim(8)))
-        clr = np.empty((0, len(PAIRS)))
-        if c8 > a and self.lim(9) > a:
-            clr = rope_clearances(self.geom, q[:c8 - a])
-            if "clearance" not in self.first:
-                close = clr < self.clear_lim
-                lim_c = self.clear_lim
+            def clear_reason(k: int) -> str:
+                p = int(np.flatnonzero(close[k])[0])
+                return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {num(clr[k, p], 1)} mm apart "
+                        f"< clearance_mm {lim_c:g} mm")
+            self._fail("clearance", _first(close.any(axis=1)), a, blk.times, clear_reason)
 
-                def clear_reason(k: int) -> str:
-                    p = int(np.flatnonzero(close[k])[0])
-                    return (f"ropes {PAIRS[p, 0] + 1} and {PAIRS[p, 1] + 1} are {num(clr[k, p], 1)} mm apart "
-                            f"< clearance_mm {lim_c:g} mm")
-                self._fail("clearance", _first(close.any(axis=1)), a, times, clear_reason)
-
-        # figures over the checked span: the samples before the first failure of any check
+    def _figures(self, blk: _Rows) -> None:
+        """The report's figures over the checked span: the samples before the first failure of any check."""
+        a, b, times = blk.a, blk.b, blk.times
         r = max(0, min(b, self.lim(9)) - a)
-        if r:
-            if self.m_seen != a:
-                raise AssertionError(f"pre-flight pass: figures of samples {self.m_seen}…{a} missing")
-            self.m_seen = a + r
-            self.rope_peak.add(np.abs(rope_speed[:r]), a, times)
-            self.vel_peak.add(np.abs(vel[:r]), a, times)
-            self.acc_peak.add(np.abs(acc[:r]), a, times)
-            self.v_node = np.maximum(self.v_node, np.abs(vel[:r]).max(axis=0))
-            self.a_node = np.maximum(self.a_node, np.abs(acc[:r]).max(axis=0))
-            self.vnom_peak = np.maximum(self.vnom_peak, np.abs(vel_nom[:r]).max(axis=0))
-            self.s_lo = np.minimum(self.s_lo, s[:r].min(axis=0))
-            self.s_hi = np.maximum(self.s_hi, s[:r].max(axis=0))
-            for name, x in margins.items():
-                self.margin_min[name] = _nan_min(self.margin_min[name], float(np.min(x[:r])))
-            g, ov = gate[:r], exact_rows[:r]
-            self.gate_min = _nan_min(self.gate_min, float(np.min(g)))
-            if ov.any():
-                self.gate_min_exact = _nan_min(self.gate_min_exact, float(np.min(g[ov])))
-            rest = np.flatnonzero(~ov)
-            if rest.size:
-                vals = g[rest]
-                i1 = int(np.argmin(vals))
-                pair = [(float(vals[i1]), a + int(rest[i1]))]
-                if rest.size > 1:
-                    others = np.delete(np.arange(rest.size), i1)
-                    i2 = int(others[np.argmin(vals[others])])
-                    pair.append((float(vals[i2]), a + int(rest[i2])))
-                self.gate_two = sorted(self.gate_two + pair)[:2]
-            self.clr_min.add(clr[:r], a, times)
-            if a == 0 and b >= n:          # the only block: the final figures take its arrays
-                self.single = {"q": q[:r], "s_nom": s_nom[:r], "s": s[:r], "vel_nom": vel_nom[:r], "times": times[:r]}
-        # carry the block's last rows
-        if b - 1 - a < len(L):
-            self.l_prev = L[b - 1 - a]
-        if b - 1 - a < r_end - a:
-            self.s_prev = s[b - 1 - a]
+        if not r:
+            return
+        if self.m_seen != a:
+            raise AssertionError(f"pre-flight pass: figures of samples {self.m_seen}…{a} missing")
+        self.m_seen = a + r
+        vel, acc, s = blk.vel, blk.acc, blk.s
+        self.rope_peak.add(np.abs(blk.rope_speed[:r]), a, times)
+        self.vel_peak.add(np.abs(vel[:r]), a, times)
+        self.acc_peak.add(np.abs(acc[:r]), a, times)
+        self.v_node = np.maximum(self.v_node, np.abs(vel[:r]).max(axis=0))
+        self.a_node = np.maximum(self.a_node, np.abs(acc[:r]).max(axis=0))
+        self.vnom_peak = np.maximum(self.vnom_peak, np.abs(blk.vel_nom[:r]).max(axis=0))
+        self.s_lo = np.minimum(self.s_lo, s[:r].min(axis=0))
+        self.s_hi = np.maximum(self.s_hi, s[:r].max(axis=0))
+        for name, x in blk.margins.items():
+            self.margin_min[name] = _nan_min(self.margin_min[name], float(np.min(x[:r])))
+        self._gate_figures(blk.gate[:r], blk.exact_rows[:r], a)
+        self.clr_min.add(blk.clr[:r], a, times)
+        if a == 0 and b >= self.n:         # the only block: the final figures take its arrays
+            self.single = {"q": blk.q[:r], "s_nom": blk.s_nom[:r], "s": s[:r], "vel_nom": blk.vel_nom[:r],
+                           "times": times[:r]}
+
+    def _gate_figures(self, g: NDArray[np.float64], ov: NDArray[np.bool_], a: int) -> None:
+        """The gated tension margin's minimum (and over the exact rows), and the two lowest samples of the
+        rest (where the exact check is run again)."""
+        self.gate_min = _nan_min(self.gate_min, float(np.min(g)))
+        if ov.any():
+            self.gate_min_exact = _nan_min(self.gate_min_exact, float(np.min(g[ov])))
+        rest = np.flatnonzero(~ov)
+        if rest.size:
+            vals = g[rest]
+            i1 = int(np.argmin(vals))
+            pair = [(float(vals[i1]), a + int(rest[i1]))]
+            if rest.size > 1:
+                others = np.delete(np.arange(rest.size), i1)
+                i2 = int(others[np.argmin(vals[others])])
+                pair.append((float(vals[i2]), a + int(rest[i2])))
+            self.gate_two = sorted(self.gate_two + pair)[:2]
 
     def _sent(self, a: int, b: int, s_nom: NDArray[np.float64], m5: int, r_end: int) -> NDArray[np.float64]:
         """The targets as sent for rows a … r_end−1: the nominal ones, or fed forward (the inverse stepped on
