@@ -230,6 +230,170 @@ class _Layout:
         return changed
 
 
+class _Cycles:
+    """The cycle assembler of a replay: the drives' latest PDO values, closed into one row per SYNC
+    window as the master gathers them (`drivers.cycle.CyclicExchange`: a second TPDO1 in a window is
+    dropped, a late answer to an earlier SYNC is held and taken when it is the only one); the events
+    and the per-drive counts of the window [lo, hi] (s)."""
+
+    def __init__(self, nodes: list[int], first_cycle: int, lo: float, hi: float) -> None:
+        n = len(nodes)
+        self.nodes, self.lo, self.hi = nodes, lo, hi
+        self.sw, self.pos, self.cw, self.tgt, self.ferr = [0] * n, [0] * n, [0] * n, [0] * n, [0] * n
+        self.got_pos = [False] * n        # a TPDO1 since this SYNC
+        self.have_pos = [False] * n       # a position ever
+        self.have_tgt = [False] * n
+        self.ferr_seen = False
+        self.owed = [0] * n               # per drive: SYNCs left without a TPDO1 (answers still owed)
+        self.held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]] = {}   # late TPDO1s of this window
+        self.missing = [0] * n
+        self.last_state = [""] * n
+        self.t: list[float] = []
+        self.pos_rows: list[list[int]] = []
+        self.tgt_rows: list[list[int]] = []
+        self.sw_rows: list[list[int]] = []
+        self.ferr_rows: list[list[int] | None] = []
+        self.bits_rows: list[int] = []
+        self.complete: list[bool] = []      # per cycle: every drive has reported a position by then
+        self.tgt_complete: list[bool] = []  # per cycle: an RPDO target of every drive seen by its SYNC
+        self.stats = {node: DriveStats(node) for node in nodes}
+        self.pdo_counts: list[Counter[str]] = [Counter() for _ in nodes]
+        self.events: list[Event] = []
+        self.hb_state: dict[int, int] = {}
+        self.in_cycle = False
+        self.in_window = False
+        self.bits = 0
+        self.cycle_no = first_cycle - 1
+
+    def _inside(self, t: float) -> bool:
+        return self.lo <= t <= self.hi
+
+    def on_pdo(self, j: int, node: int, codec: struct.Struct, fields: tuple[int, ...], label: str, data: bytes,
+               t: float) -> None:
+        """A PDO of drive column j: its fields taken (a TPDO1 by the master's rules: see the class doc)."""
+        self.bits += 47 + 8 * len(data)
+        if label == "tpdo1":
+            if self.got_pos[j]:       # a second TPDO1 since the SYNC: dropped, as the master does
+                if self._inside(t):
+                    self.pdo_counts[j]["tpdo1 duplicate"] += 1
+                return
+            if self.owed[j]:          # the late answer to an earlier SYNC: the next one is this cycle's
+                self.owed[j] -= 1
+                self.held[j] = (codec, fields, data)
+                if self._inside(t):
+                    self.pdo_counts[j]["tpdo1 late"] += 1
+                return
+        for f, v in zip(fields, codec.unpack(data)):
+            if f == _F_POS:
+                self.pos[j] = v
+                self.got_pos[j] = self.have_pos[j] = True
+            elif f == _F_SW:
+                self._statusword(j, node, v, t)
+            elif f == _F_TGT:
+                self.tgt[j] = v
+                self.have_tgt[j] = True
+            elif f == _F_CW:
+                self.cw[j] = v
+            elif f == _F_FERR:
+                self.ferr[j] = v
+                self.ferr_seen = True
+        if self._inside(t):
+            self.pdo_counts[j][label] += 1
+
+    def _statusword(self, j: int, node: int, v: int, t: float) -> None:
+        """A statusword: an event (and a FAULT event) when the 402 state it decodes to changes."""
+        last = self.last_state[j]
+        if v != self.sw[j] or not last:
+            name = statusword_state(v)
+            if name != last:
+                if last:
+                    self.events.append(Event(t, self.cycle_no, node, "402", f"{last} → {name} (statusword 0x{v:04X})"))
+                    if self._inside(t):
+                        self.stats[node].transitions += 1
+                    if name in ("fault", "fault reaction active"):
+                        self.events.append(Event(t, self.cycle_no, node, "FAULT", f"drive entered {name}"))
+                self.last_state[j] = name
+        self.sw[j] = v
+
+    def on_sync(self, t: float, size: int) -> None:
+        """A SYNC: the window before it closes, a new cycle opens with the targets seen so far."""
+        self.close()
+        self.in_window = self._inside(t)
+        self.cycle_no += 1
+        self.in_cycle = True
+        self.t.append(t)
+        self.tgt_rows.append(self.tgt.copy())
+        self.tgt_complete.append(all(self.have_tgt))
+        self.bits = frame_bits(size)
+        self.ferr_seen = False
+        self.got_pos = [False] * len(self.nodes)
+
+    def close(self) -> None:
+        """End the open cycle (if any): the held late answers settled, a row of what the drives reported
+        since its SYNC (the last value where one is missing)."""
+        if not self.in_cycle:
+            return
+        self._settle_owed()
+        self.pos_rows.append(self.pos.copy())
+        self.complete.append(all(self.have_pos))
+        self.sw_rows.append(self.sw.copy())
+        self.ferr_rows.append(self.ferr.copy() if self.ferr_seen else None)
+        self.bits_rows.append(self.bits)
+        if self.in_window:
+            for k, ok in enumerate(self.got_pos):
+                if not ok and self.have_pos[k]:
+                    self.missing[k] += 1
+
+    def _settle_owed(self) -> None:
+        """End of a SYNC window, as `drivers.cycle.CyclicExchange` does it: a drive that sent only late
+        answers gets the last one as this cycle's position (the master flags it ambiguous); a drive
+        that sent nothing owes one more answer (up to OWED_MAX)."""
+        for j, (codec, fields, data) in self.held.items():
+            if not self.got_pos[j]:
+                for f, v in zip(fields, codec.unpack(data)):
+                    if f == _F_POS:
+                        self.pos[j] = v
+                        self.got_pos[j] = self.have_pos[j] = True
+                self.owed[j] = 0
+        self.held.clear()
+        for j, ok in enumerate(self.got_pos):
+            if not ok and self.have_pos[j] and self.owed[j] < OWED_MAX:
+                self.owed[j] += 1
+
+    def on_heartbeat(self, node: int, state: int, t: float) -> None:
+        """A heartbeat: counted, and an NMT event when the node's state changes."""
+        if node in self.stats and self._inside(t):
+            self.stats[node].heartbeats += 1
+            self.stats[node].nmt_state = NMT_STATES[state]
+        prev = self.hb_state.get(node)
+        if prev != state:
+            text = (f"heartbeat: {NMT_STATES[state]}" if prev is None
+                    else f"NMT state {NMT_STATES[prev]} → {NMT_STATES[state]}")
+            self.events.append(Event(t, self.cycle_no, node, "NMT", text))
+            self.hb_state[node] = state
+
+    def on_emcy(self, node: int, data: bytes, t: float) -> None:
+        """An EMCY: counted and an event (an error reset one of its own)."""
+        code = data[0] | data[1] << 8
+        if node in self.stats and self._inside(t):
+            self.stats[node].emcy += 1
+        if code == 0:
+            self.events.append(Event(t, self.cycle_no, node, "EMCY reset", "error reset / no error"))
+        else:
+            self.events.append(Event(t, self.cycle_no, node, "EMCY",
+                                     f"0x{code:04X} {emcy_text(code)} (error register 0x{data[2]:02X})"))
+
+    def drive_stats(self) -> dict[int, DriveStats]:
+        """Each drive's counts over the window, and its last 402 state."""
+        for j, node in enumerate(self.nodes):
+            st, c = self.stats[node], self.pdo_counts[j]
+            st.missing_tpdo1 = self.missing[j]
+            st.tpdo1, st.tpdo2, st.rpdo = c["tpdo1"], c["tpdo2"], c["rpdo"]
+            st.duplicate_tpdo1, st.late_tpdo1 = c["tpdo1 duplicate"], c["tpdo1 late"]
+            st.state = self.last_state[j] or "-"
+        return self.stats
+
+
 class LogReplayer:
     """Decodes one CAN log against a robot config into per-cycle columns, events and statistics."""
 
@@ -280,236 +444,84 @@ class LogReplayer:
     def run(self, records: Iterable[CanRecord], *, t_from: float | None = None, t_to: float | None = None,
             progress: Callable[[int, int, float], None] | None = None
             ) -> tuple[CycleColumns, list[Event], ReplayResult]:
-        """Decode every record; return the columns of cycles inside [t_from, t_to] (s from the first frame)."""
-        n = len(self.nodes)
-        sw = [0] * n
-        pos = [0] * n
-        cw = [0] * n
-        tgt = [0] * n
-        ferr = [0] * n
-        got_pos = [False] * n
-        ferr_seen = False
-        have_pos = [False] * n
-        self._complete: list[bool] = []   # per cycle: every drive has reported a position by then
-        self._tgt_complete: list[bool] = []   # per cycle: an RPDO target of every drive seen by its SYNC
-        have_tgt = [False] * n
-        owed = [0] * n                    # per drive: SYNCs left without a TPDO1 (answers still owed)
-        held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]] = {}   # late TPDO1s of this window
-        cyc_t: list[float] = []
-        cyc_pos: list[list[int]] = []
-        cyc_tgt: list[list[int]] = []
-        cyc_sw: list[list[int]] = []
-        cyc_ferr: list[list[int] | None] = []
-        cyc_bits: list[int] = []
-        missing = [0] * n
-        stats = {node: DriveStats(node) for node in self.nodes}
-        pdo_counts: list[Counter[str]] = [Counter() for _ in self.nodes]
-        undecodable: Counter[str] = Counter()
-        events: list[Event] = []
-        hb_state: dict[int, int] = {}
-        last_state: list[str] = [""] * n
-        res = ReplayResult(log=LogStats(path="", format=""))
-        t0: float | None = None
-        in_cycle = False
-        bits = 0
-        frames = decoded = 0
-        cycle_no = self.first_cycle - 1
-        table = self.table
-        t = 0.0
+        """Decode every record; return the columns of cycles inside [t_from, t_to] (s from the first frame).
+        The frame decoder (`_decode`) checks each frame and hands it to the cycle assembler (`_Cycles`)."""
         lo = -np.inf if t_from is None else t_from
         hi = np.inf if t_to is None else t_to
-        cyc_in_window = False
+        cyc = _Cycles(self.nodes, self.first_cycle, lo, hi)
+        undecodable: Counter[str] = Counter()
+        t0: float | None = None
+        t = 0.0
+        frames = decoded = 0
         for rec in records:
             frames += 1
             if progress is not None and frames & 0x3FFF == 0:
-                progress(frames, len(cyc_t), t)
-            t = rec.timestamp - (t0 if t0 is not None else rec.timestamp)
+                progress(frames, len(cyc.t), t)
             if t0 is None:
                 t0 = rec.timestamp
-                t = 0.0
-            if rec.is_extended:
-                undecodable["extended (29-bit) id"] += 1
-                continue
-            if rec.is_rtr:
-                undecodable["remote frame"] += 1
-                continue
-            entry = table.get(rec.arbitration_id)
-            if entry is None:
-                undecodable["unknown COB-ID"] += 1
-                continue
-            kind, node, dec = entry
-            data = rec.data
-            if kind == _K_PDO:
-                codec, fields, j, label = dec
-                if len(data) != codec.size:
-                    undecodable["PDO with wrong length"] += 1
-                    continue
-                if j is None:
-                    undecodable["PDO of a node not in the config"] += 1
-                    continue
-                bits += 47 + 8 * len(data)
+            t = rec.timestamp - t0
+            why = self._decode(rec, t, cyc)
+            if why is None:
                 decoded += 1
-                if label == "tpdo1":
-                    if got_pos[j]:
-                        # a second TPDO1 since the SYNC: dropped, as the master does
-                        if lo <= t <= hi:
-                            pdo_counts[j]["tpdo1 duplicate"] += 1
-                        continue
-                    if owed[j]:
-                        # the late answer to an earlier SYNC this node left unanswered (the master's
-                        # convention, drivers.cycle): the next one is this cycle's
-                        owed[j] -= 1
-                        held[j] = (codec, fields, data)
-                        if lo <= t <= hi:
-                            pdo_counts[j]["tpdo1 late"] += 1
-                        continue
-                for f, v in zip(fields, codec.unpack(data)):
-                    if f == _F_POS:
-                        pos[j] = v
-                        got_pos[j] = True
-                        have_pos[j] = True
-                    elif f == _F_SW:
-                        if v != sw[j] or not last_state[j]:
-                            name = statusword_state(v)
-                            if name != last_state[j]:
-                                if last_state[j]:
-                                    events.append(Event(t, cycle_no, node, "402",
-                                                        f"{last_state[j]} → {name} (statusword 0x{v:04X})"))
-                                    if lo <= t <= hi:
-                                        stats[node].transitions += 1
-                                    if name in ("fault", "fault reaction active"):
-                                        events.append(Event(t, cycle_no, node, "FAULT", f"drive entered {name}"))
-                                last_state[j] = name
-                        sw[j] = v
-                    elif f == _F_TGT:
-                        tgt[j] = v
-                        have_tgt[j] = True
-                    elif f == _F_CW:
-                        cw[j] = v
-                    elif f == _F_FERR:
-                        ferr[j] = v
-                        ferr_seen = True
-                if lo <= t <= hi:
-                    pdo_counts[j][label] += 1
-                continue
-            if kind == _K_SYNC:
-                if len(data) > 1:
-                    undecodable["SYNC with wrong length"] += 1
-                    continue
-                decoded += 1
-                if in_cycle:
-                    self._settle_owed(owed, held, got_pos, have_pos, pos)
-                    self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
-                                missing if cyc_in_window else None, have_pos)
-                cyc_in_window = lo <= t <= hi
-                cycle_no += 1
-                in_cycle = True
-                cyc_t.append(t)
-                cyc_tgt.append(tgt.copy())
-                self._tgt_complete.append(all(have_tgt))
-                bits = frame_bits(len(data))
-                ferr_seen = False
-                for k in range(n):
-                    got_pos[k] = False
-                continue
-            bits += 47 + 8 * len(data)
-            if kind == _K_HB:
-                if len(data) != 1 or (data[0] & 0x7F) not in NMT_STATES:
-                    undecodable["heartbeat with wrong length or state"] += 1
-                    continue
-                decoded += 1
-                state = data[0] & 0x7F
-                if node in stats and lo <= t <= hi:
-                    stats[node].heartbeats += 1
-                    stats[node].nmt_state = NMT_STATES[state]
-                if hb_state.get(node) != state:
-                    prev = hb_state.get(node)
-                    text = (f"heartbeat: {NMT_STATES[state]}" if prev is None
-                            else f"NMT state {NMT_STATES[prev]} → {NMT_STATES[state]}")
-                    events.append(Event(t, cycle_no, node, "NMT", text))
-                    hb_state[node] = state
-            elif kind == _K_EMCY:
-                if len(data) < 3:
-                    undecodable["EMCY shorter than 3 bytes"] += 1
-                    continue
-                decoded += 1
-                code = data[0] | data[1] << 8
-                if node in stats and lo <= t <= hi:
-                    stats[node].emcy += 1
-                if code == 0:
-                    events.append(Event(t, cycle_no, node, "EMCY reset", "error reset / no error"))
-                else:
-                    events.append(Event(t, cycle_no, node, "EMCY",
-                                        f"0x{code:04X} {emcy_text(code)} (error register 0x{data[2]:02X})"))
-            elif kind == _K_NMT:
-                if len(data) != 2 or data[0] not in NMT_COMMANDS:
-                    undecodable["NMT with wrong length or command"] += 1
-                    continue
-                decoded += 1
-                target = "all nodes" if data[1] == 0 else f"node {data[1]}"
-                events.append(Event(t, cycle_no, None, "NMT", f"{NMT_COMMANDS[data[0]]} {target}"))
-            elif kind in (_K_SDO_RX, _K_SDO_TX):
-                if len(data) != 8:
-                    undecodable["SDO with wrong length"] += 1
-                    continue
-                decoded += 1
-                if self._sdo(kind, node, data, t, cycle_no, events):
-                    table = self.table   # a remap changed how PDOs decode from here on
-            else:
-                decoded += 1
-        if in_cycle:
-            self._settle_owed(owed, held, got_pos, have_pos, pos)
-            self._close(cyc_pos, cyc_sw, cyc_ferr, cyc_bits, pos, sw, ferr, ferr_seen, bits, got_pos,
-                        missing if cyc_in_window else None, have_pos)
-        res.frames, res.decoded, res.undecodable, res.cycles = frames, decoded, undecodable, len(cyc_t)
+            elif why:
+                undecodable[why] += 1
+        cyc.close()
+        res = ReplayResult(log=LogStats(path="", format=""))
+        res.frames, res.decoded, res.undecodable, res.cycles = frames, decoded, undecodable, len(cyc.t)
         res.log_duration_s = t
-        cols = self._columns(cyc_t, cyc_pos, cyc_tgt, cyc_sw, cyc_ferr, cyc_bits, t_from, t_to, stats)
-        for j, node in enumerate(self.nodes):
-            stats[node].missing_tpdo1 = missing[j]
-            stats[node].tpdo1 = pdo_counts[j]["tpdo1"]
-            stats[node].tpdo2 = pdo_counts[j]["tpdo2"]
-            stats[node].duplicate_tpdo1 = pdo_counts[j]["tpdo1 duplicate"]
-            stats[node].late_tpdo1 = pdo_counts[j]["tpdo1 late"]
-            stats[node].rpdo = pdo_counts[j]["rpdo"]
-            stats[node].state = last_state[j] or "-"
-        res.drives = stats
-        events = [e for e in events if lo <= e.time_s <= hi]
+        self._complete, self._tgt_complete = cyc.complete, cyc.tgt_complete
+        cols = self._columns(cyc.t, cyc.pos_rows, cyc.tgt_rows, cyc.sw_rows, cyc.ferr_rows, cyc.bits_rows,
+                             t_from, t_to, cyc.stats)
+        res.drives = cyc.drive_stats()
+        events = [e for e in cyc.events if lo <= e.time_s <= hi]
         res.events = len(events)
         res.cycles_written = len(cols)
         return cols, events, res
 
-    @staticmethod
-    def _settle_owed(owed: list[int], held: dict[int, tuple[struct.Struct, tuple[int, ...], bytes]],
-                     got_pos: list[bool], have_pos: list[bool], pos: list[int]) -> None:
-        """End of a SYNC window, as `drivers.cycle.CyclicExchange` does it: a drive that sent only late
-        answers gets the last one as this cycle's position (the master flags it ambiguous); a drive
-        that sent nothing owes one more answer (up to OWED_MAX)."""
-        for j, (codec, fields, data) in held.items():
-            if not got_pos[j]:
-                for f, v in zip(fields, codec.unpack(data)):
-                    if f == _F_POS:
-                        pos[j] = v
-                        got_pos[j] = have_pos[j] = True
-                owed[j] = 0
-        held.clear()
-        for j, ok in enumerate(got_pos):
-            if not ok and have_pos[j] and owed[j] < OWED_MAX:
-                owed[j] += 1
-
-    def _close(self, cyc_pos: list[list[int]], cyc_sw: list[list[int]], cyc_ferr: list[list[int] | None],
-               cyc_bits: list[int], pos: list[int], sw: list[int], ferr: list[int], ferr_seen: bool, bits: int,
-               got_pos: list[bool], missing: list[int] | None, have_pos: list[bool]) -> None:
-        """End a cycle: snapshot what the drives reported since its SYNC (last value if missing)."""
-        cyc_pos.append(pos.copy())
-        self._complete.append(all(have_pos))
-        cyc_sw.append(sw.copy())
-        cyc_ferr.append(ferr.copy() if ferr_seen else None)
-        cyc_bits.append(bits)
-        if missing is None:
-            return
-        for k, ok in enumerate(got_pos):
-            if not ok and have_pos[k]:
-                missing[k] += 1
+    def _decode(self, rec: CanRecord, t: float, cyc: _Cycles) -> str | None:
+        """One frame at log time `t`: None when decoded (and handed to `cyc`), else why not ('' for a
+        frame that is decoded and counts as such, but carries nothing the cycle uses)."""
+        if rec.is_extended:
+            return "extended (29-bit) id"
+        if rec.is_rtr:
+            return "remote frame"
+        entry = self.table.get(rec.arbitration_id)
+        if entry is None:
+            return "unknown COB-ID"
+        kind, node, dec = entry
+        data = rec.data
+        if kind == _K_PDO:
+            codec, fields, j, label = dec
+            if len(data) != codec.size:
+                return "PDO with wrong length"
+            if j is None:
+                return "PDO of a node not in the config"
+            cyc.on_pdo(j, node, codec, fields, label, data, t)
+            return None
+        if kind == _K_SYNC:
+            if len(data) > 1:
+                return "SYNC with wrong length"
+            cyc.on_sync(t, len(data))
+            return None
+        cyc.bits += 47 + 8 * len(data)
+        if kind == _K_HB:
+            if len(data) != 1 or (data[0] & 0x7F) not in NMT_STATES:
+                return "heartbeat with wrong length or state"
+            cyc.on_heartbeat(node, data[0] & 0x7F, t)
+        elif kind == _K_EMCY:
+            if len(data) < 3:
+                return "EMCY shorter than 3 bytes"
+            cyc.on_emcy(node, data, t)
+        elif kind == _K_NMT:
+            if len(data) != 2 or data[0] not in NMT_COMMANDS:
+                return "NMT with wrong length or command"
+            target = "all nodes" if data[1] == 0 else f"node {data[1]}"
+            cyc.events.append(Event(t, cyc.cycle_no, None, "NMT", f"{NMT_COMMANDS[data[0]]} {target}"))
+        elif kind in (_K_SDO_RX, _K_SDO_TX):
+            if len(data) != 8:
+                return "SDO with wrong length"
+            self._sdo(kind, node, data, t, cyc.cycle_no, cyc.events)   # a remap changes self.table
+        return None
 
     def _sdo(self, kind: int, node: int, data: bytes, t: float, cycle: int, events: list[Event]) -> bool:
         """Expedited writes become events and may remap PDOs, upload responses of the maps set them
