@@ -218,32 +218,50 @@ class CyclicExchange:
             self._cycle_events = None
 
     def _exchange(self, cws: list[int], tgs: list[int], now: float, events: list[Event]) -> CycleResult:
-        bus = self.bus
-        recv = bus.recv
-        dispatch = self._dispatch
-        tp1 = self._tp1
-        tp2 = self._tp2
-        sizes1 = self._tp1_sizes
-        unpack1, pos_first = self._tp1_uniform or (None, False)
-        sw = self.statuswords
-        pos = self.positions
-        c = self.counters
-        # frames that came in since the last cycle: late TPDO1s, TPDO2s, everything else
+        """One cycle on the bus: what came in since the last one, the RPDOs and the SYNC, the TPDO1
+        window, then the missing ones and the state changes (the steps below, in that order)."""
         if self._deferred:
             for ev in self._deferred:
                 self._events.publish(ev)
             self._deferred = []
-        owed = self._owed
-        carry, self._carry = self._carry, None   # a frame the last window's drain stopped at
+        self._drain_between(now)
+        self._send_rpdos(cws, tgs, now)
+        self.last_controlwords = cws
+        sync_s = self._clock()
+        self._send(self._sync_msg, now)
+        t0 = time.perf_counter()
+        gap = 0.0 if self._last_sync_s is None else sync_s - self._last_sync_s
+        self._last_sync_s = sync_s
+        got = [False] * self.n
+        held = self._gather(t0, got, now)
+        rx_s = time.perf_counter() - t0
+        amb = self._take_held(held, got) if held else self._no_amb
+        missing = self._bookkeeping(got, now)
+        if self._on_cycle_end is not None:
+            self._on_cycle_end(now)
+        self.cycle += 1
+        return CycleResult(
+            cycle=self.cycle, time_s=now,
+            statuswords=np.array(self.statuswords, dtype=np.uint16), positions=np.array(self.positions, dtype=np.int32),
+            following_errors=np.array(self.following_errors, dtype=np.int32),
+            torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
+            states=list(self.states), events=events, rx_s=rx_s, sync_s=sync_s, sync_gap_s=gap,
+            ambiguous_mask=amb)
+
+    def _drain_between(self, now: float) -> None:
+        """Frames that came in since the last cycle: late TPDO1s (an owed answer paid), TPDO2s, and
+        everything else to the master's dispatch; a frame the last window stopped at comes first."""
+        recv, dispatch, tp1, tp2 = self.bus.recv, self._dispatch, self._tp1, self._tp2
+        c, owed = self.counters, self._owed
+        carry, self._carry = self._carry, None
         msg: can.Message | None
-        i: int | None
         while True:
             if carry is not None:
                 msg, carry = carry, None
             else:
                 msg = recv(0.0)
             if msg is None:
-                break
+                return
             aid = msg.arbitration_id
             if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
                 dispatch(msg, now)
@@ -256,6 +274,10 @@ class CyclicExchange:
                 self._tpdo2(tp2[aid], msg.data)
             else:
                 dispatch(msg, now)
+
+    def _send_rpdos(self, cws: list[int], tgs: list[int], now: float) -> None:
+        """Pack and send every node's RPDO (none while silent, bus-off); a failed send is one event."""
+        bus = self.bus
         uni = self._rpdo_uniform
         pack: Callable[[bytearray, int, int, int], None]
         if uni is not None:
@@ -278,18 +300,21 @@ class CyclicExchange:
             self._events.publish(Event(now, None, EventKind.CAN_SEND_FAILED,
                                        f"RPDO send 0x{bad_id:03X} failed: {type(err).__name__}: {err}",
                                        {"cob_id": bad_id, "error": type(err).__name__}))
-        self.last_controlwords = cws
-        sync_s = self._clock()
-        self._send(self._sync_msg, now)
-        t0 = time.perf_counter()
-        gap = 0.0 if self._last_sync_s is None else sync_s - self._last_sync_s
-        self._last_sync_s = sync_s
+
+    def _gather(self, t0: float, got: list[bool], now: float) -> dict[int, tuple[int, int]] | None:
+        """The TPDO1 window after the SYNC sent at `t0`: each node's first TPDO1 taken (`got`), a late
+        answer to an earlier SYNC held (returned), duplicates and short frames counted, TPDO2 and other
+        frames handled; once the deadline passed, what was received in time still counts (the first
+        frame stamped later is carried to the next cycle)."""
+        recv, dispatch, tp1, tp2 = self.bus.recv, self._dispatch, self._tp1, self._tp2
+        sizes1 = self._tp1_sizes
+        unpack1, pos_first = self._tp1_uniform or (None, False)
+        sw, pos, c, owed = self.statuswords, self.positions, self.counters, self._owed
         deadline = t0 + self.deadline_s
-        got = [False] * self.n
-        owed = self._owed
         held: dict[int, tuple[int, int]] | None = None   # late TPDO1s seen this window
         remaining = self.n
         in_time: tuple[float, float] | None = None   # set once the window is over: see _window_stamps
+        msg: can.Message | None
         while remaining:
             if in_time is None:
                 t = deadline - time.perf_counter()
@@ -331,20 +356,26 @@ class CyclicExchange:
                 self._tpdo2(tp2[aid], msg.data)
                 continue
             dispatch(msg, now)
-        rx_s = time.perf_counter() - t0
-        amb = self._no_amb
-        if held:
-            # a late TPDO1 and nothing after it: use it (the caller may reclassify it as stale)
-            amb = np.zeros(self.n, dtype=bool)
-            for i, (w, x) in held.items():
-                if not got[i]:
-                    got[i] = True
-                    amb[i] = True
-                    owed[i] = 0
-                    self._amb_run[i] = c.in_a_row[i]
-                    sw[i], pos[i] = w, x
-        # bookkeeping: missing TPDOs and CiA 402 state changes
-        limit = self.missing_limit
+        return held
+
+    def _take_held(self, held: dict[int, tuple[int, int]], got: list[bool]) -> np.ndarray:
+        """A late TPDO1 and nothing after it: used as this cycle's (the caller may reclassify it as
+        stale); returns which nodes' values are such (the ambiguous mask)."""
+        amb = np.zeros(self.n, dtype=bool)
+        c, owed = self.counters, self._owed
+        for i, (w, x) in held.items():
+            if not got[i]:
+                got[i] = True
+                amb[i] = True
+                owed[i] = 0
+                self._amb_run[i] = c.in_a_row[i]
+                self.statuswords[i], self.positions[i] = w, x
+        return amb
+
+    def _bookkeeping(self, got: list[bool], now: float) -> np.ndarray:
+        """Missing TPDO1s (an owed answer more, counts, the event at the limit) and CiA 402 state
+        changes; returns the missing mask."""
+        c, owed, sw, limit = self.counters, self._owed, self.statuswords, self.missing_limit
         missing = np.zeros(self.n, dtype=bool)
         for i in range(self.n):
             if got[i]:
@@ -363,16 +394,7 @@ class CyclicExchange:
                                                f"{limit} TPDO1 in a row missing "
                                                f"(deadline {self.deadline_s * 1000:.1f} ms)",
                                                {"in_a_row": limit}))
-        if self._on_cycle_end is not None:
-            self._on_cycle_end(now)
-        self.cycle += 1
-        return CycleResult(
-            cycle=self.cycle, time_s=now,
-            statuswords=np.array(sw, dtype=np.uint16), positions=np.array(pos, dtype=np.int32),
-            following_errors=np.array(self.following_errors, dtype=np.int32),
-            torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
-            states=list(self.states), events=events, rx_s=rx_s, sync_s=sync_s, sync_gap_s=gap,
-            ambiguous_mask=amb)
+        return missing
 
     @staticmethod
     def _window_stamps(t0: float, deadline: float) -> tuple[float, float]:
