@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from bridge.errors import UserError
-from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, NodeLayout, frame_bits
+from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, NodeLayout, default_layout, frame_bits
 
 if TYPE_CHECKING:
     from bridge.config import Config
@@ -122,11 +122,12 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None,
              layouts: Mapping[int, NodeLayout] | None = None) -> BusLoad:
     """The bus budget of the configured drives at cfg.bus.bitrate and the SYNC period (default
     cfg.bus.sync_period_ms): from each node's PDO layout where given (`layouts`, the maps the master
-    configured or read back: a vendor's fixed maps may be longer), else from the default maps."""
+    configured or read back: a vendor's fixed maps may be longer; a node it lacks on the default ones),
+    else from the default maps."""
     period = _period(cfg, sync_period_s)
     bitrate = int(cfg.bus["bitrate"])
     n = len(cfg.nodes)
-    traffic = _pdo_traffic(None if layouts is None else [layouts[x] for x in cfg.nodes if x in layouts], n)
+    traffic = _pdo_traffic(None if layouts is None else [layouts.get(x) or default_layout(x) for x in cfg.nodes], n)
     fb: dict[str, tuple[int, int]] = {"SYNC": _bits(SYNC_BYTES), "heartbeat": _bits(HEARTBEAT_BYTES)}
     for role, size, _ in traffic:     # one frame of each role (the longest, where layouts differ)
         fb[role] = max(fb.get(role, (0, 0)), _bits(size))

@@ -67,6 +67,7 @@ MARGIN_EVERY = 5                  # cycles between tension margins while running
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
 HEARTBEAT_SILENCE_FRACTION = 0.9  # ... and at rest, one that kept our heartbeat silent this share of 0x1016's time
 STALL_CONSEQUENCE_CYCLES = 5      # ... or one a drive's communication EMCY follows within this many cycles
+WATCH_EMCY_CODES = frozenset({0x8100, 0x8130})   # a drive's own watch ran out: communication, life guard/heartbeat
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
 FREE_RUN_MAX_RUN = 3              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
 TABLE_BLOCK = 128                 # nominal targets computed per block
@@ -469,6 +470,10 @@ class CycleRunner:
         table = prepared[1] if prepared is not None and prepared[0] is trajectory else self.prepare(trajectory)
         self._prepared = None
         sup.go(State.MOVING, "trajectory start")
+        producer = getattr(self.master, "producer", None)
+        if producer is not None:   # silences before the run (start-up) are not this run's
+            producer.take_silence(self.clock.now())
+        self._rest_gap = None
         gc.freeze()  # start-up objects leave the collector's view: no long gen-2 pauses mid-run
         # (collect beforehand, while the drives are not yet cyclic: a full collection takes > 3 SYNCs)
         thresholds = gc.get_threshold()
@@ -814,8 +819,8 @@ class CycleRunner:
         if st.moving and gap > self.sync_stall_periods * T:
             why = f"bound {self.sync_stall_periods:g} periods"
         elif silent is not None:
-            why = (f"at rest, but our heartbeat was silent for {silent[0] * 1e3:.0f} ms and the drives' "
-                   f"watch of it (0x1016) allows {silent[1]} ms")
+            why = (f"{'moving' if st.moving else 'at rest'}, but our heartbeat was silent for "
+                   f"{silent[0] * 1e3:.0f} ms and the drives' watch of it (0x1016) allows {silent[1]} ms")
         elif self._gap_dev > st.window_min:
             why = f"the lag model cannot explain it: {self._gap_dev:.3f} mm off"
         else:
@@ -825,15 +830,16 @@ class CycleRunner:
 
     def _stall_consequence(self, st: CycleState) -> Fault | None:
         """`sync_stall` when, within STALL_CONSEQUENCE_CYCLES of a long SYNC gap at rest, a drive reports
-        that its own communication watch ran out (EMCY 0x81xx: SYNC loss, heartbeat or life guard) or
-        its heartbeat is lost: the stall is the cause, the reports are what it caused."""
+        that its own watch ran out (EMCY 0x8130 life guard/heartbeat, which drives also send on SYNC loss,
+        or 0x8100 communication) or its heartbeat is lost: the stall is the cause, the reports are what it
+        caused. A CAN overrun, error-passive or bus-off EMCY (0x8110/0x8120/0x8140) stays its own."""
         k0, gap = self._rest_gap or (0, 0.0)
         if not st.model_ok or st.k - k0 > STALL_CONSEQUENCE_CYCLES:
             self._rest_gap = None
             return None
         for ev in st.res.events:
             code = int(ev.data.get("code", 0)) if ev.kind is EventKind.EMCY else 0
-            if 0x8100 <= code <= 0x81FF or ev.kind is EventKind.HEARTBEAT_LOST:
+            if code in WATCH_EMCY_CODES or ev.kind is EventKind.HEARTBEAT_LOST:
                 self._rest_gap = None
                 st.model_ok = False
                 what = f"EMCY 0x{code:04X}" if code else "its heartbeat lost"

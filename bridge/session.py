@@ -438,6 +438,8 @@ class Session:
             return
         self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts)
         self.log(f"bus load with the drives' own PDO maps: {self.load.describe()}")
+        if self.runner is not None:
+            self.runner.bus_load = self.load.fraction   # what telemetry shows, as the summary
 
     def _run(self, trajectory: Any, stop_after_s: float | None) -> SessionResult:
         """The sequence: pre-flight (nothing sent yet), the cycle built, the drives brought up, the ramp
@@ -565,11 +567,13 @@ class Session:
                                    f"{hr.duration_s:.2f} s")
             self._check_signal("homing")
             m.run_hold(3)
-        except DriverError as exc:
+        except (DriverError, UserError) as exc:
             self.sup.trip(Fault("start_up", str(exc)))
             self._note("FAULT", f"start-up failed: {exc}")
             self._shutdown(None)
             unsub()
+            if isinstance(exc, UserError):   # a refusal of its own (the bus load with the drives' maps)
+                raise
             raise UserError(f"start-up failed: {exc}", 1) from None
 
     def _ramp_to_start(self, trajectory: Any, pre: Any) -> tuple[Any, Any, np.ndarray, np.ndarray]:

@@ -117,6 +117,11 @@ class HeartbeatProducer:
         self.next_due = nd if nd > now else now + self.period_s
         return True
 
+    def forget(self) -> None:
+        """A new start (enabled again, a run begins): earlier silences are none of the drives' concern now."""
+        self.last_sent_at = None
+        self._longest_silence_s = 0.0
+
     def take_silence(self, now: float) -> float:
         """The longest time without our heartbeat since the previous call, the one still open at `now`
         included (0 before the first heartbeat): what the drives' 0x1016 consumers have had to bear."""

@@ -530,6 +530,7 @@ class Master:
         self.nmt(NmtCommand.ENTER_PREOPERATIONAL)
         self.producer.state = NmtState.PREOPERATIONAL
         self.producer.enabled = self.producer.period_s > 0   # again after a release_heartbeat_watch
+        self.producer.forget()
         ids = self.check_identity()
         self.check_scaling()
         plans = self.plan(store=store, identities=ids)

@@ -391,7 +391,8 @@ def test_check_a_drive_watchdog_after_a_long_gap_at_rest_names_the_stall() -> No
 
 
 def test_check_a_drive_watchdog_long_after_a_gap_or_another_emcy_is_the_drives_own() -> None:
-    for later, code in ((cycle_mod.STALL_CONSEQUENCE_CYCLES + 1, 0x8130), (1, 0x2310)):
+    # too late, an overcurrent, and the bus's own EMCYs (CAN overrun, error passive): the drives' reports
+    for later, code in ((cycle_mod.STALL_CONSEQUENCE_CYCLES + 1, 0x8130), (1, 0x2310), (1, 0x8110), (1, 0x8120)):
         runner, st, _, _ = make()
         settled_state(runner, st, 10)
         _ready_for_check(runner, st)
@@ -435,6 +436,10 @@ def test_heartbeat_producer_reports_the_longest_silence_once() -> None:
     assert hb.take_silence(0.62) == pytest.approx(0.07)  # only the one still open
     hb.enabled = False
     assert hb.take_silence(9.0) == 0.0
+    hb.enabled = True                                    # enabled again (configure): the pause is no silence
+    hb.forget()
+    hb.service(20.0)
+    assert hb.take_silence(20.05) == pytest.approx(0.05)
 
 
 def test_check_a_short_gap_the_model_explains_is_no_fault() -> None:

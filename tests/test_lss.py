@@ -344,13 +344,28 @@ def test_lss_bitrate_changes_every_drive_together_and_stores_it(capsys: pytest.C
     from test_commission import SimBus
 
     sim = SimBus()
+    listener = can.Bus(interface="virtual", channel=sim.channel)
     try:
         code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
         assert code == 0, err
         assert "16 drive(s) at node(s) 1-16 and the link run at 500000 bit/s, stored in each drive" in out
         assert "a virtual bus has no bitrate to set" in out and "set bus.bitrate: 500000 in skatebot.yaml" in out
         assert set(_bitrates(sim).values()) == {(500_000, 500_000, 500_000)}
+        frames = []          # the master's: LSS requests, NMT, SYNC, its heartbeat, SDO requests, RPDOs
+        while (m := listener.recv(0.0)) is not None:
+            cob = m.arbitration_id
+            rpdo = cob & 0x7F and (cob >> 7) in (4, 6, 8, 10)      # 0x2xx … 0x5xx of a node
+            if cob in (LSS_MASTER_COB_ID, 0x000, 0x080, 0x77F) or 0x600 < cob < 0x680 or rpdo:
+                frames.append(m)
+        act = next(i for i, m in enumerate(frames) if m.arbitration_id == LSS_MASTER_COB_ID
+                   and m.data[0] == lss.CS_ACTIVATE_BIT_TIMING)
+        after = frames[act + 1]     # the master silent through both delays: its next frame is the release
+        assert after.arbitration_id == LSS_MASTER_COB_ID and bytes(after.data[:2]) == b"\x04\x00"
+        assert after.timestamp - frames[act].timestamp >= 2 * 0.020
+        # no heartbeat of the master since the drives' watch of it was cleared
+        assert not [m for m in frames[act:] if m.arbitration_id == 0x700 + 127]
     finally:
+        listener.shutdown()
         sim.close()
 
 
@@ -403,5 +418,31 @@ def test_lss_bitrate_a_drive_lost_at_the_new_rate_brings_all_back(capsys: pytest
         rates = _bitrates(sim)
         assert all(rates[n] == (1_000_000, 1_000_000, 1_000_000) for n in rates if n != 5), rates
         assert rates[5][2] == 1_000_000                    # not stored on the lost one either
+    finally:
+        sim.close()
+
+
+def test_lss_bitrate_a_drive_that_cannot_store_brings_all_back_and_restores(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Node 12 refuses to store (error 2, storage media): every drive and the link go back to 1 Mbit/s,
+    and the drives that had stored 500 kbit/s store 1 Mbit/s again: after a power cycle all agree."""
+    from test_commission import SimBus
+
+    sim = SimBus()
+    try:
+        d12 = sim.net.drives[12]
+        answer = d12.lss.on_request
+
+        def no_storage(data: bytes) -> bytes | None:
+            if data and data[0] == lss.CS_STORE_CONFIGURATION and d12.lss.state == lss.CONFIGURATION_STATE:
+                return lss.encode_bytes(lss.CS_STORE_CONFIGURATION, 2)
+            return answer(data)
+        d12.lss.on_request = no_storage  # type: ignore[method-assign]
+        code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
+        assert code == 1
+        assert "node 12: LSS store configuration: refused by the slave with error 2 (storage media access error)" in err
+        assert "all switched back to 1000000 bit/s, and 1000000 stored again in the 11 drive(s) that had stored " \
+               "500000" in err
+        assert set(_bitrates(sim).values()) == {(1_000_000, 1_000_000, 1_000_000)}
     finally:
         sim.close()

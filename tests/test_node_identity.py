@@ -87,13 +87,16 @@ def test_run_refuses_a_drive_of_another_revision_before_motion(tmp_path: Path,
     s = SimBus()
     try:
         s.net.drives[11].params.revision = 0x00010002                  # 0x1018:3 after the next boot
+        reached: list[object] = []       # every 402 state a drive takes (the hook sees `commission enable`'s)
+        for d in s.net.drives.values():
+            d._take = (lambda new, number, take=d._take: (reached.append(new), take(new, number))[1])
         code = main(["run", "--config", table_config(tmp_path, revision_number=0x00010000), "--interface",
                      "virtual", "--channel", s.channel, "--trajectory", "stride", "--duration", "3", "--no-progress"])
         out, err = capsys.readouterr()
         assert code != 0 and "Traceback" not in err
         assert "node 11: 0x1018:3 revision 0x00010002, the YAML expects 0x00010000" in out + err
         assert "node 10:" not in out + err                                # only the one that differs
-        assert all(d.state.value != "operation enabled" for d in s.net.drives.values())
+        assert reached == []       # refused before any 402 transition: nothing was even switched on
     finally:
         s.close()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import struct
+import time
 from collections.abc import Callable, Mapping, Sequence
 
 from bridge.config import Config
@@ -258,20 +259,47 @@ def _each(lk: Link, addresses: Mapping[int, LssAddress], service: Callable[[], N
         lss.switch_state_global(WAITING_STATE)
 
 
+def _quiet(lk: Link) -> None:
+    """Before a bit timing switch: no drive watches the master's heartbeat (each 0x1016 entry of the
+    master := 0, whoever wrote it; `cdpr run` and `commission write` write it again) and the master
+    sends none, so that nothing is sent while the rates differ and no drive times out meanwhile."""
+    from drivers.pdo import config_plan
+
+    m = lk.master
+    downs = [(n, 0x1016, next(w.sub for w in config_plan(m.settings, n) if w.index == 0x1016), struct.pack("<I", 0))
+             for n in m.nodes]
+    bad = [t for t in m.sdo_batch(downloads=downs) if t.error is not None]
+    if bad:
+        raise LssError(f"node {bad[0].node}: its heartbeat watch of the master (0x1016) could not be cleared "
+                       f"before the switch: {bad[0].error}")
+    m.producer.enabled = False
+
+
 def _switch_all(lk: Link, bitrate: int, delay_ms: int) -> tuple[str, list[int]]:
     """Every drive (all have `bitrate` pending) and the master's link to `bitrate` at once: activate bit
-    timing to all in configuration state, the link set within the first delay, then the nodes that do
-    not answer SDO 0x1000 after the second. Returns (what the link did, the silent nodes)."""
+    timing to all in configuration state, the link set within the first delay, the master silent until
+    the second is over, then the nodes that do not answer SDO 0x1000. Returns (what the link did, the
+    silent nodes)."""
     from bridge.canbus import set_link_bitrate
 
     m, lss = lk.master, lk.master.lss
     lss.switch_state_global(CONFIGURATION_STATE)
     lss.activate_bit_timing(delay_ms)
     note = set_link_bitrate(lk.bus_choice, bitrate)
-    m.wait(lambda: False, 2.5 * delay_ms / 1000.0)
+    time.sleep(2.5 * delay_ms / 1000.0)       # silent: nothing may be sent while the rates differ
+    m.drain()                                 # what came in meanwhile (nothing, on a wire switching rates)
     lss.switch_state_global(WAITING_STATE)
     trs = m.sdo_batch(uploads=[(n, 0x1000, 0) for n in m.nodes])
     return note, sorted(t.node for t in trs if t.error is not None and not isinstance(t.error, SdoAbortError))
+
+
+def _back(lk: Link, addresses: Mapping[int, LssAddress], old: int, delay_ms: int) -> str:
+    """All drives that answer at the new rate and the link back to `old`: configured, activated, checked;
+    returns what it says of the drives that are silent at `old` too ('' if none)."""
+    lss = lk.master.lss
+    _each(lk, addresses, lambda: lss.configure_bit_timing(old))
+    _, still = _switch_all(lk, old, delay_ms)
+    return f", node(s) {node_ranges(still)} silent at {old} too" if still else ""
 
 
 def check_bitrate_arguments(args: argparse.Namespace) -> None:
@@ -301,26 +329,34 @@ def run_lss_bitrate(args: argparse.Namespace, lk: Link) -> int:
     ids = lk.master.check_identity()
     addresses = {n: LssAddress(*ids[n]) for n in lk.master.nodes}
     lss = lk.master.lss
+    where = f"lss bitrate {new} on {lk.where}"
     done: dict[int, LssAddress] = {}
     try:
         for n, a in addresses.items():
             _each(lk, {n: a}, lambda: lss.configure_bit_timing(new))
             done[n] = a
+        _quiet(lk)
     except LssError as exc:
         _each(lk, done, lambda: lss.configure_bit_timing(old))
-        raise UserError(f"lss bitrate {new} on {lk.where}: {exc}; nothing changed (the {len(done)} drive(s) "
-                        f"that had taken it have {old} bit/s pending again)", 1) from None
+        raise UserError(f"{where}: {exc}; nothing changed (the {len(done)} drive(s) that had taken it have "
+                        f"{old} bit/s pending again)", 1) from None
     note, silent = _switch_all(lk, new, delay)
     print(note, flush=True)
     if silent:
-        reachable = {n: a for n, a in addresses.items() if n not in silent}
-        _each(lk, reachable, lambda: lss.configure_bit_timing(old))
-        back, still = _switch_all(lk, old, delay)
-        raise UserError(f"lss bitrate {new} on {lk.where}: node(s) {node_ranges(silent)} did not answer at {new} "
-                        f"bit/s; all switched back to {old} bit/s ({back})"
-                        + (f", node(s) {node_ranges(still)} silent at {old} too" if still else "")
-                        + "; nothing stored", 1)
-    _each(lk, addresses, lss.store_configuration)
+        still = _back(lk, {n: a for n, a in addresses.items() if n not in silent}, old, delay)
+        raise UserError(f"{where}: node(s) {node_ranges(silent)} did not answer at {new} bit/s; all switched "
+                        f"back to {old} bit/s{still}; nothing stored", 1)
+    stored: dict[int, LssAddress] = {}
+    try:
+        for n, a in addresses.items():
+            _each(lk, {n: a}, lss.store_configuration)
+            stored[n] = a
+    except LssError as exc:   # all back to the old rate, and the old one stored where the new one was
+        still = _back(lk, addresses, old, delay)
+        _each(lk, stored, lss.store_configuration)
+        raise UserError(f"{where}: {exc}; all switched back to {old} bit/s{still}, and {old} stored again in "
+                        f"the {len(stored)} drive(s) that had stored {new}", 1) from None
     print(f"{len(addresses)} drive(s) at node(s) {node_ranges(sorted(addresses))} and the link run at {new} "
-          f"bit/s, stored in each drive (0x17); set bus.bitrate: {new} in {lk.cfg.path.name}")
+          f"bit/s, stored in each drive (0x17); set bus.bitrate: {new} in {lk.cfg.path.name}; their heartbeat "
+          f"watch of the master (0x1016) is cleared until `cdpr run` or `commission write` writes it")
     return 0
