@@ -234,9 +234,12 @@ class Master:
         now = self.clock.now()
         self._tier_changes(self.errors.restarted("link restarted by command", now), now)
 
-    def _service(self, now: float) -> None:
-        """Timers: heartbeat consumer, SDO timeouts, our heartbeat producer, the CAN error tier."""
-        self.heartbeat.check(now)
+    def _service(self, now: float, *, consumer: bool = True) -> None:
+        """Timers: heartbeat consumer, SDO timeouts, our heartbeat producer, the CAN error tier. Between
+        the frames of a burst (`consumer=False`) the drives' heartbeats are not judged: one may be
+        waiting behind the burst in the receive queue, so the watch runs once the queue is empty."""
+        if consumer:
+            self.heartbeat.check(now)
         self.sdo.service(now)
         self.producer.service(now)
         self._poll_bus_state(now)
@@ -257,7 +260,7 @@ class Master:
                 return n
             n += 1
             self._dispatch(msg, self.clock.now())
-            self._service(self.clock.now())
+            self._service(self.clock.now(), consumer=False)
 
     def drain(self, max_frames: int = 100_000) -> int:
         """Dispatch every frame already waiting in the receive queue (not while cyclic); returns how many."""
@@ -265,8 +268,9 @@ class Master:
         while n < max_frames and (msg := self.bus.recv(0.0)) is not None:
             now = self.clock.now()
             self._dispatch(msg, now)
-            self._service(now)
+            self._service(now, consumer=False)
             n += 1
+        self._service(self.clock.now())
         return n
 
     def wait(self, done: Callable[[], bool], timeout_s: float) -> bool:
@@ -293,7 +297,8 @@ class Master:
                     while (msg := self.bus.recv(0.0)) is not None:
                         now = self.clock.now()
                         self._dispatch(msg, now)
-                        self._service(now)
+                        self._service(now, consumer=False)
+                    self._service(self.clock.now())   # the burst drained: the drives' heartbeats judged now
 
     # -- SDO -------------------------------------------------------------------------------------
     def _sdo_wait(self, transfers: Sequence[SdoTransfer]) -> None:

@@ -262,3 +262,44 @@ def test_reset_communication_drains_a_backlog_first() -> None:
     assert m.stats.by_kind["heartbeat"] >= 51 * len(NODES) - 15   # the backlog was read first
     bus.shutdown()
     other.shutdown()
+
+
+class _SlowClock(SteppedClock):
+    """A stepped clock that advances `per_read` s at every read: dispatching a burst takes time."""
+
+    def __init__(self, t0: float, per_read: float) -> None:
+        super().__init__(t0)
+        self.per_read = per_read
+
+    def now(self) -> float:
+        t = super().now()
+        self.advance(self.per_read)
+        return t
+
+
+def test_a_heartbeat_behind_a_burst_is_not_judged_lost_before_it_is_read() -> None:
+    """Node 3's heartbeat waits in the receive queue behind a burst of 40 frames that takes 40 ms to
+    dispatch, arriving 240 ms after its previous one (consumer time 250 ms): it is read before the
+    drives' heartbeats are judged, so no loss; a node that really is silent is still lost afterwards."""
+    ch = channel()
+    bus = can.Bus(interface="virtual", channel=ch)
+    other = can.Bus(interface="virtual", channel=ch)
+    clk = _SlowClock(100.0, 0.0)
+    m = Master(bus, settings(), clock=clk)
+    try:
+        _frames(other, *[(0x700 + n, b"\x7f") for n in NODES])
+        m.drain()
+        clk.advance(0.240)
+        _frames(other, *[(0x580 + 1, bytes(8))] * 40, (0x700 + 3, b"\x7f"))   # a burst, then the heartbeat
+        clk.per_read = 0.0005
+        events: list = []
+        unsub = m.events.subscribe(events.append)
+        m.drain()
+        lost = [e.node for e in events if e.kind is EventKind.HEARTBEAT_LOST]
+        assert 3 not in lost, lost
+        assert set(lost) == set(NODES) - {3}      # the others' heartbeats are 250+ ms old by then
+        unsub()
+    finally:
+        m.close()
+        other.shutdown()
+        bus.shutdown()

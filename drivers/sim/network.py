@@ -28,6 +28,11 @@ from drivers.sim.slave import EventFn, SimDrive, SimDriveParams
 Clock = Callable[[], float]
 
 
+#: during a burst of received frames the drives' timers (heartbeat producer, 0x1016 consumers) still run
+#: this often: a burst of SDO requests on a slow host must not delay a heartbeat by its whole length
+BURST_TICK_S = 0.005
+
+
 class BusIO:
     """Frame I/O on any python-can bus (one Message per frame)."""
 
@@ -440,11 +445,14 @@ class SimNetwork:
             frame = recv(0.002)
             if frame is not None:
                 dispatch(*frame)
-                for _ in range(256):  # drain a burst before the timers
-                    frame = recv(0.0)
+                for k in range(256):  # drain a burst before the timers, but not for longer than a few ms:
+                    frame = recv(0.0)  # the drives' heartbeats are timers, and a slow host makes bursts long
                     if frame is None:
                         break
                     dispatch(*frame)
+                    if k & 7 == 7 and clock() - last_tick >= BURST_TICK_S:
+                        last_tick = clock()
+                        self.tick()
             now = clock()
             if (now - last_tick >= tick_every or now < last_tick or self._inject_queue
                     or (stepped and now != last_tick)):
