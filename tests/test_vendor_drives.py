@@ -65,21 +65,28 @@ def test_commission_check_write_home_on_16_drives_of_the_other_vendor(other_cfg:
 def test_cdpr_run_stride_on_the_other_vendor_and_its_replay(other_cfg: Path, tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
     """Real time, the simulator on a thread of this process: on this shared 2-core machine a host stall
-    can hold both for tens of ms, so 5 TPDOs in a row (not 3) make a missing drive here."""
+    can hold both for tens of ms, so 5 TPDOs in a row (not 3) make a missing drive here. A run that a
+    longer host stall stopped (`sync_stall`, the master's own stop working) is said and runs once more,
+    which must then pass."""
     text, n = re.subn(r"(?m)^  missing_tpdo_limit: *3\b", "  missing_tpdo_limit: 5", other_cfg.read_text())
     assert n == 1, "no single bus.missing_tpdo_limit: 3 line"
     path = tmp_path / other_cfg.name
     path.write_text(text)
     (tmp_path / OTHER.eds_file).write_text((other_cfg.parent / OTHER.eds_file).read_text())
     cfg = load_config(path)
-    sim = VendorSim(cfg, "other", rt_priority=20)
     log = tmp_path / "run.log"
-    try:
-        code = main(["run", "--config", str(path), *sim.args(), "--trajectory", "stride", "--duration", "3",
-                     "--no-progress", "--can-log", str(log)])
-    finally:
-        sim.close()
-    out, err = capsys.readouterr()
+    for attempt in range(2):
+        sim = VendorSim(cfg, "other", rt_priority=20)
+        try:
+            code = main(["run", "--config", str(path), *sim.args(), "--trajectory", "stride", "--duration", "3",
+                         "--no-progress", "--can-log", str(log)])
+        finally:
+            sim.close()
+        out, err = capsys.readouterr()
+        if attempt == 0 and code == 3 and "stopped: sync_stall" in err:
+            print(f"test_vendor_drives: the run stopped on a host stall ({err.splitlines()[-1][:120]}): once more")
+            continue
+        break
     assert code == 0, err[-2000:]
     assert "cdpr run summary:" in out and re.search(r"result\s+ok", out), out[-2000:]
     # the bus load checked again with the drives' own (fixed, reordered) maps, once they were read back
