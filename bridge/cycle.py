@@ -811,9 +811,10 @@ class CycleRunner:
         """`sync_stall` for a SYNC gap the lag model cannot explain, or longer than sync_stall_periods while
         moving; the model checks are off from then on (model_ok), so the reason names the stall."""
         T, gap = self.T, st.res.sync_gap_s
-        silent = self._heartbeat_silence()   # every cycle: the silence since the previous one
         if not (st.model_ok and gap > 1.5 * T):
             return None
+        # only after a gap: our heartbeat goes out every cycle, so no long silence passes without one
+        silent = self._heartbeat_silence()
         if not st.moving and gap > self.sync_stall_periods * T:
             self._rest_gap = (st.k, gap)   # harmless at rest, unless the drives' own watch ran out in it
         if st.moving and gap > self.sync_stall_periods * T:
