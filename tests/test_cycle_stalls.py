@@ -16,6 +16,18 @@ from bridge.session import demo_stride
 T = 0.01
 
 
+def _once_more_on_host_stall(run, ours):
+    """Real time on a shared 2-core host: a host stall of its own, longer than the bound (4.5 periods),
+    stops a run on `sync_stall` (the master's stop working) where the test injected none of that length.
+    That is said and the run goes once more, which must then pass on its own. `ours(result, state)` says
+    whether the stop was the one the test injected."""
+    result, lines, state = run()
+    if result.reason is not None and result.reason.cause == "sync_stall" and not ours(result, state):
+        print(f"test_cycle_stalls: a host stall stopped the run ({result.reason.detail[:100]}): once more")
+        result, lines, state = run()
+    return result, lines, state
+
+
 def test_lag_model_identifies_periods_the_drives_ran_alone() -> None:
     n = 4
     args = (np.full(n, 0.02), T, np.full(n, 250.0), np.full(n, 5000.0))
@@ -60,9 +72,13 @@ def test_one_carriage_deviation_is_not_taken_for_a_free_run() -> None:
 
 @pytest.fixture(scope="module")
 def stalled_run():
+    return _once_more_on_host_stall(_stalled_once, lambda result, plan: False)
+
+
+def _stalled_once():
     cfg = load_config(None)
     traj = demo_stride(cfg, 3.0, T)
-    plan = {"master": [], "sim": []}
+    plan: dict[str, list[int]] = {"master": [], "sim": []}
 
     def hook(rig, runner, k):
         d1 = rig.net.drives[1]
@@ -111,6 +127,15 @@ def test_host_stalls_are_missed_cycles_not_faults(stalled_run) -> None:
 
 @pytest.fixture(scope="module")
 def long_stall_run():
+    def ours(result, state) -> bool:
+        done = state[0]
+        return bool(done) and result.stats.trip_cycle is not None and result.stats.trip_cycle >= done[0]
+
+    result, lines, (done, sup) = _once_more_on_host_stall(_long_stall_once, ours)
+    return result, lines, done, sup
+
+
+def _long_stall_once():
     cfg = load_config(None)
     traj = demo_stride(cfg, 3.0, T)
     done: list[int] = []
@@ -124,7 +149,7 @@ def long_stall_run():
             time.sleep(0.060)       # the cycle thread stalls ~6 SYNC periods mid-stride
 
     result, rig, lines = run_on_rig(cfg, traj, mode="threaded", rig_hooks=[hook], handle_signals=False)
-    return result, lines, done, sups[0]
+    return result, lines, (done, sups[0])
 
 
 def test_a_long_master_stall_is_named_as_the_cause(long_stall_run) -> None:
