@@ -34,13 +34,13 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator
+from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator, ScalingError
 from bridge.feedforward import FeedForward
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.residual import LagModel
 from bridge.runstats import CycleRecord  # the per-cycle record: a bounded ring and running figures
 from bridge.safety import SafetyMonitor, faults_from_events, log_write_fault, sync_stall_fault
-from bridge.supervisor import Fault, State, Supervisor
+from bridge.supervisor import Fault, FaultCause, State, Supervisor
 from bridge.windows import MIN_EXPLAINED, TimingCheck, Windows, mismatch_line
 from drivers import cia402
 from drivers.cia402 import State as DriveState
@@ -57,11 +57,12 @@ if TYPE_CHECKING:
 
 #: causes whose node is not pinned: a target refused before it went out, or a drive that follows another
 #: response than its model (healthy: it stops on the path like the others)
-NO_PIN_CAUSES = frozenset({"carriage_speed", "carriage_accel", "travel", "scaling", "model_mismatch"})
+NO_PIN_CAUSES = frozenset({FaultCause.CARRIAGE_SPEED, FaultCause.CARRIAGE_ACCEL, FaultCause.TRAVEL, FaultCause.SCALING,
+                           FaultCause.MODEL_MISMATCH})
 #: causes after which the master cannot command the drives: the drives' own quick stop is the fallback
 #: (after bus-off the master sends nothing at all: their heartbeat and SYNC watches stop them).
 #: `bus_error` (error-passive past its limit) is not one: frames still get through, so the ramp is driven.
-BUS_DEAD_CAUSES = frozenset({"can_send_failed", "bus_off"})
+BUS_DEAD_CAUSES = frozenset({FaultCause.CAN_SEND_FAILED, FaultCause.BUS_OFF})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
@@ -638,7 +639,7 @@ class CycleRunner:
                 self._trip(fault, st.s_meas, pc, st.s_prev)
                 st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
         except AllocationError as exc:  # includes ScalingError: no frame with that target
-            cause = "scaling" if type(exc).__name__ == "ScalingError" else "allocation"
+            cause = FaultCause.SCALING if isinstance(exc, ScalingError) else FaultCause.ALLOCATION
             self._trip(Fault(cause, str(exc), node=getattr(exc, "node", None), cycle=k, time_s=st.t_rel),
                        st.s_meas, pc, st.s_prev)
             st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
@@ -682,7 +683,7 @@ class CycleRunner:
         try:
             res = master.exchange(st.cw, st.counts, t_start)
         except TargetError as exc:
-            self._trip(Fault("scaling", str(exc), cycle=k, time_s=t_rel), st.s_meas, st.pc, st.s_prev)
+            self._trip(Fault(FaultCause.SCALING, str(exc), cycle=k, time_s=t_rel), st.s_meas, st.pc, st.s_prev)
             st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle
             res = master.exchange(st.cw, self.last_counts, t_start)
             st.counts = self.last_counts
@@ -885,7 +886,7 @@ class CycleRunner:
             if self._timing is not None:   # the ramp-in's timing fit, where it has one, says how far and which way
                 fit = float(self._timing.offsets_s()[j])
                 off = fit if math.isfinite(fit) and abs(fit) > 0.3 * T else off
-            mf = [Fault("model_mismatch", mismatch_line(node, off), node=node, cycle=k, time_s=st.t_rel)] + mf
+            mf = [Fault(FaultCause.MODEL_MISMATCH, mismatch_line(node, off), node=node, cycle=k, time_s=st.t_rel)] + mf
         return mf
 
     def _react(self, st: CycleState) -> None:
@@ -997,7 +998,8 @@ class CycleRunner:
             j = int(np.argmax(ratio))
             if ratio[j] <= 1.0:
                 return []
-        return [Fault("model_mismatch", mismatch_line(nodes[j], float(off[j])), node=nodes[j], cycle=k, time_s=t_rel)]
+        return [Fault(FaultCause.MODEL_MISMATCH, mismatch_line(nodes[j], float(off[j])), node=nodes[j], cycle=k,
+                      time_s=t_rel)]
 
     def _trip(self, fault: Fault, s_meas: np.ndarray, pc: PathClock, s_prev: np.ndarray | None) -> bool:
         """Record a fault; on the first one start the synchronised ramp-down; pin a faulty node."""
@@ -1006,7 +1008,7 @@ class CycleRunner:
         # pin the faulty carriage; a residual alarm names a node only as the first fault (later ones are
         # consequences of the stop itself, e.g. a drive that stopped on its own ramp)
         pin = fault.cause not in NO_PIN_CAUSES
-        if fault.cause == "fk_residual" and not first:
+        if fault.cause == FaultCause.FK_RESIDUAL and not first:
             pin = False
         if fault.node is not None and pin:
             self._pin(fault.node, s_meas)

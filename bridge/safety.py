@@ -15,7 +15,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from bridge.supervisor import Fault
+from bridge.supervisor import Fault, FaultCause
 from drivers.cia402 import SW_CSP_FOLLOWING_ERROR, State
 from drivers.events import Event, EventKind
 
@@ -24,14 +24,14 @@ _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
 
 #: event kind → fault cause (BOOTUP only when the node was running: a reboot)
 _EVENT_CAUSE = {
-    EventKind.HEARTBEAT_LOST: "heartbeat_lost",
-    EventKind.EMCY: "emcy",
-    EventKind.DRIVE_FAULT: "drive_fault",
-    EventKind.TPDO_MISSING: "tpdo_missing",
-    EventKind.CAN_SEND_FAILED: "can_send_failed",
-    EventKind.BUS_ERROR: "bus_error",          # error-passive past bus.error_passive_limit_ms
-    EventKind.BUS_OFF: "bus_off",
-    EventKind.SECOND_MASTER: "second_master",
+    EventKind.HEARTBEAT_LOST: FaultCause.HEARTBEAT_LOST,
+    EventKind.EMCY: FaultCause.EMCY,
+    EventKind.DRIVE_FAULT: FaultCause.DRIVE_FAULT,
+    EventKind.TPDO_MISSING: FaultCause.TPDO_MISSING,
+    EventKind.CAN_SEND_FAILED: FaultCause.CAN_SEND_FAILED,
+    EventKind.BUS_ERROR: FaultCause.BUS_ERROR,          # error-passive past bus.error_passive_limit_ms
+    EventKind.BUS_OFF: FaultCause.BUS_OFF,
+    EventKind.SECOND_MASTER: FaultCause.SECOND_MASTER,
 }
 
 
@@ -56,11 +56,11 @@ def faults_from_events(events: list[Event], cycle: int, time_s: float) -> list[F
     for ev in events:
         cause = _EVENT_CAUSE.get(ev.kind)
         if ev.kind is EventKind.BOOTUP and ev.data.get("fault"):
-            cause = "node_reboot"
+            cause = FaultCause.NODE_REBOOT
         if cause is None:
             continue
-        if cause == "emcy" and ev.data.get("code") == EMCY_FOLLOWING_ERROR:
-            cause = "following_error"
+        if cause == FaultCause.EMCY and ev.data.get("code") == EMCY_FOLLOWING_ERROR:
+            cause = FaultCause.FOLLOWING_ERROR
         out.append(Fault(cause, ev.detail, node=ev.node, cycle=cycle, time_s=time_s))
     return out
 
@@ -68,14 +68,14 @@ def faults_from_events(events: list[Event], cycle: int, time_s: float) -> list[F
 def sync_stall_fault(gap_s: float, period_s: float, cycle: int, time_s: float, why: str) -> Fault:
     """The master's own stall as the cause: no SYNC for `gap_s` (the drives ran alone, the lag model's
     following-error and residual checks are meaningless after it). `why` says which bound it broke."""
-    return Fault("sync_stall", f"no SYNC for {gap_s * 1e3:.1f} ms ({gap_s / period_s:.1f} periods) — the master "
-                               f"stalled ({why})", cycle=cycle, time_s=time_s)
+    detail = f"no SYNC for {gap_s * 1e3:.1f} ms ({gap_s / period_s:.1f} periods) — the master stalled ({why})"
+    return Fault(FaultCause.SYNC_STALL, detail, cycle=cycle, time_s=time_s)
 
 
 def log_write_fault(why: str, cycle: int, time_s: float) -> Fault:
     """A sink of the run's record failed or cannot keep up (`why` says which and how): the run stops on
     the synchronised ramp rather than go on without its record."""
-    return Fault("log_write_failed", f"{why} — the run stops rather than go on without its record",
+    return Fault(FaultCause.LOG_WRITE_FAILED, f"{why} — the run stops rather than go on without its record",
                  cycle=cycle, time_s=time_s)
 
 
@@ -220,17 +220,18 @@ class SafetyMonitor:
         if code == _OK:
             return None
         if code == _NAN:
-            return Fault("target_nan", "a rope or carriage target is not a number", cycle=cycle, time_s=time_s)
+            return Fault(FaultCause.TARGET_NAN, "a rope or carriage target is not a number", cycle=cycle, time_s=time_s)
         if code == _ROPE_SPEED:
-            return Fault("rope_speed", f"rope {i + 1}: {val:.1f} mm/s > limit {lim.rope_max_speed_mm_s:g} mm/s",
+            return Fault(FaultCause.ROPE_SPEED,
+                         f"rope {i + 1}: {val:.1f} mm/s > limit {lim.rope_max_speed_mm_s:g} mm/s",
                          cycle=cycle, time_s=time_s)
         if code == _TRAVEL:
-            return Fault("travel", f"target {val:.3f} mm outside travel [{lim.travel_lo_mm[i]:g}, "
+            return Fault(FaultCause.TRAVEL, f"target {val:.3f} mm outside travel [{lim.travel_lo_mm[i]:g}, "
                                    f"{lim.travel_hi_mm[i]:g}] mm", node=self.nodes[i], cycle=cycle, time_s=time_s)
         if code == _CARRIAGE_SPEED:
-            return Fault("carriage_speed", f"{val:.1f} mm/s > limit {lim.carriage_vmax_mm_s[i]:g} mm/s",
+            return Fault(FaultCause.CARRIAGE_SPEED, f"{val:.1f} mm/s > limit {lim.carriage_vmax_mm_s[i]:g} mm/s",
                          node=self.nodes[i], cycle=cycle, time_s=time_s)
-        return Fault("carriage_accel", f"{val:.0f} mm/s² > limit {lim.carriage_amax_mm_s2[i]:g} mm/s²",
+        return Fault(FaultCause.CARRIAGE_ACCEL, f"{val:.0f} mm/s² > limit {lim.carriage_amax_mm_s2[i]:g} mm/s²",
                      node=self.nodes[i], cycle=cycle, time_s=time_s)
 
     def check_feedback(self, states: list[State], statuswords: np.ndarray, fresh: np.ndarray,
@@ -261,10 +262,12 @@ class SafetyMonitor:
                 continue
             node = self.nodes[j]
             if st is not State.OPERATION_ENABLED and st not in _FAULT_STATES:
-                out.append(Fault("drive_state", f"drive left operation enabled: {st.value} (statusword 0x{sw:04X})",
+                out.append(Fault(FaultCause.DRIVE_STATE,
+                                 f"drive left operation enabled: {st.value} (statusword 0x{sw:04X})",
                                  node=node, cycle=cycle, time_s=time_s))
             elif st is State.OPERATION_ENABLED and sw & SW_CSP_FOLLOWING_ERROR:
-                out.append(Fault("following_error", f"statusword 0x{sw:04X}: drive reports following error (bit 13)",
+                out.append(Fault(FaultCause.FOLLOWING_ERROR,
+                                 f"statusword 0x{sw:04X}: drive reports following error (bit 13)",
                                  node=node, cycle=cycle, time_s=time_s))
         return out
 
@@ -290,14 +293,15 @@ class SafetyMonitor:
             # a node is named only when its own deviation from the model explains the residual
             node = self.nodes[j] if dev[j] > alarm else None
             where = f"largest deviation: {self._where(j)}, {dev[j]:.3f} mm" if node else "no single carriage"
-            out.append(Fault("fk_residual", f"lag-compensated FK residual {residual_comp_mm:.4f} mm > alarm "
+            out.append(Fault(FaultCause.FK_RESIDUAL, f"lag-compensated FK residual {residual_comp_mm:.4f} mm > alarm "
                                             f"{alarm:.4g} mm ({where}): rope slip or encoder fault",
                              node=node, cycle=cycle, time_s=time_s))
         over = dev > window
         if over.any() and (bad := fresh & expect_enabled & over).any():
             j = int(np.argmax(np.where(bad, dev, -1.0)))
             rope = f"rope {self.ropes[j]}: " if self.ropes is not None else ""
-            out.append(Fault("following_error", f"{rope}actual {s_meas[j]:.3f} mm is {dev[j]:.3f} mm from the lag "
-                                                f"model's {s_pred[j]:.3f} mm (window {window[j]:.4f} mm)",
+            out.append(Fault(FaultCause.FOLLOWING_ERROR,
+                             f"{rope}actual {s_meas[j]:.3f} mm is {dev[j]:.3f} mm from the lag "
+                             f"model's {s_pred[j]:.3f} mm (window {window[j]:.4f} mm)",
                              node=self.nodes[j], cycle=cycle, time_s=time_s))
         return out

@@ -34,7 +34,7 @@ from bridge.preflight import MAX_PATH_SAMPLES, max_path_s, path_limit_text
 from bridge.residual import LagModel
 from bridge.safety import SafetyLimits, SafetyMonitor
 from bridge.safety_ranges import describe_overrides
-from bridge.supervisor import Fault, State, Supervisor
+from bridge.supervisor import Fault, FaultCause, State, Supervisor
 from bridge.windows import (
     WindowError,
     Windows,
@@ -397,7 +397,7 @@ class Session:
         if self._signal is None:
             return None
         name = signal.Signals(self._signal).name
-        return Fault("interrupted", f"{name}: controlled stop requested")
+        return Fault(FaultCause.INTERRUPTED, f"{name}: controlled stop requested")
 
     def _check_signal(self, where: str) -> None:
         if self._signal is not None:
@@ -418,7 +418,7 @@ class Session:
             return self._run(trajectory, stop_after_s)
         except _Interrupted as exc:
             self._shutdown(None)
-            return SessionResult(EXIT_SIGNAL.get(exc.signum, 1), Fault("interrupted", exc.text), None,
+            return SessionResult(EXIT_SIGNAL.get(exc.signum, 1), Fault(FaultCause.INTERRUPTED, exc.text), None,
                                  messages=[f"interrupted: {exc.text}"])
         except BaseException:
             self._shutdown(None)   # whatever went wrong, the drives are not left enabled (no-op if done)
@@ -470,7 +470,7 @@ class Session:
         reason = self.sup.reason
         if reason is None:
             return 0
-        if reason.cause == "interrupted":
+        if reason.cause == FaultCause.INTERRUPTED:
             return 130 if "SIGINT" in reason.detail else 143
         return EXIT_FAULT
 
@@ -568,7 +568,7 @@ class Session:
             self._check_signal("homing")
             m.run_hold(3)
         except (DriverError, UserError) as exc:
-            self.sup.trip(Fault("start_up", str(exc)))
+            self.sup.trip(Fault(FaultCause.START_UP, str(exc)))
             self._note("FAULT", f"start-up failed: {exc}")
             self._shutdown(None)
             unsub()
@@ -590,7 +590,7 @@ class Session:
         fk = self._while_holding(lambda: forward_kinematics_cold(
             self.geom, l_now, workspace=cfg.workspace, residual_tol_mm=max(0.5, cfg.fk["residual_converged_mm"])))
         if not fk.converged:
-            self.sup.trip(Fault("pose_unknown", f"cold FK of the encoder lengths did not converge "
+            self.sup.trip(Fault(FaultCause.POSE_UNKNOWN, f"cold FK of the encoder lengths did not converge "
                                                 f"(residual {fk.residual_mm:.3f} mm): ropes or homing wrong"))
             self._shutdown(None)
             raise UserError(f"start-up refused: the pose cannot be computed from the encoders "
@@ -610,13 +610,13 @@ class Session:
         pre_ramp = self._while_holding(lambda: preflight(cfg, ramp, T, geom=self.geom, sent=self._sent,
                                                                  sent_lead_s=self._mean_lead()))
         if not pre_ramp.ok:
-            self.sup.trip(Fault("preflight", f"start-up ramp refused: {pre_ramp.failure}"))
+            self.sup.trip(Fault(FaultCause.PREFLIGHT, f"start-up ramp refused: {pre_ramp.failure}"))
             self._shutdown(None)
             pre_ramp.raise_if_failed()
         try:   # the caps hold over the ramp too (its margin and ropes), before it moves
             self._check_windows([c.drive for c in cfg.carriage_list], pre, trajectory, pre_ramp, ramp)
         except WindowError as exc:
-            self.sup.trip(Fault("windows", str(exc), node=exc.node))
+            self.sup.trip(Fault(FaultCause.WINDOWS, str(exc), node=exc.node))
             self._shutdown(None)
             raise
         runner = self.runner
@@ -658,7 +658,7 @@ class Session:
         try:
             check_identified_drives(self.cfg, {n: ident[3] for n, ident in identities.items()})
         except WindowError as exc:
-            self.sup.trip(Fault("model_mismatch", str(exc), node=exc.node))
+            self.sup.trip(Fault(FaultCause.MODEL_MISMATCH, str(exc), node=exc.node))
             self._shutdown(None)
             raise
 

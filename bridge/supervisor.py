@@ -33,11 +33,47 @@ _ALLOWED: dict[State, frozenset[State]] = {
 }
 
 
+class FaultCause(enum.StrEnum):
+    """Why a run stopped: one name per trigger of the safety list. A `str`, so the summary, the JSON and
+    the tests read the names as they are printed."""
+
+    # reported by the drives or the bus (master events, bridge/safety.py)
+    HEARTBEAT_LOST = "heartbeat_lost"
+    EMCY = "emcy"
+    DRIVE_FAULT = "drive_fault"
+    NODE_REBOOT = "node_reboot"
+    TPDO_MISSING = "tpdo_missing"
+    CAN_SEND_FAILED = "can_send_failed"
+    BUS_ERROR = "bus_error"
+    BUS_OFF = "bus_off"
+    SECOND_MASTER = "second_master"
+    # the cycle's checks of targets and feedback
+    FOLLOWING_ERROR = "following_error"
+    FK_RESIDUAL = "fk_residual"
+    DRIVE_STATE = "drive_state"
+    TARGET_NAN = "target_nan"
+    ROPE_SPEED = "rope_speed"
+    TRAVEL = "travel"
+    CARRIAGE_SPEED = "carriage_speed"
+    CARRIAGE_ACCEL = "carriage_accel"
+    SCALING = "scaling"
+    ALLOCATION = "allocation"
+    MODEL_MISMATCH = "model_mismatch"
+    SYNC_STALL = "sync_stall"
+    LOG_WRITE_FAILED = "log_write_failed"
+    # the session: start-up, pre-flight, the user
+    START_UP = "start_up"
+    POSE_UNKNOWN = "pose_unknown"
+    PREFLIGHT = "preflight"
+    WINDOWS = "windows"
+    INTERRUPTED = "interrupted"
+
+
 @dataclass(frozen=True)
 class Fault:
     """One safety trigger: what (cause), where (node, None for the whole robot), when, and detail."""
 
-    cause: str
+    cause: FaultCause
     detail: str
     node: int | None = None
     cycle: int = -1

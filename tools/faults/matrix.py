@@ -18,6 +18,7 @@ from typing import Any
 
 import can
 
+from bridge.supervisor import FaultCause as Cause
 from drivers.canerror import CAN_ERR_BUSOFF
 from drivers.sim import FaultSpec
 
@@ -115,32 +116,32 @@ def _slip(node: int) -> list[FaultSpec]:
 
 
 def _triggers() -> tuple[Trigger, ...]:
-    out = [Trigger("heartbeat", "heartbeat loss", _drive_fault(_spec("kind=heartbeat_stop")), ("heartbeat_lost",),
+    out = [Trigger("heartbeat", "heartbeat loss", _drive_fault(_spec("kind=heartbeat_stop")), (Cause.HEARTBEAT_LOST,),
                    detect="heartbeat", specs=_spec("kind=heartbeat_stop"))]
     for code in EMCY_CODES:
         make = _spec(f"kind=emcy,code=0x{code:04X}")
-        out.append(Trigger(f"emcy-{code:04x}", f"EMCY 0x{code:04X}", _drive_fault(make), ("emcy",), specs=make))
+        out.append(Trigger(f"emcy-{code:04x}", f"EMCY 0x{code:04X}", _drive_fault(make), (Cause.EMCY,), specs=make))
     stuck = _spec("kind=stuck")
     fe = _spec("kind=emcy,code=0x8611")
     out += [
         Trigger("following-stuck", "following error (stuck axis)", _drive_fault(stuck),
-                ("fk_residual", "following_error"), detect="sample", specs=stuck),
-        Trigger("following-emcy", "following error (drive, EMCY 0x8611)", _drive_fault(fe), ("following_error",),
+                (Cause.FK_RESIDUAL, Cause.FOLLOWING_ERROR), detect="sample", specs=stuck),
+        Trigger("following-emcy", "following error (drive, EMCY 0x8611)", _drive_fault(fe), (Cause.FOLLOWING_ERROR,),
                 specs=fe),
-        Trigger("reboot", "node reboot", _drive_fault(_spec("kind=reboot")), ("node_reboot",),
+        Trigger("reboot", "node reboot", _drive_fault(_spec("kind=reboot")), (Cause.NODE_REBOOT,),
                 specs=_spec("kind=reboot")),
-        Trigger("tpdo-silence", "TPDO silence", _drive_fault(_spec("kind=silence")), ("tpdo_missing",),
+        Trigger("tpdo-silence", "TPDO silence", _drive_fault(_spec("kind=silence")), (Cause.TPDO_MISSING,),
                 detect="tpdo_missing", specs=_spec("kind=silence")),
-        Trigger("slip", "1 mm slip (encoder jump 13107)", _drive_fault(_slip), ("fk_residual",), detect="sample",
+        Trigger("slip", "1 mm slip (encoder jump 13107)", _drive_fault(_slip), (Cause.FK_RESIDUAL,), detect="sample",
                 specs=_slip),
-        Trigger("send-failure", "CAN send failure", _send_failure, ("can_send_failed",), per_node=False,
+        Trigger("send-failure", "CAN send failure", _send_failure, (Cause.CAN_SEND_FAILED,), per_node=False,
                 reaction="drives"),
-        Trigger("second-master", "a second master (its SYNC)", _second_master, ("second_master",), per_node=False),
-        Trigger("bus-off", "bus-off (error frame)", _bus_off, ("bus_off",), per_node=False, reaction="drives"),
-        Trigger("log-failure", "CAN log write failure (ENOSPC)", _disk_full, ("log_write_failed",), per_node=False,
+        Trigger("second-master", "a second master (its SYNC)", _second_master, (Cause.SECOND_MASTER,), per_node=False),
+        Trigger("bus-off", "bus-off (error frame)", _bus_off, (Cause.BUS_OFF,), per_node=False, reaction="drives"),
+        Trigger("log-failure", "CAN log write failure (ENOSPC)", _disk_full, (Cause.LOG_WRITE_FAILED,), per_node=False,
                 needs="log"),
-        Trigger("sigint", "SIGINT", _signal(signal.SIGINT), ("interrupted",), per_node=False, exit_code=130),
-        Trigger("sigterm", "SIGTERM", _signal(signal.SIGTERM), ("interrupted",), per_node=False, exit_code=143),
+        Trigger("sigint", "SIGINT", _signal(signal.SIGINT), (Cause.INTERRUPTED,), per_node=False, exit_code=130),
+        Trigger("sigterm", "SIGTERM", _signal(signal.SIGTERM), (Cause.INTERRUPTED,), per_node=False, exit_code=143),
         Trigger("blocked-stderr", "a blocked stderr (display)", _block_stream, (), per_node=False, reaction="none",
                 needs="stream"),
         Trigger("master-killed", "master killed (0x1016 on the drives)", _kill_master, ("0x1016",), per_node=False,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from bridge.errors import UserError
+from bridge.supervisor import FaultCause
 from tools.faults.campaign import Env, RowRun, run_row
 from tools.faults.matrix import Row, Trigger
 from tools.faults.measure import Ropes, RowResult, consistency, measure
@@ -104,7 +105,7 @@ def run_campaign(rows: list[Row], env: Env, *, on_row: Callable[[int, RowResult]
 def _user_stop(run: RowRun) -> None:
     """A SIGINT/SIGTERM the row did not inject (Ctrl-C): the session stopped on it; so does the campaign."""
     res = run.result
-    if res is not None and res.reason is not None and res.reason.cause == "interrupted" \
+    if res is not None and res.reason is not None and res.reason.cause == FaultCause.INTERRUPTED \
             and run.row.trigger.key not in ("sigint", "sigterm"):
         raise KeyboardInterrupt
 

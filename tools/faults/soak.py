@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bridge.supervisor import FaultCause
 from bridge.telemetry.writer import RRD_CHUNK_S
 
 GROWTH_LIMIT_MB = 5.0
@@ -228,8 +229,9 @@ def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int,
     reason = result.reason if result is not None else None
     if refused is not None:
         return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": 0, "missed_cycles": None,
-                "work_max_ms": None, "reason": refused, "cause": "start_up", "stopped_at_s": 0.0, "files": lines,
-                "files_lost": False, "record_cycles": 0, "record_bytes_per_cycle": 0.0, "exit_code": 1, **run}
+                "work_max_ms": None, "reason": refused, "cause": FaultCause.START_UP, "stopped_at_s": 0.0,
+                "files": lines, "files_lost": False, "record_cycles": 0, "record_bytes_per_cycle": 0.0, "exit_code": 1,
+                **run}
     return {"index": index, "planned_s": duration_s, "wall_s": wall, "cycles": st.cycles if st else 0,
             "missed_cycles": st.missed_cycles if st else None,
             "work_max_ms": result.summary.get("work_max_ms") if result is not None and result.summary else None,
@@ -272,9 +274,9 @@ def main(args: argparse.Namespace) -> int:
             seg = segment(cfg, max(left, MIN_SEGMENT_S), period, out, len(segments) + 1, display, rt)
             seg["started_s"] = round(time.monotonic() - t0 - seg["wall_s"], 1)
             segments.append(seg)
-            if seg["files_lost"] or (seg["cause"] is not None and seg["cause"] != "sync_stall"):
+            if seg["files_lost"] or (seg["cause"] is not None and seg["cause"] != FaultCause.SYNC_STALL):
                 ok = False
-            if seg["cause"] in (None, "interrupted"):
+            if seg["cause"] in (None, FaultCause.INTERRUPTED):
                 break
             display.put(f"  stopped: {seg['reason']} ({seg['started_s'] + (seg['stopped_at_s'] or 0):.0f} s into "
                         f"the soak); restarting\n")
