@@ -802,18 +802,19 @@ class Master:
         return StateReport([n for n in ns if n not in failed], failed, cycles, self.clock.now() - t0).check("homing")
 
     # -- teardown ------------------------------------------------------------------------------------
-    def release_heartbeat_watch(self, nodes: Sequence[int] | None = None) -> dict[int, str]:
+    def release_heartbeat_watch(self, nodes: Sequence[int] | None = None, *, every: bool = False) -> dict[int, str]:
         """A deliberate stop: clear the master's entry in each drive's heartbeat consumer (0x1016, the
         sub-index `configure` wrote, := 0 by SDO, in parallel), then stop our own heartbeat. Without it
         the drives read the silence after the master exits as a dead master (consumer timeout, EMCY
         0x8130). Call in pre-operational (after `stop()`), on the drives that still answer; `configure`
         writes the entry and restarts the heartbeat again.
         Only drives in `watching` (written by this master's `configure`) are touched: a device refused by
-        the identity check, or never configured, gets no write.
+        the identity check, or never configured, gets no write. `every`: each node given, whoever wrote
+        its entry (before a bit-timing switch, nothing may watch the master).
         Returns {node: why} for drives whose entry could not be cleared (they will report the timeout)."""
         if self.cyclic:
             raise DriverError("release heartbeat watch: drives are started; call stop() first")
-        ns = [n for n in (self.nodes if nodes is None else nodes) if n in self.watching]
+        ns = [n for n in (self.nodes if nodes is None else nodes) if every or n in self.watching]
         trs = []
         for n in ns:
             sub = next(w.sub for w in config_plan(self.settings, n) if w.index == 0x1016)

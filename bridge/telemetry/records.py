@@ -11,26 +11,14 @@ from typing import Any
 
 import numpy as np
 
-# CiA 402 statusword (mask, value) → state name (CiA 402). Kept here (not imported from drivers)
-# so that telemetry accepts raw statuswords without depending on the drivers' API.
-STATUSWORD_STATES: tuple[tuple[int, int, str], ...] = (
-    (0x4F, 0x00, "not ready to switch on"),
-    (0x4F, 0x40, "switch on disabled"),
-    (0x6F, 0x21, "ready to switch on"),
-    (0x6F, 0x23, "switched on"),
-    (0x6F, 0x27, "operation enabled"),
-    (0x6F, 0x07, "quick stop active"),
-    (0x4F, 0x0F, "fault reaction active"),
-    (0x4F, 0x08, "fault"),
-)
+from drivers.cia402 import State, decode_statusword
 
 
 def statusword_state(statusword: int) -> str:
-    """Name of the CiA 402 state a statusword encodes (`unknown 0x....` if none matches)."""
-    for mask, value, name in STATUSWORD_STATES:
-        if statusword & mask == value:
-            return name
-    return f"unknown 0x{statusword:04X}"
+    """Name of the CiA 402 state a statusword encodes (`unknown 0x....` if none matches): the drivers'
+    one decoding (`drivers.cia402.decode_statusword`), as the name telemetry shows."""
+    state = decode_statusword(statusword)
+    return f"unknown 0x{statusword:04X}" if state is State.UNKNOWN else state.value
 
 
 @dataclass(slots=True)

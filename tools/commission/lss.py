@@ -263,16 +263,11 @@ def _quiet(lk: Link) -> None:
     """Before a bit timing switch: no drive watches the master's heartbeat (each 0x1016 entry of the
     master := 0, whoever wrote it; `cdpr run` and `commission write` write it again) and the master
     sends none, so that nothing is sent while the rates differ and no drive times out meanwhile."""
-    from drivers.pdo import config_plan
-
-    m = lk.master
-    downs = [(n, 0x1016, next(w.sub for w in config_plan(m.settings, n) if w.index == 0x1016), struct.pack("<I", 0))
-             for n in m.nodes]
-    bad = [t for t in m.sdo_batch(downloads=downs) if t.error is not None]
+    bad = lk.master.release_heartbeat_watch(every=True)
     if bad:
-        raise LssError(f"node {bad[0].node}: its heartbeat watch of the master (0x1016) could not be cleared "
-                       f"before the switch: {bad[0].error}")
-    m.producer.enabled = False
+        node, why = min(bad.items())
+        raise LssError(f"node {node}: its heartbeat watch of the master (0x1016) could not be cleared "
+                       f"before the switch: {why}")
 
 
 def _switch_all(lk: Link, bitrate: int, delay_ms: int) -> tuple[str, list[int]]:
