@@ -115,6 +115,8 @@ def _pdo_traffic(layouts: Sequence[NodeLayout] | None, n: int) -> list[tuple[str
                 ("TPDO1", pdo_bytes(lay.tpdo.entries), max(1, min(lay.tpdo.trans_type, 240)))]
         if lay.aux is not None:
             out.append(("TPDO2", pdo_bytes(lay.aux.entries), max(1, min(lay.aux.trans_type, 240))))
+        if lay.decel is not None:     # the quick-stop deceleration, every SYNC
+            out.append(("RPDO2", pdo_bytes(lay.decel.entries), 1))
     return out
 
 
@@ -127,7 +129,8 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None,
     period = _period(cfg, sync_period_s)
     bitrate = int(cfg.bus["bitrate"])
     n = len(cfg.nodes)
-    traffic = _pdo_traffic(None if layouts is None else [layouts.get(x) or default_layout(x) for x in cfg.nodes], n)
+    decel = cfg.drives.get("quick_stop_decel") == "per_cycle"   # before configure: RPDO2 on every drive
+    traffic = _pdo_traffic([(layouts or {}).get(x) or default_layout(x, decel) for x in cfg.nodes], n)
     fb: dict[str, tuple[int, int]] = {"SYNC": _bits(SYNC_BYTES), "heartbeat": _bits(HEARTBEAT_BYTES)}
     for role, size, _ in traffic:     # one frame of each role (the longest, where layouts differ)
         fb[role] = max(fb.get(role, (0, 0)), _bits(size))

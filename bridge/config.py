@@ -643,7 +643,7 @@ def _drives(v: _V, d: Any, base: Path = Path("."), nodes: Iterable[int] = ()) ->
     v.mapping(d, p, {"expect_identity": True, "heartbeat_ms": True, "timeouts_ms": True, "homing": True,
                      "following_error_window_counts": True, "following_error_timeout_ms": False,
                      "quick_stop_option": False, "sdo_retries": False, "master_consumer_ms": False,
-                     "eds": False, "nodes": False, "holding_brake": True})
+                     "eds": False, "nodes": False, "holding_brake": True, "quick_stop_decel": False})
     u32 = {"lo": 0, "hi": 0xFFFFFFFF}
     ident_keys = ("vendor_id", "product_code", "revision_number", "serial_number")
     ei = v.mapping(d["expect_identity"], f"{p}.expect_identity",
@@ -669,6 +669,8 @@ def _drives(v: _V, d: Any, base: Path = Path("."), nodes: Iterable[int] = ()) ->
         "following_error_timeout_ms": v.integer(d.get("following_error_timeout_ms", 20),
                                                 f"{p}.following_error_timeout_ms", lo=0, hi=65535),
         "quick_stop_option": v.integer(d.get("quick_stop_option", 6), f"{p}.quick_stop_option", lo=0, hi=8),
+        "quick_stop_decel": v.string(d.get("quick_stop_decel", "per_cycle"), f"{p}.quick_stop_decel",
+                                     ("per_cycle", "fixed")),
         "holding_brake": v.boolean(d["holding_brake"], f"{p}.holding_brake"),
         **({"sdo_retries": v.integer(d["sdo_retries"], f"{p}.sdo_retries", lo=0, hi=10)} if "sdo_retries" in d else {}),
         **({"master_consumer_ms": v.integer(d["master_consumer_ms"], f"{p}.master_consumer_ms", lo=1, hi=65535)}

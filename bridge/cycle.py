@@ -37,6 +37,7 @@ import numpy as np
 from bridge.allocation import PULLEY_GAIN, AllocationError, Allocator, ScalingError
 from bridge.feedforward import FeedForward
 from bridge.pathclock import PathClock, stop_time_s
+from bridge.quickstop import StopDecel
 from bridge.residual import LagModel
 from bridge.runstats import CycleRecord  # the per-cycle record: a bounded ring and running figures
 from bridge.safety import SafetyMonitor, faults_from_events, log_write_fault, sync_stall_fault
@@ -338,6 +339,9 @@ class CycleRunner:
         self._pos_reads: dict[int, Any] = {}
         self._tensions: np.ndarray | None = None
         self.sync_stall_periods = SYNC_STALL_PERIODS
+        # 0x6085 every SYNC where the drives map it (bridge/quickstop.py): their own stop stays one pose;
+        # set at the start of each run, once the drives are configured
+        self.stop_decel: StopDecel | None = None
         self._prepared: tuple[Any, TargetTable] | None = None   # prepare()'s result for run()
         self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
         self._rest_gap: tuple[int, float] | None = None   # (cycle, s) of the last long SYNC gap at rest
@@ -456,6 +460,8 @@ class CycleRunner:
             raise RuntimeError("CycleRunner.run: the master has not run a cycle yet (start and enable first)")
         s_meas = alloc.counts_to_mm(res0.positions.astype(np.int64))
         self.lag.reset(s_meas)
+        self.stop_decel = (StopDecel(self.safety.limits.carriage_amax_mm_s2 * alloc.counts_per_mm, self.T)
+                           if getattr(master.cycle, "decel_nodes", None) else None)
         if self.ff is not None:
             self.ff.reset(s_meas)
         self._timing = TimingCheck(self.n, self.T) if self.windows is not None and self.ramp_in_until_s > 0 else None
@@ -680,8 +686,12 @@ class CycleRunner:
         st.t_start = t_start = max(now, deadline)
         st.t_rel = t_rel = t_start - st.origin
         st.pre_work = now - st.t_begin
+        sd, last = self.stop_decel, self.last_counts
         try:
-            res = master.exchange(st.cw, st.counts, t_start)
+            if sd is None or last is None:
+                res = master.exchange(st.cw, st.counts, t_start)
+            else:   # 0x6085 for the velocity of the period this SYNC starts
+                res = master.exchange(st.cw, st.counts, t_start, sd.step(st.counts, last))
         except TargetError as exc:
             self._trip(Fault(FaultCause.SCALING, str(exc), cycle=k, time_s=t_rel), st.s_meas, st.pc, st.s_prev)
             st.trip_cycle = k if st.trip_cycle is None else st.trip_cycle

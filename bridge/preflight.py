@@ -827,7 +827,10 @@ class _Pass:
         if not (want_held or want_qs):
             return held, qs
         decel, stop_s = quick_stop_decels(self.cfg, dict(zip(self.alloc.nodes, self.vnom_peak.tolist())))
+        amax = np.array([self.cfg.carriage(n).max_accel_mm_s2 for n in self.alloc.nodes], dtype=float)
+        follow = self.cfg.drives.get("quick_stop_decel") == "per_cycle"
         worst, t_worst, rope = 0.0, 0.0, 0
+        fw: tuple[float, float, int] = (0.0, 0.0, 0)
         for times, q, s_nom, vel, s in self._final_blocks(m):
             if want_held:
                 h = held_targets(self.geom, self.alloc, self.traj, times, s, self.sent_lead_s)
@@ -837,8 +840,11 @@ class _Pass:
                 w, t, r = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s)
                 if w > worst:
                     worst, t_worst, rope = w, t, r
+                if follow:
+                    f = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax)
+                    fw = max(fw, f)
         if want_qs:
-            qs = QuickStop(decel, stop_s, worst, t_worst, rope)
+            qs = QuickStop(decel, stop_s, worst, t_worst, rope, fw if follow else None)
         return held, qs
 
 

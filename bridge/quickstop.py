@@ -9,10 +9,16 @@ at its acceleration limit), carriages moving at their peak speeds stop together.
 their speeds are not in proportion to their peaks, so the stop is not one pose: `stop_inconsistency`
 measures it at every SYNC sample of the path (rope lengths of the stopping carriages, what a pose at
 the sample explains taken out, as for the caps of docs/windows.md) at four moments of the stop.
+
+With `drives.quick_stop_decel: per_cycle` the master writes 0x6085 every SYNC (RPDO2, `StopDecel`)
+from the velocity each carriage has over the coming period: d_j = |v_j| / t_stop, t_stop = max_j
+|v_j| / a_max,j. A stop begun at any SYNC then takes every carriage to rest in the same time, along the
+current rope velocity (consistent to first order), wherever it comes on the path. Drives that cannot
+map 0x6085 keep the fixed decelerations above.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 DECEL_FLOOR = 0.1        # share of a carriage's acceleration limit its quick-stop deceleration keeps at least
+FOLLOW_FLOOR = 0.01      # the same, per cycle: a carriage near rest stops a little early (≤ F·t²/8 of travel)
 STOP_MOMENTS = (0.25, 0.5, 0.75, 1.0)   # shares of the stop time at which the ropes are measured
 
 
@@ -32,14 +39,24 @@ class QuickStop:
     inconsistency_mm: float = 0.0      # max ‖P_N·δl‖₂ of the stop over the path (mm of rope)
     time_s: float = 0.0                # path time of that sample
     rope: int = 0
+    follow: tuple[float, float, int] | None = None   # the same with 0x6085 every SYNC (mm, path time, rope)
 
-    def describe(self, cap_mm: float | None = None) -> str:
-        """The summary's row."""
+    def describe(self, cap_mm: float | None = None, per_cycle: Sequence[int] = ()) -> str:
+        """The summary's row; `per_cycle` = the nodes that took 0x6085 every SYNC."""
         d = list(self.decel_mm_s2.values())
         cap = f" (a rope tolerates {cap_mm:.3f} mm)" if cap_mm is not None else ""
-        return (f"0x6085 {min(d):.0f}–{max(d):.0f} mm/s², every carriage stops in {self.stop_s * 1e3:.0f} ms from "
-                f"its peak speed; the ropes {self.inconsistency_mm:.3f} mm from one pose at worst (rope {self.rope}, "
-                f"t = {self.time_s:.2f} s){cap}")
+        fixed = (f"0x6085 {min(d):.0f}–{max(d):.0f} mm/s², every carriage stops in {self.stop_s * 1e3:.0f} ms from "
+                 f"its peak speed; the ropes {self.inconsistency_mm:.3f} mm from one pose at worst (rope {self.rope}, "
+                 f"t = {self.time_s:.2f} s){cap}")
+        if not per_cycle or self.follow is None:
+            return fixed
+        mm, t, rope = self.follow
+        rest = sorted(set(self.decel_mm_s2) - set(per_cycle))
+        head = (f"0x6085 every SYNC (RPDO2) on {len(per_cycle)} drives: every carriage stops in one time from its "
+                f"speed at that SYNC")
+        if rest:
+            return f"{head}; nodes {', '.join(map(str, rest))} cannot map it and keep {fixed}"
+        return f"{head}; the ropes {mm:.3f} mm from one pose at worst (rope {rope}, t = {t:.2f} s){cap}"
 
 
 def quick_stop_decels(cfg: Any, peak_mm_s: Mapping[int, float] | None = None) -> tuple[dict[int, float], float]:
@@ -53,36 +70,67 @@ def quick_stop_decels(cfg: Any, peak_mm_s: Mapping[int, float] | None = None) ->
     return {c.node: float(x) for c, x in zip(cl, d)}, stop
 
 
+def follow_decels(v: NDArray[np.float64], amax: NDArray[np.float64],
+                  floor: float = FOLLOW_FLOOR) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(decelerations, stop times) that take every carriage from velocities v (…, 16) to rest in one
+    time per row, the slowest-stopping carriage at its acceleration limit `amax` (16,), each at least
+    `floor` of its limit (units: v's per second)."""
+    speed = np.abs(v)
+    t_stop = np.max(speed / amax, axis=-1, keepdims=True)
+    d = np.divide(speed, t_stop, out=np.zeros_like(speed), where=t_stop > 0)
+    return np.maximum(d, floor * amax), t_stop
+
+
+class StopDecel:
+    """The 0x6085 each carriage gets every SYNC (counts/s²) from the targets of the coming period: the
+    velocity a drive interpolates between the last target and this one is the one it stops from."""
+
+    def __init__(self, amax_counts_s2: NDArray[np.float64], period_s: float) -> None:
+        self.amax = np.asarray(amax_counts_s2, dtype=float)
+        self.rate = 1.0 / float(period_s)
+
+    def step(self, counts: NDArray[np.int64], prev_counts: NDArray[np.int64]) -> NDArray[np.int64]:
+        """0x6085 per carriage (u32 > 0) for the period that starts with `counts`, after `prev_counts`."""
+        d, _ = follow_decels(np.asarray(counts - prev_counts, dtype=np.float64) * self.rate, self.amax)
+        return np.minimum(np.ceil(d), 0xFFFFFFFF).astype(np.int64)
+
+
 def decel_counts(cfg: Any, decel_mm_s2: Mapping[int, float]) -> dict[int, int]:
     """{node: 0x6085 in counts/s²}, rounded up (never a slower stop than computed)."""
     return {n: int(np.ceil(d * cfg.carriage(n).counts_per_mm)) for n, d in decel_mm_s2.items()}
 
 
 def stop_positions(s_mm: NDArray[np.float64], v_mm_s: NDArray[np.float64], decel_mm_s2: NDArray[np.float64],
-                   after_s: float) -> NDArray[np.float64]:
-    """Carriage positions `after_s` into a quick stop from positions s and velocities v (N, 16) at
-    decelerations d (16,): each ramps its own velocity to 0 and stays."""
+                   after_s: float | NDArray[np.float64]) -> NDArray[np.float64]:
+    """Carriage positions `after_s` (a time, or one per row) into a quick stop from positions s and
+    velocities v (N, 16) at decelerations d (16,) or (N, 16): each ramps its own velocity to 0 and stays."""
     t = np.minimum(after_s, np.abs(v_mm_s) / decel_mm_s2)
     return s_mm + v_mm_s * t - 0.5 * np.sign(v_mm_s) * decel_mm_s2 * t * t
 
 
 def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: NDArray[np.float64],
                        v_mm_s: NDArray[np.float64], times_s: NDArray[np.float64], decel_mm_s2: Mapping[int, float],
-                       stop_s: float, block: int = 4096) -> tuple[float, float, int]:
+                       stop_s: float, block: int = 4096,
+                       follow_amax: NDArray[np.float64] | None = None) -> tuple[float, float, int]:
     """(max ‖P_N·δl‖₂ mm, its path time, its rope) of a quick stop started at any SYNC sample of the
     path: the stopping carriages' rope lengths against those at the start, with what a pose at the
-    start explains taken out (the platform moving on along its tangent), at STOP_MOMENTS of the stop."""
+    start explains taken out (the platform moving on along its tangent), at STOP_MOMENTS of the stop.
+    With `follow_amax` (the carriages' acceleration limits, mm/s²) the decelerations are those of that
+    sample's speeds (`follow_decels`, 0x6085 every SYNC) instead of `decel_mm_s2`."""
     from bridge.windows import null_space_part
     from kinematics.jacobian import length_jacobian
 
-    d = np.array([decel_mm_s2[n] for n in alloc.nodes])
+    d: NDArray[np.float64] = np.array([decel_mm_s2[n] for n in alloc.nodes])
+    t_stop: float | NDArray[np.float64] = stop_s
     worst, t_worst, rope = 0.0, 0.0, 0
     for a in range(0, len(times_s), block):
         b = slice(a, a + block)
         jac = length_jacobian(geom, poses[b]).reshape(-1, 8, 6)
         l_start = alloc.lengths_from_carriages(s_mm[b]).reshape(-1, 8)
+        if follow_amax is not None:
+            d, t_stop = follow_decels(v_mm_s[b], follow_amax)
         for share in STOP_MOMENTS:
-            x = stop_positions(s_mm[b], v_mm_s[b], d, share * stop_s)
+            x = stop_positions(s_mm[b], v_mm_s[b], d, share * t_stop)
             part = null_space_part(jac, alloc.lengths_from_carriages(x).reshape(-1, 8) - l_start)
             norm = np.linalg.norm(part, axis=1)
             k = int(np.argmax(norm)) if len(norm) else 0
@@ -91,5 +139,5 @@ def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: 
     return worst, t_worst, rope
 
 
-__all__ = ["DECEL_FLOOR", "QuickStop", "STOP_MOMENTS", "decel_counts", "quick_stop_decels", "stop_inconsistency",
-           "stop_positions"]
+__all__ = ["DECEL_FLOOR", "FOLLOW_FLOOR", "QuickStop", "STOP_MOMENTS", "StopDecel", "decel_counts", "follow_decels",
+           "quick_stop_decels", "stop_inconsistency", "stop_positions"]

@@ -434,7 +434,8 @@ class Session:
         from drivers.pdo import default_layout
 
         layouts = getattr(getattr(master, "cycle", None), "layouts", None)
-        if not layouts or all(lay.maps == default_layout(n).maps for n, lay in layouts.items()):
+        decel = self.cfg.drives.get("quick_stop_decel") == "per_cycle"
+        if not layouts or all(lay.maps == default_layout(n, decel).maps for n, lay in layouts.items()):
             return
         self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts)
         self.log(f"bus load with the drives' own PDO maps: {self.load.describe()}")
@@ -848,7 +849,8 @@ class Session:
                                          f"(cap {w.caps.rope_mm:.4f} mm)")
         qs = getattr(self, "quick_stop", None)
         if qs is not None:
-            rows["quick_stop_text"] = qs.describe(w.caps.rope_mm)
+            per_cycle = getattr(getattr(self.master, "cycle", None), "decel_nodes", ())
+            rows["quick_stop_text"] = qs.describe(w.caps.rope_mm, per_cycle)
         off = None if self.runner is None else self.runner.ramp_in_offsets_s
         if off is not None and np.isfinite(off).any():
             j = int(np.nanargmax(np.abs(off)))

@@ -107,6 +107,8 @@ drives:
   following_error_window_counts: 13107
   following_error_timeout_ms: 20
   quick_stop_option: 6                # slow down on quick-stop ramp, stay in quick stop
+  quick_stop_decel: per_cycle         # 0x6085 written every SYNC (RPDO2): the drives' own stop takes every carriage
+                                      # to rest in one time from its speed then; fixed: once, from the path's peaks
   holding_brake: true                # the carriages hold by their brakes whenever a drive has no torque (a ball screw
                                       # back-drives under rope tension); false is refused on a real bus
 

@@ -23,6 +23,7 @@ with fixed maps they are whichever PDOs carry those objects, in the drive's fiel
 """
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from drivers.pdo import NodeLayout, default_layout
 from drivers.protocol import SYNC_COB_ID
 
 _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+_U32_INTO = struct.Struct("<I").pack_into
 
 
 def _packed(buf: bytearray, offset: int, x: int, y: int) -> None:
@@ -130,6 +132,10 @@ class CyclicExchange:
         self._rpdo_msgs = [can.Message(arbitration_id=lay.rpdo.cob_id, data=bytes(lay.rpdo_codec[0].size),
                                        is_extended_id=False) for lay in lays]
         self._rpdo_codecs = [(lay.rpdo_codec[0].pack_into, lay.rpdo_codec[1]) for lay in lays]
+        # the quick-stop deceleration RPDO (0x6085 alone, u32) of the nodes that map one: (slot, frame)
+        self._decel_msgs = [(i, can.Message(arbitration_id=lay.decel.cob_id, data=bytes(4), is_extended_id=False))
+                            for i, lay in enumerate(lays) if lay.decel is not None]
+        self._all_rpdo_msgs = self._rpdo_msgs + [m for _, m in self._decel_msgs]
         self._tp1 = {lay.tpdo.cob_id: i for i, lay in enumerate(lays)}                 # cob_id → slot
         self._tp1_sizes = [lay.tpdo_codec[0].size for lay in lays]
         self._tp1_codecs = [(lay.tpdo_codec[0].unpack_from, lay.tpdo_codec[1]) for lay in lays]
@@ -206,18 +212,39 @@ class CyclicExchange:
                                        {"cob_id": msg.arbitration_id, "error": type(e).__name__}))
             return False
 
+    @property
+    def decel_nodes(self) -> list[int]:
+        """The nodes whose quick-stop deceleration 0x6085 goes in an RPDO every cycle."""
+        return [self.nodes[i] for i, _ in self._decel_msgs]
+
+    def validate_decels(self, decels: Sequence[int] | np.ndarray) -> list[int]:
+        """Quick-stop decelerations (0x6085, counts/s², one per node) as a list; TargetError unless each is
+        a whole number in 1 … 0xFFFFFFFF (0 would stop at once, a NaN is no integer)."""
+        d = np.asarray(decels)
+        if d.shape != (self.n,) or d.dtype.kind not in "iu":
+            raise TargetError(f"exchange: need {self.n} integer decelerations, got shape {d.shape}, dtype {d.dtype}")
+        bad = (d < 1) | (d > 0xFFFFFFFF)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise TargetError(f"node {self.nodes[i]}: quick-stop deceleration {int(d[i])} is not a u32 > 0")
+        out: list[int] = d.tolist()
+        return out
+
     def exchange(self, controlwords: Sequence[int] | np.ndarray, targets: Sequence[int] | np.ndarray,
-                 now: float) -> CycleResult:
-        """One SYNC cycle at clock time `now`: validate, send RPDO1s + SYNC, collect TPDOs until the deadline."""
+                 now: float, decels: Sequence[int] | np.ndarray | None = None) -> CycleResult:
+        """One SYNC cycle at clock time `now`: validate, send RPDO1s (and the quick-stop decelerations
+        `decels` where nodes map them) + SYNC, collect TPDOs until the deadline."""
         cws, tgs = self.validate(controlwords, targets)
+        dec = self.validate_decels(decels) if decels is not None and self._decel_msgs else None
         events: list[Event] = []
         self._cycle_events = events
         try:
-            return self._exchange(cws, tgs, now, events)
+            return self._exchange(cws, tgs, now, events, dec)
         finally:
             self._cycle_events = None
 
-    def _exchange(self, cws: list[int], tgs: list[int], now: float, events: list[Event]) -> CycleResult:
+    def _exchange(self, cws: list[int], tgs: list[int], now: float, events: list[Event],
+                  decels: list[int] | None = None) -> CycleResult:
         """One cycle on the bus: what came in since the last one, the RPDOs and the SYNC, the TPDO1
         window, then the missing ones and the state changes (the steps below, in that order)."""
         if self._deferred:
@@ -225,7 +252,7 @@ class CyclicExchange:
                 self._events.publish(ev)
             self._deferred = []
         self._drain_between(now)
-        self._send_rpdos(cws, tgs, now)
+        self._send_rpdos(cws, tgs, now, decels)
         self.last_controlwords = cws
         sync_s = self._clock()
         self._send(self._sync_msg, now)
@@ -275,8 +302,9 @@ class CyclicExchange:
             else:
                 dispatch(msg, now)
 
-    def _send_rpdos(self, cws: list[int], tgs: list[int], now: float) -> None:
-        """Pack and send every node's RPDO (none while silent, bus-off); a failed send is one event."""
+    def _send_rpdos(self, cws: list[int], tgs: list[int], now: float, decels: list[int] | None = None) -> None:
+        """Pack and send every node's RPDO, then the deceleration RPDOs (none while silent, bus-off); a
+        failed send is one event."""
         bus = self.bus
         uni = self._rpdo_uniform
         pack: Callable[[bytearray, int, int, int], None]
@@ -286,9 +314,17 @@ class CyclicExchange:
         else:   # layouts differ between nodes: packed one by one, sent as they are
             self._pack_each(cws, tgs)
             pack, first, second = _packed, cws, tgs
-        failed = False
-        for m, x, y in zip(self._rpdo_msgs, first, second) if not self.silent else ():
+        if self.silent:
+            return
+        for m, x, y in zip(self._rpdo_msgs, first, second):
             pack(m.data, 0, x, y)
+        msgs = self._rpdo_msgs
+        if decels is not None:
+            for i, m in self._decel_msgs:
+                _U32_INTO(m.data, 0, decels[i])
+            msgs = self._all_rpdo_msgs
+        failed = False
+        for m in msgs:
             try:
                 bus.send(m)
             except can.CanError as e:

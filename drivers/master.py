@@ -606,9 +606,10 @@ class Master:
                 State.QUICK_STOP_ACTIVE: cia402.CW_QUICK_STOP}.get(state, cia402.CW_DISABLE_VOLTAGE)
 
     def exchange(self, controlwords: Sequence[int] | np.ndarray, targets: Sequence[int] | np.ndarray,
-                 now: float | None = None) -> CycleResult:
-        """One SYNC cycle with the supervisor's controlwords and targets (counts, validated, never clamped)."""
-        res = self.cycle.exchange(controlwords, targets, self.clock.now() if now is None else now)
+                 now: float | None = None, decels: Sequence[int] | np.ndarray | None = None) -> CycleResult:
+        """One SYNC cycle with the supervisor's controlwords and targets (counts, validated, never clamped)
+        and, where the drives map it, each one's quick-stop deceleration (0x6085 counts/s²)."""
+        res = self.cycle.exchange(controlwords, targets, self.clock.now() if now is None else now, decels)
         self.last_result = res
         self.controlwords = list(self.cycle.last_controlwords)
         states = res.states

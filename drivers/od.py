@@ -307,14 +307,23 @@ def _read_only_reaction(od: DriveOd, w: ObjectWrite) -> bool:
     return (w.index, w.sub) in REACTION_KEYS and v is not None and not v.writable
 
 
+def decel_mappable(od: DriveOd) -> bool:
+    """Whether the remap can put the quick-stop deceleration 0x6085 in RPDO2: the EDS lets RPDO2 be
+    remapped (0x1401:1, 0x1601:0 and :1 writable) and 0x6085 (32 bits, writable) be mapped."""
+    v = od.var(0x6085, 0)
+    remap = ((0x1401, 1), (0x1601, 0), (0x1601, 1))
+    writable = all((w := od.var(i, sub)) is not None and w.writable for i, sub in remap)
+    return writable and v is not None and bool(v.pdo_mappable) and v.writable and len(v) == 32
+
+
 def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[bool, int], Entries] | None = None,
               *, store: bool = False) -> tuple[NodePlan | None, list[tuple[int, str]]]:
     """The configuration of one node, checked against its EDS: (plan, []) or (None, problems).
     `maps` = the node's own PDO maps (read back from a drive that cannot be remapped): the plan then
     switches them on instead of remapping. Writes take the EDS's types."""
     fixed = maps is not None
-    layout, lp = layout_from_maps(node, maps if maps is not None else default_maps(), fixed=fixed, signed=od.signed,
-                                  name=od.name)
+    own = maps if maps is not None else default_maps(s.quick_stop_per_cycle and decel_mappable(od))
+    layout, lp = layout_from_maps(node, own, fixed=fixed, signed=od.signed, name=od.name)
     problems = [(node, t) for t in lp]
     if layout is None:
         return None, problems

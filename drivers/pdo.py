@@ -2,10 +2,12 @@
 the per-node configuration plan (remap + drive parameters) the master writes.
 
 RPDO1 = 0x6040 u16 + 0x607A i32; TPDO1 = 0x6041 u16 + 0x6064 i32 (type 1); TPDO2 = 0x60F4 i32 +
-0x6077 i16 (type 10); all other PDOs disabled. Remap: COB-ID bit 31 set, map sub0 = 0, entries,
-sub0 = n, COB-ID bit 31 cleared. A drive whose maps cannot be changed (read-only in its EDS, or the
-remap refused) runs on its own maps: `layout_from_maps` finds the cycle's objects in them, and
-`NodeLayout` holds the precompiled codecs the cyclic exchange uses. Also the bus-load estimate.
+0x6077 i16 (type 10); RPDO2 = 0x6085 u32 (the quick-stop deceleration, written every SYNC where
+the drive maps it: `drives.quick_stop_decel: per_cycle`); all other PDOs disabled. Remap: COB-ID
+bit 31 set, map sub0 = 0, entries, sub0 = n, COB-ID bit 31 cleared. A drive whose maps cannot be
+changed (read-only in its EDS, or the remap refused) runs on its own maps: `layout_from_maps` finds
+the cycle's objects in them, and `NodeLayout` holds the precompiled codecs the cyclic exchange uses.
+Also the bus-load estimate.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from drivers.settings import MasterSettings
 
 #: (index, sub, bits) of the default mappings.
 RPDO1_MAP = ((0x6040, 0, 16), (0x607A, 0, 32))
+RPDO2_MAP = ((0x6085, 0, 32),)
 TPDO1_MAP = ((0x6041, 0, 16), (0x6064, 0, 32))
 TPDO2_MAP = ((0x60F4, 0, 32), (0x6077, 0, 16))
 TPDO1_TYPE = 1
@@ -39,6 +42,7 @@ TPDO2 = TPDO2_STRUCT   # following error actual i32, torque actual i16
 
 OBJ_CONTROLWORD, OBJ_STATUSWORD, OBJ_POSITION, OBJ_TARGET = 0x6040, 0x6041, 0x6064, 0x607A
 OBJ_FOLLOWING_ERROR, OBJ_TORQUE = 0x60F4, 0x6077
+OBJ_QUICK_STOP_DECEL = 0x6085
 #: what the cycle needs of the maps, and the type it handles each object in (struct code)
 CYCLE_RPDO = {OBJ_CONTROLWORD: "H", OBJ_TARGET: "i"}
 CYCLE_TPDO = {OBJ_STATUSWORD: "H", OBJ_POSITION: "i"}
@@ -115,13 +119,15 @@ def _pad(bits: int) -> str:
 class NodeLayout:
     """The PDOs one node's cyclic exchange uses: the RPDO with controlword and target, the TPDO with
     statusword and position actual (sent on every SYNC), optionally one with following error and
-    torque; `signed` = the mapped objects the EDS types signed. The codecs are built once here: a
+    torque, and one RPDO with the quick-stop deceleration 0x6085 alone (`decel`, written every SYNC);
+    `signed` = the mapped objects the EDS types signed. The codecs are built once here: a
     struct.Struct per PDO in the map's field order (other fields as pad bytes) and the field order."""
 
     node: int
     rpdo: PdoMap
     tpdo: PdoMap
     aux: PdoMap | None = None
+    decel: PdoMap | None = None
     signed: frozenset[tuple[int, int]] = frozenset()
     fixed: bool = False
     rpdo_codec: tuple[struct.Struct, bool] = field(init=False, repr=False, compare=False)
@@ -154,12 +160,17 @@ class NodeLayout:
         out = {(self.rpdo.rx, self.rpdo.n): self.rpdo.entries, (False, self.tpdo.n): self.tpdo.entries}
         if self.aux is not None:
             out[(False, self.aux.n)] = self.aux.entries
+        if self.decel is not None:
+            out[(True, self.decel.n)] = self.decel.entries
         return out
 
 
-def default_maps() -> dict[tuple[bool, int], Entries]:
-    """The default maps by (rx, n)."""
-    return {(True, 1): RPDO1_MAP, (False, 1): TPDO1_MAP, (False, 2): TPDO2_MAP}
+def default_maps(decel: bool = False) -> dict[tuple[bool, int], Entries]:
+    """The default maps by (rx, n); `decel` adds RPDO2 with the quick-stop deceleration."""
+    maps: dict[tuple[bool, int], Entries] = {(True, 1): RPDO1_MAP, (False, 1): TPDO1_MAP, (False, 2): TPDO2_MAP}
+    if decel:
+        maps[(True, 2)] = RPDO2_MAP
+    return maps
 
 
 def layout_from_maps(node: int, maps: Mapping[tuple[bool, int], Entries], *, fixed: bool = False,
@@ -168,7 +179,8 @@ def layout_from_maps(node: int, maps: Mapping[tuple[bool, int], Entries], *, fix
     """The cycle's layout in a node's PDO maps {(rx, n): entries}: (layout, []) or (None, problems).
     Needed: controlword 0x6040 and target position 0x607A in one RPDO (nothing else in it but dummy
     entries), statusword 0x6041 and position actual 0x6064 in one TPDO (it is sent on every SYNC);
-    following error 0x60F4 / torque 0x6077 are taken from another TPDO that maps them, if any."""
+    following error 0x60F4 / torque 0x6077 are taken from another TPDO that maps them, if any, and the
+    quick-stop deceleration from another RPDO that maps 0x6085 (32 bits) alone, if any."""
     nm = name or (lambda i, s: "")
     sign = signed or (lambda i, s: None)
 
@@ -219,18 +231,20 @@ def layout_from_maps(node: int, maps: Mapping[tuple[bool, int], Entries], *, fix
         aux = None   # a following-error TPDO the master cannot decode: not used (reported as 0)
     if problems:
         return None, problems
+    dec = next((n for (r, n), e in sorted(maps.items()) if r and n != rn and tuple(e) == RPDO2_MAP), None)
     sgn = frozenset((i, s) for e in maps.values() for i, s, _ in e
                     if (sign(i, s) if sign(i, s) is not None else i in CIA_SIGNED))
     lay = NodeLayout(node, PdoMap(True, rn, RPDO_BASES[rn - 1] + node, RPDO_TYPE, rent),
                      PdoMap(False, tn, TPDO_BASES[tn - 1] + node, TPDO1_TYPE, tent),
                      None if aux is None else PdoMap(False, aux[0], TPDO_BASES[aux[0] - 1] + node, TPDO2_TYPE, aux[1]),
+                     None if dec is None else PdoMap(True, dec, RPDO_BASES[dec - 1] + node, RPDO_TYPE, RPDO2_MAP),
                      signed=sgn, fixed=fixed)
     return lay, []
 
 
-def default_layout(node: int) -> NodeLayout:
+def default_layout(node: int, decel: bool = False) -> NodeLayout:
     """The default layout of `node` (what the remap writes)."""
-    lay, problems = layout_from_maps(node, default_maps())
+    lay, problems = layout_from_maps(node, default_maps(decel))
     assert lay is not None, problems
     return lay
 
@@ -262,7 +276,7 @@ def pdo_plan(node: int, layout: NodeLayout | None = None,
     lay = layout or default_layout(node)
     w: list[ObjectWrite] = []
     for rx, bases, comm0, map0 in ((True, RPDO_BASES, 0x1400, 0x1600), (False, TPDO_BASES, 0x1800, 0x1A00)):
-        used = {p.n: p for p in ((lay.rpdo,) if rx else (lay.tpdo, lay.aux)) if p is not None}
+        used = {p.n: p for p in ((lay.rpdo, lay.decel) if rx else (lay.tpdo, lay.aux)) if p is not None}
         for k in range(1, 5):
             comm, cob = comm0 + k - 1, bases[k - 1] + node
             p = used.get(k)

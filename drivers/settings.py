@@ -112,6 +112,8 @@ class MasterSettings:
     following_error_timeout_ms: int = 20
     quick_stop_option: int = 6
     quick_stop_decel: dict[int, int] = field(default_factory=dict)   # node → 0x6085 counts/s² (none: not written)
+    #: drives.quick_stop_decel: per_cycle: 0x6085 in RPDO2, written every SYNC where the drive maps it
+    quick_stop_per_cycle: bool = False
     holding_brake: bool = True            # drives.holding_brake: the carriages hold by brakes without torque
     node_identity: dict[int, dict[str, int]] = field(default_factory=dict)  # node → serial_number/revision_number
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)
@@ -185,6 +187,7 @@ class MasterSettings:
                                             hi=65535),
             quick_stop_option=_num(drives, "drives", "quick_stop_option", 6, integer=True, lo=-32768, hi=32767),
             quick_stop_decel=_decels(quick_stop_decel, ns),
+            quick_stop_per_cycle=str(_get(drives, "quick_stop_decel", "fixed")) == "per_cycle",
             holding_brake=bool(_get(drives, "holding_brake", True)),
             node_identity=_node_identity(drives, ns),
             error_passive_limit_s=_num(bus, "bus", "error_passive_limit_ms", 500, lo=0, hi=10_000) / 1000.0,

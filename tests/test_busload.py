@@ -20,6 +20,14 @@ def _config_with(tmp_path: Path, **bus: object):
     return load_config(path)
 
 
+def _fixed():
+    """The shipped config with 0x6085 written once (no RPDO2): the default maps of RPDO1, TPDO1, TPDO2."""
+    import dataclasses
+
+    cfg = load_config()
+    return dataclasses.replace(cfg, drives={**cfg.drives, "quick_stop_decel": "fixed"})
+
+
 def test_pdo_frames_are_95_and_115_bits() -> None:
     load = bus_load(load_config())
     for pdo in ("RPDO1", "TPDO1", "TPDO2"):
@@ -29,7 +37,7 @@ def test_pdo_frames_are_95_and_115_bits() -> None:
 
 
 def test_cycle_time_at_1_mbit_is_3_2_to_3_9_ms() -> None:
-    load = bus_load(load_config())
+    load = bus_load(_fixed())
     assert load.bitrate == 1_000_000 and load.nodes == 16
     assert 3.2e-3 <= load.cycle_time_s < load.cycle_time_worst_s <= 3.95e-3
     # SYNC + 16 RPDO1 + 16 TPDO1 + 1.6 TPDO2 per cycle, counted from the maps
@@ -40,7 +48,7 @@ def test_cycle_time_at_1_mbit_is_3_2_to_3_9_ms() -> None:
 
 
 def test_load_fraction_at_10_ms_includes_heartbeats() -> None:
-    load = bus_load(load_config())
+    load = bus_load(_fixed())
     assert load.sync_period_s == pytest.approx(0.010)
     # the design's 32–39 % for the PDOs, plus 17 one-byte heartbeats per 100 ms
     hb_nominal = 17 * 55 * 0.010 / 0.100
@@ -104,7 +112,7 @@ def test_bad_sync_period_is_a_user_error(bad: float) -> None:
 
 
 def test_busiest_cycle_must_fit_in_the_period() -> None:
-    cfg = load_config()
+    cfg = _fixed()
     load = bus_load(cfg, sync_period_s=0.005)
     # 5 ms keeps the average under 80 %, but the cycle with every TPDO2 due does not fit in 5 ms
     assert load.fraction_worst < MAX_LOAD_REAL_BUS < load.peak_cycle_time_worst_s / 0.005
@@ -129,14 +137,14 @@ def _layouts(tpdo_extra_bits: int = 0, aux_type: int = 10) -> dict:
 
 
 def test_the_load_from_each_nodes_layout_is_the_default_load_for_the_default_maps() -> None:
-    cfg = load_config()
+    cfg = _fixed()
     a, b = bus_load(cfg), bus_load(cfg, layouts=_layouts())
     assert (a.cycle_bits, a.cycle_bits_worst, a.peak_cycle_bits, a.frames_per_cycle) == pytest.approx(
         (b.cycle_bits, b.cycle_bits_worst, b.peak_cycle_bits, b.frames_per_cycle))
 
 
 def test_longer_fixed_maps_and_another_transmission_type_count() -> None:
-    cfg = load_config()
+    cfg = _fixed()
     base = bus_load(cfg)
     longer = bus_load(cfg, layouts=_layouts(tpdo_extra_bits=16))       # TPDO1 of 8 bytes: 111 bits
     assert longer.pdo_frame_bits["TPDO1"] == (111, 135)
@@ -148,7 +156,22 @@ def test_longer_fixed_maps_and_another_transmission_type_count() -> None:
 def test_the_gate_refuses_what_only_the_drives_own_maps_push_over_the_limit(tmp_path: Path) -> None:
     """The default maps fit a 6 ms SYNC at 1 Mbit/s on a real bus; TPDO1s of 8 bytes and TPDO2 on every
     SYNC do not: refused, with the same message as the first check."""
-    cfg = load_config()
+    cfg = _fixed()
     check_bus_load(cfg, real_bus=True, sync_period_s=0.006)
     with pytest.raises(UserError, match="above the 80 % limit"):
         check_bus_load(cfg, real_bus=True, sync_period_s=0.006, layouts=_layouts(tpdo_extra_bits=16, aux_type=1))
+
+
+def test_the_quick_stop_deceleration_every_sync_adds_one_4_byte_rpdo_per_drive() -> None:
+    """`drives.quick_stop_decel: per_cycle` (shipped): RPDO2 with 0x6085 (4 bytes: 79 bits, 95 worst
+    case) from every drive on every SYNC, counted before configure and from the layouts after it."""
+    from drivers.pdo import default_layout
+
+    per, fixed = bus_load(load_config()), bus_load(_fixed())
+    assert per.pdo_frame_bits["RPDO2"] == (79, 95)
+    assert per.cycle_bits == pytest.approx(fixed.cycle_bits + 16 * 79)
+    assert per.cycle_bits_worst == pytest.approx(fixed.cycle_bits_worst + 16 * 95)
+    assert per.frames_per_cycle == pytest.approx(fixed.frames_per_cycle + 16)
+    assert 0.45 < per.fraction < per.fraction_worst < 0.56
+    lays = {n: default_layout(n, decel=True) for n in range(1, 17)}
+    assert bus_load(_fixed(), layouts=lays).cycle_bits == pytest.approx(per.cycle_bits)

@@ -226,8 +226,21 @@ def test_stop_positions_ramp_each_carriage_to_rest() -> None:
 
 
 def test_the_summary_states_the_drives_own_stop() -> None:
-    res, _, _ = run_on_rig(SHIPPED, demo_stride(SHIPPED, 3.0, 0.04), period_s=0.04)
-    assert res.exit_code == 0
-    text = res.summary["quick_stop_text"]
-    assert re.match(r"0x6085 \d+–\d+ mm/s², every carriage stops in \d+ ms from its peak speed; the ropes [\d.]+ mm "
-                    r"from one pose at worst \(rope \d, t = [\d.]+ s\) \(a rope tolerates [\d.]+ mm\)", text), text
+    """Per cycle (shipped): the drives that take 0x6085 every SYNC and the worst stop of that kind;
+    fixed: the decelerations from the path's peaks and their (larger) worst stop."""
+    import dataclasses
+
+    fixed_cfg = dataclasses.replace(SHIPPED, drives={**SHIPPED.drives, "quick_stop_decel": "fixed"})
+    worst = {}
+    for cfg in (SHIPPED, fixed_cfg):
+        res, _, _ = run_on_rig(cfg, demo_stride(cfg, 3.0, 0.04), period_s=0.04)
+        assert res.exit_code == 0
+        text = res.summary["quick_stop_text"]
+        per_cycle = cfg is SHIPPED
+        head = (r"0x6085 every SYNC \(RPDO2\) on 16 drives: every carriage stops in one time from its speed at that "
+                r"SYNC" if per_cycle else r"0x6085 \d+–\d+ mm/s², every carriage stops in \d+ ms from its peak speed")
+        m = re.match(head + r"; the ropes ([\d.]+) mm from one pose at worst \(rope \d, t = [\d.]+ s\) "
+                     r"\(a rope tolerates [\d.]+ mm\)", text)
+        assert m, text
+        worst[per_cycle] = float(m.group(1))
+    assert worst[True] < 0.5 * worst[False], worst

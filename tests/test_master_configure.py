@@ -51,11 +51,13 @@ def test_configure_all_16_remaps_and_verifies(slaves) -> None:
         assert _u32(node, 0x1A01, 1) == 0x60F40020 and _u32(node, 0x1A01, 2) == 0x60770010
         assert node.get_data(0x1801, 2) == b"\x0a" and node.get_data(0x1800, 2) == b"\x01"
         assert _u32(node, 0x1800, 1) == 0x180 + n and _u32(node, 0x1400, 1) == 0x200 + n
-        assert _u32(node, 0x1802, 1) & 0x80000000 and _u32(node, 0x1401, 1) & 0x80000000
+        assert _u32(node, 0x1802, 1) & 0x80000000 and _u32(node, 0x1402, 1) & 0x80000000
+        # RPDO2: the quick-stop deceleration, every SYNC (drives.quick_stop_decel: per_cycle)
+        assert _u32(node, 0x1401, 1) == 0x300 + n and _u32(node, 0x1601, 1) == 0x60850020
         assert _u32(node, 0x1016, 1) == (127 << 16) | 250
         assert struct.unpack("<i", node.get_data(0x607D, 2))[0] == LIMITS[n][1]
         assert _u32(node, 0x1006, 0) == 10_000
-    assert rep.writes == 16 * len(config_plan(m.settings, 1))
+    assert rep.writes == 16 * len(config_plan(m.settings, 1, m.plans[1].layout))
     assert rep.duration_s < 5.0
     print(f"configure 16 drives: {rep.writes} writes + {rep.reads} reads in {rep.duration_s * 1000:.0f} ms")
     assert not any(0x1010 in node.data_store for node in nodes.values())  # no store unless asked

@@ -106,10 +106,10 @@ def test_standard_types_agree_with_the_default_eds() -> None:
             assert eds.data_type(index, sub) == dtype, f"0x{index:04X}:{sub}"
     s = master_settings(CFG, 0.01)
     plan, problems = odlib.plan_node(s, 3, eds)
-    assert not problems and plan is not None and not plan.fixed
+    assert not problems and plan is not None and not plan.fixed and plan.layout.decel is not None
     from drivers.pdo import config_plan
     assert [(w.index, w.sub, w.fmt, w.value) for w in plan.writes] == \
-           [(w.index, w.sub, w.fmt, w.value) for w in config_plan(s, 3)]
+           [(w.index, w.sub, w.fmt, w.value) for w in config_plan(s, 3, default_layout(3, decel=True))]
 
 
 def test_types_come_from_the_eds(tmp_path: Path) -> None:

@@ -192,7 +192,7 @@ OBJECTS: tuple[Obj, ...] = (
     _var(0x6081, "Profile velocity", U32, "rw", 1310720, attr="profile_velocity", mappable=True),
     _var(0x6083, "Profile acceleration", U32, "rw", 13107200, attr="profile_acceleration"),
     _var(0x6084, "Profile deceleration", U32, "rw", 13107200, attr="profile_deceleration"),
-    _var(0x6085, "Quick stop deceleration", U32, "rw", 65536000, attr="quick_stop_deceleration"),
+    _var(0x6085, "Quick stop deceleration", U32, "rw", 65536000, mappable=True, attr="quick_stop_deceleration"),
     _rec(0x608F, "Position encoder resolution", "ARRAY", [
         (1, "Encoder increments", U32, "rw", SIM_COUNTS_PER_REV),
         (2, "Motor revolutions", U32, "rw", 1),
