@@ -54,6 +54,10 @@ def test_the_counts_per_cycle_are_whole_u32_above_zero() -> None:
     assert out.dtype == np.int64 and np.all(out >= 1) and np.all(out <= 0xFFFFFFFF)
     assert out[0] == int(np.ceil(AMAX[0] * 13107.0))
     assert out[1] / out[0] == pytest.approx(14418 / 28835, rel=1e-6)
+    # the cycle's few operations give follow_decels' numbers, rounded up
+    want, _ = follow_decels(np.array([28835, -14418, 6554, 0]) / 0.01, AMAX * 13107.0)
+    assert np.all(out >= want) and np.all(out - want < 1.0 + 1e-6)
+    assert np.all(sd.step(prev, prev) == np.ceil(FOLLOW_FLOOR * AMAX * 13107.0))   # at rest: the floor
 
 
 def _exchange(layouts) -> tuple[CyclicExchange, can.BusABC, can.BusABC]:

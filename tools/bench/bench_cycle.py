@@ -3,8 +3,9 @@
 1. CPU cost per cycle of the bridge's cycle (IK + allocation + encode + I/O + decode + FK ×2 +
    tension check + telemetry enqueue), measured as this thread's CPU time inside CycleRunner's loop
    on the lockstep rig (start-up and pre-flight excluded) with the drives' share (time inside the
-   lockstep pump) subtracted, against the bare frame-I/O floor (16 RPDO1 + SYNC out, 16 TPDO1 in on
-   the same rig, no bridge work, drives' share subtracted the same way). Target: ratio ≤ 2×.
+   lockstep pump) subtracted, against the bare frame-I/O floor (16 RPDO1, the 16 RPDO2 of the quick-stop
+   deceleration where the drives map it, SYNC out, 16 TPDO1 in on the same rig, no bridge work, drives'
+   share subtracted the same way). Target: ratio ≤ 2×.
    1b. The same cycle on the other vendor's drives (fixed PDO maps in another field order, their codecs
    built from the maps read back) against the default drives, interleaved: the ratio shows what the
    layout-built codecs cost the hot path.
@@ -21,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -40,6 +42,8 @@ from bridge.session import demo_stride
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
 from bridge.telemetry.process import TelemetryProcess
 from drivers.pdo import RPDO1, TPDO1
+
+_U32 = struct.Struct("<I")
 
 
 class _DriveMeter:
@@ -63,11 +67,13 @@ class _DriveMeter:
         LockstepBus._pump = self._orig  # type: ignore[method-assign]  # the original back
 
 
-def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter) -> float:
-    """CPU s per cycle of bare frame I/O (drives' share taken out): build + send 16 RPDO1 + SYNC,
-    receive 16 TPDO1, on the same lockstep bus object the master gets (without the log tap)."""
+def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter, decel_nodes: list[int] | None = None) -> float:
+    """CPU s per cycle of bare frame I/O (drives' share taken out): build + send 16 RPDO1 (and the
+    quick-stop deceleration RPDO2 of `decel_nodes`, as the cycle sends them) + SYNC, receive 16 TPDO1,
+    on the same lockstep bus object the master gets (without the log tap)."""
     bus = rig.bus.inner  # LockstepBus (drives answer inside send)
     msgs = [can.Message(arbitration_id=0x200 + n, data=bytes(6), is_extended_id=False) for n in range(1, 17)]
+    decels = [can.Message(arbitration_id=0x300 + n, data=bytes(4), is_extended_id=False) for n in decel_nodes or ()]
     sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
     pos = [0] * 16
     d0 = meter.cpu_s
@@ -75,6 +81,9 @@ def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter) -> float:
     for k in range(cycles):
         for m in msgs:
             RPDO1.pack_into(m.data, 0, 0x0F, 2_000_000 + k)
+            bus.send(m)
+        for m in decels:
+            _U32.pack_into(m.data, 0, 6_553_600 + k)
             bus.send(m)
         bus.send(sync)
         got = 0
@@ -161,8 +170,9 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
             m.reset_communication()
             m.configure()
             m.start()  # drives operational: they answer SYNCs
-            _bare_io(rig2, 200, meter)
-            floor = min(_bare_io(rig2, cycles, meter) for _ in range(repeats))
+            dn = m.cycle.decel_nodes   # the frames the cycle sends count in the floor too
+            _bare_io(rig2, 200, meter, dn)
+            floor = min(_bare_io(rig2, cycles, meter, dn) for _ in range(repeats))
             m.close()
     finally:
         meter.close()
