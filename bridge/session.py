@@ -46,12 +46,18 @@ from bridge.windows import (
     path_caps,
     tighter,
 )
+from drivers.cia402 import State as DriveState
+from drivers.events import EventKind
+from drivers.od import node_ranges
 from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
 from kinematics.trajectory import PosePath, SkatingStride, smoothstep5
+
+#: what a drive may report in the start-up's hold cycles that makes it unfit to run (`_check_still_enabled`)
+_HOLD_FAULTS = frozenset({EventKind.EMCY, EventKind.DRIVE_FAULT, EventKind.HEARTBEAT_LOST})
 
 #: the paper's Table 1 poses [x, y, z (mm), α, β, γ (rad)]
 TABLE1_POSES = np.array([[142, 231, 1275, 0.120, 0.160, 0.210], [279, -361, 1342, 0.181, 0.239, 0.171],
@@ -383,6 +389,7 @@ class Session:
         self.peak_speeds: np.ndarray | None = None    # per carriage, of the targets sent (pre-flight)
         self.held_mm = 0.0
         self.quick_stop: Any = None                   # the drives' own stop from this path (bridge/quickstop.py)
+        self._hold_reports: dict[int, str] = {}       # node → the first fault it reported in a hold cycle
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -455,6 +462,7 @@ class Session:
         runner.set_split_blend(offset, ramp.duration)
         self._note("INFO", f"trajectory start: ramp {ramp.duration:.2f} s, then {trajectory.duration:.2f} s")
         self._while_holding(lambda: runner.prepare(chain))  # first target block: SYNC keeps going
+        self._check_still_enabled()
         unsub()  # during the run the cycle logs the bus events with their cycle
         try:
             stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
@@ -694,6 +702,26 @@ class Session:
         self.telemetry.log_event(TEvent(time_s=self.clock.now() - self._origin, cycle=None, node=None,
                                         kind=kind, text=text))
 
+    def _check_still_enabled(self) -> None:
+        """Before the run: every drive still in operation enabled. A drive that left it in the hold cycles
+        of the start-up (its SYNC or heartbeat watch ran out while the master computed, an EMCY) would
+        never move and never be asked why: refused here, naming it, its state and what it reported."""
+        m = self.master
+        res = m.last_result
+        bad = [(n, st, int(sw)) for n, st, sw in zip(m.nodes, res.states, res.statuswords.tolist())
+               if st is not DriveState.OPERATION_ENABLED]
+        if not bad:
+            return
+        n, st, sw = bad[0]
+        said = self._hold_reports.get(n)
+        text = (f"node{'s' if len(bad) > 1 else ''} {node_ranges([b[0] for b in bad])} left operation enabled "
+                f"before the run: node {n} is {st.value} (statusword 0x{sw:04X})" + (f"; it reported {said}" if said
+                                                                                      else ""))
+        self.sup.trip(Fault(FaultCause.DRIVE_STATE, text, node=n))
+        self._note("FAULT", text)
+        self._shutdown(None)
+        raise UserError(f"start-up refused: {text}", 1)
+
     def _while_holding(self, fn: Callable[[], Any]) -> Any:
         """Run fn on a helper thread while this thread keeps SYNC and heartbeats going (hold cycles):
         the drives' SYNC-loss and heartbeat watchdogs must not fire during start-up work."""
@@ -710,7 +738,10 @@ class Session:
         th = threading.Thread(target=work, name="session-work", daemon=True)
         th.start()
         while th.is_alive():
-            self.master.hold_cycle()
+            res = self.master.hold_cycle()
+            for ev in res.events:     # what a drive reports meanwhile is kept for _check_still_enabled
+                if ev.node is not None and ev.kind in _HOLD_FAULTS and ev.node not in self._hold_reports:
+                    self._hold_reports[ev.node] = ev.detail
             th.join(0.0)
         if "error" in box:
             raise box["error"]

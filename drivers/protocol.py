@@ -319,66 +319,12 @@ def unpack_pdo(mapping: Sequence[tuple[int, int, int, bool]], data: bytes) -> tu
     return codec.unpack(data)
 
 
-# --- object indices (CiA 301/402) -----------------------------------------------------------------
-OD_DEVICE_TYPE = 0x1000
-OD_ERROR_REGISTER = 0x1001
-OD_PREDEFINED_ERROR_FIELD = 0x1003
-OD_SYNC_COB_ID = 0x1005
-OD_COMM_CYCLE_PERIOD = 0x1006  # µs
-OD_DEVICE_NAME = 0x1008
-OD_HW_VERSION = 0x1009
-OD_SW_VERSION = 0x100A
-OD_STORE_PARAMETERS = 0x1010
-OD_RESTORE_DEFAULTS = 0x1011
-OD_EMCY_COB_ID = 0x1014
-OD_INHIBIT_TIME_EMCY = 0x1015
-OD_CONSUMER_HEARTBEAT = 0x1016  # sub n = node << 16 | ms
-OD_PRODUCER_HEARTBEAT = 0x1017  # ms
-OD_IDENTITY = 0x1018  # sub1 vendor, sub2 product, sub3 revision, sub4 serial
-OD_ERROR_BEHAVIOUR = 0x1029
-OD_SDO_SERVER = 0x1200
+# --- object indices (CiA 301): the PDO parameter bases; other objects are named where they are used
+# (drivers/pdo.py OBJ_*, drivers/reactions.py) or written as the standard's hex index with its name
 OD_RPDO_COMM = 0x1400  # + n - 1
 OD_RPDO_MAP = 0x1600
 OD_TPDO_COMM = 0x1800
 OD_TPDO_MAP = 0x1A00
-
-OD_ERROR_CODE = 0x603F
-OD_CONTROLWORD = 0x6040
-OD_STATUSWORD = 0x6041
-OD_QUICK_STOP_OPTION = 0x605A
-OD_SHUTDOWN_OPTION = 0x605B
-OD_DISABLE_OPERATION_OPTION = 0x605C
-OD_HALT_OPTION = 0x605D
-OD_FAULT_REACTION_OPTION = 0x605E
-OD_MODES_OF_OPERATION = 0x6060
-OD_MODES_DISPLAY = 0x6061
-OD_POSITION_DEMAND = 0x6062
-OD_POSITION_ACTUAL = 0x6064
-OD_FOLLOWING_ERROR_WINDOW = 0x6065
-OD_FOLLOWING_ERROR_TIMEOUT = 0x6066  # ms
-OD_POSITION_WINDOW = 0x6067
-OD_POSITION_WINDOW_TIME = 0x6068
-OD_VELOCITY_ACTUAL = 0x606C
-OD_TORQUE_ACTUAL = 0x6077
-OD_TARGET_POSITION = 0x607A
-OD_HOME_OFFSET = 0x607C
-OD_SOFTWARE_POSITION_LIMIT = 0x607D  # sub1 min, sub2 max
-OD_MAX_PROFILE_VELOCITY = 0x607F
-OD_PROFILE_VELOCITY = 0x6081
-OD_PROFILE_ACCELERATION = 0x6083
-OD_PROFILE_DECELERATION = 0x6084
-OD_QUICK_STOP_DECELERATION = 0x6085
-OD_HOMING_METHOD = 0x6098
-OD_HOMING_SPEEDS = 0x6099  # sub1 search for switch, sub2 search for zero
-OD_HOMING_ACCELERATION = 0x609A
-OD_INTERPOLATION_PERIOD = 0x60C2  # sub1 mantissa, sub2 exponent (s = m * 10**e)
-OD_FOLLOWING_ERROR_ACTUAL = 0x60F4
-OD_DIGITAL_INPUTS = 0x60FD  # bit0 negative limit, bit1 positive limit, bit2 home switch
-OD_SUPPORTED_MODES = 0x6502
-
-# manufacturer objects of the simulated drive
-OD_SIM_SYNC_LOSS_PERIODS = 0x2000  # u8: SYNC periods (0x1006) without SYNC that stop the drive; 0 = off
-OD_SIM_FAULT_INJECT = 0x2F00  # VISIBLE_STRING: write a fault spec ("kind=stuck") to inject it
 
 STORE_SIGNATURE = 0x65766173  # "save" little-endian, written to 0x1010 sub n
 RESTORE_SIGNATURE = 0x64616F6C  # "load", written to 0x1011 sub n

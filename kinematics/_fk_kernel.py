@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics._jit import njit_cached
+from kinematics._rotation_kernel import rotation_kernel
 
 F64 = NDArray[np.float64]
 
@@ -29,9 +30,11 @@ def residual_and_jacobian(anchors: F64, points: F64, q: F64, lengths: F64, f: F6
     ca = math.cos(q[3]); sa = math.sin(q[3])
     cb = math.cos(q[4]); sb = math.sin(q[4])
     cg = math.cos(q[5]); sg = math.sin(q[5])
-    r00 = cg * cb; r01 = cg * sb * sa - sg * ca; r02 = cg * sb * ca + sg * sa
-    r10 = sg * cb; r11 = sg * sb * sa + cg * ca; r12 = sg * sb * ca - cg * sa
-    r20 = -sb; r21 = cb * sa; r22 = cb * ca
+    r = np.empty((3, 3))
+    rotation_kernel(q, r)   # the one R = Rz·Ry·Rx of the kernels; the derivatives below need the sines too
+    r00 = r[0, 0]; r01 = r[0, 1]; r02 = r[0, 2]
+    r10 = r[1, 0]; r11 = r[1, 1]; r12 = r[1, 2]
+    r20 = r[2, 0]; r21 = r[2, 1]; r22 = r[2, 2]
     cost = 0.0
     for i in range(8):
         ax = points[i, 0]; ay = points[i, 1]; az = points[i, 2]

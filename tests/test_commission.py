@@ -133,6 +133,7 @@ def test_check_diff_after_sdo_change_then_write_fixes(sim: SimBus, capsys: pytes
     assert code == 0 and "verified" in out and "not stored" in out
     code, out, _ = run(capsys, *sim.args("check"))
     assert code == 0 and "configuration matches the YAML" in out
+    assert "quick-stop deceleration 0x6085: node(s) 1-16 take it in RPDO2 every SYNC" in out
     # someone changes the following-error window of node 5 behind our back (SDO from another master)
     other = can.Bus(interface="virtual", channel=sim.channel)
     try:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-import bridge.canlog
+import bridge.canlog.writer
 from bridge.canlog import CanLogWriter
 from bridge.config import load_config
 from bridge.demo import run_on_rig
@@ -63,7 +63,7 @@ class SickFile:
 
 def _sick_log(path: Path, monkeypatch) -> tuple[CanLogWriter, SickFile]:
     with monkeypatch.context() as mp:
-        mp.setattr(bridge.canlog, "open", lambda *a, **kw: SickFile(builtins.open(*a, **kw)), raising=False)
+        mp.setattr(bridge.canlog.writer, "open", lambda *a, **kw: SickFile(builtins.open(*a, **kw)), raising=False)
         log = CanLogWriter(path, channel="cdpr")
     return log, log._file  # type: ignore[return-value]
 

@@ -155,3 +155,20 @@ def test_structure_matrix_static_balance() -> None:
         force += fi
         moment += np.cross(b[:, i] - q[:3], fi)
     np.testing.assert_allclose(a @ t, np.concatenate([force, moment]), rtol=1e-12, atol=1e-7)
+
+
+def test_the_kernels_rotation_is_the_numpy_one() -> None:
+    """One R = Rz(γ)·Ry(β)·Rx(α): the numba kernels' (FK, tension check) and the telemetry scene's
+    are kinematics.rotation's."""
+    from bridge.telemetry.scene import rotation_matrices
+    from kinematics._rotation_kernel import rotation_kernel
+    from kinematics.rotation import rotation_matrix
+
+    rng = np.random.default_rng(7)
+    angles = rng.uniform(-3.2, 3.2, size=(50, 3))
+    want = rotation_matrix(angles)
+    r = np.empty((3, 3))
+    for a, w in zip(angles, want):
+        rotation_kernel(np.concatenate([[1.0, 2.0, 3.0], a]), r)
+        np.testing.assert_allclose(r, w, atol=1e-15)
+    np.testing.assert_array_equal(rotation_matrices(angles), want)

@@ -46,6 +46,8 @@ def test_commission_check_write_home_on_16_drives_of_the_other_vendor(other_cfg:
         assert "run on their own PDO maps: RPDO1 (0x1600) 0x607A, 0x6040; TPDO1 (0x1A00) 0x6064, 0x6041; " \
                "TPDO2 (0x1A01) 0x6077, 0x60F4 (EDS other_vendor.eds)" in out
         assert not re.search(r"^\d+\s+0x1[6A]0", out, re.MULTILINE)   # no mapping object is wanted
+        assert ("quick-stop deceleration 0x6085: node(s) 1-16 keep the fixed value (their EDS or PDO maps cannot "
+                "carry it)") in out
         code, out, err = _commission(capsys, *sim.args("write", "--config", str(other_cfg)))
         assert code == 0, err
         assert "verified" in out and "nodes 1-16" not in err

@@ -1,28 +1,18 @@
 """The 3D scene per cycle, vectorised over many cycles: rotations, rope strips, rope colours.
 
-Kept free of kinematics imports (R = Rz(γ)·Ry(β)·Rx(α) is three lines) so telemetry works before
-and independently of the kinematics layer.
+R = Rz(γ)·Ry(β)·Rx(α) is the kinematics layer's (`kinematics.rotation`, numpy only), so the scene and
+the robot share one pose convention.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from kinematics.rotation import rotation_matrix
+
 
 def rotation_matrices(angles: np.ndarray) -> np.ndarray:
     """R = Rz(γ)·Ry(β)·Rx(α) for rows of [α, β, γ] (n, 3) → (n, 3, 3), the project's pose convention."""
-    a, b, g = angles[:, 0], angles[:, 1], angles[:, 2]
-    ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
-    r = np.empty((angles.shape[0], 3, 3))
-    r[:, 0, 0] = cg * cb
-    r[:, 0, 1] = cg * sb * sa - sg * ca
-    r[:, 0, 2] = cg * sb * ca + sg * sa
-    r[:, 1, 0] = sg * cb
-    r[:, 1, 1] = sg * sb * sa + cg * ca
-    r[:, 1, 2] = sg * sb * ca - cg * sa
-    r[:, 2, 0] = -sb
-    r[:, 2, 1] = cb * sa
-    r[:, 2, 2] = cb * ca
-    return r
+    return rotation_matrix(angles)
 
 
 def quaternions_xyzw(angles: np.ndarray) -> np.ndarray:

@@ -68,6 +68,19 @@ def fixed_note(plans: dict[int, NodePlan]) -> str | None:
     return "; ".join(f"node(s) {node_ranges(ns)} run on their own PDO maps: {text}" for text, ns in by.items())
 
 
+def decel_note(plans: dict[int, NodePlan], per_cycle: bool) -> str | None:
+    """With `drives.quick_stop_decel: per_cycle`: one line naming the nodes that take 0x6085 in RPDO2
+    every SYNC and those that keep the fixed value (their EDS or fixed maps cannot carry it)."""
+    if not per_cycle or not plans:
+        return None
+    on = sorted(n for n, p in plans.items() if p.layout.decel is not None)
+    off = sorted(n for n in plans if n not in on)
+    parts = [f"node(s) {node_ranges(on)} take it in RPDO2 every SYNC"] if on else []
+    if off:
+        parts.append(f"node(s) {node_ranges(off)} keep the fixed value (their EDS or PDO maps cannot carry it)")
+    return "quick-stop deceleration 0x6085: " + "; ".join(parts)
+
+
 @dataclass
 class Diff:
     """One object whose drive value differs from the YAML's (or could not be read)."""
@@ -183,9 +196,9 @@ def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     plans = node_plans(lk.master, live)
     diffs, count = config_diff(lk, live, plans)
     print_diff(diffs, count, live)
-    note = fixed_note(plans)
-    if note:
-        print(note)
+    for note in (fixed_note(plans), decel_note(plans, lk.master.settings.quick_stop_per_cycle)):
+        if note:
+            print(note)
     for line in reaction_lines(lk, live):
         print(line)
     lines, refused = scaling_lines(lk, live)
@@ -206,9 +219,9 @@ def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     rep = lk.master.configure(store=args.store)
     diffs, count = config_diff(lk, nodes)
     print_diff(diffs, count, nodes)
-    note = fixed_note(lk.master.plans)
-    if note:
-        print(note)
+    for note in (fixed_note(lk.master.plans), decel_note(lk.master.plans, lk.master.settings.quick_stop_per_cycle)):
+        if note:
+            print(note)
     if diffs:
         return 1
     if out_dir is not None:

@@ -194,7 +194,7 @@ def fastest_time_s(cfg: Config, traj: Any) -> float:
 
 def _sick_log(path: Path, channel: str) -> tuple[Any, SickFile]:
     """A CanLogWriter whose file fails on demand (built with the module's open() replaced)."""
-    import bridge.canlog as canlog
+    import bridge.canlog.writer as canlog
 
     canlog.open = lambda *a, **kw: SickFile(builtins.open(*a, **kw))  # type: ignore[attr-defined]  # shadows open()
     try:
