@@ -25,7 +25,7 @@ import numpy as np
 from bridge.allocation import Allocator
 from bridge.canbus import check_holding_brake
 from bridge.config import Config
-from bridge.cycle import CycleRunner, RunStats
+from bridge.cycle import SYNC_STALL_PERIODS, CycleRunner, RunStats
 from bridge.display import CLOSE_TIMEOUT_S, Display
 from bridge.errors import UserError, num, text as echo
 from bridge.feedforward import FeedForward
@@ -390,6 +390,7 @@ class Session:
         self.held_mm = 0.0
         self.quick_stop: Any = None                   # the drives' own stop from this path (bridge/quickstop.py)
         self._hold_reports: dict[int, str] = {}       # node → the first fault it reported in a hold cycle
+        self._hold_gap_s = 0.0                        # the longest SYNC gap of those hold cycles
 
     # -- signals --------------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -707,20 +708,32 @@ class Session:
         of the start-up (its SYNC or heartbeat watch ran out while the master computed, an EMCY) would
         never move and never be asked why: refused here, naming it, its state and what it reported."""
         m = self.master
-        res = m.last_result
+        res = self._hold_once()      # the drives as they are now, not as the last hold cycle found them
         bad = [(n, st, int(sw)) for n, st, sw in zip(m.nodes, res.states, res.statuswords.tolist())
                if st is not DriveState.OPERATION_ENABLED]
         if not bad:
             return
         n, st, sw = bad[0]
         said = self._hold_reports.get(n)
+        gap = self._hold_gap_s
+        stalled = (f"; the longest SYNC gap of the start-up's hold cycles was {gap * 1e3:.0f} ms "
+                   f"({gap / self.T:.1f} periods): the master stalled" if gap > SYNC_STALL_PERIODS * self.T else "")
         text = (f"node{'s' if len(bad) > 1 else ''} {node_ranges([b[0] for b in bad])} left operation enabled "
-                f"before the run: node {n} is {st.value} (statusword 0x{sw:04X})" + (f"; it reported {said}" if said
-                                                                                      else ""))
+                f"before the run: node {n} is {st.value} (statusword 0x{sw:04X})"
+                + (f"; it reported {said}" if said else "") + stalled)
         self.sup.trip(Fault(FaultCause.DRIVE_STATE, text, node=n))
         self._note("FAULT", text)
         self._shutdown(None)
         raise UserError(f"start-up refused: {text}", 1)
+
+    def _hold_once(self) -> Any:
+        """One hold cycle; what a drive reports in it and its SYNC gap are kept for _check_still_enabled."""
+        res = self.master.hold_cycle()
+        self._hold_gap_s = max(self._hold_gap_s, res.sync_gap_s)
+        for ev in res.events:
+            if ev.node is not None and ev.kind in _HOLD_FAULTS and ev.node not in self._hold_reports:
+                self._hold_reports[ev.node] = ev.detail
+        return res
 
     def _while_holding(self, fn: Callable[[], Any]) -> Any:
         """Run fn on a helper thread while this thread keeps SYNC and heartbeats going (hold cycles):
@@ -738,10 +751,7 @@ class Session:
         th = threading.Thread(target=work, name="session-work", daemon=True)
         th.start()
         while th.is_alive():
-            res = self.master.hold_cycle()
-            for ev in res.events:     # what a drive reports meanwhile is kept for _check_still_enabled
-                if ev.node is not None and ev.kind in _HOLD_FAULTS and ev.node not in self._hold_reports:
-                    self._hold_reports[ev.node] = ev.detail
+            self._hold_once()
             th.join(0.0)
         if "error" in box:
             raise box["error"]

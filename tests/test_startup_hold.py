@@ -45,3 +45,4 @@ def test_a_drive_that_faults_in_the_hold_before_the_run_is_refused(monkeypatch: 
 def test_without_a_fault_the_same_start_up_runs() -> None:
     res, _, _ = run_on_rig(CFG, demo_stride(CFG, 3.0, 0.01))
     assert res.exit_code == 0 and res.reason is None
+

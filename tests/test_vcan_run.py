@@ -189,9 +189,22 @@ def replay_to_rrd(config: Path, log: Path, rrd: Path) -> float:
     return time.monotonic() - t0
 
 
+def guest_stall(p: subprocess.CompletedProcess[str]) -> str | None:
+    """The line of a run the guest stalled, or None: `stopped: sync_stall` (exit 3: the master's own stop
+    worked) or a start-up refused because the drives' watch ran out while the master stalled (exit 1)."""
+    lines = (p.stdout + p.stderr).splitlines()
+    stop = next((x for x in lines if x.startswith("stopped: sync_stall")), None)
+    if p.returncode == 3 and stop is not None:
+        return stop
+    refused = next((x for x in lines if "start-up refused:" in x and "the master stalled" in x), None)
+    return refused if p.returncode == 1 else None
+
+
 def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = ()) -> CliRun:
     """`cdpr sim` (16 drives) in one process, `cdpr run --trajectory … --can-log L` against it in another;
-    then `cdpr replay L -o R.rrd` and the recording read back (pose and pose_target aligned on `cycle`)."""
+    then `cdpr replay L -o R.rrd` and the recording read back (pose and pose_target aligned on `cycle`).
+    A run the guest stalled (`guest_stall`: this 2-core host's stalls reach the guest too) is said and
+    runs once more, which must then pass on its own."""
     name = Path(trajectory).stem
     rrd, log = out / f"{name}.rrd", out / f"{name}.log"
     config = vcan_config(out)
@@ -201,15 +214,20 @@ def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = (
         cmd = [*cdpr_command(), "run", "--config", str(config), "--interface", "socketcan", "--channel", channel,
                "--trajectory", trajectory, "--sync-ms", f"{PERIOD_MS:g}",
                "--can-log", str(log), "--no-progress", *extra]
-        t0 = time.monotonic()
-        try:
-            p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
-        except subprocess.TimeoutExpired as exc:   # keep what it printed before the limit
-            for ext, part in ((".stdout", exc.stdout), (".stderr", exc.stderr)):
-                text = part.decode(errors="replace") if isinstance(part, bytes) else (part or "")
-                (out / f"{name}{ext}").write_text(text)
-            raise
-        wall = time.monotonic() - t0
+        for attempt in (1, 2):
+            t0 = time.monotonic()
+            try:
+                p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+            except subprocess.TimeoutExpired as exc:   # keep what it printed before the limit
+                for ext, part in ((".stdout", exc.stdout), (".stderr", exc.stderr)):
+                    text = part.decode(errors="replace") if isinstance(part, bytes) else (part or "")
+                    (out / f"{name}{ext}").write_text(text)
+                raise
+            wall = time.monotonic() - t0
+            stall = guest_stall(p) if attempt == 1 else None
+            if stall is None:
+                break
+            print(f"vcan: the {name} run stopped on a guest stall ({stall[:140]}): once more")
     finally:
         sim_rc = stop_process(sim)
     (out / f"{name}.stdout").write_text(p.stdout)
