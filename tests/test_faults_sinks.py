@@ -102,9 +102,11 @@ def test_can_log_disk_full_mid_stride(cfg, traj, tmp_path, monkeypatch) -> None:
 
 def test_can_log_that_cannot_keep_up(cfg, traj, tmp_path, monkeypatch) -> None:
     log, f = _sick_log(tmp_path / "run.log", monkeypatch)
-    log.max_backlog = 400          # ≈ 10 cycles of frames
 
     def disk_hangs(rig):
+        # from now on ≈ 10 cycles of frames (about 49 a cycle with RPDO2); the start-up's burst of SDO
+        # frames (configure: about 1,700) came with the default bound
+        log.max_backlog = 500
         f.hung.clear()
     hook = _at(disk_hangs)
     try:
