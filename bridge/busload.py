@@ -129,7 +129,7 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None,
     period = _period(cfg, sync_period_s)
     bitrate = int(cfg.bus["bitrate"])
     n = len(cfg.nodes)
-    decel = cfg.drives.get("quick_stop_decel") == "per_cycle"   # before configure: RPDO2 on every drive
+    decel = cfg.quick_stop_per_cycle   # before configure: RPDO2 on every drive
     traffic = _pdo_traffic([(layouts or {}).get(x) or default_layout(x, decel) for x in cfg.nodes], n)
     fb: dict[str, tuple[int, int]] = {"SYNC": _bits(SYNC_BYTES), "heartbeat": _bits(HEARTBEAT_BYTES)}
     for role, size, _ in traffic:     # one frame of each role (the longest, where layouts differ)

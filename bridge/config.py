@@ -102,6 +102,11 @@ class Config:
         """Sorted drive node ids (the column order of the structure matrix K)."""
         return [c.node for c in self.carriage_list]
 
+    @property
+    def quick_stop_per_cycle(self) -> bool:
+        """`drives.quick_stop_decel: per_cycle`: 0x6085 in RPDO2 with every SYNC (bridge/quickstop.py)."""
+        return self.drives.get("quick_stop_decel") == "per_cycle"
+
     def carriage(self, node: int) -> Carriage:
         """The carriage driven by `node`; KeyError naming the known nodes otherwise."""
         for c in self.carriage_list:

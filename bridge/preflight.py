@@ -828,7 +828,7 @@ class _Pass:
             return held, qs
         decel, stop_s = quick_stop_decels(self.cfg, dict(zip(self.alloc.nodes, self.vnom_peak.tolist())))
         amax = np.array([self.cfg.carriage(n).max_accel_mm_s2 for n in self.alloc.nodes], dtype=float)
-        follow = self.cfg.drives.get("quick_stop_decel") == "per_cycle"
+        follow = self.cfg.quick_stop_per_cycle
         worst, t_worst, rope = 0.0, 0.0, 0
         fw: tuple[float, float, int] = (0.0, 0.0, 0)
         for times, q, s_nom, vel, s in self._final_blocks(m):

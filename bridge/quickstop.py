@@ -88,20 +88,12 @@ class StopDecel:
     def __init__(self, amax_counts_s2: NDArray[np.float64], period_s: float) -> None:
         self.amax = np.minimum(np.asarray(amax_counts_s2, dtype=float), float(0xFFFFFFFF))   # every d ≤ it: a u32
         self.rate = 1.0 / float(period_s)
-        self.inv_amax = 1.0 / self.amax
-        self.floor = np.maximum(np.ceil(FOLLOW_FLOOR * self.amax), 1.0)
 
     def step(self, counts: NDArray[np.int64], prev_counts: NDArray[np.int64]) -> NDArray[np.int64]:
         """0x6085 per carriage (u32 > 0) for the period that starts with `counts`, after `prev_counts`:
-        `follow_decels` in the cycle's few operations (the same numbers, tests/test_quick_stop_per_cycle.py)."""
-        speed = np.abs(counts - prev_counts) * self.rate
-        t_stop = float((speed * self.inv_amax).max())
-        if t_stop > 0.0:
-            speed *= 1.0 / t_stop
-            np.ceil(speed, out=speed)
-            np.maximum(speed, self.floor, out=speed)
-            return speed.astype(np.int64)
-        return self.floor.astype(np.int64)
+        `follow_decels`, rounded up (never a slower stop than computed)."""
+        d, _ = follow_decels(np.asarray(counts - prev_counts, dtype=np.float64) * self.rate, self.amax)
+        return np.maximum(np.ceil(d), 1.0).astype(np.int64)
 
 
 def decel_counts(cfg: Any, decel_mm_s2: Mapping[int, float]) -> dict[int, int]:

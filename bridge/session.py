@@ -442,7 +442,7 @@ class Session:
         from drivers.pdo import default_layout
 
         layouts = getattr(getattr(master, "cycle", None), "layouts", None)
-        decel = self.cfg.drives.get("quick_stop_decel") == "per_cycle"
+        decel = self.cfg.quick_stop_per_cycle
         if not layouts or all(lay.maps == default_layout(n, decel).maps for n, lay in layouts.items()):
             return
         self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts)
