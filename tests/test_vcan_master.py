@@ -119,9 +119,10 @@ class TestOneMasterSixteenDrives:
         amp = 26214  # 2 mm (scaled up to 4 mm on node 16): peak 6.6 mm/s << 250 mm/s
         st = run_csp(m, CSP_CYCLES, amplitude_counts=amp)
         summary = st.summary()
-        if st.missing and st.overruns > CSP_CYCLES // 2:
-            # the guest itself starved (most cycles more than a period late: seen once at the start of a vcan
-            # session on an idle host); said, and run once more, which must then pass on its own
+        if st.overruns > CSP_CYCLES // 2:
+            # the guest itself starved (most cycles more than a period late, with or without TPDO1s missing:
+            # seen at the start of a vcan session on this host); said, and run once more, which must then pass
+            # on its own
             print(f"vcan: csp run 1 starved ({st.overruns} of {CSP_CYCLES} cycles overran, {st.missing} TPDO1 "
                   f"missing, exchange median {summary['exchange_median_ms']} ms): run once more")
             record_property("csp_starved_first_run_overruns", st.overruns)
