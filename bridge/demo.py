@@ -162,14 +162,17 @@ class SimRig:
         self.flaky = FlakyBus(base, owner=self.bus)
         self._started = False
 
-    def start(self, rt_priority: int = 0) -> None:
+    def start(self, rt_priority: int = 0, answer_budget_s: float | None = None) -> None:
         """Power the drives up (each sends its boot-up); threaded mode starts the simulator thread
-        (SCHED_FIFO at `rt_priority` if permitted: `net.rt_status` says what it got)."""
+        (SCHED_FIFO at `rt_priority` if permitted: `net.rt_status` says what it got). With
+        `answer_budget_s` (the master's TPDO deadline) the simulator counts its SYNCs answered later than
+        that (`net.answers`): on a busy host that, not a drive, is what a stop on missing TPDOs means."""
         if self._started:
             return
         self._started = True
         self.net.boot()  # before the simulator thread: its timers must never see a drive half booted
         if self.mode == "threaded":
+            self.net.answers.budget_s = answer_budget_s
             self.net.start(rt_priority)
 
     def other_bus(self) -> can.BusABC:
@@ -203,7 +206,7 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
     The rig is closed on return; its drives stay readable (`rig.net.drives`).
     """
-    from bridge.session import Session
+    from bridge.session import Session, master_settings
 
     lines: list[str] = []
     rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics, vendor=vendor)
@@ -211,12 +214,14 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     for h in rig_hooks or []:
         all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))
     try:
-        rig.start(rt_priority)
+        rig.start(rt_priority, master_settings(cfg, period_s).tpdo_deadline_s)
         sess = Session(cfg, rig.bus, period_s=period_s, clock=rig.clock, home_offsets=rig.home_offsets,
                        telemetry=telemetry, hooks=all_hooks, log=lines.append, handle_signals=handle_signals,
                        rt_priority=rt_priority, feed_forward=feed_forward)
         result = sess.run(trajectory, stop_after_s=stop_after_s)
         lines.extend(result.messages)
+        if rig.net.answers.late:
+            lines.append(f"simulated drives: {rig.net.answers.describe()}")
         if result.reason is not None:
             lines.append(f"stopped: {result.reason}")
         return result, rig, lines

@@ -945,6 +945,8 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         ("safety overrides", s.get("safety_overrides") or "none"),   # overrides_safety of the YAML
         ("result", "ok" if reason is None else f"STOPPED: {reason}"),
     ]
+    if s.get("simulated_drives"):   # the demo: how its in-process simulator kept time (a busy host shows here)
+        rows.insert(-1, ("simulated drives", str(s["simulated_drives"])))
     if s.get("bus"):   # which bus, and which source (flag, YAML, environment) gave it
         rows.insert(0, ("bus", str(s["bus"])))
     w = max(len(a) for a, _ in rows)

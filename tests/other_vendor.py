@@ -25,6 +25,7 @@ class VendorSim:
         import can
 
         from bridge.homing import home_positions_mm
+        from bridge.session import master_settings
         from drivers.sim import SimNetwork, drive_params_from_mm
 
         self.channel = f"vendor-{uuid.uuid4().hex[:10]}"
@@ -41,6 +42,7 @@ class VendorSim:
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.sniffer = can.Bus(interface="virtual", channel=self.channel)
         self.net = SimNetwork(self.bus, self.params)
+        self.net.answers.budget_s = master_settings(cfg, float(cfg.bus["sync_period_ms"]) / 1000).tpdo_deadline_s
         self.net.start(rt_priority)
 
     def args(self, *extra: str) -> list[str]:

@@ -18,11 +18,14 @@ T = 0.01
 
 def _once_more_on_host_stall(run, ours):
     """Real time on a shared 2-core host: a host stall of its own, longer than the bound (4.5 periods),
-    stops a run on `sync_stall` (the master's stop working) where the test injected none of that length.
+    stops a run on `sync_stall` (the master's stop working) where the test injected none of that length,
+    or on `tpdo_missing` while the simulator says it answered late (tests/host_stall.py).
     That is said and the run goes once more, which must then pass on its own. `ours(result, state)` says
     whether the stop was the one the test injected."""
     result, lines, state = run()
-    if result.reason is not None and result.reason.cause == "sync_stall" and not ours(result, state):
+    cause = result.reason.cause if result.reason is not None else None
+    starved = cause == "tpdo_missing" and any(line.startswith("simulated drives:") for line in lines)
+    if (cause == "sync_stall" or starved) and not ours(result, state):
         print(f"test_cycle_stalls: a host stall stopped the run ({result.reason.detail[:100]}): once more")
         result, lines, state = run()
     return result, lines, state

@@ -18,6 +18,7 @@ import pytest
 
 from bridge.config import load_config
 from bridge.session import Progress, Session, demo_stride, format_summary
+from tests.host_stall import host_stop
 
 ROOT = Path(__file__).resolve().parents[1]
 T = 0.01
@@ -203,13 +204,14 @@ def _demo_with_a_full_stderr(out_dir: Path) -> tuple[int, str]:
 
 def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
     """`cdpr demo` with stderr a full pipe that is never read: it ends, `result ok`, drives disabled. A host
-    stall that stops it (`sync_stall`: the stop working, the threaded demo runs in real time) is said and the
-    demo runs once more, which must then pass."""
+    stall that stops it (tests/host_stall.py: the stop working, the threaded demo runs in real time) is said
+    and the demo runs once more, which must then pass."""
     from bridge.canlog import load_log
 
     code, text = _demo_with_a_full_stderr(tmp_path)
-    if code == 3 and "STOPPED: sync_stall" in text:
-        print("test_display: the demo stopped on a host stall (sync_stall): once more")
+    stall = host_stop(code, text)
+    if stall:
+        print(f"test_display: the demo stopped on a host stall ({stall}): once more")
         tmp_path = tmp_path / "again"
         code, text = _demo_with_a_full_stderr(tmp_path)
     assert code == 0, text

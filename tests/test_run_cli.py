@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.host_stall import host_stop
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,9 +66,9 @@ def test_demo_end_to_end_writes_both_files(tmp_path) -> None:
     env = {**os.environ, "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": "can0", "CAN_BITRATE": "500000"}
     p = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--out", str(out_dir), "--duration", "3",
                         "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
-    stall = p.returncode == 3 and "STOPPED: sync_stall" in p.stdout   # a host stall: a controlled stop, files whole
+    stall = host_stop(p.returncode, p.stdout + p.stderr)   # the host's stop: a controlled one, files whole
     if stall:
-        print("test_run_cli: the demo stopped on a host stall (sync_stall); its files are checked as they are")
+        print(f"test_run_cli: the demo stopped on a host stall ({stall}); its files are checked as they are")
     assert p.returncode == 0 or stall, p.stderr
     assert "bus" in p.stdout and "virtual:cdpr in-process" in p.stdout, p.stdout
     tmp_path = out_dir
@@ -75,7 +76,7 @@ def test_demo_end_to_end_writes_both_files(tmp_path) -> None:
     assert not list(tmp_path.glob("*.part"))
     out = p.stdout
     for row in ("cycles", "missed cycles", "pose tracking error", "FK residual", "following error",
-                "rope tension", "bus load"):
+                "rope tension", "bus load", "simulated drives"):
         assert row in out, out
     assert "result" in out and "ok" in out
     lines = (tmp_path / "demo.log").read_text().splitlines()

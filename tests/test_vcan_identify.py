@@ -24,6 +24,7 @@ from tests.test_vcan_run import (
     RUN_TIMEOUT_S,
     SIM_HEARTBEAT_MS,
     SYNC_LOSS_PERIODS,
+    guest_stall,
     kept_on_failure,
     sdo_write_u8,
     summary_int,
@@ -44,11 +45,14 @@ IDENTIFY_TIMEOUT_S = 120.0
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(int(IDENTIFY_TIMEOUT_S + 2 * RUN_TIMEOUT_S + 120))]
 
 
-def _identify(channel: str, config: Path, out: Path) -> Path:
+def _identify(channel: str, config: Path, out: Path, record_property) -> Path:
+    """`cdpr commission identify --write-config`; once more if the guest starved it (`_guest_stall`)."""
     ident = out / "identified.yaml"
     cmd = [*cdpr_command(), "commission", "identify", "--config", str(config), "--interface", "socketcan",
            "--channel", channel, "--sync-ms", f"{PERIOD_MS:g}", "--yes", "--write-config", str(ident)]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=IDENTIFY_TIMEOUT_S)
+    if _guest_stall(p, record_property, "identify"):
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=IDENTIFY_TIMEOUT_S)
     (out / "identify.stdout").write_text(p.stdout)
     (out / "identify.stderr").write_text(p.stderr)
     assert p.returncode == 0, f"identify exit {p.returncode}:\n{p.stdout[-2500:]}\n{p.stderr[-2500:]}"
@@ -78,10 +82,10 @@ def _run_with_jump(channel: str, config: Path, out: Path) -> subprocess.Complete
 
 
 def _guest_stall(p: subprocess.CompletedProcess[str], record_property, which: str) -> bool:
-    """Whether run `which` stopped on `sync_stall` (the guest stalled the master for 4.5 SYNC periods: the
-    master's stop worked, the run says nothing of the drives); said, so that the test runs it once more."""
-    stop = next((x for x in (p.stdout + p.stderr).splitlines() if x.startswith("stopped: ")), "")
-    if p.returncode != 3 or not stop.startswith("stopped: sync_stall"):
+    """Whether command `which` stopped on a guest stall (tests/host_stall.py `guest_stop`: the master's
+    stop or identify's own refusal worked, nothing is said of the drives); said, so that it runs once more."""
+    stop = guest_stall(p)
+    if stop is None:
         return False
     print(f"vcan: the {which} run stopped on a guest stall ({stop[:120]}): once more")
     record_property(f"identify_{which}_guest_stall", stop[:120])
@@ -95,7 +99,7 @@ def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_chann
         sim = start_sim(vcan_channel, config=config, heartbeat_ms=SIM_HEARTBEAT_MS, extra=("--dynamics", MIXED))
         try:
             sdo_write_u8(vcan_channel, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS)
-            ident = _identify(vcan_channel, config, tmp_path)
+            ident = _identify(vcan_channel, config, tmp_path, record_property)
             p = subprocess.run(_run_cmd(vcan_channel, ident, tmp_path / "clean.log", False), cwd=ROOT,
                                capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
             if _guest_stall(p, record_property, "clean"):

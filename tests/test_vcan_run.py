@@ -32,6 +32,7 @@ from bridge.canlog import load_log
 from bridge.config import load_config
 from bridge.session import TABLE1_POSES, TimedPath, carriage_speed_fraction
 from bridge.telemetry.readback import read_rrd
+from tests.host_stall import guest_stop
 from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 PERIOD_MS = 20.0
@@ -190,14 +191,8 @@ def replay_to_rrd(config: Path, log: Path, rrd: Path) -> float:
 
 
 def guest_stall(p: subprocess.CompletedProcess[str]) -> str | None:
-    """The line of a run the guest stalled, or None: `stopped: sync_stall` (exit 3: the master's own stop
-    worked) or a start-up refused because the drives' watch ran out while the master stalled (exit 1)."""
-    lines = (p.stdout + p.stderr).splitlines()
-    stop = next((x for x in lines if x.startswith("stopped: sync_stall")), None)
-    if p.returncode == 3 and stop is not None:
-        return stop
-    refused = next((x for x in lines if "start-up refused:" in x and "the master stalled" in x), None)
-    return refused if p.returncode == 1 else None
+    """The line of a run the guest stalled, or None (tests/host_stall.py `guest_stop`)."""
+    return guest_stop(p.returncode, p.stdout + p.stderr)
 
 
 def run_cli(channel: str, trajectory: str, out: Path, extra: tuple[str, ...] = ()) -> CliRun:

@@ -17,6 +17,7 @@ from bridge.demo import run_on_rig
 from bridge.replay import LogReplayer
 from bridge.session import demo_stride
 from drivers.sim.objects import OTHER
+from tests.host_stall import host_stop
 from tools.cli import main
 
 T = 0.01
@@ -68,8 +69,8 @@ def test_cdpr_run_stride_on_the_other_vendor_and_its_replay(other_cfg: Path, tmp
                                                             capsys: pytest.CaptureFixture[str]) -> None:
     """Real time, the simulator on a thread of this process: on this shared 2-core machine a host stall
     can hold both for tens of ms, so 5 TPDOs in a row (not 3) make a missing drive here. A run that a
-    longer host stall stopped (`sync_stall`, the master's own stop working) is said and runs once more,
-    which must then pass."""
+    longer host stall stopped (tests/host_stall.py: the master's own stop working) is said and runs once
+    more, which must then pass."""
     text, n = re.subn(r"(?m)^  missing_tpdo_limit: *3\b", "  missing_tpdo_limit: 5", other_cfg.read_text())
     assert n == 1, "no single bus.missing_tpdo_limit: 3 line"
     path = tmp_path / other_cfg.name
@@ -85,8 +86,10 @@ def test_cdpr_run_stride_on_the_other_vendor_and_its_replay(other_cfg: Path, tmp
         finally:
             sim.close()
         out, err = capsys.readouterr()
-        if attempt == 0 and code == 3 and "stopped: sync_stall" in err:
-            print(f"test_vendor_drives: the run stopped on a host stall ({err.splitlines()[-1][:120]}): once more")
+        stall = host_stop(code, err, sim.net.answers.late)
+        if attempt == 0 and stall:
+            print(f"test_vendor_drives: the run stopped on a host stall ({stall}; {err.splitlines()[-1][:120]}): "
+                  "once more")
             continue
         break
     assert code == 0, err[-2000:]

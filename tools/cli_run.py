@@ -321,16 +321,17 @@ def _close_log(log: Any) -> tuple[Path | None, str]:
         return None, f"{exc}; kept {log.part_path}"
 
 
-def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str) -> int:
-    """Close the outputs (see `_close_outputs`), print the summary and what was written; the exit code.
-    A recording or log that should have been written and was not makes a completed run exit 1."""
+def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text: str | None = None) -> int:
+    """Close the outputs (see `_close_outputs`), print the summary (with `sim_text`, how the in-process
+    simulator kept its time, as its `simulated drives` row) and what was written; the exit code. A
+    recording or log that should have been written and was not makes a completed run exit 1."""
     from bridge.session import format_summary
 
     moved = result is not None and result.stats is not None
     lines, lost = _close_outputs(tel, log, moved)
     if result is not None and result.stats is not None:
         print(f"{title}:")
-        print(format_summary({**result.summary, "bus": bus_text}, result.reason))
+        print(format_summary({**result.summary, "bus": bus_text, "simulated_drives": sim_text}, result.reason))
     for line in lines:
         _err(line)
     if result is None:
@@ -370,7 +371,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     from bridge.config import load_config
     from bridge.demo import SimRig
     from bridge.display import Display
-    from bridge.session import Progress, Session, demo_stride
+    from bridge.session import Progress, Session, demo_stride, master_settings
 
     period = _period(args.sync_ms, 10.0)
     _duration(args.duration)
@@ -386,7 +387,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     result = None
     rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL, dynamics=demo_dynamics(period))
     try:
-        rig.start(rt)
+        rig.start(rt, master_settings(cfg, period).tpdo_deadline_s)
         display.put(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
                     f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm\n")
         if warning:
@@ -406,7 +407,8 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
         display.close()
         rig.close()
         code = _finish(result, tel, log, "cdpr demo summary",
-                       f"virtual:{DEMO_CHANNEL} in-process (the demo's own bus; the environment does not count)")
+                       f"virtual:{DEMO_CHANNEL} in-process (the demo's own bus; the environment does not count)",
+                       rig.net.answers.describe())
     return code
 
 

@@ -39,6 +39,7 @@ class BusIO:
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
         self.send_errors = 0
+        self.rx_stamp = 0.0   # the bus timestamp (wall clock) of the last frame received; 0: not known
 
     def send(self, cob_id: int, data: bytes) -> None:
         """Send one standard frame; a send failure is counted, not raised (the drive goes on)."""
@@ -57,6 +58,7 @@ class BusIO:
         msg = self.bus.recv(timeout)
         if msg is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             return None
+        self.rx_stamp = msg.timestamp
         return msg.arbitration_id, bytes(msg.data)
 
 
@@ -190,6 +192,41 @@ def _fan_out(handlers: list[Callable[[bytes], None]]) -> Callable[[bytes], None]
     return route
 
 
+class AnswerTimes:
+    """How late the simulated drives answered each SYNC: from the SYNC's bus timestamp to the last of
+    their TPDOs sent, on the wall clock python-can stamps frames with. Hardware answers within
+    microseconds; a simulator on a busy host can be starved for periods, and a master's stop on missing
+    TPDOs is then the host's, not a drive's. Measured only when `budget_s` is set (threaded mode on a bus
+    that stamps received frames) and the SYNC carried a timestamp."""
+
+    def __init__(self) -> None:
+        self.budget_s: float | None = None   # an answer later than this counts as late (the TPDO deadline)
+        self.count = 0
+        self.late = 0
+        self.worst_s = 0.0
+
+    def note(self, sync_stamp: float) -> None:
+        """One SYNC answered now; `sync_stamp` its bus timestamp (0: not known, not counted)."""
+        if sync_stamp <= 0.0 or self.budget_s is None:
+            return
+        lat = time.time() - sync_stamp
+        self.count += 1
+        if lat > self.worst_s:
+            self.worst_s = lat
+        if lat > self.budget_s:
+            self.late += 1
+
+    def describe(self) -> str | None:
+        """What was measured, for the summary's `simulated drives` row; None when nothing was."""
+        if not self.count or self.budget_s is None:
+            return None
+        text = (f"answered {self.count} SYNCs, worst {self.worst_s * 1e3:.1f} ms after the SYNC, {self.late} after "
+                f"the {self.budget_s * 1e3:.1f} ms TPDO deadline")
+        if self.late:
+            text += " (this host held the simulator up: a TPDO missed then is the host's doing, not a drive's)"
+        return text
+
+
 class SimNetwork:
     """Simulated drives sharing one bus. Threaded: `start()`/`stop()`. Manual (tests): `poll()`
     processes received frames, `tick()` runs timers, `step(dt)` advances a SteppedClock and does both.
@@ -218,6 +255,7 @@ class SimNetwork:
         self._thread: threading.Thread | None = None
         self._running = False
         self.rt_status: RtStatus | None = None   # the simulator thread's scheduling (threaded mode)
+        self.answers = AnswerTimes()
         self._last_tick = -1.0
         pairs = sorted(params.items()) if isinstance(params, Mapping) else list(params)
         self.fleet: list[SimDrive] = [SimDrive(node, prm, self._send, self.clock, on_event=on_event,
@@ -284,6 +322,8 @@ class SimNetwork:
                 self.stats["tx"] += len(out)
                 self.io.send_many(out)
                 out.clear()
+            if self.answers.budget_s is not None:
+                self.answers.note(self.io.rx_stamp)
             return
         handler = self._routes.get(cob_id)
         if handler is not None:

@@ -1,0 +1,47 @@
+"""Real time on a shared host: the stops a test may take as the host's own, not the code's.
+
+A threaded demo or run keeps real time with the simulated drives on a thread of the same process. On a
+busy 2-core machine either can be held up for tens of milliseconds. Two stops then follow, both the
+master's checks working as they should:
+- `sync_stall`: the master's SYNC thread was held up past the bound;
+- `tpdo_missing` while the simulator says it answered SYNCs after the TPDO deadline (drivers/sim/network.py
+  `AnswerTimes`; the demo's `simulated drives` summary row): its thread was starved, no drive was lost.
+A test that meets one says so in its output and runs once more; that run must then pass on its own."""
+from __future__ import annotations
+
+import re
+
+#: the demo summary's row: `simulated drives  answered N SYNCs, worst X ms after the SYNC, L after the …`
+_SIM_ROW = re.compile(r"simulated drives\s+answered \d+ SYNCs, worst [\d.]+ ms after the SYNC, (\d+) after the")
+
+
+def host_stop(code: int, text: str, sim_late: int | None = None) -> str | None:
+    """The host's stop named, or None. `code` the exit code (3: a fault stopped the run), `text` what the
+    command printed; `sim_late` the simulator's count of late answers where the test holds the simulator
+    itself (else the demo's summary row in `text` says)."""
+    if code != 3:
+        return None
+    low = text.lower()
+    if "stopped: sync_stall" in low:
+        return "sync_stall"
+    if sim_late is None:
+        m = _SIM_ROW.search(text)
+        sim_late = int(m.group(1)) if m else 0
+    if "stopped: tpdo_missing" in low and sim_late > 0:
+        return f"tpdo_missing, {sim_late} SYNCs answered late by the simulator"
+    return None
+
+
+def guest_stop(code: int, text: str) -> str | None:
+    """The line of a vcan command the User-Mode Linux guest stalled (one guest CPU for every process, and
+    this host's own stalls reach it too), or None:
+    - `stopped: sync_stall` with exit 3: the master's own stop worked;
+    - a start-up refused with exit 1 because the drives' watch ran out while the master stalled;
+    - `commission identify` with exit 1 saying `run it again`: too few SYNCs brought their TPDOs in time."""
+    lines = text.splitlines()
+    if code == 3:
+        return next((x for x in lines if x.startswith("stopped: sync_stall")), None)
+    if code != 1:
+        return None
+    return next((x for x in lines if ("start-up refused:" in x and "the master stalled" in x)
+                 or (x.startswith("identify: ") and x.rstrip().endswith("run it again"))), None)
