@@ -25,6 +25,7 @@ from bridge.config import Config
 from bridge.errors import UserError
 from bridge.outfiles import refuse_clashes
 from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, statusword_state
+from drivers import sdo_codec as sc
 from drivers.errors import EdsError
 from drivers.od import DriveOd, load_od
 from drivers.pdo import CIA_SIGNED, default_maps, frame_bits
@@ -527,19 +528,17 @@ class LogReplayer:
         """Expedited writes become events and may remap PDOs, upload responses of the maps set them
         (both return True when the PDO decoding changed); aborts become warnings, and a drive's abort
         of a write undoes it."""
-        cs = data[0] >> 5
-        index = data[1] | data[2] << 8
-        sub = data[3]
-        size = 4 - ((data[0] >> 2) & 0x3) if data[0] & 0x01 else 4
+        cs = sc.command(data)
+        index, sub = sc.multiplexer(data)
         changed = False
-        if kind == _K_SDO_RX and cs == 1 and data[0] & 0x02:   # expedited download request
-            value = int.from_bytes(data[4:4 + size], "little")
+        if kind == _K_SDO_RX and cs == sc.CCS_DOWNLOAD_INITIATE and sc.is_expedited(data):
+            value = int.from_bytes(sc.expedited_data(data), "little")
             events.append(Event(t, cycle, node, "SDO", f"write 0x{index:04X}:{sub} = {value} (0x{value:X})"))
             changed = self.layout.sdo_write(node, index, sub, value)
-        elif kind == _K_SDO_TX and cs == 2 and data[0] & 0x02:   # expedited upload response
-            changed = self.layout.sdo_read(node, index, sub, int.from_bytes(data[4:4 + size], "little"))
-        elif cs == 4:
-            code = int.from_bytes(data[4:8], "little")
+        elif kind == _K_SDO_TX and cs == sc.SCS_UPLOAD_INITIATE and sc.is_expedited(data):
+            changed = self.layout.sdo_read(node, index, sub, int.from_bytes(sc.expedited_data(data), "little"))
+        elif cs == sc.CS_ABORT:
+            code = sc.decode_abort(data)[2]
             who = "master" if kind == _K_SDO_RX else "drive"
             events.append(Event(t, cycle, node, "WARN",
                                 f"SDO abort by {who} on 0x{index:04X}:{sub}: 0x{code:08X} {abort_text(code)}"))

@@ -9,28 +9,12 @@ from __future__ import annotations
 
 import collections
 import enum
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from drivers import protocol as p, sdo_codec as sc
 from drivers.errors import SdoAbortError, SdoError, SdoTimeoutError
 from drivers.events import Clock
-from drivers.protocol import abort_text as _protocol_abort_text
-
-SDO_TX_BASE = 0x580  # server -> client
-SDO_RX_BASE = 0x600  # client -> server
-
-def abort_text(code: int) -> str:
-    """Human text of a CiA 301 SDO abort code (the table lives in drivers.protocol)."""
-    return _protocol_abort_text(code)
-
-
-_INIT = struct.Struct("<BHB4s")      # command, index, sub, 4 data bytes
-_ABORT = struct.Struct("<BHBI")
-_SIZE = struct.Struct("<I")
-ABORT_TIMEOUT = 0x05040000
-ABORT_BAD_CS = 0x05040001
-ABORT_TOGGLE = 0x05030000
 
 
 class Phase(enum.Enum):
@@ -121,7 +105,7 @@ class SdoEngine:
     # -- protocol ---------------------------------------------------------------------------
     def _tx(self, node: int, data: bytes) -> None:
         self.frames_sent += 1
-        self._send(SDO_RX_BASE + node, data)
+        self._send(p.sdo_rx_cob_id(node), data)
 
     def _arm(self, tr: SdoTransfer) -> None:
         tr.deadline = self._clock.now() + self.timeout_s
@@ -137,13 +121,11 @@ class SdoEngine:
         if tr.upload:
             tr.payload = b""
             tr.size = None
-            frame = _INIT.pack(0x40, tr.index, tr.sub, b"\0\0\0\0")
+            frame = sc.upload_request(tr.index, tr.sub)
+        elif len(tr.payload) <= sc.EXPEDITED_MAX:
+            frame = sc.expedited_download(tr.index, tr.sub, tr.payload)
         else:
-            n = len(tr.payload)
-            if n <= 4:
-                frame = _INIT.pack(0x23 | ((4 - n) << 2), tr.index, tr.sub, tr.payload.ljust(4, b"\0"))
-            else:
-                frame = _INIT.pack(0x21, tr.index, tr.sub, _SIZE.pack(n))
+            frame = sc.download_initiate(tr.index, tr.sub, len(tr.payload))
         self._arm(tr)
         self._tx(tr.node, frame)
 
@@ -159,95 +141,103 @@ class SdoEngine:
             tr.on_done(tr)
 
     def _abort(self, tr: SdoTransfer, code: int) -> None:
-        self._tx(tr.node, _ABORT.pack(0x80, tr.index, tr.sub, code))
-        self._finish(tr, SdoAbortError(tr.node, tr.index, tr.sub, code, abort_text(code), by_server=False))
+        self._tx(tr.node, sc.abort(tr.index, tr.sub, code))
+        self._finish(tr, SdoAbortError(tr.node, tr.index, tr.sub, code, p.abort_text(code), by_server=False))
 
     def on_frame(self, node: int, data: bytes | bytearray) -> None:
         """Handle one server→client frame (COB-ID 0x580+node)."""
         tr = self._active.get(node)
-        if tr is None or len(data) < 8:
+        if tr is None or len(data) < sc.FRAME_LEN:
             self.unexpected += 1
             return
-        cs = data[0]
-        scs = cs >> 5
-        if scs == 4:  # abort from server
-            _, index, sub, code = _ABORT.unpack_from(data)
+        if sc.command(data) == sc.CS_ABORT:
+            index, sub, code = sc.decode_abort(data)
             if (index, sub) != (tr.index, tr.sub) and tr.phase is Phase.INIT:
                 self.unexpected += 1
                 return
-            self._finish(tr, SdoAbortError(node, tr.index, tr.sub, code, abort_text(code)))
-            return
-        if tr.phase is Phase.INIT:
-            _, index, sub, body = _INIT.unpack_from(data)
-            if (index, sub) != (tr.index, tr.sub):
+            self._finish(tr, SdoAbortError(node, tr.index, tr.sub, code, p.abort_text(code)))
+        elif tr.phase is Phase.INIT:
+            if sc.multiplexer(data) != (tr.index, tr.sub):
                 self.unexpected += 1  # a stale answer to an earlier attempt: ignore it
-                return
-            if tr.upload:
-                if scs != 2:
-                    self._abort(tr, ABORT_BAD_CS)
-                elif cs & 0x02:  # expedited
-                    n = 4 - ((cs >> 2) & 0x3) if cs & 0x01 else 4
-                    tr.payload = bytes(body[:n])
-                    self._finish(tr)
-                else:  # segmented
-                    tr.size = _SIZE.unpack(body)[0] if cs & 0x01 else None
-                    tr.phase = Phase.SEGMENT
-                    self._arm(tr)
-                    self._tx(node, bytes((0x60, 0, 0, 0, 0, 0, 0, 0)))
+            elif tr.upload:
+                self._upload_initiated(tr, data)
             else:
-                if scs != 3:
-                    self._abort(tr, ABORT_BAD_CS)
-                elif len(tr.payload) <= 4:
-                    self._finish(tr)
-                else:
-                    tr.phase = Phase.SEGMENT
-                    self._send_segment(tr)
-            return
-        # segment phase
-        if tr.upload:
-            if scs != 0:
-                self._abort(tr, ABORT_BAD_CS)
-                return
-            if (cs >> 4) & 1 != tr.toggle:
-                self._abort(tr, ABORT_TOGGLE)
-                return
-            n = 7 - ((cs >> 1) & 0x7)
-            tr.payload += bytes(data[1:1 + n])
-            if cs & 0x01:
-                if tr.size is not None and len(tr.payload) != tr.size:
-                    self._abort(tr, 0x06070010)
-                else:
-                    self._finish(tr)
-                return
-            tr.toggle ^= 1
-            self._arm(tr)
-            self._tx(node, bytes((0x60 | (tr.toggle << 4), 0, 0, 0, 0, 0, 0, 0)))
+                self._download_initiated(tr, data)
+        elif tr.upload:
+            self._upload_segment(tr, data)
         else:
-            if scs != 1:
-                self._abort(tr, ABORT_BAD_CS)
-                return
-            if (cs >> 4) & 1 != tr.toggle:
-                self._abort(tr, ABORT_TOGGLE)
-                return
-            if tr.offset >= len(tr.payload):
-                self._finish(tr)
-                return
-            tr.toggle ^= 1
+            self._download_segment_confirmed(tr, data)
+
+    def _upload_initiated(self, tr: SdoTransfer, data: bytes | bytearray) -> None:
+        """The server's initiate upload response: the data (expedited), or the start of segments."""
+        if sc.command(data) != sc.SCS_UPLOAD_INITIATE:
+            self._abort(tr, p.SDO_ABORT_COMMAND)
+        elif sc.is_expedited(data):
+            tr.payload = sc.expedited_data(data)
+            self._finish(tr)
+        else:
+            tr.size = sc.indicated_size(data)
+            tr.phase = Phase.SEGMENT
+            self._arm(tr)
+            self._tx(tr.node, sc.upload_segment_request(0))
+
+    def _download_initiated(self, tr: SdoTransfer, data: bytes | bytearray) -> None:
+        """The server's initiate download response: done (expedited), or send the first segment."""
+        if sc.command(data) != sc.SCS_DOWNLOAD_INITIATE:
+            self._abort(tr, p.SDO_ABORT_COMMAND)
+        elif len(tr.payload) <= sc.EXPEDITED_MAX:
+            self._finish(tr)
+        else:
+            tr.phase = Phase.SEGMENT
             self._send_segment(tr)
 
-    def _send_segment(self, tr: SdoTransfer) -> None:
-        chunk = tr.payload[tr.offset:tr.offset + 7]
-        tr.offset += len(chunk)
-        last = tr.offset >= len(tr.payload)
-        cs = (tr.toggle << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)
+    def _upload_segment(self, tr: SdoTransfer, data: bytes | bytearray) -> None:
+        """One upload segment: append it, then ask for the next or finish (checking the size)."""
+        if not self._segment_ok(tr, data, sc.SCS_UPLOAD_SEGMENT):
+            return
+        chunk, last = sc.segment_data(data)
+        tr.payload += chunk
+        if last:
+            if tr.size is not None and len(tr.payload) != tr.size:
+                self._abort(tr, p.SDO_ABORT_LENGTH_MISMATCH)
+            else:
+                self._finish(tr)
+            return
+        tr.toggle ^= 1
         self._arm(tr)
-        self._tx(tr.node, bytes((cs,)) + chunk.ljust(7, b"\0"))
+        self._tx(tr.node, sc.upload_segment_request(tr.toggle))
+
+    def _download_segment_confirmed(self, tr: SdoTransfer, data: bytes | bytearray) -> None:
+        """A download segment confirmed: send the next, or finish after the last."""
+        if not self._segment_ok(tr, data, sc.SCS_DOWNLOAD_SEGMENT):
+            return
+        if tr.offset >= len(tr.payload):
+            self._finish(tr)
+            return
+        tr.toggle ^= 1
+        self._send_segment(tr)
+
+    def _segment_ok(self, tr: SdoTransfer, data: bytes | bytearray, scs: int) -> bool:
+        """A segment-phase response with the expected specifier and toggle; else the transfer is aborted."""
+        if sc.command(data) != scs:
+            self._abort(tr, p.SDO_ABORT_COMMAND)
+            return False
+        if sc.toggle(data) != tr.toggle:
+            self._abort(tr, p.SDO_ABORT_TOGGLE)
+            return False
+        return True
+
+    def _send_segment(self, tr: SdoTransfer) -> None:
+        chunk = tr.payload[tr.offset:tr.offset + sc.SEGMENT_MAX]
+        tr.offset += len(chunk)
+        self._arm(tr)
+        self._tx(tr.node, sc.download_segment(tr.toggle, chunk, tr.offset >= len(tr.payload)))
 
     def service(self, now: float) -> None:
         """Time out transfers past their deadline: abort to the server, then retry or fail."""
         for tr in [t for t in self._active.values() if now >= t.deadline]:
             self.timeouts += 1
-            self._tx(tr.node, _ABORT.pack(0x80, tr.index, tr.sub, ABORT_TIMEOUT))
+            self._tx(tr.node, sc.abort(tr.index, tr.sub, p.SDO_ABORT_TIMEOUT))
             if tr.attempts <= self.retries:
                 del self._active[tr.node]
                 self._start(tr)

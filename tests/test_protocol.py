@@ -6,7 +6,7 @@ import struct
 import pytest
 from hypothesis import given, strategies as st
 
-from drivers import protocol as p
+from drivers import protocol as p, sdo_codec as sc
 
 
 def test_cob_id_helpers_follow_predefined_connection_set() -> None:
@@ -105,19 +105,60 @@ def test_map_entry_and_consumer_heartbeat_encoding() -> None:
 
 
 def test_sdo_frames() -> None:
-    req = p.sdo_upload_request(0x1018, 1)
+    req = sc.upload_request(0x1018, 1)
     assert req == b"\x40\x18\x10\x01\x00\x00\x00\x00"
-    assert p.sdo_command(req) == p.SDO_CCS_UPLOAD_INITIATE
-    dl = p.sdo_expedited_download(0x1017, 0, struct.pack("<H", 100))
+    assert sc.command(req) == sc.CCS_UPLOAD_INITIATE
+    dl = sc.expedited_download(0x1017, 0, struct.pack("<H", 100))
     assert dl == b"\x2b\x17\x10\x00\x64\x00\x00\x00"  # 0x2B: expedited, size, 2 bytes
-    assert p.sdo_expedited_upload_response(0x1000, 0, struct.pack("<I", 0x20192))[0] == 0x43
-    assert p.sdo_download_response(0x6040, 0)[0] == 0x60
-    ab = p.sdo_abort(0x1234, 5, p.SDO_ABORT_NO_OBJECT)
-    assert p.sdo_command(ab) == p.SDO_CS_ABORT
-    assert p.decode_sdo_abort(ab) == (0x1234, 5, 0x06020000)
-    assert p.sdo_index(ab) == (0x1234, 5)
+    assert sc.expedited_upload_response(0x1000, 0, struct.pack("<I", 0x20192))[0] == 0x43
+    assert sc.download_response(0x6040, 0)[0] == 0x60
+    ab = sc.abort(0x1234, 5, p.SDO_ABORT_NO_OBJECT)
+    assert sc.command(ab) == sc.CS_ABORT
+    assert sc.decode_abort(ab) == (0x1234, 5, 0x06020000)
+    assert sc.multiplexer(ab) == (0x1234, 5)
     with pytest.raises(ValueError, match="1..4"):
-        p.sdo_expedited_download(0x1000, 0, b"12345")
+        sc.expedited_download(0x1000, 0, b"12345")
+
+
+def test_sdo_codec_agrees_with_canopens_constants() -> None:
+    """The specifiers and flags are canopen's (an implementation this project did not write)."""
+    from canopen.sdo import constants as k
+
+    pairs = [(sc.CCS_DOWNLOAD_SEGMENT, k.REQUEST_SEGMENT_DOWNLOAD), (sc.CCS_DOWNLOAD_INITIATE, k.REQUEST_DOWNLOAD),
+             (sc.CCS_UPLOAD_INITIATE, k.REQUEST_UPLOAD), (sc.CCS_UPLOAD_SEGMENT, k.REQUEST_SEGMENT_UPLOAD),
+             (sc.CS_ABORT, k.REQUEST_ABORTED), (sc.SCS_UPLOAD_SEGMENT, k.RESPONSE_SEGMENT_UPLOAD),
+             (sc.SCS_DOWNLOAD_SEGMENT, k.RESPONSE_SEGMENT_DOWNLOAD), (sc.SCS_UPLOAD_INITIATE, k.RESPONSE_UPLOAD),
+             (sc.SCS_DOWNLOAD_INITIATE, k.RESPONSE_DOWNLOAD)]
+    assert all(ours << 5 == theirs for ours, theirs in pairs), pairs
+    assert (sc.EXPEDITED, sc.SIZE_INDICATED, sc.TOGGLE, sc.NO_MORE_SEGMENTS) == \
+        (k.EXPEDITED, k.SIZE_SPECIFIED, k.TOGGLE_BIT, k.NO_MORE_DATA)
+
+
+@pytest.mark.parametrize("n", [0, 1, 6, 7])
+def test_sdo_segments_round_trip(n: int) -> None:
+    chunk = bytes(range(1, n + 1))
+    for build, ccs in ((sc.download_segment, sc.CCS_DOWNLOAD_SEGMENT), (sc.upload_segment, sc.SCS_UPLOAD_SEGMENT)):
+        for toggle in (0, 1):
+            for last in (False, True):
+                f = build(toggle, chunk, last)
+                assert len(f) == 8 and sc.command(f) == ccs and sc.toggle(f) == toggle
+                assert sc.segment_data(f) == (chunk, last)
+    with pytest.raises(ValueError, match="0..7"):
+        sc.download_segment(0, bytes(8), True)
+
+
+def test_sdo_initiate_frames_round_trip() -> None:
+    for n in (1, 2, 3, 4):
+        data = bytes(range(10, 10 + n))
+        for f in (sc.expedited_download(0x2000, 3, data), sc.expedited_upload_response(0x2000, 3, data)):
+            assert sc.is_expedited(f) and sc.expedited_data(f) == data and sc.multiplexer(f) == (0x2000, 3)
+    no_size = bytes((sc.CCS_DOWNLOAD_INITIATE << 5 | sc.EXPEDITED,)) + b"\0\x20\x03" + b"\x01\x02\x03\x04"
+    assert sc.expedited_data(no_size) == b"\x01\x02\x03\x04"       # size not indicated: all 4 bytes
+    for f in (sc.download_initiate(0x1008, 0, 300), sc.upload_initiate_response(0x1008, 0, 300)):
+        assert not sc.is_expedited(f) and sc.indicated_size(f) == 300
+    assert sc.indicated_size(bytes((sc.SCS_UPLOAD_INITIATE << 5,)) + bytes(7)) is None
+    assert sc.upload_segment_request(1) == b"\x70" + bytes(7)
+    assert sc.download_segment_response(1) == b"\x30" + bytes(7)
 
 
 def test_abort_texts() -> None:

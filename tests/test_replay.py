@@ -12,7 +12,7 @@ from bridge.canlog import CanRecord, write_log
 from bridge.config import Config, load_config
 from bridge.replay import LogReplayer, iter_summary, replay_log
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter, read_rrd
-from drivers.protocol import sdo_expedited_download
+from drivers import sdo_codec as sc
 from tools import cli
 from tools.bench.bench_telemetry import synthetic_run
 
@@ -84,7 +84,7 @@ def _pdo_log(cfg: Config, remap: bool) -> list[CanRecord]:
                   (0x1A00, 0, b"\x02"), (0x1800, 1, struct.pack("<I", 0x181))]
         for idx, sub, data in writes:
             t += 0.001
-            recs.append(CanRecord(t, "can0", 0x601, False, False, sdo_expedited_download(idx, sub, data)))
+            recs.append(CanRecord(t, "can0", 0x601, False, False, sc.expedited_download(idx, sub, data)))
     for k in range(3):
         t += 0.01
         recs.append(CanRecord(t, "can0", 0x080, False, False, b""))

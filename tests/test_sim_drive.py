@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from drivers import cia402 as c, protocol as p
+from drivers import cia402 as c, protocol as p, sdo_codec as sc
 from drivers.cia402 import State
 from drivers.sim.testing import Rig, default_params
 
@@ -18,7 +18,7 @@ TAU = 0.02
 def sdo_write(rig: Rig, node: int, index: int, sub: int, fmt: str, value: int) -> bytes:
     """Expedited download by raw frames; returns the server's reply."""
     rig.frames()
-    rig.send(p.sdo_rx_cob_id(node), p.sdo_expedited_download(index, sub, struct.pack(fmt, value)))
+    rig.send(p.sdo_rx_cob_id(node), sc.expedited_download(index, sub, struct.pack(fmt, value)))
     replies = [d for cob, d in rig.frames() if cob == p.sdo_tx_cob_id(node)]
     assert len(replies) == 1
     return replies[0]
@@ -26,9 +26,9 @@ def sdo_write(rig: Rig, node: int, index: int, sub: int, fmt: str, value: int) -
 
 def sdo_read(rig: Rig, node: int, index: int, sub: int, fmt: str) -> int:
     rig.frames()
-    rig.send(p.sdo_rx_cob_id(node), p.sdo_upload_request(index, sub))
+    rig.send(p.sdo_rx_cob_id(node), sc.upload_request(index, sub))
     (reply,) = [d for cob, d in rig.frames() if cob == p.sdo_tx_cob_id(node)]
-    assert reply[0] >> 5 == p.SDO_SCS_UPLOAD_INITIATE, reply.hex()
+    assert reply[0] >> 5 == sc.SCS_UPLOAD_INITIATE, reply.hex()
     return struct.unpack_from(fmt, reply, 4)[0]
 
 
@@ -76,7 +76,7 @@ def test_heartbeat_producer_period_and_nmt_states(rig: Rig) -> None:
     rig.nmt(p.NMT_STOP, 0)
     rig.step(0.1)
     assert [d for cob, d in rig.frames() if cob == 0x702] == [b"\x04"]
-    rig.send(p.sdo_rx_cob_id(2), p.sdo_upload_request(0x1000, 0))
+    rig.send(p.sdo_rx_cob_id(2), sc.upload_request(0x1000, 0))
     assert rig.frames() == []  # no SDO in STOPPED
 
 
@@ -240,7 +240,7 @@ def test_consumer_heartbeat_stops_drive(rig: Rig) -> None:
 def test_consumer_rejects_duplicate_node_entry(rig: Rig) -> None:
     assert sdo_write(rig, 1, 0x1016, 1, "<I", p.encode_consumer_heartbeat(127, 250))[0] == 0x60
     reply = sdo_write(rig, 1, 0x1016, 2, "<I", p.encode_consumer_heartbeat(127, 300))
-    assert p.decode_sdo_abort(reply)[2] == p.SDO_ABORT_PARAM_INCOMPATIBLE
+    assert sc.decode_abort(reply)[2] == p.SDO_ABORT_PARAM_INCOMPATIBLE
 
 
 def test_sync_loss_stops_drive_on_its_own(rig: Rig) -> None:
@@ -299,7 +299,7 @@ def test_homing_on_limit_switch(rig: Rig, method: int) -> None:
 
 def test_homing_unsupported_and_missing_switch_report_error(rig: Rig) -> None:
     reply = sdo_write(rig, 8, 0x6098, 0, "<b", 1)
-    assert p.decode_sdo_abort(reply)[2] == p.SDO_ABORT_INVALID_VALUE
+    assert sc.decode_abort(reply)[2] == p.SDO_ABORT_INVALID_VALUE
     d = rig.drives[8]
     d.params.neg_switch = None
     sdo_write(rig, 8, 0x6098, 0, "<b", 17)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import cia402 as c, protocol as p
+from drivers import cia402 as c, protocol as p, sdo_codec as sc
 from drivers.cia402 import State
 from drivers.sim import FaultSpec
 from drivers.sim.testing import Rig, default_params
@@ -117,7 +117,7 @@ def test_silence_no_tpdos_then_back_after_for(rig: Rig) -> None:
 def test_slow_sdo_answers_after_delay(rig: Rig) -> None:
     rig.net.inject("node=1,kind=slow_sdo,ms=50")
     rig.frames()
-    rig.send(p.sdo_rx_cob_id(1), p.sdo_upload_request(0x1000, 0))
+    rig.send(p.sdo_rx_cob_id(1), sc.upload_request(0x1000, 0))
     rig.step(0.04)
     assert not [x for x in rig.frames() if x[0] == 0x581]
     rig.step(0.02)

@@ -22,12 +22,11 @@ from bridge.config import ConfigError, load_config
 from bridge.demo import SimRig
 from bridge.replay import LogReplayer
 from bridge.session import master_settings
-from drivers import od as odlib
+from drivers import od as odlib, sdo_codec as sc
 from drivers.errors import EdsError
 from drivers.events import EventKind
 from drivers.master import Master
 from drivers.pdo import default_layout, layout_from_maps
-from drivers.protocol import sdo_abort, sdo_expedited_download, sdo_expedited_upload_response
 from drivers.sim.objects import OTHER
 from tools.cli import main
 
@@ -349,7 +348,7 @@ def _log(node_order_pos_first: bool, sdo: list[CanRecord]) -> list[CanRecord]:
 
 def test_replay_takes_the_maps_from_sdo_read_backs_in_the_log() -> None:
     ups = [(0x1A00, 0, b"\x02"), (0x1A00, 1, struct.pack("<I", 0x60640020)), (0x1A00, 2, struct.pack("<I", 0x60410010))]
-    sdo = [CanRecord(100.0 + 0.001 * k, "can0", 0x581, False, False, sdo_expedited_upload_response(i, s, d))
+    sdo = [CanRecord(100.0 + 0.001 * k, "can0", 0x581, False, False, sc.expedited_upload_response(i, s, d))
            for k, (i, s, d) in enumerate(ups)]
     cols, _, res = LogReplayer(CFG).run(iter(_log(True, sdo)))
     cpm = CFG.carriage(1).counts_per_mm
@@ -358,8 +357,8 @@ def test_replay_takes_the_maps_from_sdo_read_backs_in_the_log() -> None:
 
 
 def test_replay_undoes_a_remap_the_drive_refused() -> None:
-    sdo = [CanRecord(100.0, "can0", 0x601, False, False, sdo_expedited_download(0x1A00, 0, b"\0")),
-           CanRecord(100.001, "can0", 0x581, False, False, sdo_abort(0x1A00, 0, 0x06010002))]
+    sdo = [CanRecord(100.0, "can0", 0x601, False, False, sc.expedited_download(0x1A00, 0, b"\0")),
+           CanRecord(100.001, "can0", 0x581, False, False, sc.abort(0x1A00, 0, 0x06010002))]
     cols, events, res = LogReplayer(CFG).run(iter(_log(False, sdo)))
     assert res.undecodable == {} and np.isfinite(cols.positions_mm).all()
     assert any("SDO abort by drive on 0x1A00:0: 0x06010002" in e.line() for e in events)

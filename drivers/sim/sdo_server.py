@@ -2,17 +2,14 @@
 abort codes, and an optional response delay for the slow-SDO fault."""
 from __future__ import annotations
 
-import struct
 from typing import TYPE_CHECKING
 
-from drivers import protocol as p
+from drivers import protocol as p, sdo_codec as sc
 from drivers.sim import objects as ob
 
 if TYPE_CHECKING:
     from drivers.sim.slave import SimDrive
 
-_HDR = struct.Struct("<BHB")
-_SIZE = struct.Struct("<I")
 _STRINGS = frozenset({ob.VISIBLE_STRING, ob.OCTET_STRING, ob.DOMAIN})
 
 
@@ -60,7 +57,7 @@ class SdoServer:
 
     def _abort(self, index: int, sub: int, code: int) -> None:
         self.reset()
-        self._send(p.sdo_abort(index, sub, code))
+        self._send(sc.abort(index, sub, code))
 
     def on_request(self, data: bytes) -> None:
         """A request frame from the client; handled now or after the injected delay."""
@@ -82,100 +79,94 @@ class SdoServer:
 
     def handle(self, data: bytes) -> None:
         """Serve one SDO request frame."""
-        if len(data) != 8:
+        if len(data) != sc.FRAME_LEN:
             return  # CiA 301: SDO frames are always 8 bytes; ignore others
-        cs = data[0]
-        ccs = cs >> 5
-        if ccs == p.SDO_CS_ABORT:
+        ccs = sc.command(data)
+        if ccs == sc.CS_ABORT:
             self.reset()
             return
-        if ccs == p.SDO_CCS_UPLOAD_INITIATE:
+        if ccs == sc.CCS_UPLOAD_INITIATE:
             self._upload_initiate(data)
-        elif ccs == p.SDO_CCS_UPLOAD_SEGMENT:
-            self._upload_segment(cs)
-        elif ccs == p.SDO_CCS_DOWNLOAD_INITIATE:
+        elif ccs == sc.CCS_UPLOAD_SEGMENT:
+            self._upload_segment(data)
+        elif ccs == sc.CCS_DOWNLOAD_INITIATE:
             self._download_initiate(data)
-        elif ccs == p.SDO_CCS_DOWNLOAD_SEGMENT:
+        elif ccs == sc.CCS_DOWNLOAD_SEGMENT:
             self._download_segment(data)
         else:
-            _, index, sub = _HDR.unpack_from(data)
-            self._abort(index, sub, p.SDO_ABORT_COMMAND)
+            self._abort(*sc.multiplexer(data), p.SDO_ABORT_COMMAND)
 
-    def _lookup(self, index: int, sub: int) -> ob.Entry | int:
+    def _entry(self, data: bytes, refused: tuple[str, ...], code: int) -> ob.Entry | None:
+        """The entry an initiate request names; None after aborting when it does not exist, or when its
+        access is one of `refused` (then with `code`)."""
+        index, sub = sc.multiplexer(data)
         entry = self.drive.entries.get((index, sub))
         if entry is None:
-            return p.SDO_ABORT_NO_SUBINDEX if index in self.drive.object_index else p.SDO_ABORT_NO_OBJECT
+            self._abort(index, sub, p.SDO_ABORT_NO_SUBINDEX if index in self.drive.object_index
+                        else p.SDO_ABORT_NO_OBJECT)
+            return None
+        if entry.access in refused:
+            self._abort(index, sub, code)
+            return None
         return entry
 
     def _upload_initiate(self, data: bytes) -> None:
-        _, index, sub = _HDR.unpack_from(data)
-        entry = self._lookup(index, sub)
-        if isinstance(entry, int):
-            self._abort(index, sub, entry)
+        entry = self._entry(data, ("wo",), p.SDO_ABORT_WRITE_ONLY)
+        if entry is None:
             return
-        if entry.access == "wo":
-            self._abort(index, sub, p.SDO_ABORT_WRITE_ONLY)
-            return
+        index, sub = entry.index, entry.sub
         raw = encode_value(entry, self.drive.read_value((index, sub)))
         self.reset()
-        if 0 < len(raw) <= 4:
-            self._send(p.sdo_expedited_upload_response(index, sub, raw))
+        if 0 < len(raw) <= sc.EXPEDITED_MAX:
+            self._send(sc.expedited_upload_response(index, sub, raw))
             return
         self.mode, self.key, self.buf, self.pos, self.toggle = "upload", (index, sub), raw, 0, 0
-        cs = (p.SDO_SCS_UPLOAD_INITIATE << 5) | p.SDO_SIZE_INDICATED
-        self._send(_HDR.pack(cs, index, sub) + _SIZE.pack(len(raw)))
+        self._send(sc.upload_initiate_response(index, sub, len(raw)))
 
-    def _upload_segment(self, cs: int) -> None:
+    def _upload_segment(self, data: bytes) -> None:
         index, sub = self.key
         if self.mode != "upload":
             self._abort(index, sub, p.SDO_ABORT_COMMAND)
             return
-        toggle = (cs >> 4) & 1
+        toggle = sc.toggle(data)
         if toggle != self.toggle:
             self._abort(index, sub, p.SDO_ABORT_TOGGLE)
             return
-        chunk = self.buf[self.pos:self.pos + 7]
+        chunk = self.buf[self.pos:self.pos + sc.SEGMENT_MAX]
         self.pos += len(chunk)
         last = self.pos >= len(self.buf)
-        out = (p.SDO_SCS_UPLOAD_SEGMENT << 5) | (toggle << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)
-        self._send(bytes([out]) + chunk.ljust(7, b"\0"))
+        self._send(sc.upload_segment(toggle, chunk, last))
         self.toggle ^= 1
         if last:
             self.reset()
 
     def _download_initiate(self, data: bytes) -> None:
-        cs, index, sub = _HDR.unpack_from(data)
-        entry = self._lookup(index, sub)
-        if isinstance(entry, int):
-            self._abort(index, sub, entry)
+        entry = self._entry(data, ("ro", "const"), p.SDO_ABORT_READ_ONLY)
+        if entry is None:
             return
-        if entry.access in ("ro", "const"):
-            self._abort(index, sub, p.SDO_ABORT_READ_ONLY)
-            return
+        index, sub = entry.index, entry.sub
         self.reset()
-        if cs & p.SDO_EXPEDITED:
-            size_known = bool(cs & p.SDO_SIZE_INDICATED)
-            n = 4 - ((cs >> 2) & 3) if size_known else 4
-            self._finish_write(entry, data[4:4 + n], size_known)
+        if sc.is_expedited(data):
+            self._finish_write(entry, sc.expedited_data(data), bool(data[0] & sc.SIZE_INDICATED))
             return
+        size = sc.indicated_size(data)
         self.mode, self.key, self.buf, self.toggle = "download", (index, sub), b"", 0
-        self.size = _SIZE.unpack_from(data, 4)[0] if cs & p.SDO_SIZE_INDICATED else -1
-        self._send(p.sdo_download_response(index, sub))
+        self.size = -1 if size is None else size
+        self._send(sc.download_response(index, sub))
 
     def _download_segment(self, data: bytes) -> None:
         index, sub = self.key
         if self.mode != "download":
             self._abort(index, sub, p.SDO_ABORT_COMMAND)
             return
-        cs = data[0]
-        toggle = (cs >> 4) & 1
+        toggle = sc.toggle(data)
         if toggle != self.toggle:
             self._abort(index, sub, p.SDO_ABORT_TOGGLE)
             return
-        n = 7 - ((cs >> 1) & 7)
-        self.buf += data[1:1 + n]
+        chunk, last = sc.segment_data(data)
+        self.buf += chunk
         self.toggle ^= 1
-        if cs & p.SDO_NO_MORE_SEGMENTS:
+        if last:
             buf, size = self.buf, self.size
             entry = self.drive.entries[(index, sub)]
             self.reset()
@@ -186,7 +177,7 @@ class SdoServer:
             if code:
                 self._abort(index, sub, code)
                 return
-        self._send(bytes([(p.SDO_SCS_DOWNLOAD_SEGMENT << 5) | (toggle << 4)]) + bytes(7))
+        self._send(sc.download_segment_response(toggle))
 
     def _write(self, entry: ob.Entry, raw: bytes, size_known: bool) -> int:
         value, code = decode_value(entry, raw, size_known)
@@ -199,4 +190,4 @@ class SdoServer:
         if code:
             self._abort(entry.index, entry.sub, code)
         else:
-            self._send(p.sdo_download_response(entry.index, entry.sub))
+            self._send(sc.download_response(entry.index, entry.sub))

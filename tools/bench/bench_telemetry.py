@@ -106,8 +106,8 @@ def synthetic_run(cfg: Config, n_cycles: int, *, t_start: float = 1_797_187_280.
     every 100 ms; a preamble of NMT start, the PDO remap SDO writes for node 1 and boot heartbeats.
     Live samples use per-cycle warm FK (as the supervisor does), not replay's batched FK.
     """
+    from drivers import sdo_codec as sc
     from drivers.pdo import pdo_plan
-    from drivers.protocol import sdo_expedited_download
     from kinematics.forward import forward_kinematics, forward_kinematics_cold
     from kinematics.geometry import Geometry
     from kinematics.inverse import inverse_kinematics
@@ -129,7 +129,7 @@ def synthetic_run(cfg: Config, n_cycles: int, *, t_start: float = 1_797_187_280.
 
     frame(0x000, bytes([0x80, 0]))
     for w in pdo_plan(nodes[0]):
-        frame(0x600 + nodes[0], sdo_expedited_download(w.index, w.sub, w.data()))
+        frame(0x600 + nodes[0], sc.expedited_download(w.index, w.sub, w.data()))
         frame(0x580 + nodes[0], bytes([0x60, w.index & 0xFF, w.index >> 8, w.sub, 0, 0, 0, 0]))
     for n in nodes:
         frame(0x700 + n, b"\x7f")

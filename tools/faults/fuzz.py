@@ -311,7 +311,7 @@ def _sim_drive() -> Any:
 
 def fuzz_sdo_server(gen: FrameGen, n: int) -> Tally:
     """The simulated drive's SDO server (every request answered or ignored, never raised)."""
-    from drivers import protocol as p
+    from drivers import protocol as p, sdo_codec as sc
 
     d = _sim_drive()
     fresh = [0]
@@ -326,10 +326,11 @@ def fuzz_sdo_server(gen: FrameGen, n: int) -> Tally:
         if not d.sent:
             return "ignored" if len(f.data) != 8 else "no answer"
         data = d.sent[-1][1]
-        if data[0] >> 5 == p.SDO_CS_ABORT:
-            return "abort: " + p.abort_text(struct.unpack_from("<I", data, 4)[0])[:40]
-        return {2: "upload response", 3: "download response", 0: "upload segment", 1: "download segment"}.get(
-            data[0] >> 5, "other")
+        if sc.command(data) == sc.CS_ABORT:
+            return "abort: " + p.abort_text(sc.decode_abort(data)[2])[:40]
+        return {sc.SCS_UPLOAD_INITIATE: "upload response", sc.SCS_DOWNLOAD_INITIATE: "download response",
+                sc.SCS_UPLOAD_SEGMENT: "upload segment", sc.SCS_DOWNLOAD_SEGMENT: "download segment"}.get(
+            sc.command(data), "other")
 
     return _feed(Tally("SDO server (sim)"), gen.frames(n, "sdo_rx"), feed)
 
