@@ -72,6 +72,7 @@ STALL_CONSEQUENCE_CYCLES = 5      # ... or one a drive's communication EMCY foll
 WATCH_EMCY_CODES = frozenset({0x8100, 0x8130})   # a drive's own watch ran out: communication, life guard/heartbeat
 FREE_RUN_TRIGGER_MM = 0.02        # model deviation that starts a search for periods the drives ran alone
 FREE_RUN_MAX_RUN = 3              # on-time SYNCs in a row the drives may seem to have run alone (a stall is one)
+UNSEEN_GAP_MAX = 4               # SYNCs after a late one without a measurement that may still decide its free periods
 TABLE_BLOCK = 128                 # nominal targets computed per block
 SWITCH_INTERVAL_S = 0.0005        # GIL switch interval while the cycle runs (Python default 5 ms)
 _NAN2 = np.array([math.nan, math.nan])
@@ -346,6 +347,9 @@ class CycleRunner:
         self.rt_priority = 0              # SCHED_FIFO priority of the cycle thread while it runs (0 = off)
         self._rest_gap: tuple[int, float] | None = None   # (cycle, s) of the last long SYNC gap at rest
         self._gap_dev = 0.0               # after a late SYNC: worst |measured − model| the search left
+        # a late SYNC that brought no measurement: (model before it, its targets, the most periods the drives
+        # may have run alone, the targets of the SYNCs since), until a measurement decides (`_predict`)
+        self._unseen_gap: tuple[tuple, np.ndarray, int, list[np.ndarray]] | None = None
         self._free_run = 0                # on-time SYNCs in a row before which the drives seemed to run alone
         self._free_run_at = -10           # ... the last of them (a count of `_predictions`)
         self._predictions = 0
@@ -519,10 +523,25 @@ class CycleRunner:
         if amb is not None and amb.any():
             m = m & ~amb
         gap = res.sync_gap_s
+        unseen = self._unseen_gap
         if gap > 1.5 * T:
-            s_pred = lag.step_after_gap(s_sent, min(int(gap / T) + 1, 50), s_meas, m)
+            n_max = min(int(gap / T) + 1, 50)
+            # no measurement at a late SYNC: its free periods are decided at the first one after it
+            self._unseen_gap = None if m.any() else (lag.snapshot(), s_sent.copy(), n_max, [])
+            s_pred = lag.step_after_gap(s_sent, n_max, s_meas, m)
             self._gap_dev = float(np.max(np.abs(s_meas - s_pred)[m])) if m.any() else 0.0
             return s_pred, bool(lag.extra_periods.any())
+        if unseen is not None:
+            maybe_stale = fresh & amb if amb is not None else np.zeros_like(fresh)
+            if m.any() or maybe_stale.any():
+                self._unseen_gap = None
+                snap, s_gap, n_max, later = unseen
+                s_pred = lag.replay_gap(snap, s_gap, n_max, [*later, s_sent], s_meas, m, maybe_stale)
+                self._gap_dev = float(np.max(np.abs(s_meas - s_pred)[m])) if m.any() else 0.0
+                return s_pred, bool(lag.extra_periods.any())
+            unseen[3].append(s_sent.copy())
+            if len(unseen[3]) >= UNSEEN_GAP_MAX:   # measurements long gone: the guess at the late SYNC stands
+                self._unseen_gap = None
         self._predictions += 1
         saved = lag.snapshot()
         s_pred = lag.step(s_sent)

@@ -59,6 +59,17 @@ def _per_carriage(value: Any, n: int, dtype: Any) -> np.ndarray:
     return np.broadcast_to(np.asarray(value, dtype=dtype), (n,)).copy()
 
 
+_Csp = tuple[np.ndarray, np.ndarray, np.ndarray]   # demand, velocity, actual after one period
+
+
+def _best_counts(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per carriage, the count (row of `err`, |candidate − measured|) that fits best, ties to the fewest;
+    carriages outside `mask` (no measurement) take the most common count of those in it (0 if none)."""
+    choice = np.argmin(err + 1e-9 * np.arange(len(err))[:, None], axis=0)
+    common_n = int(np.bincount(choice[mask]).argmax()) if mask.any() else 0
+    return np.where(mask, choice, common_n)
+
+
 class LagModel:
     """Per-carriage prediction of the position each drive reports (mm) from the targets sent, one
     step per SYNC, for any drive structure of drivers/drive_model.py (per carriage).
@@ -187,6 +198,62 @@ class LagModel:
         count their `measured_mm` fits best, the rest the most common one. `common`: one count for
         all, the one that brings the most masked carriages within `within_mm` (and more than none
         does; else 0). Sets `extra_periods`; returns the predicted actual."""
+        cands, lats = self._gap_candidates(target_mm, max_extra)
+        actuals = np.stack([c[2] for c in cands])                     # (n+1, carriages)
+        err = np.abs(actuals - np.asarray(measured_mm, dtype=float))
+        m = np.asarray(mask, dtype=bool)
+        if common:
+            score = (err[:, m] <= within_mm).sum(axis=1) if m.any() else np.zeros(len(cands), dtype=int)
+            best = int(np.argmax(score))                                # ties: the fewest extra periods
+            if score[best] <= score[0] or 2 * score[best] < int(m.sum()):
+                best = 0
+            choice = np.full(len(self.tau), best, dtype=int)
+        else:
+            choice = _best_counts(err, m)
+        return self._take(cands, lats, choice)
+
+    def step_with_extra(self, target_mm: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """Advance over a SYNC before which carriage j ran `extra[j]` periods of its own (holding the
+        last target); returns the predicted actual."""
+        choice = np.asarray(extra, dtype=int)
+        cands, lats = self._gap_candidates(target_mm, int(choice.max(initial=0)))
+        return self._take(cands, lats, choice)
+
+    def replay_gap(self, snap: tuple, gap_target_mm: np.ndarray, max_extra: int, later_targets: Sequence[np.ndarray],
+                   measured_mm: np.ndarray, mask: np.ndarray, anywhere: np.ndarray | None = None) -> np.ndarray:
+        """Decide the periods each carriage ran alone before a late SYNC that brought no measurement, from
+        the first one that came after it.
+
+        From `snap` (the state before the late SYNC) every count 0…max_extra is stepped through that
+        SYNC (`gap_target_mm`) and the SYNCs since (`later_targets`, this one last). Carriages in `mask`
+        keep the count their `measured_mm` fits best at this SYNC; those in `anywhere` (a TPDO1 that may
+        answer an earlier SYNC) the count it fits best at any of these SYNCs; the rest the most common
+        count. Without this the count guessed at the late SYNC (none) stays, and a drive that did run a
+        period alone is a period ahead of its model from then on: a following error that is none."""
+        meas = np.asarray(measured_mm, dtype=float)
+        paths = []
+        for n in range(max(0, int(max_extra)) + 1):
+            self.restore(snap)
+            path = [self.step_with_extra(gap_target_mm, np.full(len(self.tau), n))]
+            path.extend(self.step(tgt) for tgt in later_targets)
+            paths.append(np.stack(path))
+        err_path = np.abs(np.stack(paths) - meas)                      # (counts, SYNCs, carriages)
+        err = err_path[:, -1]
+        m = np.asarray(mask, dtype=bool)
+        if anywhere is not None and anywhere.any():
+            err = np.where(anywhere, err_path.min(axis=1), err)
+            m = m | anywhere
+        choice = _best_counts(err, m)
+        self.restore(snap)
+        self.step_with_extra(gap_target_mm, choice)
+        for tgt in later_targets:
+            self.step(tgt)
+        self.extra_periods = choice
+        return self.actual  # type: ignore[return-value]  # set: stepped above
+
+    def _gap_candidates(self, target_mm: np.ndarray, max_extra: int) -> tuple[list[_Csp], list[np.ndarray]]:
+        """(demand, velocity, actual) and the latched targets after the SYNC, for 0…max_extra periods run
+        alone before it."""
         if self.demand is None or self.actual is None or self.latched is None:
             raise RuntimeError("LagModel.step_after_gap before reset()")
         tgt = self._targets(target_mm)
@@ -201,27 +268,16 @@ class LagModel:
             seg, after = self._latch(lat, tgt)
             cands.append(self._csp(d, v, a, seg))
             lats.append(after)
-        actuals = np.stack([c[2] for c in cands])                     # (n+1, carriages)
-        err = np.abs(actuals - np.asarray(measured_mm, dtype=float))
-        m = np.asarray(mask, dtype=bool)
-        ncar = len(self.tau)
-        if common:
-            score = (err[:, m] <= within_mm).sum(axis=1) if m.any() else np.zeros(len(cands), dtype=int)
-            best = int(np.argmax(score))                                # ties: the fewest extra periods
-            if score[best] <= score[0] or 2 * score[best] < int(m.sum()):
-                best = 0
-            choice = np.full(ncar, best, dtype=int)
-        else:
-            err += 1e-9 * np.arange(len(cands))[:, None]                # ties: the fewest extra periods
-            choice = np.argmin(err, axis=0)
-            common_n = int(np.bincount(choice[m]).argmax()) if m.any() else 0
-            choice = np.where(m, choice, common_n)
+        return cands, lats
+
+    def _take(self, cands: list[_Csp], lats: list[np.ndarray], choice: np.ndarray) -> np.ndarray:
+        """Carriage j takes candidate `choice[j]`; sets `extra_periods`, returns the predicted actual."""
         cols = self._cols
         self.prev_actual = self.actual
-        self.history.append(self.actual)
+        self.history.append(self.actual)  # type: ignore[arg-type]  # set: _gap_candidates checked
         self.demand = np.stack([c[0] for c in cands])[choice, cols]
         self.velocity = np.stack([c[1] for c in cands])[choice, cols]
-        self.actual = actuals[choice, cols]
+        self.actual = np.stack([c[2] for c in cands])[choice, cols]
         self.latched = np.stack(lats)[choice, :, cols].T
         self.extra_periods = choice
         return self.actual

@@ -199,3 +199,35 @@ def test_model_checks_off_skips_following_and_residual_but_not_drive_reports() -
     assert [(f.cause, f.node) for f in off] == [("following_error", 13)]
     f = sync_stall_fault(0.0483, T, 9, 0.09, "bound 4.5 periods")
     assert f.cause == "sync_stall" and "48.3 ms (4.8 periods)" in f.detail and f.node is None
+
+
+@pytest.mark.parametrize("at", [280, 289, 300])    # carriages at 201, 223 (the peak) and 166 mm/s
+def test_a_late_sync_whose_tpdos_were_lost_is_decided_by_the_next_ones(at: int) -> None:
+    """Lockstep (deterministic): mid-stride SYNC `at` comes 25 ms late, so the drives run a period on their
+    own holding their last target, and every TPDO1 of that SYNC is lost. The model cannot tell then how
+    many periods they ran; the next TPDO1s (each node's only one, while it owed one) decide it: no
+    following error, no fault. Before, the guess at the late SYNC (none) stood and every drive was a
+    period ahead of its model from then on (`following_error` or `fk_residual` at the next SYNC; a
+    0.42 mm `following_error` in the demo on a busy host). 25 ms is below the drives' own SYNC watch."""
+    cfg = load_config(None)
+
+    def hook(rig, runner, k):
+        if k == at:
+            rig.clock.advance(0.025)               # the master stalled before this SYNC
+            for d in rig.net.fleet:
+                d.tpdo_silent = True               # ... and none of its TPDO1s arrive
+        elif k == at + 1:
+            for d in rig.net.fleet:
+                d.tpdo_silent = False
+
+    result, rig, lines = run_on_rig(cfg, demo_stride(cfg, 4.0, T), mode="lockstep", rig_hooks=[hook],
+                                    handle_signals=False)
+    s = result.summary
+    assert result.reason is None, lines[-3:]
+    assert s["missing_tpdo_cycles"] == 1 and s["late_starts"] == 1, s
+    assert s["drives_ahead_cycles"] >= 1, s         # the period they ran alone was found
+    window = float(np.min(result.cfg.drives["following_error_window_counts"] /
+                          np.array([c.counts_per_mm for c in result.cfg.carriage_list])))
+    assert s["following_max_mm"] < 0.1 * window, s
+    speed = np.abs(np.diff(np.asarray(result.stats.record.targets_mm), axis=0)).max(axis=1) / T
+    assert speed[at - 2:at + 2].min() > 100.0, speed[at - 2:at + 2]   # it was moving fast there
