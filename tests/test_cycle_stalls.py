@@ -231,3 +231,46 @@ def test_a_late_sync_whose_tpdos_were_lost_is_decided_by_the_next_ones(at: int) 
     assert s["following_max_mm"] < 0.1 * window, s
     speed = np.abs(np.diff(np.asarray(result.stats.record.targets_mm), axis=0)).max(axis=1) / T
     assert speed[at - 2:at + 2].min() > 100.0, speed[at - 2:at + 2]   # it was moving fast there
+
+
+def _mid_fleet_stall_once():
+    """The threaded demo rig; mid-stride the simulator's thread stalls 20 ms between drive 10's and drive
+    11's handling of one SYNC (the master keeps time). Returns (result, lines, stalled cycle)."""
+    cfg = load_config(None)
+    at: list[int] = []
+
+    def hook(rig, runner, k):
+        d = rig.net.fleet[10]
+        if not hasattr(d, "_stall_next"):
+            d._stall_next = 0.0
+            orig = d.on_sync
+
+            def on_sync(out, d=d, orig=orig):
+                if d._stall_next:
+                    dt, d._stall_next = d._stall_next, 0.0
+                    time.sleep(dt)          # drives 1-10 have this SYNC, 11-16 get it 20 ms later
+                orig(out)
+            d.on_sync = on_sync
+        if not at and runner.tau_s - runner.null_offset_until_s > 1.2:
+            at.append(k)
+            d._stall_next = 0.020
+
+    result, rig, lines = run_on_rig(cfg, demo_stride(cfg, 3.0, T), mode="threaded", rig_hooks=[hook],
+                                    handle_signals=False)
+    return result, lines, at
+
+
+def test_a_simulator_stall_in_the_middle_of_a_sync_is_missed_cycles_not_a_fault() -> None:
+    """The simulated drives are hardware: each sees a SYNC when it was on the bus, however late the
+    simulator's thread gets to it (drivers/sim/network.py `SimNetwork._at_frame`). Before, the drives
+    that had the stalled SYNC ran two periods of their own before the next one, which was on the bus in
+    time: the master took that as a stall of them all, and the six others were 2 mm off their model
+    (`fk_residual`, a false alarm on a busy host)."""
+    result, lines, at = _once_more_on_host_stall(_mid_fleet_stall_once, lambda result, at: False)
+    s = result.summary
+    assert at, "the stall was not injected"
+    assert result.reason is None, lines[-3:]
+    assert s["missing_tpdo_cycles"] >= 1, s                 # the six late answers were seen as late
+    window = float(np.min(result.cfg.drives["following_error_window_counts"] /
+                          np.array([c.counts_per_mm for c in result.cfg.carriage_list])))
+    assert s["following_max_mm"] < 0.05 * window, s

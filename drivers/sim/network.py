@@ -258,7 +258,10 @@ class SimNetwork:
         self.answers = AnswerTimes()
         self._last_tick = -1.0
         pairs = sorted(params.items()) if isinstance(params, Mapping) else list(params)
-        self.fleet: list[SimDrive] = [SimDrive(node, prm, self._send, self.clock, on_event=on_event,
+        self._frame_now: float | None = None   # threaded: the bus time of the frame being handled (`_loop`)
+        self._frame_floor = -1e300
+        self._wall_offset = time.time() - time.monotonic()
+        self.fleet: list[SimDrive] = [SimDrive(node, prm, self._send, self._drive_clock, on_event=on_event,
                                                on_reroute=self._reroute) for node, prm in pairs]
         self._drive_list = self.fleet
         self.drives: dict[int, SimDrive] = {}
@@ -266,6 +269,24 @@ class SimNetwork:
         self._ready = True
         if boot:
             self.boot()
+
+    def _drive_clock(self) -> float:
+        """The drives' time: the bus time of the frame being handled, else the clock (see `_loop`)."""
+        t = self._frame_now
+        return self.clock() if t is None else t
+
+    def _at_frame(self) -> None:
+        """Threaded, on the monotonic clock, a bus that stamps frames: the drives' time while they handle
+        the frame just received is when it was on the bus (never later than now, never going back). A
+        drive is hardware: it sees each SYNC when it arrives. Without this, frames queued while the
+        simulator's thread was held up reach the drives late, and they run periods of their own (no SYNC
+        for 2 periods) before a SYNC that was on the bus in time; a master must not be judged on that."""
+        stamp = self.io.rx_stamp
+        if stamp <= 0.0:
+            self._frame_now = None
+            return
+        t = max(min(stamp - self._wall_offset, self.clock()), self._frame_floor)
+        self._frame_now = self._frame_floor = t
 
     # --- sending -----------------------------------------------------------------------------------
     def _send(self, cob_id: int, data: bytes) -> None:
@@ -369,8 +390,8 @@ class SimNetwork:
         return n
 
     def tick(self) -> None:
-        """Run every drive's timers and the fault schedule at the clock's time."""
-        now = self.clock()
+        """Run every drive's timers and the fault schedule at the drives' time."""
+        now = self._drive_clock()
         while self._inject_queue:
             self._apply(self._inject_queue.popleft(), now)
         if self._pending_faults:
@@ -480,19 +501,25 @@ class SimNetwork:
         clock = self.clock
         tick_every = 0.001
         stepped = isinstance(clock, SteppedClock)
+        at_frame = self._at_frame if clock is time.monotonic else None   # bus stamps are wall clock
         last_tick = clock() - 1.0
         while self._running and not should_stop():
             frame = recv(0.002)
             if frame is not None:
+                if at_frame is not None:
+                    at_frame()
                 dispatch(*frame)
                 for k in range(256):  # drain a burst before the timers, but not for longer than a few ms:
                     frame = recv(0.0)  # the drives' heartbeats are timers, and a slow host makes bursts long
                     if frame is None:
                         break
+                    if at_frame is not None:
+                        at_frame()
                     dispatch(*frame)
-                    if k & 7 == 7 and clock() - last_tick >= BURST_TICK_S:
-                        last_tick = clock()
+                    if k & 7 == 7 and self._drive_clock() - last_tick >= BURST_TICK_S:
+                        last_tick = self._drive_clock()
                         self.tick()
+                self._frame_now = None
             now = clock()
             if (now - last_tick >= tick_every or now < last_tick or self._inject_queue
                     or (stepped and now != last_tick)):
