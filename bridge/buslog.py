@@ -1,4 +1,4 @@
-"""A thin python-can bus wrapper that copies every frame sent and received into a CanLogWriter.
+"""A python-can bus wrapper that copies every frame sent and received into a CanLogWriter.
 
 The master owns the bus during the cycle and is the only reader, so wrapping its bus object puts
 every frame on the wire (ours and everyone else's) into the candump `-l` log without
@@ -14,10 +14,11 @@ from typing import Any
 import can
 
 from bridge.canlog import CanLogWriter
+from drivers.busproxy import ProxyBus
 
 
-class LoggedBus:
-    """Duck-typed python-can bus: `send`/`recv` go to `inner` and are copied to `log` (if any).
+class LoggedBus(ProxyBus):
+    """A python-can bus (drivers/busproxy.py) whose frames, sent and received, are copied to `log` (if any).
 
     Counts what it saw (`sent`, `received`, `send_errors`, `unlogged`: frames a failed log refused)
     so tests and the summary can report it; a failed send is logged nowhere (it never reached the
@@ -25,17 +26,12 @@ class LoggedBus:
     """
 
     def __init__(self, inner: can.BusABC, log: CanLogWriter | None = None) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.log = log
         self.sent = 0
         self.received = 0
         self.send_errors = 0
         self.unlogged = 0
-
-    @property
-    def channel_info(self) -> str:
-        """The wrapped bus' description."""
-        return str(getattr(self.inner, "channel_info", "bus"))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send on the wrapped bus, then queue the frame for the log with the send time."""
@@ -48,14 +44,14 @@ class LoggedBus:
         if self.log is not None:
             self._copy(time.time(), msg)
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """Receive from the wrapped bus; a frame is queued for the log with its receive timestamp."""
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """A frame from the wrapped bus, queued for the log with its receive timestamp."""
         msg = self.inner.recv(timeout)
         if msg is not None:
             self.received += 1
             if self.log is not None:
                 self._copy(msg.timestamp or time.time(), msg)
-        return msg
+        return msg, True
 
     def _copy(self, timestamp: float, msg: can.Message) -> None:
         """Queue the frame for the log; a log that failed or was closed refuses it (counted, not raised:
@@ -67,10 +63,3 @@ class LoggedBus:
                     dlc=msg.dlc if msg.is_remote_frame else None)
         except RuntimeError:
             self.unlogged += 1
-
-    def shutdown(self) -> None:
-        """Shut the wrapped bus down (the log is closed by its owner)."""
-        self.inner.shutdown()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)

@@ -19,6 +19,7 @@ from bridge.buslog import LoggedBus
 from bridge.canlog import CanLogWriter
 from bridge.config import Config
 from bridge.homing import home_offsets_counts, home_positions_mm
+from drivers.busproxy import ProxyBus
 from drivers.drive_model import DriveModel
 from drivers.events import MonotonicClock, SteppedClock
 from drivers.sim import SimNetwork, drive_params_from_mm
@@ -28,11 +29,11 @@ from drivers.sim.objects import scaling_defaults
 _channels = itertools.count()
 
 
-class LockstepBus:
+class LockstepBus(ProxyBus):
     """Master-side bus that lets the in-process drives handle every frame the moment it is sent."""
 
     def __init__(self, inner: can.BusABC, net: SimNetwork) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.net = net
         self._last_tick: float | None = None
 
@@ -49,25 +50,21 @@ class LockstepBus:
         self.inner.send(msg, timeout)
         self._pump()
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """What the drives sent so far (never blocks: the drives have already answered)."""
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """What the drives sent so far (never waits: the drives have already answered)."""
         self._pump()
-        return self.inner.recv(0.0)
-
-    def shutdown(self) -> None:
-        """Shut the wrapped bus down."""
-        self.inner.shutdown()
+        return self.inner.recv(0.0), True
 
 
-class FlakyBus:
-    """Bus wrapper whose sends fail (can.CanOperationError) while `failing` is set: the
-    'CAN send failure' trigger (transmit queue full / bus-off on a real interface).
+class FlakyBus(ProxyBus):
+    """A bus whose sends fail (can.CanOperationError) while `failing` is set: the 'CAN send failure'
+    trigger (transmit queue full / bus-off on a real interface).
 
-    With an `owner` (an object with an `inner` bus, e.g. the LoggedBus) it puts itself into the
-    owner's chain only while failing, so a healthy run pays nothing for it."""
+    With an `owner` (a ProxyBus, e.g. the LoggedBus) it puts itself into the owner's chain only while
+    failing, so a healthy run pays nothing for it. It never shuts its inner bus down: the owner does."""
 
-    def __init__(self, inner: Any, owner: Any = None) -> None:
-        self.inner = inner
+    def __init__(self, inner: can.BusABC, owner: ProxyBus | None = None) -> None:
+        super().__init__(inner, owns_inner=False)
         self._failing = False
         self.refused = 0
         self.owner = owner
@@ -89,14 +86,6 @@ class FlakyBus:
             self.refused += 1
             raise can.CanOperationError("transmit buffer full (injected)")
         self.inner.send(msg, timeout)
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """Pass on."""
-        return self.inner.recv(timeout)
-
-    def shutdown(self) -> None:
-        """Pass on."""
-        self.inner.shutdown()
 
 
 def _structure(model: DriveModel) -> dict[str, object]:

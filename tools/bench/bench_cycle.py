@@ -165,7 +165,7 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
         with_process = min(_loop_cpu(cfg, traj, meter, writer="process")[0] for _ in range(repeats))
         with SimRig(cfg, mode="lockstep") as rig2:
             rig2.start()
-            m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets),  # type: ignore[arg-type]  # LoggedBus: duck-typed
+            m = Master(rig2.bus, master_settings(cfg, 0.01, rig2.home_offsets),
                        clock=rig2.clock)
             m.reset_communication()
             m.configure()

@@ -20,6 +20,7 @@ import can
 from bridge.canbus import BusChoice, open_bus
 from bridge.config import Config
 from bridge.errors import UserError
+from drivers.busproxy import ProxyBus
 from drivers.cia402 import Mode, State
 from drivers.errors import BootError, DriverError, StateError
 from drivers.master import ConfigureReport, Master
@@ -45,32 +46,24 @@ def node_ranges(nodes: Sequence[int]) -> str:
     return ",".join(out)
 
 
-class WatchBus:
-    """Bus pass-through that notes every heartbeat/boot-up frame of any node id (1..127), so a scan
-    can list nodes that are not in the YAML; the Master's own consumer watches only its nodes."""
+class WatchBus(ProxyBus):
+    """A bus that notes every heartbeat/boot-up frame of any node id (1..127), so a scan can list nodes
+    that are not in the YAML; the Master's own consumer watches only its nodes."""
 
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
+    def __init__(self, inner: can.BusABC) -> None:
+        super().__init__(inner)
         self.bootups: dict[int, int] = {}
         self.heard: dict[int, int] = {}  # node -> last NMT state byte
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Pass on."""
-        self.inner.send(msg, timeout)
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """Pass on, noting heartbeats."""
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        """A frame from the inner bus, heartbeats noted."""
         msg = self.inner.recv(timeout)
         if msg is not None and 0x701 <= msg.arbitration_id <= 0x77F and not msg.is_extended_id and msg.data:
             node = msg.arbitration_id - 0x700
             self.heard[node] = msg.data[0] & 0x7F
             if msg.data[0] == 0:
                 self.bootups[node] = self.bootups.get(node, 0) + 1
-        return msg
-
-    def shutdown(self) -> None:
-        """Shut the wrapped bus down."""
-        self.inner.shutdown()
+        return msg, True
 
 
 @dataclass
@@ -142,7 +135,7 @@ def link_on(cfg: Config, raw_bus: Any, nodes: Sequence[int], extra_nodes: Sequen
     lockstep rig with its stepped `clock`); the Master is closed on exit, the bus is not."""
     bus = WatchBus(raw_bus)
     settings = commission_settings(cfg, nodes, extra_nodes)
-    m = Master(bus, settings, clock=clock)  # type: ignore[arg-type]  # WatchBus: a duck-typed bus
+    m = Master(bus, settings, clock=clock)
     lk = Link(cfg, bus, m, interface, channel, settings.sync_period_s)
     try:
         try:

@@ -119,7 +119,7 @@ def run_lss_scan(args: argparse.Namespace, lk: Link) -> int:
 def _taken(lk: Link, nodes: Sequence[int]) -> dict[int, int | None]:
     """node → serial (0x1018:4; None when its server refused the read) of the configured drives already
     answering SDO at `nodes`: an abort is an answer too, so a drive is there."""
-    m = Master(lk.bus, commission_settings(lk.cfg, nodes))  # type: ignore[arg-type]  # WatchBus: duck-typed
+    m = Master(lk.bus, commission_settings(lk.cfg, nodes))
     try:
         trs = m.sdo_batch(uploads=[(n, 0x1018, 4) for n in nodes])
     finally:
@@ -161,7 +161,7 @@ def assign_one(lk: Link, address: LssAddress, node: int) -> None:
 def confirm(lk: Link, expected: Mapping[int, int]) -> dict[int, str]:
     """NMT reset communication to each new node id, then 0x1018:4 read back: node → what is wrong."""
     nodes = sorted(expected)
-    m = Master(lk.bus, commission_settings(lk.cfg, nodes))  # type: ignore[arg-type]  # WatchBus: duck-typed
+    m = Master(lk.bus, commission_settings(lk.cfg, nodes))
     wrong: dict[int, str] = {}
     try:
         try:

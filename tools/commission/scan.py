@@ -35,7 +35,7 @@ def _boot(lk: Link) -> list[int]:
 
 def _identities(lk: Link, nodes: list[int], extra: list[int]) -> dict[int, list[int | None]]:
     """0x1000, 0x1018:1-4 of every node in parallel (None where unreadable)."""
-    m2 = Master(lk.bus, commission_settings(lk.cfg, nodes, extra))  # type: ignore[arg-type]  # WatchBus: duck-typed
+    m2 = Master(lk.bus, commission_settings(lk.cfg, nodes, extra))
     try:
         ups = [(n, i, s) for n in nodes + extra for i, s in IDENTITY_OBJECTS]
         trs = m2.sdo_batch(uploads=ups)
