@@ -94,7 +94,7 @@ class TargetTable:
         self._start = -1
         self._tau_last = 0.0        # τ of the row before the current block (same sums as PathClock)
         self._next_start = 0
-        self.q = self.l = self.s = self.tau = None  # type: ignore[assignment]
+        self.q = self.l = self.s = self.tau = None  # type: ignore[assignment]  # arrays once the first block is computed
         self.broken_at: int | None = None
 
     def _fill(self, start: int) -> bool:

@@ -616,7 +616,7 @@ class _Pass:
         if a == 0:
             ff.reset(s_nom[0])
         else:
-            ff.u_prev, ff.aim_prev = self.ff_state   # type: ignore[misc]
+            ff.u_prev, ff.aim_prev = self.ff_state   # type: ignore[misc]  # set with the first block, before this branch
         last = m5 - 1
         for i in range(rows):
             out[i] = ff.step(s_nom[np.minimum(a + i + ff.ahead, last) - a, cols])

@@ -238,7 +238,7 @@ class Column(Sequence):
     def __eq__(self, other: object) -> bool:
         return isinstance(other, (Sequence, np.ndarray)) and not isinstance(other, str) and self._list() == list(other)
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None  # type: ignore[assignment]  # mutable and compared by value: unhashable, as list
 
     def _list(self) -> list[Any]:
         a = self._rec.column(self._name)
@@ -386,7 +386,7 @@ class CycleRecord:
             if k >= self._size:
                 self._touched = flat.size                    # every row written once
             else:
-                a = max(self._touched, k * self._ring.dtype.itemsize)   # type: ignore[union-attr]
+                a = max(self._touched, k * self._ring.dtype.itemsize)   # type: ignore[union-attr]  # set with _flat
                 self._touched = b = min(flat.size, a + self._touch_step)
                 flat[a:b] = 0
         # the running figures: the pose error as the summary computes it (norm of the rows' difference)

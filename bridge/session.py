@@ -455,7 +455,7 @@ class Session:
         from the encoders' pose to the start, the run, the shut-down and the summary."""
         pre = self._preflight(trajectory)
         settings = self._build(pre)
-        unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]  # built just now
+        unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]  # the master exists once configured  # built just now
         self._bring_up(settings, unsub)
         ramp, chain, offset, q_now = self._ramp_to_start(trajectory, pre)
         # 5. run
@@ -468,7 +468,7 @@ class Session:
         try:
             stats = runner.run(chain, q_now, stop_at_s=None if stop_after_s is None else ramp.duration + stop_after_s)
         finally:
-            unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]
+            unsub = self.master.events.subscribe(self._to_telemetry)   # type: ignore[union-attr]  # the master exists once configured
         # 6. stop, disable, report
         self._shutdown(stats)
         unsub()

@@ -19,7 +19,7 @@ class VendorSim:
     python-can virtual channel, served by their own thread (as tests/test_commission.py's SimBus);
     `sniffer` sees every frame on the channel."""
 
-    def __init__(self, cfg, vendor: str = "other", rt_priority: int = 0) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, cfg, vendor: str = "other", rt_priority: int = 0) -> None:
         import uuid
 
         import can
@@ -49,7 +49,7 @@ class VendorSim:
         """--interface/--channel of this bus, after `extra`."""
         return [*extra, "--interface", "virtual", "--channel", self.channel]
 
-    def frames(self) -> list:  # type: ignore[type-arg]
+    def frames(self) -> list:
         """Every frame on the channel since the last call."""
         out = []
         while (msg := self.sniffer.recv(0.0)) is not None:

@@ -87,7 +87,7 @@ def test_default_path_and_resolution_from_any_cwd(tmp_path: Path, monkeypatch: p
 def test_config_is_frozen() -> None:
     cfg = load_config(SKATEBOT)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        cfg.name = "other"  # type: ignore[misc]
+        cfg.name = "other"
     assert set(cfg.as_dict()) >= {"geometry", "bus", "fk"}
 
 

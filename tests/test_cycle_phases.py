@@ -119,10 +119,10 @@ def make(*, clock: SteppedClock | None = None, telemetry: object = None, progres
     plant.reset(s0)
     master = ModelDrives(plant, alloc.counts_per_mm, clock)
     cl = CFG.carriage_list
-    runner = CycleRunner(master, geom=geom, allocator=alloc, supervisor=Supervisor(),  # type: ignore[arg-type]
+    runner = CycleRunner(master, geom=geom, allocator=alloc, supervisor=Supervisor(),
                          safety=SafetyMonitor(CFG.nodes, safety_limits(CFG), T, ropes=[c.rope for c in cl]),
                          lag=lag, tension=None, period_s=T, clock=clock, telemetry=telemetry,
-                         progress=progress, sink_failure=sink_failure)  # type: ignore[arg-type]
+                         progress=progress, sink_failure=sink_failure)
     runner.warm_up()
     runner.last_counts = counts0
     runner.last_s = s0.copy()
@@ -178,7 +178,7 @@ def test_one_cycle_state_per_run_handed_through_the_phases_in_order(monkeypatch:
 
         def __init__(self, *a: object, **k: object) -> None:
             made.append(1)
-            super().__init__(*a, **k)  # type: ignore[arg-type]
+            super().__init__(*a, **k)
 
     monkeypatch.setattr(cycle_mod, "CycleState", Counting)
     seen: list[tuple[str, int]] = []

@@ -1,4 +1,4 @@
-"""Issue 5 acceptance: `cdpr replay` of the `cdpr demo` CAN log rebuilds the live `platform/pose`.
+"""`cdpr replay` of the `cdpr demo` CAN log rebuilds the live `platform/pose`.
 
 Within 1e-9 mm / 1e-12 rad at every cycle both recordings contain, and each holds ≥ 95 % of the
 run's cycles. Both recordings are aligned on the `cycle` timeline, which is the master's SYNC
@@ -151,7 +151,7 @@ def test_lockstep_run_with_a_fault_replays_to_the_live_pose_at_every_cycle(tmp_p
     stamped on the master's clock (the lockstep clock starts at 1000 s), land on the run's timeline."""
     def emcy(rig: object, runner: object, k: int) -> None:
         if k == 400:
-            rig.net.inject("node=7,kind=emcy,code=0x5530")  # type: ignore[attr-defined]
+            rig.net.inject("node=7,kind=emcy,code=0x5530")
 
     log = CanLogWriter(tmp_path / "run.log", channel="vcan0")
     tel = TelemetryWriter.for_config(cfg, SinkSpec(rrd=tmp_path / "live.rrd"))

@@ -228,7 +228,7 @@ def test_lag_model_snapshot_restore_takes_a_step_back() -> None:
 SPEC = "tau_ms=8..25,delay=1,interp=linear,vff=off;9-16:interp=none,delay=2"
 
 
-def _matching_config(tmp_path: Path):  # type: ignore[no-untyped-def]
+def _matching_config(tmp_path: Path):
     """The shipped YAML with carriages.defaults/overrides describing the drives SPEC makes."""
     doc = yaml.safe_load(default_config_path().read_text())
     nodes = sorted(int(n) for n in doc["carriages"]["rope_of_node"])
@@ -283,7 +283,7 @@ def test_shipped_model_runs_clean_at_40ms_on_the_default_drives() -> None:
 
 # --------------------------------------------------------------------------- YAML, equivalence, SPEC
 
-def _error(tmp_path: Path, edit) -> str:  # type: ignore[no-untyped-def]
+def _error(tmp_path: Path, edit) -> str:
     doc = yaml.safe_load(default_config_path().read_text())
     edit(doc)
     with pytest.raises(ConfigError) as info:
@@ -303,8 +303,8 @@ def _error(tmp_path: Path, edit) -> str:  # type: ignore[no-untyped-def]
     ("overrides", "delay_periods", 7, "carriages.overrides.3.delay_periods: must be <= 2"),
     ("overrides", "interpolaton", "none", "did you mean 'interpolation'"),
 ])
-def test_drive_model_keys_are_validated(tmp_path: Path, where: str, key: str, value, needle: str) -> None:  # type: ignore[no-untyped-def]
-    def edit(doc):  # type: ignore[no-untyped-def]
+def test_drive_model_keys_are_validated(tmp_path: Path, where: str, key: str, value, needle: str) -> None:
+    def edit(doc):
         if where == "defaults":
             doc["carriages"]["defaults"][key] = value
         else:
@@ -359,7 +359,7 @@ def test_bad_dynamics_spec_is_one_line(spec: str, needle: str) -> None:
     assert needle in str(info.value) and "\n" not in str(info.value)
 
 
-def test_sim_cli_dynamics(capsys) -> None:  # type: ignore[no-untyped-def]
+def test_sim_cli_dynamics(capsys) -> None:
     code = main(["sim", "--interface", "virtual", "--channel", "cli-dyn", "--nodes", "1-4", "--duration", "0.05",
                  "--dynamics", "tau_ms=5..20,delay=2;4:interp=none,vff=on"])
     err = capsys.readouterr().err

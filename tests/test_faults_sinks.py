@@ -65,7 +65,7 @@ def _sick_log(path: Path, monkeypatch) -> tuple[CanLogWriter, SickFile]:
     with monkeypatch.context() as mp:
         mp.setattr(bridge.canlog.writer, "open", lambda *a, **kw: SickFile(builtins.open(*a, **kw)), raising=False)
         log = CanLogWriter(path, channel="cdpr")
-    return log, log._file  # type: ignore[return-value]
+    return log, log._file
 
 
 def _check_safe_end(result, rig, lines, cfg) -> None:

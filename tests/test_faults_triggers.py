@@ -38,7 +38,7 @@ def _at(spec_or_fn):
                 spec_or_fn(rig)
             else:
                 rig.net.inject(FaultSpec.parse(spec_or_fn))
-    hook.state = state  # type: ignore[attr-defined]
+    hook.state = state
     return hook
 
 

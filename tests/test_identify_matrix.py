@@ -108,7 +108,7 @@ def _jump(cfg: Config, spec: str, T: float, fraction: float) -> bool:
     at = _fastest(cfg, traj, node, T)
     fired: dict[str, int] = {}
 
-    def jump(rig, runner, k):  # type: ignore[no-untyped-def]
+    def jump(rig, runner, k):
         if "k" not in fired and k > 0 and runner.tau_s - runner.null_offset_until_s >= at:
             fired["k"] = k
             rig.net.inject(FaultSpec.parse(f"node={node},kind=jump,counts={JUMP_COUNTS}"))

@@ -337,7 +337,7 @@ def test_bit_timing_codecs() -> None:
 def _bitrates(sim: object) -> dict[int, tuple[int, int, int]]:
     """node → (active, pending, stored) bit timing of each simulated drive."""
     return {n: (d.lss.bitrate, d.lss.pending_bitrate, d.lss.stored_bitrate)
-            for n, d in sim.net.drives.items()}  # type: ignore[attr-defined]
+            for n, d in sim.net.drives.items()}
 
 
 def test_lss_bitrate_changes_every_drive_together_and_stores_it(capsys: pytest.CaptureFixture[str]) -> None:
@@ -410,7 +410,7 @@ def test_lss_bitrate_a_drive_lost_at_the_new_rate_brings_all_back(capsys: pytest
             if data and data[0] == lss.CS_ACTIVATE_BIT_TIMING:
                 d5.powered = False
             return out
-        d5.lss.on_request = lost_after_switch  # type: ignore[method-assign]
+        d5.lss.on_request = lost_after_switch
         code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
         assert code == 1
         assert "node(s) 5 did not answer at 500000 bit/s; all switched back to 1000000 bit/s" in err
@@ -437,7 +437,7 @@ def test_lss_bitrate_a_drive_that_cannot_store_brings_all_back_and_restores(
             if data and data[0] == lss.CS_STORE_CONFIGURATION and d12.lss.state == lss.CONFIGURATION_STATE:
                 return lss.encode_bytes(lss.CS_STORE_CONFIGURATION, 2)
             return answer(data)
-        d12.lss.on_request = no_storage  # type: ignore[method-assign]
+        d12.lss.on_request = no_storage
         code, out, err = run(capsys, *sim.args("lss", "bitrate", "--to", "500000", "--delay-ms", "20"))
         assert code == 1
         assert "node 12: LSS store configuration: refused by the slave with error 2 (storage media access error)" in err

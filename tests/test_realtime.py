@@ -33,7 +33,7 @@ linux_only = pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="n
 @pytest.mark.parametrize("bad", [-1, 99, 2.5, True, "10"])
 def test_priority_out_of_range_is_refused_with_its_name(bad: object) -> None:
     with pytest.raises(ValueError, match=r"cycle rt priority: must be an integer 0 \(off\) to 98"):
-        check_priority(bad, "cycle rt priority")  # type: ignore[arg-type]
+        check_priority(bad, "cycle rt priority")
 
 
 def test_priority_zero_asks_for_nothing() -> None:

@@ -163,15 +163,15 @@ def test_the_histograms_percentile_is_within_its_resolution() -> None:
 # --------------------------------------------------------------------------- a run
 
 @pytest.fixture(scope="module")
-def cfg():  # type: ignore[no-untyped-def]
+def cfg():
     return load_config(None)
 
 
-def silenced_run(cfg):  # type: ignore[no-untyped-def]
+def silenced_run(cfg):
     """A 3 s stride whose node 12 stops sending TPDOs mid-stride: cycles without every TPDO1, then the stop."""
     state: dict[str, int | None] = {"k": None}
 
-    def hook(rig, runner, k):  # type: ignore[no-untyped-def]
+    def hook(rig, runner, k):
         if state["k"] is None and k > 0 and runner.tau_s >= 1.3 + runner.null_offset_until_s:
             state["k"] = k
             rig.net.inject(FaultSpec.parse("node=12,kind=silence"))
@@ -180,11 +180,11 @@ def silenced_run(cfg):  # type: ignore[no-untyped-def]
 
 
 @pytest.fixture(scope="module")
-def whole(cfg):  # type: ignore[no-untyped-def]
+def whole(cfg):
     return silenced_run(cfg)
 
 
-def test_a_runs_summary_is_the_arrays_figures(whole) -> None:  # type: ignore[no-untyped-def]
+def test_a_runs_summary_is_the_arrays_figures(whole) -> None:
     st = whole.stats
     rec = st.record
     assert rec.dropped == 0 and rec.rows == st.cycles and rec.nbytes == st.cycles * rec.row_bytes   # trimmed
@@ -195,7 +195,7 @@ def test_a_runs_summary_is_the_arrays_figures(whole) -> None:  # type: ignore[no
     assert whole.summary["record_rows_dropped"] == 0
 
 
-def test_beyond_the_capacity_the_summary_stays_the_whole_runs(cfg, whole,  # type: ignore[no-untyped-def]
+def test_beyond_the_capacity_the_summary_stays_the_whole_runs(cfg, whole,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(rs, "RECORD_CAPACITY", 120)
     small = silenced_run(cfg)

@@ -168,7 +168,7 @@ def test_a_refused_identity_gets_no_heartbeat_watch_write(cfg, traj):
         sent.append(msg)
         return inner_send(msg, timeout)
 
-    rig.bus.send = spy  # type: ignore[method-assign]
+    rig.bus.send = spy
     try:
         rig.start()
         sess = Session(bad, rig.bus, period_s=T, clock=rig.clock, home_offsets=rig.home_offsets,

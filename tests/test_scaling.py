@@ -62,7 +62,7 @@ def _start(change: dict[int, dict[tuple[int, int], int]]) -> None:
         for node, values in change.items():
             rig.net.drives[node].params.extra_defaults.update(values)
         rig.start()
-        m = Master(rig.bus, master_settings(cfg, 0.01, rig.home_offsets), clock=rig.clock)  # type: ignore[arg-type]
+        m = Master(rig.bus, master_settings(cfg, 0.01, rig.home_offsets), clock=rig.clock)
         try:
             m.reset_communication()
             m.configure()

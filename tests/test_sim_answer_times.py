@@ -24,13 +24,13 @@ def _answers_with_stalls(stall_at: set[int], n_sync: int = 12, budget_s: float =
     seen = {"n": 0}
     on_sync = net.fleet[0].on_sync
 
-    def slow(out):  # type: ignore[no-untyped-def]
+    def slow(out):
         seen["n"] += 1
         if seen["n"] in stall_at:
             time.sleep(0.08)
         on_sync(out)
 
-    net.fleet[0].on_sync = slow  # type: ignore[method-assign]
+    net.fleet[0].on_sync = slow
     net.answers.budget_s = budget_s
     net.start()
     try:

@@ -38,7 +38,7 @@ class _Capture:
     def send(self, cob_id: int, data: bytes) -> None:
         self.sent.append((cob_id, bytes(data)))
 
-    def send_many(self, frames) -> None:  # type: ignore[no-untyped-def]
+    def send_many(self, frames) -> None:
         for cob_id, data in frames:
             self.send(cob_id, data)
 
@@ -56,10 +56,10 @@ def _trace(seed: int, cycles: int, fast: bool, monkeypatch: pytest.MonkeyPatch,
     cap = _Capture()
     clock = SteppedClock()
     net = SimNetwork(bus, default_params(range(1, 17), dynamics=dynamics), clock=clock)
-    net._send = cap.send  # type: ignore[method-assign]
+    net._send = cap.send
     for d in net.drives.values():
         d.send = cap.send
-    net.io = cap  # type: ignore[assignment]
+    net.io = cap
     h = hashlib.sha256()
     for d in net.drives.values():
         d.on_nmt(p.NMT_START)

@@ -63,7 +63,7 @@ def make_samples(n: int, seed: int = 0, *, tension_every: int = 2, ferr_every: i
 def write_live(path: Path, geometry: SceneGeometry, samples: list[CycleSample], **kw: object) -> TelemetryWriter:
     w = TelemetryWriter(geometry, SinkSpec(rrd=path), node_ids=NODES, flush_period_s=0.02,
                         meta={"config_hash": "deadbeef", "program_version": "0.1.0",
-                              "drive_identities": {"1": {"vendor_id": 0xCDA}}}, **kw)  # type: ignore[arg-type]
+                              "drive_identities": {"1": {"vendor_id": 0xCDA}}}, **kw)
     for s in samples:
         w.log_cycle(s)
     w.log_event(Event(time_s=samples[3].time_s, cycle=samples[3].cycle, node=5, kind="EMCY",
@@ -138,11 +138,11 @@ def test_optional_quantities_only_on_the_cycles_that_have_them(tmp_path: Path, g
     idx, ten = rec.scalars("cables/2/tension")
     with_t = [s for s in samples if s.tensions is not None]
     assert idx.tolist() == [s.cycle for s in with_t]
-    np.testing.assert_array_equal(ten[:, 0], [s.tensions[1] for s in with_t])  # type: ignore[index]
+    np.testing.assert_array_equal(ten[:, 0], [s.tensions[1] for s in with_t])
     idx, fe = rec.scalars("drives/16/following_error")
     with_f = [s for s in samples if s.following_error_mm is not None]
     assert idx.tolist() == [s.cycle for s in with_f]
-    np.testing.assert_array_equal(fe[:, 0], [s.following_error_mm[15] for s in with_f])  # type: ignore[index]
+    np.testing.assert_array_equal(fe[:, 0], [s.following_error_mm[15] for s in with_f])
 
 
 def test_drive_state_logged_on_change_with_statusword_decoded(tmp_path: Path, geometry: SceneGeometry) -> None:

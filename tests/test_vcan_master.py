@@ -1,6 +1,6 @@
 """The project's master (drivers/master.py) against `cdpr sim` in another process on a real SocketCAN vcan0.
 
-Issue 3's vcan acceptance: 16 drives boot, are configured (remap verified by read-back) and enabled
+On vcan: 16 drives boot, are configured (remap verified by read-back) and enabled
 in parallel; CSP for 500 cycles at a 20 ms SYNC with no TPDO missing; a drive's heartbeat loss is
 reported within its consumer time + 2 SYNC periods; and with the master process killed (kill -9
 mid-CSP) every drive stops on its own through its 0x1016 consumer heartbeat.

@@ -1,6 +1,6 @@
 """`cdpr run` against `cdpr sim` in another process on a real SocketCAN vcan0, at a 20 ms SYNC.
 
-Issue 4's vcan acceptance: a skating stride and the paper's five Table 1 poses executed end to end
+On vcan: a skating stride and the paper's five Table 1 poses executed end to end
 (boot, configure, home with method 35, enable, ramp, run, stop) by the `cdpr` CLI; once settled, the
 pose from TPDOs + FK matches the commanded pose within 0.1 mm / 0.1 mrad. The run writes only its CAN
 log (no live Rerun: its threads starve the guest's one CPU); `cdpr replay LOG -o R.rrd` then rebuilds

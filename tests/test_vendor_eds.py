@@ -53,8 +53,8 @@ def edited_eds(src: Path, dest: Path, edit: dict[str, dict[str, str] | None]) ->
         if drop:
             continue
         k = line.split("=", 1)[0]
-        if edit.get(section) and k in edit[section]:  # type: ignore[operator]
-            line = f"{k}={edit[section][k]}"  # type: ignore[index]
+        if edit.get(section) and k in edit[section]:
+            line = f"{k}={edit[section][k]}"
         out.append(line)
     dest.write_text("\n".join(out) + "\n")
     return dest
@@ -81,8 +81,8 @@ def sim():
 def test_other_vendor_eds_is_the_generated_one() -> None:
     spec = importlib.util.spec_from_file_location("make_other_vendor_eds", ROOT / "tests" / "data" /
                                                   "make_other_vendor_eds.py")
-    gen = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    spec.loader.exec_module(gen)  # type: ignore[union-attr]
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
     assert OTHER_EDS.read_text() == gen.text(), "run: .venv/bin/python tests/data/make_other_vendor_eds.py"
 
 
@@ -295,7 +295,7 @@ def test_default_layout_codecs_are_the_design_ones() -> None:
     assert lay.rpdo_codec[0].format == RPDO1.format and lay.rpdo_codec[1]
     assert lay.tpdo_codec[0].format == TPDO1.format and lay.tpdo_codec[1] == 0
     assert lay.aux_codec is not None and lay.aux_codec[0].format == TPDO2.format and lay.aux_codec[1:] == (0, 1)
-    assert (lay.rpdo.cob_id, lay.tpdo.cob_id, lay.aux.cob_id) == (0x209, 0x189, 0x289)  # type: ignore[union-attr]
+    assert (lay.rpdo.cob_id, lay.tpdo.cob_id, lay.aux.cob_id) == (0x209, 0x189, 0x289)
 
 
 # ------------------------------------------------------------------------------------ DCF out

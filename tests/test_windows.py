@@ -205,7 +205,7 @@ def test_ramp_in_names_the_one_drive_that_differs(tmp_path: Path) -> None:
 def test_a_jump_in_the_ramp_in_stays_an_encoder_fault() -> None:
     fired: dict[str, int] = {}
 
-    def jump(rig, runner, k):  # type: ignore[no-untyped-def]
+    def jump(rig, runner, k):
         if "k" not in fired and runner.tau_s >= 0.6:            # in the ramp's leg (it starts at 0.2 s)
             fired["k"] = k
             rig.net.inject(FaultSpec.parse(f"node=5,kind=jump,counts={JUMP_COUNTS}"))
@@ -369,8 +369,8 @@ def test_without_feed_forward_the_stride_lags_by_the_bound() -> None:
 def _fastest(cfg: Config, traj: object, node: int, T: float) -> float:
     """Path time of the stride (after the ramp) at which `node`'s carriage moves fastest."""
     geom, alloc = Geometry.from_dict(cfg.geometry), Allocator.from_config(cfg)
-    t = np.arange(0.0, traj.duration, T)  # type: ignore[attr-defined]
-    s = alloc.allocate(inverse_kinematics(geom, traj.sample(t)))[:, cfg.nodes.index(node)]  # type: ignore[attr-defined]
+    t = np.arange(0.0, traj.duration, T)
+    s = alloc.allocate(inverse_kinematics(geom, traj.sample(t)))[:, cfg.nodes.index(node)]
     return float(t[int(np.argmax(np.abs(np.diff(s)))) + 1])
 
 
@@ -382,7 +382,7 @@ def test_an_encoder_jump_at_the_fastest_point_stops_the_run(node: int, T: float)
     at = _fastest(SHIPPED, traj, node, T)
     fired: dict[str, int] = {}
 
-    def jump(rig, runner, k):  # type: ignore[no-untyped-def]
+    def jump(rig, runner, k):
         if "k" not in fired and k > 0 and runner.tau_s - runner.null_offset_until_s >= at:
             fired["k"] = k
             rig.net.inject(FaultSpec.parse(f"node={node},kind=jump,counts={JUMP_COUNTS}"))
@@ -426,13 +426,13 @@ def test_the_drives_own_reports_never_enter_the_residual() -> None:
     at = _fastest(SHIPPED, traj, 13, 0.01)
     fired: dict[str, int] = {}
 
-    def hook(rig, runner, k):  # type: ignore[no-untyped-def]
+    def hook(rig, runner, k):
         m = runner.master
         if "wrapped" not in fired:
             fired["wrapped"] = 1
             exchange = m.exchange
 
-            def garbled(*a, **kw):  # type: ignore[no-untyped-def]
+            def garbled(*a, **kw):
                 res = exchange(*a, **kw)
                 res.following_errors = np.random.default_rng(len(fired)).integers(-10**6, 10**6, len(res.positions))
                 return res
