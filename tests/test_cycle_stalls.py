@@ -78,23 +78,29 @@ def stalled_run():
     return _once_more_on_host_stall(_stalled_once, lambda result, plan: False)
 
 
+def _stallable(d):
+    """Drive `d` with its on_sync wrapped (once): setting `d._stall_next` to s seconds makes the simulator's
+    thread sleep that long before `d` handles the next SYNC."""
+    if not hasattr(d, "_stall_next"):
+        d._stall_next = 0.0
+        orig = d.on_sync
+
+        def on_sync(out, d=d, orig=orig):
+            if d._stall_next:
+                dt, d._stall_next = d._stall_next, 0.0
+                time.sleep(dt)
+            orig(out)
+        d.on_sync = on_sync
+    return d
+
+
 def _stalled_once():
     cfg = load_config(None)
     traj = demo_stride(cfg, 3.0, T)
     plan: dict[str, list[int]] = {"master": [], "sim": []}
 
     def hook(rig, runner, k):
-        d1 = rig.net.drives[1]
-        if not hasattr(d1, "_stall_next"):
-            d1._stall_next = 0.0
-            orig = d1.on_sync
-
-            def on_sync(out, d1=d1, orig=orig):
-                if d1._stall_next:
-                    dt, d1._stall_next = d1._stall_next, 0.0
-                    time.sleep(dt)       # the simulator thread stalls before answering this SYNC
-                orig(out)
-            d1.on_sync = on_sync
+        d1 = _stallable(rig.net.drives[1])   # the simulator thread stalls before answering a SYNC
         t_mid = runner.tau_s - runner.null_offset_until_s
         if 0.5 < t_mid < 2.6 and k % 23 == 0:
             if len(plan["master"]) <= len(plan["sim"]):
@@ -240,17 +246,7 @@ def _mid_fleet_stall_once():
     at: list[int] = []
 
     def hook(rig, runner, k):
-        d = rig.net.fleet[10]
-        if not hasattr(d, "_stall_next"):
-            d._stall_next = 0.0
-            orig = d.on_sync
-
-            def on_sync(out, d=d, orig=orig):
-                if d._stall_next:
-                    dt, d._stall_next = d._stall_next, 0.0
-                    time.sleep(dt)          # drives 1-10 have this SYNC, 11-16 get it 20 ms later
-                orig(out)
-            d.on_sync = on_sync
+        d = _stallable(rig.net.fleet[10])    # drives 1-10 have the SYNC, 11-16 get it 20 ms later
         if not at and runner.tau_s - runner.null_offset_until_s > 1.2:
             at.append(k)
             d._stall_next = 0.020
