@@ -7,6 +7,9 @@ Standard 11-bit frames take 47 + 8·n bits (n data bytes), plus up to ⌊(34 + 8
 the worst case (a 6-byte PDO: 95 / 115 bits). Refused above 80 % worst case on a real bus, naming where
 the SYNC period and the bitrate came from; on python-can `virtual` (no wire) only reported, with a
 one-line warning above 100 % (benchmarks run there on purpose).
+
+Drives on several buses (`buses:`, bridge/buslinks.py): each bus has its own budget, from its own drives,
+its bitrate, and the SYNC and the master's heartbeat it carries as every bus does; each is gated alone.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+from bridge.buslinks import BusLink, links_of
 from bridge.errors import UserError
 from drivers.pdo import RPDO1_MAP, TPDO1_MAP, TPDO1_TYPE, TPDO2_MAP, TPDO2_TYPE, NodeLayout, default_layout, frame_bits
 
@@ -54,6 +58,8 @@ class BusLoad:
     peak_cycle_bits_worst: float
     pdo_frame_bits: dict[str, tuple[int, int]]   # name → (nominal, worst-case) bits of one frame
     virtual: bool = False           # computed for a bus without a real bitrate (python-can virtual)
+    link: str = ""                  # the bus's name where the drives are on several (else "")
+    buses: tuple[BusLoad, ...] = ()  # every bus's load where there are several (this one the busiest)
 
     @property
     def cycle_time_s(self) -> float:
@@ -81,8 +87,13 @@ class BusLoad:
         return (self.cycle_bits_worst + self.heartbeat_bits_worst) / (self.bitrate * self.sync_period_s)
 
     def describe(self) -> str:
-        """One line: load range, bus time per cycle, bitrate and SYNC period."""
+        """One line: load range, bus time per cycle, bitrate and SYNC period; each bus's where there are several."""
         note = " (virtual bus: load the same traffic would put on this bitrate)" if self.virtual else ""
+        if self.buses:
+            return f"{len(self.buses)} buses: " + "; ".join(
+                f"{b.link} {100 * b.fraction:.1f}-{100 * b.fraction_worst:.1f} % ({b.cycle_time_s * 1e3:.2f}-"
+                f"{b.cycle_time_worst_s * 1e3:.2f} ms, {b.nodes} drives, {b.bitrate / 1e6:g} Mbit/s)"
+                for b in self.buses) + f" per {self.sync_period_s * 1e3:g} ms SYNC cycle{note}"
         return (f"bus load {100 * self.fraction:.1f}-{100 * self.fraction_worst:.1f} % "
                 f"({self.cycle_time_s * 1e3:.2f}-{self.cycle_time_worst_s * 1e3:.2f} ms of bus time per "
                 f"{self.sync_period_s * 1e3:g} ms SYNC cycle, {self.nodes} drives, "
@@ -121,16 +132,17 @@ def _pdo_traffic(layouts: Sequence[NodeLayout] | None, n: int) -> list[tuple[str
 
 
 def bus_load(cfg: Config, *, sync_period_s: float | None = None,
-             layouts: Mapping[int, NodeLayout] | None = None) -> BusLoad:
+             layouts: Mapping[int, NodeLayout] | None = None, link: BusLink | None = None) -> BusLoad:
     """The bus budget of the configured drives at cfg.bus.bitrate and the SYNC period (default
     cfg.bus.sync_period_ms): from each node's PDO layout where given (`layouts`, the maps the master
     configured or read back: a vendor's fixed maps may be longer; a node it lacks on the default ones),
-    else from the default maps."""
+    else from the default maps. With `link`, of that bus only: its drives, its bitrate."""
     period = _period(cfg, sync_period_s)
-    bitrate = int(cfg.bus["bitrate"])
-    n = len(cfg.nodes)
+    bitrate = int(cfg.bus["bitrate"]) if link is None else link.bitrate
+    nodes = cfg.nodes if link is None else list(link.nodes)
+    n = len(nodes)
     decel = cfg.quick_stop_per_cycle   # before configure: RPDO2 on every drive
-    traffic = _pdo_traffic([(layouts or {}).get(x) or default_layout(x, decel) for x in cfg.nodes], n)
+    traffic = _pdo_traffic([(layouts or {}).get(x) or default_layout(x, decel) for x in nodes], n)
     fb: dict[str, tuple[int, int]] = {"SYNC": _bits(SYNC_BYTES), "heartbeat": _bits(HEARTBEAT_BYTES)}
     for role, size, _ in traffic:     # one frame of each role (the longest, where layouts differ)
         fb[role] = max(fb.get(role, (0, 0)), _bits(size))
@@ -145,8 +157,19 @@ def bus_load(cfg: Config, *, sync_period_s: float | None = None,
         cycle_bits=per_cycle[0], cycle_bits_worst=per_cycle[1],
         heartbeat_bits=hb_per_cycle * fb["heartbeat"][0], heartbeat_bits_worst=hb_per_cycle * fb["heartbeat"][1],
         peak_cycle_bits=peak[0], peak_cycle_bits_worst=peak[1],
-        pdo_frame_bits=fb, virtual=str(cfg.bus.get("interface", "virtual")) == "virtual",
+        pdo_frame_bits=fb, virtual=str(cfg.bus.get("interface", "virtual") if link is None
+                                       else link.interface) == "virtual",
+        link="" if link is None else link.name,
     )
+
+
+def bus_loads(cfg: Config, *, sync_period_s: float | None = None,
+              layouts: Mapping[int, NodeLayout] | None = None) -> tuple[BusLoad, ...]:
+    """`bus_load` of every bus the drives are on (one on a single bus)."""
+    links = links_of(cfg)
+    if len(links) == 1:
+        return (bus_load(cfg, sync_period_s=sync_period_s, layouts=layouts),)
+    return tuple(bus_load(cfg, sync_period_s=sync_period_s, layouts=layouts, link=x) for x in links)
 
 
 def load_warning(load: BusLoad, period_from: str = "--sync-ms", bitrate_from: str = "bus.bitrate") -> str | None:
@@ -165,19 +188,27 @@ def check_bus_load(cfg: Config, *, real_bus: bool, sync_period_s: float | None =
     """`bus_load`, refused with UserError (exit 2) on a real bus above 80 % worst case, or when the
     busiest cycle (every TPDO due) does not fit in one SYNC period; on a virtual bus it is only
     reported (`load_warning`). `period_from`, `bitrate_from`: where the two came from, for the message."""
-    load = replace(bus_load(cfg, sync_period_s=sync_period_s, layouts=layouts), virtual=not real_bus)
-    if not real_bus:
-        return load
+    loads = [replace(x, virtual=not real_bus)
+             for x in bus_loads(cfg, sync_period_s=sync_period_s, layouts=layouts)]
+    if real_bus:
+        for x in loads:
+            _gate(x, period_from, bitrate_from)
+    busiest = max(loads, key=lambda x: x.fraction_worst)
+    return busiest if len(loads) == 1 else replace(busiest, buses=tuple(loads))
+
+
+def _gate(load: BusLoad, period_from: str, bitrate_from: str) -> None:
+    """Refuse one real bus's load above the limit, or a busiest cycle longer than the period."""
     if load.fraction_worst > MAX_LOAD_REAL_BUS or load.peak_cycle_time_worst_s > load.sync_period_s:
         why = (f"bus load {100 * load.fraction_worst:.0f} % (worst case; {100 * load.fraction:.0f} % nominal) "
                f"is above the {100 * MAX_LOAD_REAL_BUS:.0f} % limit"
                if load.fraction_worst > MAX_LOAD_REAL_BUS else
                f"the busiest cycle (all TPDOs due) needs {load.peak_cycle_time_worst_s * 1e3:.2f} ms of bus time "
                f"(worst case), more than the period")
+        on = f" on {load.link}" if load.link else ""
         raise UserError(
-            f"{why} at a {load.sync_period_s * 1e3:g} ms SYNC ({period_from}) for {load.nodes} drives at "
+            f"{why}{on} at a {load.sync_period_s * 1e3:g} ms SYNC ({period_from}) for {load.nodes} drives at "
             f"{load.bitrate / 1e6:g} Mbit/s ({bitrate_from}): {_remedy(load)}", 2)
-    return load
 
 
 def _remedy(load: BusLoad) -> str:

@@ -7,6 +7,12 @@ Each of interface, channel and bitrate is taken from the first source that gives
 3. python-can's environment variables `CAN_INTERFACE`, `CAN_CHANNEL`, `CAN_BITRATE`.
 The YAML's `bus.bitrate` is the robot's design bitrate and fills in last.
 
+Drives on several buses (`buses:` in the YAML, bridge/buslinks.py): each link's interface, channel and
+bitrate come from `buses:`, where `--interface` and `--bitrate` override every link's and `--channel`,
+given once per link, the channels in order. The environment's `CAN_*` name one bus only and do not
+count then. The choice holds every link (`BusChoice.links`), and opening it opens a BusGroup
+(drivers/busgroup.py): the master's one bus object over all of them, so every command works across them.
+
 python-can's configuration files (`~/.canrc`, `~/.can`, `/etc/can.conf`) never count: the bus is
 opened with `ignore_config=True`, so a stray file cannot send a command, or the test suite, to a
 real bus.  On socketcan the link's real bitrate is read back over netlink and compared with the
@@ -17,10 +23,11 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+from bridge.buslinks import span
 from bridge.errors import UserError, num, text as echo
 
 ENV_VARS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
@@ -40,19 +47,28 @@ class BusChoice:
     bitrate: int
     sources: tuple[tuple[str, str], ...]   # (field, source), e.g. ("channel", "CAN_CHANNEL")
     link_note: str = ""                    # what the netlink check found (or why it was skipped)
+    nodes: tuple[int, ...] = ()            # the drives on this bus where there are several (else every one)
+    links: tuple[BusChoice, ...] = ()      # drives on several buses: each one's choice (this one stands for all)
 
     @property
     def virtual(self) -> bool:
-        """python-can's in-process bus: no wire, so no bitrate and no real drives."""
+        """python-can's in-process bus: no wire, so no bitrate and no real drives (of every link)."""
+        if self.links:
+            return all(x.virtual for x in self.links)
         return self.interface == "virtual"
 
     @property
     def name(self) -> str:
-        """`interface:channel`, as progress lines and errors print it."""
+        """`interface:channel`, as progress lines and errors print it (`a+b` for several)."""
+        if self.links:
+            return "+".join(x.name for x in self.links)
         return f"{self.interface}:{self.channel}"
 
     def describe(self) -> str:
-        """One line: the bus, its bitrate, and which source gave each value."""
+        """One line: the bus, its bitrate, and which source gave each value; each bus's for several."""
+        if self.links:
+            return f"{len(self.links)} buses: " + "; ".join(
+                f"{x.describe()}, nodes {span(sorted(x.nodes))}" for x in self.links)
         src = dict(self.sources)
         if len(set(src.values())) == 1:
             origin = f"all from {src['interface']}"
@@ -89,10 +105,18 @@ def _sources(cfg: Any, interface: str | None, channel: str | None, bitrate: int 
     return [flags, yaml, env, design, {"bitrate": (DEFAULT_BITRATE, "the CAN default")}]
 
 
-def choose_bus(cfg: Any, interface: str | None = None, channel: str | None = None, bitrate: int | None = None,
-               environ: Mapping[str, str] | None = None) -> BusChoice:
+def choose_bus(cfg: Any, interface: str | None = None, channel: str | Sequence[str] | None = None,
+               bitrate: int | None = None, environ: Mapping[str, str] | None = None) -> BusChoice:
     """The bus a command opens (see the module doc for the precedence); UserError exit 2 when no
-    source names an interface and a channel, or a bitrate is out of range."""
+    source names an interface and a channel, or a bitrate is out of range. `channel`: one, or one per
+    link of `buses:` (the repeated `--channel`)."""
+    channels = [channel] if isinstance(channel, str) else list(channel or [])
+    if cfg.buses:
+        return _choose_links(cfg, interface, channels, bitrate)
+    if len(channels) > 1:
+        raise UserError(f"--channel given {len(channels)} times, and {_yaml(cfg)} has one bus (list the links "
+                        f"in buses: to use more)", 2)
+    channel = channels[0] if channels else None
     environ = os.environ if environ is None else environ
     picked: dict[str, tuple[Any, str]] = {}
     for layer in _sources(cfg, interface, channel, bitrate, environ):
@@ -108,6 +132,30 @@ def choose_bus(cfg: Any, interface: str | None = None, channel: str | None = Non
     order = ("interface", "channel", "bitrate")
     return BusChoice(interface=str(picked["interface"][0]).strip(), channel=str(picked["channel"][0]).strip(),
                      bitrate=rate, sources=tuple((k, picked[k][1]) for k in order))
+
+
+def _yaml(cfg: Any) -> str:
+    return str(getattr(cfg.path, "name", cfg.path))
+
+
+def _choose_links(cfg: Any, interface: str | None, channels: list[str], bitrate: int | None) -> BusChoice:
+    """The choice of a robot on several buses: each link of `buses:`, with the flags over it."""
+    links = cfg.buses
+    if channels and len(channels) != len(links):
+        raise UserError(f"--channel given {len(channels)} time{'s' if len(channels) > 1 else ''} for the "
+                        f"{len(links)} buses in {_yaml(cfg)}: give one per bus, in the order of buses:", 2)
+    out = []
+    for i, b in enumerate(links):
+        src = f"buses[{i}] in {_yaml(cfg)}"
+        picked = {"interface": (interface, "--interface") if interface else (b["interface"], src),
+                  "channel": (channels[i], "--channel") if channels else (b["channel"], src),
+                  "bitrate": (bitrate, "--bitrate") if bitrate else (b["bitrate"], src)}
+        rate = _bitrate(picked["bitrate"][0], picked["bitrate"][1])
+        out.append(BusChoice(interface=str(picked["interface"][0]).strip(), channel=str(picked["channel"][0]).strip(),
+                             bitrate=rate, sources=tuple((k, v[1]) for k, v in picked.items()),
+                             nodes=tuple(b["nodes"])))
+    first = out[0]
+    return replace(first, channel="+".join(x.channel for x in out), nodes=(), links=tuple(out))
 
 
 # --------------------------------------------------------------------------- the link's bitrate
@@ -140,7 +188,10 @@ def check_link_bitrate(choice: BusChoice,
     itself after bus-off (`restart-ms` > 0) is refused too, unless `bus.restart_after_bus_off`
     allows it: after bus-off the master must find its drives stopped, not a bus that came back by
     itself. vcan has no bitrate: the check is skipped and the returned choice says so. Other
-    interfaces are left to their driver, which is opened with the bitrate."""
+    interfaces are left to their driver, which is opened with the bitrate. Several buses: each link."""
+    if choice.links:
+        return replace(choice, links=tuple(check_link_bitrate(x, read_link, allow_auto_restart)
+                                           for x in choice.links))
     if choice.interface != "socketcan":
         return choice
     info = read_link(choice.channel).get("linkinfo") or {}
@@ -171,8 +222,22 @@ def check_link_bitrate(choice: BusChoice,
 
 def open_bus(choice: BusChoice, **kwargs: Any) -> Any:
     """The python-can bus of `choice`, never reading python-can's configuration files; UserError
-    exit 2 naming the bus when it cannot be opened."""
+    exit 2 naming the bus when it cannot be opened. Several buses: a BusGroup over every link, named by
+    its channels (a link that cannot be opened closes those opened before it)."""
     import can
+
+    if choice.links:
+        from drivers.busgroup import BusGroup
+
+        opened: list[Any] = []
+        try:
+            for x in choice.links:
+                opened.append(open_bus(x, **kwargs))
+        except BaseException:
+            for b in opened:
+                b.shutdown()
+            raise
+        return BusGroup(opened, [x.channel for x in choice.links], [x.nodes for x in choice.links])
 
     if not choice.virtual:
         kwargs.setdefault("bitrate", choice.bitrate)
@@ -184,7 +249,12 @@ def open_bus(choice: BusChoice, **kwargs: Any) -> Any:
 
 
 def config_for_bus(cfg: Any, choice: BusChoice) -> Any:
-    """`cfg` with its bus section set to the effective bus (the bus-load gate and the logs read it)."""
+    """`cfg` with its bus section set to the effective bus (the bus-load gate and the logs read it);
+    several buses: each link of `buses:` set to its effective one."""
+    if choice.links:
+        buses = tuple({**b, "interface": x.interface, "channel": x.channel, "bitrate": x.bitrate}
+                      for b, x in zip(cfg.buses, choice.links, strict=True))
+        return replace(cfg, buses=buses)
     bus = {**cfg.bus, "interface": choice.interface, "channel": choice.channel, "bitrate": choice.bitrate}
     return replace(cfg, bus=bus)
 
@@ -194,8 +264,9 @@ def add_bus_arguments(parser: Any) -> None:
     parser.add_argument("--interface", default=None,
                         help="python-can interface, e.g. socketcan (else bus.interface in the YAML, "
                              "else CAN_INTERFACE)")
-    parser.add_argument("--channel", default=None,
-                        help="CAN channel, e.g. can0 (else bus.channel in the YAML, else CAN_CHANNEL)")
+    parser.add_argument("--channel", default=None, action="append",
+                        help="CAN channel, e.g. can0 (else bus.channel in the YAML, else CAN_CHANNEL); with buses: "
+                             "in the YAML, once per bus in its order")
     parser.add_argument("--bitrate", default=None, type=int, metavar="BIT_S",
                         help="bit/s (else the YAML's bus.bitrate); on socketcan checked against the link")
 
@@ -225,7 +296,9 @@ def resolve_bus(cfg: Any, args: Any, read_link: Callable[[str], dict[str, Any]] 
 def restart_link(choice: BusChoice, run: Callable[..., Any] = subprocess.run) -> str:
     """Restart a CAN controller after bus-off, explicitly (nothing restarts by itself): on socketcan
     `ip link set CHANNEL type can restart`, which needs CAP_NET_ADMIN. Returns what was done; UserError
-    (exit 2) where it cannot be done, naming why."""
+    (exit 2) where it cannot be done, naming why. Several buses: each one, a line each."""
+    if choice.links:
+        return "\n".join(restart_link(x, run) for x in choice.links)
     if choice.virtual:
         return f"{choice.name}: a virtual bus has no controller to restart"
     if choice.interface != "socketcan":
@@ -248,7 +321,10 @@ def set_link_bitrate(choice: BusChoice, bitrate: int, run: Callable[..., Any] = 
                      read_link: Callable[[str], dict[str, Any]] = ip_link_details) -> str:
     """The master's own link to `bitrate` (an LSS bit timing change: the drives switch at once). On a
     socketcan CAN link `ip link set CHANNEL down; … type can bitrate B; … up` (CAP_NET_ADMIN); a
-    virtual bus or a vcan link has no bitrate, which the line says. UserError (exit 1) if refused."""
+    virtual bus or a vcan link has no bitrate, which the line says. UserError (exit 1) if refused.
+    Several buses: each link, a line each."""
+    if choice.links:
+        return "\n".join(set_link_bitrate(x, bitrate, run, read_link) for x in choice.links)
     if choice.virtual:
         return f"{choice.name}: a virtual bus has no bitrate to set"
     if choice.interface != "socketcan":

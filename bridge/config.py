@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import hashlib
 import math
 from collections.abc import Iterable, Mapping
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from bridge.buslinks import LINK_KEYS, MAX_LINKS, BusLink, check_cover, parse_nodes
 from bridge.errors import ConfigError, num, text
 from bridge.safety_ranges import check_safety, parse_overrides
 from drivers.drive_model import DELAY_PERIODS_RANGE, INTERPOLATIONS, LAG_S_RANGE, DriveModel
@@ -96,6 +98,7 @@ class Config:
     overrides_safety: tuple[str, ...] = ()        # safety keys allowed outside their range (bridge/safety_ranges.py)
     overrides_safety_notes: tuple[str, ...] = ()  # each as `key = value (outside range …)`, for the run summary
     identification: dict[str, Any] = field(default_factory=dict)  # what `cdpr commission identify` measured
+    buses: tuple[dict[str, Any], ...] = ()   # `buses:` links, each with its nodes (bridge/buslinks.py); () = one bus
 
     @property
     def nodes(self) -> list[int]:
@@ -125,7 +128,8 @@ class Config:
         """The validated YAML sections as one plain dict (defaults filled in)."""
         keys = ("name", "geometry", "workspace", "tension", "loads", "clearance_mm", "ropes",
                 "carriages", "bus", "drives", "fk")
-        return {**{k: getattr(self, k) for k in keys}, "overrides_safety": list(self.overrides_safety)}
+        return {**{k: getattr(self, k) for k in keys}, "overrides_safety": list(self.overrides_safety),
+                **({"buses": [dict(b) for b in self.buses]} if self.buses else {})}
 
 
 # --------------------------------------------------------------------------- paths
@@ -606,6 +610,32 @@ def _bus(v: _V, b: Any) -> dict:
     }
 
 
+def _buses(v: _V, value: Any, bus: dict, drives: Iterable[int]) -> tuple[dict[str, Any], ...]:
+    """`buses:`: the links and the drives on each (bridge/buslinks.py); () without it. A `bus:` that names
+    its own interface is one bus, so both together are refused."""
+    if value is None:
+        return ()
+    if "interface" in bus:
+        raise v.fail("buses", "bus.interface names one bus already: name the links in buses: or in bus:, "
+                              "not in both")
+    items = v.seq(value, "buses")
+    if not 1 <= len(items) <= MAX_LINKS:
+        raise v.fail("buses", f"expected 1 to {MAX_LINKS} links, got {len(items)}")
+    out: list[BusLink] = []
+    for i, item in enumerate(items):
+        p = f"buses[{i}]"
+        v.mapping(item, p, LINK_KEYS)
+        channel = str(item["channel"]) if isinstance(item["channel"], int) and not isinstance(
+            item["channel"], bool) else item["channel"]
+        nodes = parse_nodes(item["nodes"], functools.partial(v.fail, f"{p}.nodes"), NODE_ID_RANGE)
+        out.append(BusLink(v.string(item["interface"], f"{p}.interface"), v.string(channel, f"{p}.channel"),
+                           v.integer(item.get("bitrate", bus["bitrate"]), f"{p}.bitrate", lo=10_000,
+                                     hi=1_000_000), nodes))
+    check_cover(out, drives, lambda i, problem: v.fail("buses" if i is None else f"buses[{i}]", problem))
+    return tuple({"interface": x.interface, "channel": x.channel, "bitrate": x.bitrate, "nodes": list(x.nodes)}
+                 for x in out)
+
+
 #: keys of one `drives.nodes.N` entry (→ required): what differs per drive
 _DRIVE_NODE_KEYS: dict[str, bool] = {"eds": False, "serial_number": False, "revision_number": False}
 
@@ -696,7 +726,8 @@ def _fk(v: _V, f: Any) -> dict:
 
 _TOP: dict[str, bool] = {"name": False, "geometry": True, "workspace": True, "tension": True, "loads": True,
                          "clearance_mm": True, "ropes": True, "carriages": True, "bus": True,
-                         "drives": True, "fk": False, "overrides_safety": False, "identification": False}
+                         "drives": True, "fk": False, "overrides_safety": False, "identification": False,
+                         "buses": False}
 
 
 def _identification(v: _V, s: Any, nodes: Mapping[int, int]) -> dict:
@@ -895,6 +926,7 @@ def parse_config(text: str | bytes, file: str = "<config>", path: Path | None = 
         carriage_list=_carriage_views(carriages),
         overrides_safety=overrides,
         identification=_identification(v, doc.get("identification"), carriages["rope_of_node"]),
+        buses=_buses(v, doc.get("buses"), bus, carriages["rope_of_node"]),
     )
     # across sections: what the drives store in 32 bits, the home pose; then the safety ranges
     _check_counts(v, carriages, cfg.carriage_list)

@@ -199,6 +199,9 @@ class RunStats:
     stale_tpdos: int = 0             # TPDO1s recognised as answering the previous SYNC
     rt_note: str = ""                # the cycle thread's scheduling, e.g. "SCHED_FIFO 20"
     origin_s: float = 0.0            # clock time of record.time_s = 0 (the run's t = 0)
+    sync_skew_max_s: float = 0.0     # drives on several buses: the last bus's SYNC after the first's, at most
+    sync_skew_over: int = 0          # cycles with that skew above T/2 (counted as missed)
+    buses: int = 1                   # the buses the drives are on
 
 
 @dataclass(slots=True, eq=False)
@@ -274,6 +277,8 @@ class CycleState:
     missing_cycles: int = 0
     ahead: int = 0
     stale: int = 0
+    skew_max: float = 0.0             # drives on several buses: the largest SYNC skew between them, s
+    skew_over: int = 0                # cycles whose skew was above T/2 (counted as missed)
     trip_cycle: int | None = None
     ramp_start: int | None = None
     rest_cycle: int | None = None
@@ -707,7 +712,9 @@ class CycleRunner:
         st.pre_work = now - st.t_begin
         sd, last = self.stop_decel, self.last_counts
         try:
-            if sd is None or last is None:
+            # in the drives' quick stop the targets stand still: a 0x6085 from them would be the slowest
+            # there is and the carriages would coast, so each drive keeps the one it stops on
+            if sd is None or last is None or st.qs_mode:
                 res = master.exchange(st.cw, st.counts, t_start)
             else:   # 0x6085 for the velocity of the period this SYNC starts
                 res = master.exchange(st.cw, st.counts, t_start, sd.step(st.counts, last))
@@ -901,9 +908,16 @@ class CycleRunner:
             else:
                 off_t = min(abs(st.res.sync_gap_s - T), 0.5 * T) if k > 0 else 0.0   # this SYNC's timing
                 win = windows.following_mm(self.lag.velocity, off_t)
+        alarm, skew = st.alarm, st.res.sync_skew_s
+        if skew > 0.0 and windows is not None:   # drives on several buses: the later buses' SYNC came later
+            skewed, v = self.master.cycle.skewed, self.lag.velocity
+            if win is not None:
+                win = windows.with_skew_mm(win, v, skew, skewed)
+            if alarm is not None:
+                alarm = alarm + windows.skew_residual_mm(v, skew, skewed)
         fresh, s_meas, s_pred = st.fresh, st.s_meas, st.s_pred
         mf = self.safety.check_model(fresh, expect, s_meas, s_pred, st.residual_comp_mm, k, st.t_rel,
-                                     window_mm=win, alarm_mm=st.alarm)
+                                     window_mm=win, alarm_mm=alarm)
         if self._timing is not None:
             mask = fresh & expect if st.following is None else fresh & expect & st.following
             mf = self._ramp_in(mf, s_meas - s_pred, mask, st.tau, k, st.t_rel)
@@ -928,7 +942,9 @@ class CycleRunner:
                 st.trip_cycle = k
             if f.cause in BUS_DEAD_CAUSES and not st.qs_mode:
                 st.qs_mode = True
-                self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive", None, st.t_rel)
+                self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive"
+                            + (" it still reaches (the lost bus's drives stop on their own watches)"
+                               if self._part_lost() else ""), None, st.t_rel)
         if self.sup.faults and st.ramp_start is None and (pc.stopping or st.qs_mode):
             st.ramp_start = k + 1
 
@@ -940,7 +956,12 @@ class CycleRunner:
         work = self.clock.now() - st.t_start + st.pre_work
         if work > T:
             st.overruns += 1
-        is_missed = work > T or not st.all_in or st.sync_late > 0.5 * T or st.drives_ahead
+        skew = res.sync_skew_s
+        if skew > st.skew_max:
+            st.skew_max = skew
+        if skew > 0.5 * T:
+            st.skew_over += 1
+        is_missed = work > T or not st.all_in or st.sync_late > 0.5 * T or st.drives_ahead or skew > 0.5 * T
         if is_missed:
             st.missed += 1
         s_meas, s_pred, fresh, t_rel = st.s_meas, st.s_pred, st.fresh, st.t_rel
@@ -996,7 +1017,18 @@ class CycleRunner:
                         missing_tpdo_cycles=st.missing_cycles, reason=sup.reason, quick_stop_fallback=st.qs_mode,
                         record=st.rec, trip_cycle=st.trip_cycle, ramp_start_cycle=st.ramp_start,
                         rest_cycle=st.rest_cycle, pinned_nodes=[self.alloc.nodes[j] for j in sorted(self.pinned)],
-                        drives_ahead_cycles=st.ahead, stale_tpdos=st.stale)
+                        drives_ahead_cycles=st.ahead, stale_tpdos=st.stale, sync_skew_max_s=st.skew_max,
+                        sync_skew_over=st.skew_over, buses=self._buses())
+
+    def _part_lost(self) -> bool:
+        """Drives on several buses, and some (not all) of them gone bus-off."""
+        group = getattr(self.master.cycle, "group", None)
+        return group is not None and 0 < len(group.silenced) < len(group.buses)
+
+    def _buses(self) -> int:
+        """How many buses the drives are on (drivers/busgroup.py), 1 without a group."""
+        group = getattr(self.master.cycle, "group", None)
+        return 1 if group is None else len(group.buses)
 
     def _ramp_in(self, faults: list[Fault], dev: np.ndarray, mask: np.ndarray, tau: float, k: int,
                  t_rel: float) -> list[Fault]:

@@ -8,17 +8,20 @@ one stepped clock drives both sides, so runs are deterministic and faster than r
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import can
 import numpy as np
 
+from bridge.buslinks import split_evenly
 from bridge.buslog import LoggedBus
 from bridge.canlog import CanLogWriter
 from bridge.config import Config
 from bridge.homing import home_offsets_counts, home_positions_mm
+from drivers.busgroup import BusGroup
 from drivers.busproxy import ProxyBus
 from drivers.drive_model import DriveModel
 from drivers.events import MonotonicClock, SteppedClock
@@ -94,6 +97,17 @@ def _structure(model: DriveModel) -> dict[str, object]:
             "velocity_feed_forward": model.velocity_feed_forward}
 
 
+def split_over_buses(cfg: Config, n: int, channel: str) -> Config:
+    """`cfg` with its drives split over `n` python-can virtual buses, `channel`-1 … `channel`-n, in even runs
+    of consecutive nodes (`cdpr demo --buses N`; SimRig gives its drives the same channels). n = 1: `cfg`."""
+    if n == 1:
+        return cfg
+    groups = split_evenly(cfg.nodes, n)
+    buses = tuple({"interface": "virtual", "channel": f"{channel}-{i + 1}", "bitrate": int(cfg.bus["bitrate"]),
+                   "nodes": list(g)} for i, g in enumerate(groups))
+    return dataclasses.replace(cfg, buses=buses)
+
+
 class SimRig:
     """16 simulated drives + the master's bus object on one fresh virtual channel (see module doc).
 
@@ -102,12 +116,16 @@ class SimRig:
     gives the drives a CSP response other than the YAML's: a `cdpr sim --dynamics` SPEC or a
     node → DriveModel map (drivers/sim/dynamics.py); `models` is what they got. `vendor` = the drive
     type (`cdpr sim --vendor`): 'cdpr' takes the YAML's identity, 'other' is a second vendor's drive
-    with its own identity and fixed PDO maps (its EDS: tests/data/other_vendor.eds).
+    with its own identity and fixed PDO maps (its EDS: tests/data/other_vendor.eds). `links`: the node ids
+    of each bus, for drives split over several virtual channels (`channel`-1, `channel`-2, …), the
+    master's and the drives' side each a BusGroup (drivers/busgroup.py); None = `cfg.buses`'s (on their
+    channels where they are virtual), else one bus.
     """
 
     def __init__(self, cfg: Config, *, mode: str = "lockstep", channel: str | None = None,
                  park_pose: np.ndarray | None = None, can_log: CanLogWriter | None = None,
-                 dynamics: str | Mapping[int, DriveModel] | None = None, vendor: str = "cdpr") -> None:
+                 dynamics: str | Mapping[int, DriveModel] | None = None, vendor: str = "cdpr",
+                 links: Sequence[Sequence[int]] | None = None) -> None:
         if mode not in ("lockstep", "threaded"):
             raise ValueError(f"SimRig mode must be 'lockstep' or 'threaded', got {mode!r}")
 
@@ -137,15 +155,23 @@ class SimRig:
             # allows 10 periods instead of 3, so a host stall does not read as a dead master
             for prm in params.values():
                 prm.extra_defaults[(0x2000, 0)] = 10
-        self.sim_bus = can.Bus(interface="virtual", channel=self.channel)
-        self.master_bus = can.Bus(interface="virtual", channel=self.channel)
+        named: list[str] = []
+        if links is None and cfg.buses:
+            links = [tuple(b["nodes"]) for b in cfg.buses]
+            if all(b["interface"] == "virtual" for b in cfg.buses):   # the YAML's own virtual channels
+                named = [str(b["channel"]) for b in cfg.buses]
+        self.links = [tuple(x) for x in links] if links and len(links) > 1 else [tuple(cfg.nodes)]
+        self.channels = [self.channel] if len(self.links) == 1 else \
+            named or [f"{self.channel}-{i + 1}" for i in range(len(self.links))]
+        self.sim_bus = self._side()
+        self.master_bus = self._side()
         if mode == "lockstep":
             self.clock: Any = SteppedClock(1000.0)   # one stepped clock for master and drives
-            self.net = SimNetwork(self.sim_bus, params, clock=self.clock, boot=False)
+            self.net = SimNetwork(self.sim_bus, params, clock=self.clock, boot=False, segments=self._segments())
             base: Any = LockstepBus(self.master_bus, self.net)
         else:
             self.clock = MonotonicClock()
-            self.net = SimNetwork(self.sim_bus, params, boot=False)
+            self.net = SimNetwork(self.sim_bus, params, boot=False, segments=self._segments())
             base = self.master_bus
         self.bus = LoggedBus(base, can_log)
         self.flaky = FlakyBus(base, owner=self.bus)
@@ -164,9 +190,20 @@ class SimRig:
             self.net.answers.budget_s = answer_budget_s
             self.net.start(rt_priority)
 
+    def _side(self) -> can.BusABC:
+        """One side's bus object: the rig's virtual channel, or a BusGroup over its channels."""
+        if len(self.channels) == 1:
+            return can.Bus(interface="virtual", channel=self.channel)
+        return BusGroup([can.Bus(interface="virtual", channel=c) for c in self.channels], self.channels,
+                        self.links)
+
+    def _segments(self) -> dict[str, tuple[int, ...]] | None:
+        """The drives' side of a rig on several buses: channel → its node ids (SimNetwork); None on one bus."""
+        return None if len(self.channels) == 1 else dict(zip(self.channels, self.links, strict=True))
+
     def other_bus(self) -> can.BusABC:
-        """A further bus object on the rig's channel (a second master, a sniffer)."""
-        return can.Bus(interface="virtual", channel=self.channel)
+        """A further bus object on the rig's channel or channels (a second master, a sniffer)."""
+        return self._side()
 
     def close(self) -> None:
         """Stop the simulator thread and shut both bus objects down."""
@@ -186,10 +223,12 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
                can_log: CanLogWriter | None = None, telemetry: Any = None, stop_after_s: float | None = None,
                handle_signals: bool = True, rt_priority: int = 0,
                dynamics: str | Mapping[int, DriveModel] | None = None,
-               vendor: str = "cdpr", feed_forward: bool = True) -> tuple[Any, SimRig, list[str]]:
+               vendor: str = "cdpr", feed_forward: bool = True,
+               links: Sequence[Sequence[int]] | None = None) -> tuple[Any, SimRig, list[str]]:
     """One Session on a fresh SimRig (tests, bench): returns (SessionResult, rig, log lines).
 
     `dynamics`: the drives' CSP response, if not the YAML's (SimRig); the session models the YAML's.
+    `links`: the node ids of each bus, for drives on more than one (SimRig).
     `vendor`: the simulated drive type (SimRig). `feed_forward` False sends the path as is (Session).
     `rig_hooks` are called as hook(rig, runner, cycle) at the start of every cycle (fault injection).
     `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
@@ -198,7 +237,7 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     from bridge.session import Session, master_settings
 
     lines: list[str] = []
-    rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics, vendor=vendor)
+    rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics, vendor=vendor, links=links)
     all_hooks = list(hooks or [])
     for h in rig_hooks or []:
         all_hooks.append(lambda runner, k, h=h: h(rig, runner, k))

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.allocation import Allocator
+from bridge.buslinks import links_of
 from bridge.errors import UserError, num
 from bridge.quickstop import QuickStop, quick_stop_decels, stop_inconsistency
 from bridge.windows import HeldTargets, held_targets
@@ -831,6 +832,8 @@ class _Pass:
         follow = self.cfg.quick_stop_per_cycle
         worst, t_worst, rope = 0.0, 0.0, 0
         fw: tuple[float, float, int] = (0.0, 0.0, 0)
+        links = links_of(self.cfg)
+        lost: tuple[float, float, int, str] | None = (0.0, 0.0, 0, "") if len(links) > 1 else None
         for times, q, s_nom, vel, s in self._final_blocks(m):
             if want_held:
                 h = held_targets(self.geom, self.alloc, self.traj, times, s, self.sent_lead_s)
@@ -843,9 +846,21 @@ class _Pass:
                 if follow:
                     f = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax)
                     fw = max(fw, f)
+                if lost is not None:
+                    lost = max(lost, *(self._lost_bus(x, q, s_nom, vel, times, decel, stop_s, amax if follow else None)
+                                       for x in links))
         if want_qs:
-            qs = QuickStop(decel, stop_s, worst, t_worst, rope, fw if follow else None)
+            qs = QuickStop(decel, stop_s, worst, t_worst, rope, fw if follow else None, lost)
         return held, qs
+
+
+    def _lost_bus(self, link: Any, q: Any, s_nom: Any, vel: Any, times: Any, decel: Any, stop_s: float,
+                  amax: Any) -> tuple[float, float, int, str]:
+        """The quick stop of one block with `link`'s carriages held (that bus lost): (mm, time, rope, bus)."""
+        held = np.array([n in link.nodes for n in self.alloc.nodes])
+        w, t, r = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax,
+                                     held=held)
+        return w, t, r, link.name
 
 
 # --------------------------------------------------------------------------- the pass

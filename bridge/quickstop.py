@@ -15,6 +15,11 @@ from the velocity each carriage has over the coming period: d_j = |v_j| / t_stop
 |v_j| / a_max,j. A stop begun at any SYNC then takes every carriage to rest in the same time, along the
 current rope velocity (consistent to first order), wherever it comes on the path. Drives that cannot
 map 0x6085 keep the fixed decelerations above.
+
+Drives on several buses: when one bus is lost (bus-off) the master cannot command its drives, and
+they hold their last target (CSP without a new one) until their own watch stops them; the drives on
+the other buses get the quick stop above. `stop_inconsistency(held=…)` measures that stop with the
+lost bus's carriages held where they were, for each bus in turn (`QuickStop.lost_bus`).
 """
 from __future__ import annotations
 
@@ -40,6 +45,7 @@ class QuickStop:
     time_s: float = 0.0                # path time of that sample
     rope: int = 0
     follow: tuple[float, float, int] | None = None   # the same with 0x6085 every SYNC (mm, path time, rope)
+    lost_bus: tuple[float, float, int, str] | None = None   # several buses: one lost (mm, path time, rope, bus)
 
     def describe(self, cap_mm: float | None = None, per_cycle: Sequence[int] = ()) -> str:
         """The summary's row; `per_cycle` = the nodes that took 0x6085 every SYNC."""
@@ -55,8 +61,16 @@ class QuickStop:
         head = (f"0x6085 every SYNC (RPDO2) on {len(per_cycle)} drives: every carriage stops in one time from its "
                 f"speed at that SYNC")
         if rest:
-            return f"{head}; nodes {', '.join(map(str, rest))} cannot map it and keep {fixed}"
-        return f"{head}; the ropes {mm:.3f} mm from one pose at worst (rope {rope}, t = {t:.2f} s){cap}"
+            return f"{head}; nodes {', '.join(map(str, rest))} cannot map it and keep {fixed}" + self._lost()
+        return f"{head}; the ropes {mm:.3f} mm from one pose at worst (rope {rope}, t = {t:.2f} s){cap}" + self._lost()
+
+    def _lost(self) -> str:
+        """The part of the row for one bus lost, where the drives are on several."""
+        if self.lost_bus is None:
+            return ""
+        mm, t, rope, bus = self.lost_bus
+        return (f"; one bus lost (its drives hold their last target, the others quick stop): the ropes {mm:.3f} mm "
+                f"from one pose at worst ({bus} lost, rope {rope}, t = {t:.2f} s)")
 
 
 def quick_stop_decels(cfg: Any, peak_mm_s: Mapping[int, float] | None = None) -> tuple[dict[int, float], float]:
@@ -112,12 +126,14 @@ def stop_positions(s_mm: NDArray[np.float64], v_mm_s: NDArray[np.float64], decel
 def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: NDArray[np.float64],
                        v_mm_s: NDArray[np.float64], times_s: NDArray[np.float64], decel_mm_s2: Mapping[int, float],
                        stop_s: float, block: int = 4096,
-                       follow_amax: NDArray[np.float64] | None = None) -> tuple[float, float, int]:
+                       follow_amax: NDArray[np.float64] | None = None,
+                       held: NDArray[np.bool_] | None = None) -> tuple[float, float, int]:
     """(max ‖P_N·δl‖₂ mm, its path time, its rope) of a quick stop started at any SYNC sample of the
     path: the stopping carriages' rope lengths against those at the start, with what a pose at the
     start explains taken out (the platform moving on along its tangent), at STOP_MOMENTS of the stop.
     With `follow_amax` (the carriages' acceleration limits, mm/s²) the decelerations are those of that
-    sample's speeds (`follow_decels`, 0x6085 every SYNC) instead of `decel_mm_s2`."""
+    sample's speeds (`follow_decels`, 0x6085 every SYNC) instead of `decel_mm_s2`. `held`: the carriages
+    that do not stop on the ramp but hold where they are (a lost bus's, module doc)."""
     from bridge.windows import null_space_part
     from kinematics.jacobian import length_jacobian
 
@@ -132,6 +148,8 @@ def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: 
             d, t_stop = follow_decels(v_mm_s[b], follow_amax)
         for share in STOP_MOMENTS:
             x = stop_positions(s_mm[b], v_mm_s[b], d, share * t_stop)
+            if held is not None:
+                x = np.where(held, s_mm[b], x)
             part = null_space_part(jac, alloc.lengths_from_carriages(x).reshape(-1, 8) - l_start)
             norm = np.linalg.norm(part, axis=1)
             k = int(np.argmax(norm)) if len(norm) else 0

@@ -106,6 +106,8 @@ class ReplayResult:
     rrd_error: str | None = None      # an .rrd was asked for and not written: why (FILE.part kept)
     elapsed_s: float = 0.0
     log_duration_s: float = 0.0
+    buses: tuple[str, ...] = ()       # the channels whose SYNCs the log holds, the first the cycles' own
+    sync_skew_max_s: float = float("nan")   # another bus's SYNC after the first bus's, at most (several buses)
 
     @property
     def skipped(self) -> int:
@@ -127,6 +129,10 @@ class ReplayResult:
             parts.append(f"FK did not converge on {self.fk_not_converged} cycles")
         if np.isfinite(self.fk_max_residual_mm):
             parts.append(f"FK residual max {self.fk_max_residual_mm:.4f} mm")
+        if len(self.buses) > 1:
+            skew = f"{self.sync_skew_max_s * 1e6:.0f} µs" if np.isfinite(self.sync_skew_max_s) else "not seen"
+            parts.append(f"{len(self.buses)} buses ({', '.join(self.buses)}): each cycle opens at the SYNC on "
+                         f"{self.buses[0]}; the other buses' SYNCs at most {skew} after it")
         if self.elapsed_s > 0 and self.log_duration_s > 0:
             parts.append(f"{self.log_duration_s:.1f} s of log in {self.elapsed_s:.2f} s "
                          f"({self.log_duration_s / self.elapsed_s:.0f}x real time)")
@@ -242,6 +248,8 @@ class _Cycles:
         self.nodes, self.lo, self.hi = nodes, lo, hi
         self.sw, self.pos, self.cw, self.tgt, self.ferr = [0] * n, [0] * n, [0] * n, [0] * n, [0] * n
         self.got_pos = [False] * n        # a TPDO1 since this SYNC
+        self.sync_skew_max_s = float("nan")   # the other buses' SYNCs behind the first's (several buses)
+        self.buses: list[str] = []        # the channels SYNCs came on, the first the cycles' own
         self.have_pos = [False] * n       # a position ever
         self.have_tgt = [False] * n
         self.ferr_seen = False
@@ -315,6 +323,14 @@ class _Cycles:
                         self.events.append(Event(t, self.cycle_no, node, "FAULT", f"drive entered {name}"))
                 self.last_state[j] = name
         self.sw[j] = v
+
+    def on_bus_sync(self, t: float, size: int) -> None:
+        """A SYNC on another bus than the first: the same cycle's SYNC there (the master sends one on every
+        bus); its bits count and its lag behind the first bus's is the skew."""
+        self.bits += frame_bits(size)
+        if self.in_cycle:
+            skew = t - self.t[-1]
+            self.sync_skew_max_s = skew if not skew <= self.sync_skew_max_s else self.sync_skew_max_s
 
     def on_sync(self, t: float, size: int) -> None:
         """A SYNC: the window before it closes, a new cycle opens with the targets seen so far."""
@@ -470,6 +486,7 @@ class LogReplayer:
         res = ReplayResult(log=LogStats(path="", format=""))
         res.frames, res.decoded, res.undecodable, res.cycles = frames, decoded, undecodable, len(cyc.t)
         res.log_duration_s = t
+        res.buses, res.sync_skew_max_s = tuple(cyc.buses), cyc.sync_skew_max_s
         self._complete, self._tgt_complete = cyc.complete, cyc.tgt_complete
         cols = self._columns(cyc.t, cyc.pos_rows, cyc.tgt_rows, cyc.sw_rows, cyc.ferr_rows, cyc.bits_rows,
                              t_from, t_to, cyc.stats)
@@ -502,7 +519,12 @@ class LogReplayer:
         if kind == _K_SYNC:
             if len(data) > 1:
                 return "SYNC with wrong length"
-            cyc.on_sync(t, len(data))
+            if rec.channel not in cyc.buses:
+                cyc.buses.append(rec.channel)
+            if rec.channel != cyc.buses[0]:   # drives on several buses: one SYNC per bus and cycle
+                cyc.on_bus_sync(t, len(data))
+            else:
+                cyc.on_sync(t, len(data))
             return None
         cyc.bits += 47 + 8 * len(data)
         if kind == _K_HB:

@@ -852,6 +852,10 @@ class Session:
             "missing_tpdo_cycles": stats.missing_tpdo_cycles, "overruns": stats.overruns,
             "late_starts": stats.late_starts,
             "drives_ahead_cycles": stats.drives_ahead_cycles, "stale_tpdos": stats.stale_tpdos,
+            **({"sync_skew_text": f"max {stats.sync_skew_max_s * 1e6:.0f} µs over {stats.buses} buses (each bus's "
+                                  f"SYNC as the master handed it over; the later buses' windows and the residual "
+                                  f"alarm widen by |v|·skew every cycle; {stats.sync_skew_over} cycles above "
+                                  f"T/2, counted as missed)"} if stats.buses > 1 else {}),
             "track_max_mm": f["track_max_mm"], "track_rms_mm": f["track_rms_mm"],
             "track_max_mrad": f["track_max_mrad"], "track_rms_mrad": f["track_rms_mrad"],
             "bound_mm": lag * vmax, "bound_mrad": lag * wmax * 1e3,
@@ -870,7 +874,7 @@ class Session:
             "record_rows_dropped": stats.record.dropped,   # > 0: the record kept the last cycles only
             "rt_note": stats.rt_note,
             "safety_overrides": describe_overrides(self.cfg.overrides_safety_notes),
-            "bus_errors": self.master.errors.health.text() if self.master is not None else "",
+            "bus_errors": self.master.bus_error_text() if self.master is not None else "",
             **self._model_rows(),
         }
 
@@ -919,6 +923,7 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
                           f"missing TPDOs {s['missing_tpdo_cycles']})"),
         ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
                                       f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
+        *([("SYNC skew between buses", s["sync_skew_text"])] if s.get("sync_skew_text") else []),
         ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
                                           f"({bound}bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "

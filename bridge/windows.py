@@ -220,6 +220,19 @@ class Windows:
         return _window_kernel(self.worst_mm, np.asarray(speed_mm_s, dtype=float), self.jitter_s + late_s,
                               self.caps.following_mm)
 
+    def with_skew_mm(self, window_mm: NDArray[np.float64], speed_mm_s: NDArray[np.float64], skew_s: float,
+                     skewed: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """Drives on several buses: `window_mm` of the carriages on a later bus (`skewed`) widened by
+        |v|·skew, the distance their SYNC came later than the first bus's; never above the cap."""
+        return np.minimum(window_mm + np.where(skewed, np.abs(speed_mm_s) * skew_s, 0.0), self.caps.following_mm)
+
+    def skew_residual_mm(self, speed_mm_s: NDArray[np.float64], skew_s: float, skewed: NDArray[np.bool_]) -> float:
+        """What that skew adds to the lag-compensated FK residual, as the fit's part of the alarm is
+        built: ‖2·(e_a + e_b)‖/√8 over the ropes with e_j = |v_j|·skew on a later bus, 0 elsewhere."""
+        e = np.where(skewed, np.abs(speed_mm_s) * skew_s, 0.0)
+        per_rope = np.bincount(np.asarray(self.ropes) - 1, weights=e, minlength=RESIDUAL_ROPES)
+        return float(np.linalg.norm(2.0 * per_rope) / math.sqrt(RESIDUAL_ROPES))
+
     def uncapped_following_mm(self, speed_mm_s: ArrayLike) -> NDArray[np.float64]:
         """W_j at carriage speeds v before the cap (what `derive_windows` holds against it)."""
         return self.worst_mm + np.abs(speed_mm_s) * self.jitter_s

@@ -32,6 +32,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.busgroup import group_of
 from drivers.cia402 import State, decode_statusword
 from drivers.errors import TargetError
 from drivers.events import Event, EventKind, EventStream
@@ -63,6 +64,7 @@ class CycleResult:
     rx_s: float = 0.0             # real time from SYNC sent to the last TPDO1 (or the deadline)
     sync_s: float = 0.0           # clock time the SYNC was handed to the bus
     sync_gap_s: float = 0.0       # clock time since the previous SYNC (0 for the first)
+    sync_skew_s: float = 0.0      # drives on several buses: the last bus's SYNC after the first's (0 on one bus)
     ambiguous_mask: np.ndarray | None = None  # bool: the only TPDO1 may answer the previous SYNC
 
     @property
@@ -108,6 +110,10 @@ class CyclicExchange:
         self.lo = np.array([soft_limits[x][0] for x in self.nodes], dtype=np.int64)
         self.hi = np.array([soft_limits[x][1] for x in self.nodes], dtype=np.int64)
         self._sync_msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+        self.group = group_of(bus)      # drives on several buses: the master's BusGroup (drivers/busgroup.py)
+        #: drives on several buses: the nodes on a bus after the first, whose SYNC goes out later (the skew)
+        self.skewed = np.array([self.group is not None and (self.group.bus_of(x) or 0) > 0 for x in self.nodes],
+                               dtype=bool)
         self.use_layouts({x: default_layout(x) for x in self.nodes})
         self.statuswords = [0] * n
         self.positions = [0] * n
@@ -256,6 +262,7 @@ class CyclicExchange:
         self.last_controlwords = cws
         sync_s = self._clock()
         self._send(self._sync_msg, now)
+        skew = self._sync_skew()
         t0 = time.perf_counter()
         gap = 0.0 if self._last_sync_s is None else sync_s - self._last_sync_s
         self._last_sync_s = sync_s
@@ -273,7 +280,16 @@ class CyclicExchange:
             following_errors=np.array(self.following_errors, dtype=np.int32),
             torques=np.array(self.torques, dtype=np.int16), missing_mask=missing,
             states=list(self.states), events=events, rx_s=rx_s, sync_s=sync_s, sync_gap_s=gap,
-            ambiguous_mask=amb)
+            sync_skew_s=skew, ambiguous_mask=amb)
+
+    def _sync_skew(self) -> float:
+        """Drives on several buses: how much later the last bus took the SYNC than the first (the group
+        stamps each member's send; one after the other, so never negative), else 0."""
+        g = self.group
+        if g is None:
+            return 0.0
+        t = g.sent_at
+        return max(0.0, t[-1] - t[0])
 
     def _drain_between(self, now: float) -> None:
         """Frames that came in since the last cycle: late TPDO1s (an owed answer paid), TPDO2s, and

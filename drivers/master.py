@@ -18,7 +18,8 @@ import can
 import numpy as np
 
 from drivers import cia402, od as odlib
-from drivers.canerror import BusErrorState, TierChange
+from drivers.busgroup import group_of
+from drivers.canerror import BusErrorState, Tier, TierChange
 from drivers.cia402 import Mode, State
 from drivers.cycle import CycleResult, CyclicExchange
 from drivers.emcy import EmcyConsumer
@@ -119,15 +120,27 @@ class Master:
         self.last_result: CycleResult | None = None
         self._lo = [settings.soft_limits[n][0] for n in self.nodes]
         self._hi = [settings.soft_limits[n][1] for n in self.nodes]
-        self.errors = BusErrorState(settings.error_passive_limit_s, socketcan=settings.socketcan_errors)
+        #: drives on several buses: the master's BusGroup (drivers/busgroup.py), whose members each have a tier
+        self.group = group_of(bus)
+        names = self.group.names if self.group is not None else [""]
+        self.bus_errors = {name: BusErrorState(settings.error_passive_limit_s, socketcan=settings.socketcan_errors)
+                           for name in names}
+        self.errors = self.bus_errors[names[0]]   # the only one on one bus
         self._next_state_poll = -float("inf")
         self.plans: dict[int, NodePlan] = {}     # what the last `configure` wrote, per node
 
     # -- sending and dispatch ------------------------------------------------------------------
     @property
     def silent(self) -> bool:
-        """True after bus-off: the master sends nothing on this bus until `resume_after_restart`."""
+        """True after bus-off: the master sends nothing on this bus until `resume_after_restart` (several
+        buses: nothing on the one that went bus-off, see `_tier_changes`)."""
         return self.cycle.silent
+
+    def bus_error_text(self) -> str:
+        """The error tiers' counts for the summary: the bus's, or each bus's by its channel."""
+        if self.group is None:
+            return self.errors.health.text()
+        return "; ".join(f"{name}: {t.health.text()}" for name, t in self.bus_errors.items())
 
     def _send_raw(self, cob_id: int, data: bytes) -> bool:
         if self.cycle.silent:
@@ -160,7 +173,9 @@ class Master:
         if msg.is_error_frame:
             st.error_frames += 1
             st.by_kind["error"] += 1
-            self._tier_changes(self.errors.on_error_frame(msg, now), now, msg.arbitration_id)
+            name = "" if self.group is None else str(msg.channel)
+            tracker = self.bus_errors.get(name, self.errors)
+            self._tier_changes(tracker.on_error_frame(msg, now), now, msg.arbitration_id, name)
             return
         if msg.is_extended_id or msg.is_remote_frame:
             st.other += 1
@@ -200,19 +215,25 @@ class Master:
         elif not ours:
             st.foreign += 1
 
-    def _tier_changes(self, changes: list[TierChange], now: float, err_class: int | None = None) -> None:
-        """Publish the error-tier changes: BUS_STATE (counted), BUS_ERROR / BUS_OFF (faults). On
-        bus-off the exchange goes silent: nothing more is sent on this bus."""
+    def _tier_changes(self, changes: list[TierChange], now: float, err_class: int | None = None,
+                      name: str = "") -> None:
+        """Publish the error-tier changes of bus `name` ("" on one bus): BUS_STATE (counted), BUS_ERROR /
+        BUS_OFF (faults). On bus-off nothing more is sent on that bus: on one bus the exchange goes
+        silent; on several, that member of the group (the others still carry the quick stop)."""
         kinds = {None: EventKind.BUS_STATE, "bus_error": EventKind.BUS_ERROR, "bus_off": EventKind.BUS_OFF}
+        tracker = self.bus_errors.get(name, self.errors)
         for ch in changes:
             if ch.fault == "bus_off":
-                self.cycle.silent = True
-            h = self.errors.health
+                if self.group is None or not self.group.silence(name):
+                    self.cycle.silent = True
+            h = tracker.health
             data: dict[str, object] = {"tier": ch.tier.name.lower(), "error_frames": h.error_frames,
                                        "warnings": h.warnings, "passive": h.passive, "bus_off": h.bus_off}
             if err_class is not None:
                 data["class"] = err_class
-            text = f"{ch.text} [tier {ch.tier.name.lower()}; {h.brief()}]"
+            if name:
+                data["bus"] = name
+            text = f"{name + ': ' if name else ''}{ch.text} [tier {ch.tier.name.lower()}; {h.brief()}]"
             self.events.publish(Event(now, None, kinds[ch.fault], text, data))
 
     def _poll_bus_state(self, now: float) -> None:
@@ -220,19 +241,26 @@ class Master:
         if now < self._next_state_poll:
             return
         self._next_state_poll = now + 0.1
-        try:
-            state = getattr(self.bus, "state", None)
-        except (can.CanError, OSError, NotImplementedError):
-            return
-        if state is not None:
-            self._tier_changes(self.errors.on_bus_state(state, now), now)
+        members = [("", self.bus)] if self.group is None else list(zip(self.group.names, self.group.buses,
+                                                                        strict=True))
+        for name, bus in members:
+            try:
+                state = getattr(bus, "state", None)
+            except (can.CanError, OSError, NotImplementedError):
+                continue
+            if state is not None:
+                self._tier_changes(self.bus_errors[name].on_bus_state(state, now), now, None, name)
 
     def resume_after_restart(self) -> None:
         """After an explicit restart of the link (`cdpr commission bus-restart`): the tier is
         error-active again and the master may send. Nothing restarts by itself."""
         self.cycle.silent = False
+        if self.group is not None:
+            self.group.unsilence()
         now = self.clock.now()
-        self._tier_changes(self.errors.restarted("link restarted by command", now), now)
+        for name, tracker in self.bus_errors.items():   # several buses: the ones that were off
+            if self.group is None or tracker.tier == Tier.BUS_OFF:
+                self._tier_changes(tracker.restarted("link restarted by command", now), now, None, name)
 
     def _service(self, now: float, *, consumer: bool = True) -> None:
         """Timers: heartbeat consumer, SDO timeouts, our heartbeat producer, the CAN error tier. Between
@@ -243,8 +271,9 @@ class Master:
         self.sdo.service(now)
         self.producer.service(now)
         self._poll_bus_state(now)
-        if self.errors.passive_since is not None:
-            self._tier_changes(self.errors.check(now), now)
+        for name, tracker in self.bus_errors.items():
+            if tracker.passive_since is not None:
+                self._tier_changes(tracker.check(now), now, None, name)
 
     # -- waiting ---------------------------------------------------------------------------------
     def pump(self, timeout_s: float) -> int:

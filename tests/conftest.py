@@ -45,6 +45,18 @@ def vcan_channel() -> Iterator[str]:
     yield channel
 
 
+@pytest.fixture(scope="session")
+def vcan_second_channel(vcan_channel: str) -> Iterator[str]:
+    """The second SocketCAN channel of the two-bus tests ($CDPR_CAN_CHANNEL2, default vcan1); skips if absent."""
+    channel = os.environ.get("CDPR_CAN_CHANNEL2", "vcan1")
+    if not vcan_available(channel):
+        msg = f"{channel} is not an up SocketCAN device here: run `python tools/vcan/run.py`"
+        if _in_ci():
+            pytest.fail(f"CI: {msg}", pytrace=False)
+        pytest.skip(msg)
+    yield channel
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Iterator[None]:
     """In CI, a skipped `vcan` test is turned into a failure (it did not run, so it proved nothing)."""

@@ -10,6 +10,7 @@ never moved leaves an existing FILE as it was (docs/telemetry.md, "Output files"
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import signal
 import sys
@@ -76,6 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     pd.add_argument("--duration", type=float, default=20.0, metavar="S", help="stride length in s (default 20)")
     pd.add_argument("--sync-ms", type=float, default=10.0, metavar="MS", help="SYNC period (default 10)")
     pd.add_argument("--no-progress", action="store_true", help="no progress output")
+    pd.add_argument("--buses", type=int, default=1, metavar="N",
+                    help="split the drives over N virtual CAN buses in runs of consecutive nodes, one master "
+                         "cycle over all (default 1); the bus load is then each bus's")
     pd.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
                     help=RT_HELP + " The simulator thread gets the same.")
     pd.set_defaults(func=_demo)
@@ -359,7 +363,29 @@ def _demo_identify(cfg: Any, rig: Any, period: float, display: Any, rt: int) -> 
     pairs = [cfg.nodes_of_rope(r) for r in range(1, 9)]
     print("\n".join(describe_excitation(ident.excitation, cfg.nodes, pairs)))
     print(format_identification(ident), flush=True)
-    return run_cfg
+    return dataclasses.replace(run_cfg, buses=cfg.buses)   # the demo's own split (--buses), not in the YAML text
+
+
+def _buses_option(n: int) -> int:
+    """--buses checked: 1 to the most links a robot may have, else one line (exit 2)."""
+    from bridge.buslinks import MAX_LINKS
+    from bridge.errors import UserError, num
+
+    if not 1 <= n <= MAX_LINKS:
+        raise UserError(f"--buses {num(n)}: expected 1 to {MAX_LINKS} buses", 2)
+    return n
+
+
+def _demo_buses(cfg: Any, channel: str | None = None) -> str:
+    """`python-can virtual` (`virtual:CHANNEL` given its channel), or the buses and their nodes:
+    `2 python-can virtual buses (cdpr-1: nodes 1-8, …)`."""
+    from bridge.buslinks import links_of, span
+
+    links = links_of(cfg)
+    if len(links) == 1:
+        return "python-can virtual" if channel is None else f"virtual:{channel}"
+    return (f"{len(links)} python-can virtual buses ("
+            + ", ".join(f"{x.channel}: nodes {span(sorted(x.nodes))}" for x in links) + ")")
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -369,7 +395,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     from bridge.config import load_config
-    from bridge.demo import SimRig
+    from bridge.demo import SimRig, split_over_buses
     from bridge.display import Display
     from bridge.session import Progress, Session, demo_stride, master_settings
 
@@ -377,7 +403,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     _duration(args.duration)
     rt = rt_priority_option(args.rt_priority)
     out = _out_dir(args.out)
-    cfg = load_config(None)
+    cfg = split_over_buses(load_config(None), _buses_option(args.buses), DEMO_CHANNEL)
     warning = _bus_load_gate(cfg, period, False, "--sync-ms", "bus.bitrate of the demo's robot")
     traj = demo_stride(cfg, args.duration, period)
     rrd, can_log = out / "demo.rrd", out / "demo.log"
@@ -388,7 +414,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
     rig = SimRig(cfg, mode="threaded", can_log=log, channel=DEMO_CHANNEL, dynamics=demo_dynamics(period))
     try:
         rig.start(rt, master_settings(cfg, period).tpdo_deadline_s)
-        display.put(f"cdpr demo: 16 simulated drives on python-can virtual, SYNC {period * 1e3:g} ms, "
+        display.put(f"cdpr demo: 16 simulated drives on {_demo_buses(cfg)}, SYNC {period * 1e3:g} ms, "
                     f"stride {traj.strides} x {traj.period_s:.2f} s, amplitude {traj.amplitude_mm:.0f} mm\n")
         if warning:
             display.put(f"cdpr demo: {warning}\n")
@@ -407,7 +433,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
         display.close()
         rig.close()
         code = _finish(result, tel, log, "cdpr demo summary",
-                       f"virtual:{DEMO_CHANNEL} in-process (the demo's own bus; the environment does not count)",
+                       f"{_demo_buses(cfg, DEMO_CHANNEL)} in-process (the demo's own; the environment does not count)",
                        rig.net.answers.describe())
     return code
 

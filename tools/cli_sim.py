@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import signal
 import sys
 import time
@@ -19,7 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "runs until SIGINT/SIGTERM.")
     ps.add_argument("--config", default=None, help="robot YAML (default: config/skatebot.yaml)")
     add_bus_arguments(ps)
-    ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
+    ps.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage, or "
+                                                  "those of --bus)")
+    ps.add_argument("--bus", type=int, default=None, metavar="N",
+                    help="with buses: in the YAML, serve the N-th link only (1-based; its drives, its channel), "
+                         "as one process per bus does; default: every link from this process")
     ps.add_argument("--fault", action="append", default=[], metavar="SPEC",
                     help="inject a fault, e.g. node=3,kind=emcy,code=0x8611,at=2.5 (repeatable); at= counts from the "
                          "simulator's start, or with from=motion from the node's first move in operation enabled")
@@ -101,6 +106,19 @@ def _params(cfg: Any, nodes: list[int], heartbeat_ms: int, dynamics: Any = None,
     return out
 
 
+def _one_link(cfg: Any, bus: int | None) -> int | None:
+    """--bus N checked against the YAML's `buses:` → its index, or None (serve every link)."""
+    from bridge.errors import UserError
+
+    if bus is None:
+        return None
+    if not cfg.buses:
+        raise UserError(f"--bus {bus}: {cfg.path} has one bus (no buses: list)", 2)
+    if not 1 <= bus <= len(cfg.buses):
+        raise UserError(f"--bus {bus}: {cfg.path} lists {len(cfg.buses)} buses (1..{len(cfg.buses)})", 2)
+    return bus - 1
+
+
 def run_sim(args: argparse.Namespace) -> int:
     """Open the bus, boot the drives, serve until a signal (or --duration), close cleanly."""
     from bridge.canbus import open_bus, resolve_bus
@@ -108,14 +126,18 @@ def run_sim(args: argparse.Namespace) -> int:
     from drivers.sim import FaultSpec, SimNetwork
 
     cfg = _load(args.config)
-    known = list(cfg.nodes)
+    one = _one_link(cfg, args.bus)
+    if one is not None:   # this process serves that link alone (a --channel given once is its channel)
+        cfg = dataclasses.replace(cfg, buses=(cfg.buses[one],))
+    known = list(cfg.nodes) if one is None else list(cfg.buses[0]["nodes"])
     try:
         nodes = parse_nodes(args.nodes) if args.nodes else known
     except ValueError as exc:
         raise UserError(str(exc), 2) from None
     missing = [n for n in nodes if n not in known]
     if missing:
-        raise UserError(f"--nodes: {missing} not carriages in {cfg.path} (nodes {known[0]}-{known[-1]})", 2)
+        where = f"carriages in {cfg.path}" if one is None else f"on bus {args.bus} ({cfg.buses[0]['channel']})"
+        raise UserError(f"--nodes: {missing} not {where} (nodes {_ranges(known)})", 2)
     faults = []
     for text in args.fault:
         try:
@@ -141,6 +163,8 @@ def run_sim(args: argparse.Namespace) -> int:
     if args.factory_node_id is not None and not (1 <= args.factory_node_id <= 127 or args.factory_node_id == 255):
         raise UserError(f"--factory-node-id {args.factory_node_id}: must be 1..127, or 255 (unconfigured)", 2)
     cfg, choice = resolve_bus(cfg, args)
+    if one is not None:
+        choice = choice.links[0]
     bus = open_bus(choice)
 
     stop = {"flag": False}
@@ -159,7 +183,8 @@ def run_sim(args: argparse.Namespace) -> int:
             fleet = params if args.factory_node_id is None else factory_fleet(cfg, params, args.factory_node_id)
         except ValueError as exc:
             raise UserError(f"--factory-node-id: {exc}", 2) from None
-        net = SimNetwork(bus, fleet, on_event=_print_event if args.verbose else None)
+        segments = {x.channel: x.nodes for x in choice.links} or None   # several buses from one process
+        net = SimNetwork(bus, fleet, on_event=_print_event if args.verbose else None, segments=segments)
         for spec in faults:
             net.schedule(spec)
         kind = "" if args.vendor == "cdpr" else f" of vendor {args.vendor} (fixed PDO maps)"

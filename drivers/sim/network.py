@@ -40,6 +40,7 @@ class BusIO:
         self.bus = bus
         self.send_errors = 0
         self.rx_stamp = 0.0   # the bus timestamp (wall clock) of the last frame received; 0: not known
+        self.rx_channel: object = None   # the channel of the last frame received (a BusGroup names its member)
 
     def send(self, cob_id: int, data: bytes) -> None:
         """Send one standard frame; a send failure is counted, not raised (the drive goes on)."""
@@ -59,6 +60,7 @@ class BusIO:
         if msg is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             return None
         self.rx_stamp = msg.timestamp
+        self.rx_channel = msg.channel
         return msg.arbitration_id, bytes(msg.data)
 
 
@@ -233,11 +235,15 @@ class SimNetwork:
 
     `params` is node → params, or a list of (node id, params) where drives may share a node id or be
     unconfigured (0xFF), as from the factory (drivers/sim/lss_slave.py `at_one_node_id`). `fleet` is
-    every drive; `drives` maps each active node id to its drive (the first of those sharing it)."""
+    every drive; `drives` maps each active node id to its drive (the first of those sharing it).
+
+    `segments`: drives on several buses behind one BusGroup (drivers/busgroup.py), as the group's member
+    name → the node ids on it. A drive then hears only its own bus's broadcasts (SYNC, NMT to all, LSS,
+    the master's heartbeat), each of which the master sends on every bus."""
 
     def __init__(self, bus: can.BusABC, params: Mapping[int, SimDriveParams] | Sequence[tuple[int, SimDriveParams]],
                  *, clock: Clock | None = None, on_event: EventFn | None = None, fast_io: bool = True,
-                 boot: bool = True) -> None:
+                 boot: bool = True, segments: Mapping[str, Iterable[int]] | None = None) -> None:
         self.bus = bus
         self.io = make_io(bus, fast_io)
         self.clock: Clock = clock or time.monotonic
@@ -264,6 +270,8 @@ class SimNetwork:
         self.fleet: list[SimDrive] = [SimDrive(node, prm, self._send, self._drive_clock, on_event=on_event,
                                                on_reroute=self._reroute) for node, prm in pairs]
         self._drive_list = self.fleet
+        self._segments = {str(name): [d for d in self.fleet if d.node in set(nodes)]
+                          for name, nodes in (segments or {}).items()}
         self.drives: dict[int, SimDrive] = {}
         self._index()
         self._ready = True
@@ -331,13 +339,19 @@ class SimNetwork:
         self.drives = {node: ds[0] for node, ds in sorted(by_node.items())}
 
     # --- frames ----------------------------------------------------------------------------------
+    def _on_this_bus(self) -> list[SimDrive]:
+        """The drives on the bus the frame being handled came from (all of them on one bus)."""
+        if not self._segments:
+            return self._drive_list
+        return self._segments.get(str(self.io.rx_channel), [])
+
     def dispatch(self, cob_id: int, data: bytes) -> None:
         """Handle one received frame (any thread that owns the network)."""
         self.stats["rx"] += 1
         if cob_id == p.SYNC_COB_ID:
             self.stats["sync"] += 1
             out = self._sync_out
-            for d in self._drive_list:
+            for d in self._on_this_bus():
                 d.on_sync(out)
             if out:
                 self.stats["tx"] += len(out)
@@ -354,15 +368,17 @@ class SimNetwork:
             if len(data) >= 2:
                 self.stats["nmt"] += 1
                 cs, node = data[0], data[1]
-                for d in self._drive_list if node == 0 else self._by_node.get(node, ()):
+                for d in self._on_this_bus() if node == 0 else self._by_node.get(node, ()):
                     d.on_nmt(cs)
             return
         if cob_id == p.LSS_MASTER_COB_ID:
             self._on_lss(data)
             return
         if p.HEARTBEAT_BASE < cob_id <= p.HEARTBEAT_BASE + p.MAX_NODE_ID:
+            here = self._on_this_bus()
             for d in self._hb_watchers.get(cob_id - p.HEARTBEAT_BASE, ()):
-                d.on_heartbeat(cob_id - p.HEARTBEAT_BASE, data)
+                if d in here:
+                    d.on_heartbeat(cob_id - p.HEARTBEAT_BASE, data)
             return
         self.stats["ignored"] += 1
 
@@ -370,7 +386,7 @@ class SimNetwork:
         """An LSS request: every drive's LSS slave sees it; identical answers go out as one frame (on a
         wire, identical frames sent at once by several nodes are one frame)."""
         answers: list[bytes] = []
-        for d in self._drive_list:
+        for d in self._on_this_bus():
             answer = d.lss.on_request(data)
             if answer is not None and answer not in answers:
                 answers.append(answer)

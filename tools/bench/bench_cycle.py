@@ -13,7 +13,10 @@
    time): the shortest period with 0 missed cycles over `--seconds` (default 60; target ≥ 250 Hz).
    Baseline in the same run: beside each run, a process with the rig's two threads and none of its
    work (sleep to the deadline, a SYNC through a queue, 16 answers back) counts its own missed cycles.
-Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60] [--periods 4,3,2.5]
+3. With `--buses N`: parts 1 and 2 with the drives split over N virtual buses (one master cycle over a
+   BusGroup, drivers/busgroup.py; the floor on the same N buses), and each bus's load at every period of
+   part 2: nominal and the busiest cycle (every TPDO due), worst-case bit stuffing.
+Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60] [--periods 4,3,2.5] [--buses 2]
 (--cycles 0 or --seconds 0 skips that part)
 """
 from __future__ import annotations
@@ -35,9 +38,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bridge.config import load_config
+from bridge.buslinks import MAX_LINKS
+from bridge.busload import bus_loads
+from bridge.config import Config, load_config
 from bridge.cycle import CycleRunner
-from bridge.demo import LockstepBus, SimRig, run_on_rig
+from bridge.demo import LockstepBus, SimRig, run_on_rig, split_over_buses
 from bridge.session import demo_stride
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
 from bridge.telemetry.process import TelemetryProcess
@@ -148,12 +153,17 @@ def _loop_cpu(cfg, traj, meter: _DriveMeter, writer: str = "", vendor: str = "cd
     return box["cpu"] / result.stats.cycles, result.stats.cycles, result.summary
 
 
-def cpu_cost(cycles: int, repeats: int = 3) -> float:
+def _robot(buses: int) -> Config:
+    """The shipped robot, its drives split over `buses` virtual buses (bench-1, bench-2, …) where > 1."""
+    return split_over_buses(load_config(None), buses, "bench")
+
+
+def cpu_cost(cycles: int, repeats: int = 3, buses: int = 1) -> float:
     """Part 1: bridge cycle vs bare I/O, CPU per cycle; returns the ratio."""
     from bridge.session import master_settings
     from drivers.master import Master
 
-    cfg = load_config(None)
+    cfg = _robot(buses)
     traj = demo_stride(cfg, max(3.0, cycles * 0.01), 0.01)
     meter = _DriveMeter()
     try:
@@ -177,7 +187,8 @@ def cpu_cost(cycles: int, repeats: int = 3) -> float:
     finally:
         meter.close()
     ratio = per_cycle / floor
-    print(f"cycle CPU (lockstep, {cyc} cycles, best of {repeats}, drives' share excluded): "
+    on = f", {buses} buses" if buses > 1 else ""
+    print(f"cycle CPU (lockstep{on}, {cyc} cycles, best of {repeats}, drives' share excluded): "
           f"bridge {per_cycle * 1e6:.0f} us/cycle")
     print(f"bare frame I/O floor: {floor * 1e6:.0f} us/cycle; ratio {ratio:.2f}x (target <= 2x)")
     print(f"with a real .rrd writer, cycle thread CPU: in a child process (TelemetryProcess, as cdpr run/demo) "
@@ -298,12 +309,21 @@ def missed_times(stats) -> np.ndarray:
     return stats.origin_s + r["time_s"][r["missed"].astype(bool)]
 
 
-def sustained(seconds: float, periods_ms: list[float], rt_priority: int) -> None:
+def print_loads(cfg: Config, period_s: float) -> None:
+    """Each bus's load at `period_s`: nominal, worst-case stuffing, and the busiest cycle's share of the period."""
+    for load in bus_loads(cfg, sync_period_s=period_s):
+        print(f"  bus load at {period_s * 1e3:g} ms{' on ' + load.link if load.link else ''} ({load.nodes} drives): "
+              f"{100 * load.fraction:.0f} % nominal, {100 * load.fraction_worst:.0f} % worst case; busiest cycle "
+              f"{100 * load.peak_cycle_time_worst_s / period_s:.0f} % of the period (every TPDO due)")
+
+
+def sustained(seconds: float, periods_ms: list[float], rt_priority: int, buses: int = 1) -> None:
     """Part 2: real-time runs on the threaded rig, shortest period with 0 missed cycles; beside each run the
     floor of the rig's thread structure in its own process (same time, same priority) and the VM's steal."""
-    cfg = load_config(None)
+    cfg = _robot(buses)
     for p_ms in periods_ms:
         T = p_ms / 1000.0
+        print_loads(cfg, T)
         # a slow stride (30 % of the speed limit) keeps the pre-flight happy at any period
         traj = demo_stride(cfg, seconds, T, target_fraction=0.3)
         floor = start_floor(seconds + 8.0, T, rt_priority)   # + start-up and the ramps
@@ -348,14 +368,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--periods", default="4,3")
     ap.add_argument("--rt-priority", type=int, default=20,
                     help="SCHED_FIFO priority of the cycle and simulator threads in part 2 (0 = off; default 20)")
+    ap.add_argument("--buses", type=int, default=1, help="split the drives over N virtual buses (default 1)")
     args = ap.parse_args(argv)
     if not 0 <= args.rt_priority <= 98:
         ap.error(f"--rt-priority {args.rt_priority}: must be 0 (off) to 98")
+    if not 1 <= args.buses <= MAX_LINKS:
+        ap.error(f"--buses {args.buses}: must be 1 to {MAX_LINKS}")
     if args.cycles > 0:
-        cpu_cost(args.cycles)
-        vendor_cost(args.cycles)
+        cpu_cost(args.cycles, buses=args.buses)
+        if args.buses == 1:
+            vendor_cost(args.cycles)
     if args.seconds > 0 and args.periods.strip():
-        sustained(args.seconds, [float(x) for x in args.periods.split(",")], args.rt_priority)
+        sustained(args.seconds, [float(x) for x in args.periods.split(",")], args.rt_priority, args.buses)
     return 0
 
 

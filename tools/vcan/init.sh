@@ -58,6 +58,9 @@ modprobe -d /run/modroot can-raw || { say "modprobe can-raw failed"; finish 96; 
 modprobe -d /run/modroot can-bcm || say "warning: modprobe can-bcm failed: send_periodic will not work"
 ip link add dev vcan0 type vcan || { say "ip link add vcan0 failed"; finish 97; }
 ip link set up vcan0 || { say "ip link set up vcan0 failed"; finish 98; }
+# vcan1: the second bus of the tests with drives on two buses
+ip link add dev vcan1 type vcan || { say "ip link add vcan1 failed"; finish 97; }
+ip link set up vcan1 || { say "ip link set up vcan1 failed"; finish 98; }
 
 echo "ready $(cat /proc/uptime)" > "$VCAN_JOBDIR/ready"
 cd "$VCAN_JOBDIR"

@@ -24,6 +24,7 @@ if str(ROOT) not in sys.path:
 from tools.vcan import harness  # noqa: E402
 
 CHANNEL = "vcan0"
+SECOND_CHANNEL = "vcan1"   # the second bus of the two-bus tests (the guest brings up both)
 
 
 @dataclass
@@ -116,7 +117,7 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
     if not expected:
         print(f"vcan: no tests marked vcan{' (CI: failure)' if ci else ''}")
         return 1 if ci else 0
-    native = not force_uml and harness.native_vcan(CHANNEL)
+    native = not force_uml and harness.native_vcan(CHANNEL) and harness.native_vcan(SECOND_CHANNEL)
     where = "native" if native else "user-mode linux"
     if not native and harness.find_uml() is None:
         msg = (f"vcan: {len(expected)} vcan tests not run: host kernel has no vcan and linux.uml is missing "
@@ -185,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tools/vcan/run.py", description=__doc__.splitlines()[0])
     parser.add_argument("--uml", action="store_true", help="use user-mode linux even if the host has vcan")
     parser.add_argument("--mem", type=int, default=1024, help="guest RAM, MiB (default 1024)")
-    parser.add_argument("--timeout", type=float, default=600.0, help="guest wall-time limit, s (default 600)")
+    parser.add_argument("--timeout", type=float, default=900.0, help="guest wall-time limit, s (default 900)")
     args, pytest_args = parser.parse_known_args(argv)
     try:
         return run(pytest_args, args.uml, args.mem, args.timeout)
