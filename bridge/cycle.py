@@ -64,6 +64,8 @@ NO_PIN_CAUSES = frozenset({FaultCause.CARRIAGE_SPEED, FaultCause.CARRIAGE_ACCEL,
 #: (after bus-off the master sends nothing at all: their heartbeat and SYNC watches stop them).
 #: `bus_error` (error-passive past its limit) is not one: frames still get through, so the ramp is driven.
 BUS_DEAD_CAUSES = frozenset({FaultCause.CAN_SEND_FAILED, FaultCause.BUS_OFF})
+#: drives on several buses: a fault of one of these with every drive of one bus missing is that bus lost
+LOST_DRIVE_CAUSES = frozenset({FaultCause.TPDO_MISSING, FaultCause.HEARTBEAT_LOST})
 TELEMETRY_TENSION_EVERY = 10      # cycles between tension vectors sent to telemetry (≥ 10 Hz at 10 ms)
 MARGIN_EVERY = 5                  # cycles between tension margins while running (every cycle once stopping)
 SYNC_STALL_PERIODS = 4.5          # a SYNC gap longer than this while moving is a fault: `sync_stall`
@@ -202,6 +204,7 @@ class RunStats:
     sync_skew_max_s: float = 0.0     # drives on several buses: the last bus's SYNC after the first's, at most
     sync_skew_over: int = 0          # cycles with that skew above T/2 (counted as missed)
     buses: int = 1                   # the buses the drives are on
+    lost_bus: str = ""               # several buses: the one lost and why ("" if none)
 
 
 @dataclass(slots=True, eq=False)
@@ -278,6 +281,7 @@ class CycleState:
     ahead: int = 0
     stale: int = 0
     skew_max: float = 0.0             # drives on several buses: the largest SYNC skew between them, s
+    lost_bus: str = ""                # drives on several buses: the one lost (bus-off, every drive gone), why
     skew_over: int = 0                # cycles whose skew was above T/2 (counted as missed)
     trip_cycle: int | None = None
     ramp_start: int | None = None
@@ -940,8 +944,15 @@ class CycleRunner:
         for f in st.faults:
             if self._trip(f, s_meas, pc, s_prev):
                 st.trip_cycle = k
+            if f.cause in LOST_DRIVE_CAUSES and not st.qs_mode and (bus := self._bus_gone(st)) is not None:
+                st.qs_mode = True
+                st.lost_bus = f"{bus}: every drive's TPDO1 gone ({f.cause.value})"
+                self._event("WARN", f"every drive on {bus} is gone: nothing more is sent there; quick stop "
+                                    f"(0x605A) on the drives of the other buses", None, st.t_rel)
             if f.cause in BUS_DEAD_CAUSES and not st.qs_mode:
                 st.qs_mode = True
+                if self._part_lost():
+                    st.lost_bus = f"{self._silenced_names()}: {f.cause.value}"
                 self._event("WARN", "bus cannot be trusted: quick stop (0x605A) on every drive"
                             + (" it still reaches (the lost bus's drives stop on their own watches)"
                                if self._part_lost() else ""), None, st.t_rel)
@@ -1018,7 +1029,28 @@ class CycleRunner:
                         record=st.rec, trip_cycle=st.trip_cycle, ramp_start_cycle=st.ramp_start,
                         rest_cycle=st.rest_cycle, pinned_nodes=[self.alloc.nodes[j] for j in sorted(self.pinned)],
                         drives_ahead_cycles=st.ahead, stale_tpdos=st.stale, sync_skew_max_s=st.skew_max,
-                        sync_skew_over=st.skew_over, buses=self._buses())
+                        sync_skew_over=st.skew_over, buses=self._buses(), lost_bus=st.lost_bus)
+
+    def _bus_gone(self, st: CycleState) -> str | None:
+        """Drives on several buses: the bus whose every drive missed this SYNC's TPDO1 (a link down, a
+        power supply off), silenced as a bus-off is; None if there is none or it would be every bus. The
+        lost drives hold their last target and stop on their own watches, so the others must stop as
+        soon: on their quick stop, not on the path's ramp."""
+        group = getattr(self.master.cycle, "group", None)
+        if group is None:
+            return None
+        missing = ~st.fresh
+        for i, name in enumerate(group.names):
+            cols = [j for j, n in enumerate(self.alloc.nodes) if group.bus_of(n) == i]
+            if cols and len(cols) < len(self.alloc.nodes) and bool(missing[cols].all()):
+                group.silence(name)
+                return name if len(group.silenced) < len(group.buses) else None
+        return None
+
+    def _silenced_names(self) -> str:
+        """The buses the master sends nothing more on, by name."""
+        group = self.master.cycle.group
+        return ", ".join(group.names[i] for i in sorted(group.silenced)) if group is not None else ""
 
     def _part_lost(self) -> bool:
         """Drives on several buses, and some (not all) of them gone bus-off."""

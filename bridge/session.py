@@ -852,6 +852,9 @@ class Session:
             "missing_tpdo_cycles": stats.missing_tpdo_cycles, "overruns": stats.overruns,
             "late_starts": stats.late_starts,
             "drives_ahead_cycles": stats.drives_ahead_cycles, "stale_tpdos": stats.stale_tpdos,
+            **({"lost_bus_text": f"{stats.lost_bus}: nothing more sent on it, its drives stop on their own watches; "
+                                 f"the drives of the other buses on their quick stop (0x605A)"}
+               if stats.lost_bus else {}),
             **({"sync_skew_text": f"max {stats.sync_skew_max_s * 1e6:.0f} µs over {stats.buses} buses (each bus's "
                                   f"SYNC as the master handed it over; the later buses' windows and the residual "
                                   f"alarm widen by |v|·skew every cycle; {stats.sync_skew_over} cycles above "
@@ -924,6 +927,7 @@ def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
         ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
                                       f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
         *([("SYNC skew between buses", s["sync_skew_text"])] if s.get("sync_skew_text") else []),
+        *([("bus lost", s["lost_bus_text"])] if s.get("lost_bus_text") else []),
         ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
                                           f"({bound}bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
         ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "

@@ -380,3 +380,50 @@ def test_bus_off_on_one_of_two_buses_silences_that_bus_and_quick_stops_the_other
     assert worst < 3.0 and at_rest < 1.5, (worst, at_rest)
     assert "off2-2: 1 error frame" in format_summary(result.summary, result.reason).replace("frames", "frame")
     assert "one bus lost" in format_summary(result.summary, result.reason)
+    assert "bus lost                         off2-2: bus_off" in format_summary(result.summary, result.reason)
+
+
+# --------------------------------------------------------------------------- drives lost on the second bus
+
+def test_one_drive_lost_on_bus_2_stops_every_healthy_drive_on_the_synchronised_ramp(cfg: Config) -> None:
+    """Node 12's heartbeat stops mid-stride (bus 2): the path ramps down on both buses, as on one bus."""
+    from tests.test_faults_triggers import _check_consistent_stop, _check_stop, _run
+
+    two = split_over_buses(cfg, 2, "hb2")
+    result, rig, lines, k = _run(two, demo_stride(cfg, 3.0, 0.01), "node=12,kind=heartbeat_stop")
+    rec, k_trip = _check_stop(result, k, 26, "heartbeat_lost", node=12)
+    assert not result.stats.quick_stop_fallback          # one drive: the path's ramp, not the quick stop
+    _check_consistent_stop(result, rec, k_trip, [j for j in range(16) if j not in (10, 11)], rig)
+
+
+@pytest.mark.parametrize("kind, at_rest_mm", [("silence", 1.5), ("power_off", 6.0)])
+def test_every_drive_of_bus_2_gone_quick_stops_the_others(cfg: Config, kind: str, at_rest_mm: float) -> None:
+    """All 8 drives of bus 2 gone at once (their TPDOs stop: a link down, or their power off): that bus is
+    lost, nothing more goes on it, and the drives on bus 1 quick stop (not the path's slower ramp, which
+    left the ropes 4.1 mm (silent) and 6.1 mm (power off) from one pose at rest). The FK residual of the
+    drives' own positions at rest: 0.86 mm and 4.8 mm measured."""
+    from bridge.allocation import allocator_for
+    from drivers.sim import FaultSpec
+    from kinematics.forward import forward_kinematics
+    from tests.test_faults_triggers import _at
+
+    two = split_over_buses(cfg, 2, f"gone-{kind}")
+    hook = _at(lambda rig: [rig.net.inject(FaultSpec.parse(f"node={n},kind={kind}")) for n in range(9, 17)])
+    result, rig, lines = run_on_rig(two, demo_stride(cfg, 3.0, 0.01), rig_hooks=[hook], handle_signals=False)
+    assert result.reason is not None and result.reason.cause == "tpdo_missing", lines
+    assert result.stats.quick_stop_fallback, lines
+    assert rig.master_bus.silenced == {1}                 # bus 2: nothing more sent there
+    assert f"bus lost                         gone-{kind}-2: every drive's TPDO1 gone" in format_summary(
+        result.summary, result.reason)
+    alloc = allocator_for(cfg)
+    s = np.array([rig.net.drives[n].position_actual / c.counts_per_mm for n, c in zip(cfg.nodes, cfg.carriage_list)])
+    fk = forward_kinematics(rig_geometry(cfg), alloc.lengths_from_carriages(s),
+                            result.stats.record.arrays()["pose_target"][-1])
+    print(f"test_buses: bus 2 gone ({kind}): ropes {fk.residual_mm:.3f} mm from one pose at rest")
+    assert fk.residual_mm < at_rest_mm, fk.residual_mm
+
+
+def rig_geometry(cfg: Config):
+    from kinematics.geometry import Geometry
+
+    return Geometry.from_dict(cfg.geometry)

@@ -34,6 +34,7 @@ from tests.test_vcan_run import (
 from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 BUS1, BUS2 = tuple(range(1, 9)), tuple(range(9, 17))
+FAULT_AT_S = 3.0      # after each node's first move in operation enabled: its ramp-in (1.6 s), then the stride
 pytestmark = [pytest.mark.vcan,
               pytest.mark.timeout(int(2 * IDENTIFY_TIMEOUT_S + 2 * RUN_TIMEOUT_S + REPLAY_TIMEOUT_S + 120))]
 
@@ -46,6 +47,27 @@ def two_bus_config(out: Path, first: str, second: str) -> Path:
     two = out / "skatebot-two-buses.yaml"
     two.write_text(text)
     return two
+
+
+def _start_sims(first: str, second: str, config: Path, second_extra: tuple[str, ...] = ()) -> list:
+    """`cdpr sim --bus 1` on `first` and `--bus 2` on `second` (with `second_extra`), each its own process,
+    the SYNC-loss watch widened as test_vcan_run's."""
+    sims = [start_sim(first, BUS1, config=config, heartbeat_ms=SIM_HEARTBEAT_MS, extra=("--bus", "1"))]
+    try:
+        sims.append(start_sim(second, BUS2, config=config, heartbeat_ms=SIM_HEARTBEAT_MS,
+                              extra=("--bus", "2", *second_extra)))
+        sdo_write_u8(first, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS, nodes=BUS1)
+        sdo_write_u8(second, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS, nodes=BUS2)
+    except BaseException:
+        for p in sims:
+            stop_process(p)
+        raise
+    return sims
+
+
+def _stride(config: Path, log: Path) -> list[str]:
+    return [*cdpr_command(), "run", "--config", str(config), "--trajectory", "stride", "--duration", f"{STRIDE_S:g}",
+            "--sync-ms", f"{PERIOD_MS:g}", "--can-log", str(log), "--no-progress"]
 
 
 def _once_more_on_a_guest_stall(cmd: list[str], which: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
@@ -63,12 +85,8 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
     with kept_on_failure("two_buses", tmp_path):
         config = two_bus_config(tmp_path, vcan_channel, vcan_second_channel)
         ident, log = tmp_path / "identified.yaml", tmp_path / "two.log"
-        sims = [start_sim(vcan_channel, BUS1, config=config, heartbeat_ms=SIM_HEARTBEAT_MS, extra=("--bus", "1")),
-                start_sim(vcan_second_channel, BUS2, config=config, heartbeat_ms=SIM_HEARTBEAT_MS,
-                          extra=("--bus", "2"))]
+        sims = _start_sims(vcan_channel, vcan_second_channel, config)
         try:
-            sdo_write_u8(vcan_channel, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS, nodes=BUS1)
-            sdo_write_u8(vcan_second_channel, OD_SYNC_LOSS_PERIODS, 0, SYNC_LOSS_PERIODS, nodes=BUS2)
             q = _once_more_on_a_guest_stall(
                 [*cdpr_command(), "commission", "identify", "--config", str(config), "--sync-ms", f"{PERIOD_MS:g}",
                  "--yes", "--write-config", str(ident)], "identify", IDENTIFY_TIMEOUT_S)
@@ -76,10 +94,7 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
             assert q.returncode == 0, f"identify exit {q.returncode}:\n{q.stdout[-2500:]}\n{q.stderr[-2500:]}"
             assert "16 of 16 drive(s) identified at a 20 ms SYNC" in q.stdout + q.stderr, q.stdout[-2500:]
             assert f"2 buses: socketcan:{vcan_channel}" in q.stdout + q.stderr, q.stdout[:800]
-            p = _once_more_on_a_guest_stall(
-                [*cdpr_command(), "run", "--config", str(ident), "--trajectory", "stride", "--duration",
-                 f"{STRIDE_S:g}", "--sync-ms", f"{PERIOD_MS:g}", "--can-log", str(log), "--no-progress"],
-                "run", RUN_TIMEOUT_S)
+            p = _once_more_on_a_guest_stall(_stride(ident, log), "run", RUN_TIMEOUT_S)
             (tmp_path / "two.stdout").write_text(p.stdout)
             (tmp_path / "two.stderr").write_text(p.stderr)
         finally:
@@ -106,3 +121,55 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         record_property("two_buses_missing_tpdos", missing.group(1))
         print(f"two buses: identified 16 drives over {vcan_channel} + {vcan_second_channel}; stride {cycles} cycles, "
               f"{missing.group(1)} missing TPDOs; replay {replayed} SYNC cycles")
+
+
+def _faulted_run(first: str, second: str, out: Path, faults: list[str], name: str) -> subprocess.CompletedProcess[str]:
+    """A stride over both buses with `faults` scheduled in bus 2's `cdpr sim` (each `from=motion`); once
+    more, with fresh simulators, if the guest stalled it."""
+    config = two_bus_config(out, first, second)
+    extra = tuple(x for f in faults for x in ("--fault", f))
+    for attempt in (1, 2):
+        sims = _start_sims(first, second, config, extra)
+        try:
+            p = subprocess.run(_stride(config, out / f"{name}.log"), cwd=ROOT, capture_output=True, text=True,
+                               timeout=RUN_TIMEOUT_S)
+        finally:
+            for s in sims:
+                stop_process(s)
+        (out / f"{name}.stdout").write_text(p.stdout)
+        (out / f"{name}.stderr").write_text(p.stderr)
+        stop = guest_stall(p)
+        if stop is None or attempt == 2:
+            return p
+        print(f"vcan: the two-bus {name} run stopped on a guest stall ({stop[:120]}): once more")
+    raise AssertionError("unreachable")
+
+
+def test_a_drive_lost_on_bus_2_ramps_every_healthy_drive_down_on_the_path(vcan_channel: str, vcan_second_channel: str,
+                                                                          tmp_path: Path, record_property) -> None:
+    """Node 12 (bus 2) stops its heartbeat mid-stride: a `heartbeat_lost` stop on the synchronised ramp,
+    not the quick stop, on both buses."""
+    with kept_on_failure("two_buses_hb", tmp_path):
+        p = _faulted_run(vcan_channel, vcan_second_channel, tmp_path,
+                         [f"node=12,kind=heartbeat_stop,at={FAULT_AT_S:g},from=motion"], "hb12")
+        text = p.stdout + p.stderr
+        stop = next((x for x in text.splitlines() if x.startswith("stopped: ")), "")
+        assert p.returncode == 3 and stop.startswith("stopped: heartbeat_lost on node 12"), text[-2500:]
+        assert not re.search(r"^\s+bus lost", p.stdout, re.M), p.stdout[-2500:]   # the path's ramp, no quick stop
+        record_property("two_buses_hb_stop", stop[:160])
+
+
+def test_bus_2_gone_whole_quick_stops_the_drives_of_bus_1(vcan_channel: str, vcan_second_channel: str,
+                                                          tmp_path: Path, record_property) -> None:
+    """Every drive of bus 2 loses power at once mid-stride (its `cdpr sim` schedules it): `tpdo_missing`,
+    the bus taken as lost, and the drives of bus 1 on their quick stop."""
+    with kept_on_failure("two_buses_gone", tmp_path):
+        p = _faulted_run(vcan_channel, vcan_second_channel, tmp_path,
+                         [f"node={n},kind=power_off,at={FAULT_AT_S:g},from=motion" for n in BUS2], "gone")
+        text = p.stdout + p.stderr
+        stop = next((x for x in text.splitlines() if x.startswith("stopped: ")), "")
+        assert p.returncode == 3 and re.match(r"stopped: (tpdo_missing|heartbeat_lost) on node (9|1[0-6])\b", stop), \
+            text[-2500:]
+        assert re.search(rf"^\s+bus lost\s+{vcan_second_channel}: every drive's TPDO1 gone", p.stdout, re.M), \
+            p.stdout[-2500:]
+        record_property("two_buses_gone_stop", stop[:160])
