@@ -427,3 +427,36 @@ def rig_geometry(cfg: Config):
     from kinematics.geometry import Geometry
 
     return Geometry.from_dict(cfg.geometry)
+
+
+# --------------------------------------------------------------------------- which links a command opens
+
+def test_the_links_come_from_buses_and_the_flags_override_them_in_order() -> None:
+    from bridge.canbus import choose_bus
+
+    cfg = _parse(TWO)
+    env = {"CAN_INTERFACE": "pcan", "CAN_CHANNEL": "PCAN_USBBUS1"}   # one bus's variables: not for two
+    c = choose_bus(cfg, environ=env)
+    assert [(x.name, x.bitrate, x.nodes) for x in c.links] == [
+        ("socketcan:can0", 1_000_000, tuple(range(1, 9))), ("socketcan:can1", 500_000, tuple(range(9, 17)))]
+    assert not c.virtual and c.name == "socketcan:can0+socketcan:can1" and "nodes 9-16" in c.describe()
+    c = choose_bus(cfg, "virtual", ["a", "b"], 250_000, environ=env)
+    assert [(x.name, x.bitrate) for x in c.links] == [("virtual:a", 250_000), ("virtual:b", 250_000)] and c.virtual
+    assert "channel from --channel" in c.links[1].describe()
+    with pytest.raises(UserError, match="--channel given 1 time for the 2 buses in robot.yaml: give one per bus"):
+        choose_bus(cfg, channel=["a"], environ=env)
+    with pytest.raises(UserError, match="--channel given 2 times, and .* has one bus"):
+        choose_bus(load_config(None), "virtual", ["a", "b"], environ={})
+
+
+def test_cdpr_sim_serves_one_link_of_buses(tmp_path: Path) -> None:
+    robot = tmp_path / "two.yaml"
+    robot.write_text(SHIPPED.read_text() + TWO.replace("socketcan", "virtual"))
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(robot), "--bus", "2",
+                        "--duration", "0.2", "--rt-priority", "0"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "8 drives (nodes 9-16) on virtual:can1 at 500000 bit/s (all from buses[1]" in p.stderr, \
+        p.stderr
+    for args, says in ((["--bus", "3"], "--bus 3: "), (["--bus", "1", "--nodes", "12"], "--nodes: [12] not on bus 1")):
+        q = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(robot), *args], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+        assert q.returncode == 2 and says in q.stderr and "Traceback" not in q.stderr, q.stderr

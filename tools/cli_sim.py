@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import signal
 import sys
 import time
@@ -127,16 +126,16 @@ def run_sim(args: argparse.Namespace) -> int:
 
     cfg = _load(args.config)
     one = _one_link(cfg, args.bus)
-    if one is not None:   # this process serves that link alone (a --channel given once is its channel)
-        cfg = dataclasses.replace(cfg, buses=(cfg.buses[one],))
-    known = list(cfg.nodes) if one is None else list(cfg.buses[0]["nodes"])
+    if one is not None and args.channel and len(args.channel) == 1:   # --bus N --channel X: that link's channel
+        args.channel = [args.channel[0] if i == one else str(b["channel"]) for i, b in enumerate(cfg.buses)]
+    known = list(cfg.nodes) if one is None else list(cfg.buses[one]["nodes"])
     try:
         nodes = parse_nodes(args.nodes) if args.nodes else known
     except ValueError as exc:
         raise UserError(str(exc), 2) from None
     missing = [n for n in nodes if n not in known]
     if missing:
-        where = f"carriages in {cfg.path}" if one is None else f"on bus {args.bus} ({cfg.buses[0]['channel']})"
+        where = f"carriages in {cfg.path}" if one is None else f"on bus {args.bus} ({cfg.buses[one]['channel']})"
         raise UserError(f"--nodes: {missing} not {where} (nodes {_ranges(known)})", 2)
     faults = []
     for text in args.fault:
@@ -163,8 +162,8 @@ def run_sim(args: argparse.Namespace) -> int:
     if args.factory_node_id is not None and not (1 <= args.factory_node_id <= 127 or args.factory_node_id == 255):
         raise UserError(f"--factory-node-id {args.factory_node_id}: must be 1..127, or 255 (unconfigured)", 2)
     cfg, choice = resolve_bus(cfg, args)
-    if one is not None:
-        choice = choice.links[0]
+    if one is not None:   # this process serves that link alone
+        choice = choice.links[one]
     bus = open_bus(choice)
 
     stop = {"flag": False}
