@@ -453,9 +453,10 @@ def test_cdpr_sim_serves_one_link_of_buses(tmp_path: Path) -> None:
     robot = tmp_path / "two.yaml"
     robot.write_text(SHIPPED.read_text() + TWO.replace("socketcan", "virtual"))
     p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(robot), "--bus", "2",
-                        "--duration", "0.2", "--rt-priority", "0"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert p.returncode == 0 and "8 drives (nodes 9-16) on virtual:can1 at 500000 bit/s (all from buses[1]" in p.stderr, \
-        p.stderr
+                        "--duration", "0.2", "--rt-priority", "0"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    says = "8 drives (nodes 9-16) on virtual:can1 at 500000 bit/s (all from buses[1]"
+    assert p.returncode == 0 and says in p.stderr, p.stderr
     for args, says in ((["--bus", "3"], "--bus 3: "), (["--bus", "1", "--nodes", "12"], "--nodes: [12] not on bus 1")):
         q = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(robot), *args], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
