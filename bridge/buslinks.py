@@ -23,6 +23,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from drivers.protocol import node_span
+
 #: the keys of one link (→ required)
 LINK_KEYS: dict[str, bool] = {"interface": True, "channel": True, "bitrate": False, "nodes": True}
 MAX_LINKS = 8
@@ -87,29 +89,18 @@ def check_cover(links: Sequence[BusLink], drives: Iterable[int],
     for i, link in enumerate(links):
         for node in link.nodes:
             if node not in drives:
-                raise fail(i, f"node {node} is not a drive (carriages.rope_of_node has {span(drives)})")
+                raise fail(i, f"node {node} is not a drive (carriages.rope_of_node has {node_span(drives)})")
             if node in seen:
                 raise fail(i, f"node {node} is on {links[seen[node]].name} too: a drive is on one bus")
             seen[node] = i
     missing = [x for x in drives if x not in seen]
     if missing:
-        raise fail(None, f"node{'s' if len(missing) > 1 else ''} {span(missing)} on no bus: every "
+        raise fail(None, f"node{'s' if len(missing) > 1 else ''} {node_span(missing)} on no bus: every "
                                    f"drive needs a link")
     names = [(x.interface, x.channel) for x in links]
     for i, key in enumerate(names):
         if key in names[:i]:
             raise fail(i, f"{links[i].name} is named twice: each link is its own channel")
-
-
-def span(nodes: Sequence[int]) -> str:
-    """`1-8, 11` for a sorted list of ids."""
-    out: list[str] = []
-    for x in nodes:
-        if out and out[-1].split("-")[-1] == str(x - 1):
-            out[-1] = f"{out[-1].split('-')[0]}-{x}"
-        else:
-            out.append(str(x))
-    return ", ".join(out)
 
 
 def links_of(cfg: Any) -> tuple[BusLink, ...]:

@@ -27,8 +27,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from bridge.buslinks import span
 from bridge.errors import UserError, num, text as echo
+from drivers.protocol import node_span
 
 ENV_VARS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
 FLAGS = {"interface": "--interface", "channel": "--channel", "bitrate": "--bitrate"}
@@ -68,7 +68,7 @@ class BusChoice:
         """One line: the bus, its bitrate, and which source gave each value; each bus's for several."""
         if self.links:
             return f"{len(self.links)} buses: " + "; ".join(
-                f"{x.describe()}, nodes {span(sorted(x.nodes))}" for x in self.links)
+                f"{x.describe()}, nodes {node_span(x.nodes)}" for x in self.links)
         src = dict(self.sources)
         if len(set(src.values())) == 1:
             origin = f"all from {src['interface']}"

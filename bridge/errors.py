@@ -42,3 +42,4 @@ def text(s: object, width: int = 40) -> str:
     """A user's text (a cell, an argument) quoted for a message, cut to `width` characters."""
     t = str(s)
     return repr(t) if len(t) <= width else repr(t[:width]) + f"… ({len(t)} characters)"
+

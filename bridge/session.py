@@ -48,7 +48,7 @@ from bridge.windows import (
 )
 from drivers.cia402 import State as DriveState
 from drivers.events import EventKind
-from drivers.od import node_ranges
+from drivers.protocol import node_span
 from drivers.realtime import check_priority
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
@@ -718,7 +718,7 @@ class Session:
         gap = self._hold_gap_s
         stalled = (f"; the longest SYNC gap of the start-up's hold cycles was {gap * 1e3:.0f} ms "
                    f"({gap / self.T:.1f} periods): the master stalled" if gap > SYNC_STALL_PERIODS * self.T else "")
-        text = (f"node{'s' if len(bad) > 1 else ''} {node_ranges([b[0] for b in bad])} left operation enabled "
+        text = (f"node{'s' if len(bad) > 1 else ''} {node_span([b[0] for b in bad])} left operation enabled "
                 f"before the run: node {n} is {st.value} (statusword 0x{sw:04X})"
                 + (f"; it reported {said}" if said else "") + stalled)
         self.sup.trip(Fault(FaultCause.DRIVE_STATE, text, node=n))

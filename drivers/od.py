@@ -28,7 +28,7 @@ from drivers.pdo import (
     layout_from_maps,
     pdo_name,
 )
-from drivers.protocol import STORE_SIGNATURE
+from drivers.protocol import STORE_SIGNATURE, node_span
 from drivers.reactions import OPTIONAL, reaction_problems
 from drivers.settings import MasterSettings
 
@@ -280,25 +280,12 @@ def check_maps(od: DriveOd, node: int, maps: Mapping[tuple[bool, int], Entries])
     return out
 
 
-def node_ranges(nodes: Sequence[int]) -> str:
-    """[1, 2, 3, 5] → '1-3,5'."""
-    ns = sorted(set(nodes))
-    out, i = [], 0
-    while i < len(ns):
-        j = i
-        while j + 1 < len(ns) and ns[j + 1] == ns[j] + 1:
-            j += 1
-        out.append(str(ns[i]) if i == j else f"{ns[i]}-{ns[j]}")
-        i = j + 1
-    return ",".join(out)
-
-
 def group(problems: Iterable[tuple[int, str]]) -> list[str]:
     """One line per problem, the nodes that share it named together ('nodes 1-16: 0x6065:0 …')."""
     by: dict[str, list[int]] = {}
     for node, text in problems:
         by.setdefault(text, []).append(node)
-    return [f"node{'s' if len(ns) > 1 else ''} {node_ranges(ns)}: {text}" for text, ns in by.items()]
+    return [f"node{'s' if len(ns) > 1 else ''} {node_span(ns)}: {text}" for text, ns in by.items()]
 
 
 def _read_only_reaction(od: DriveOd, w: ObjectWrite) -> bool:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import enum
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
 # --- COB-ID bases (CiA 301) -----------------------------------------------------------------
@@ -494,3 +494,14 @@ def classify(cob_id: int) -> tuple[Kind, int]:
     if 0 <= cob_id < 0x800:
         return _CLASSIFY[cob_id]
     return _UNKNOWN
+
+
+def node_span(nodes: Iterable[int]) -> str:
+    """Node ids in runs, for one-line messages: [1, 2, 3, 5] → '1-3,5' (sorted, each once; 'none' for none)."""
+    out: list[str] = []
+    for n in sorted(set(nodes)):
+        if out and int(out[-1].split("-")[-1]) == n - 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{n}"
+        else:
+            out.append(str(n))
+    return ",".join(out) or "none"

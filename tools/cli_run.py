@@ -379,13 +379,14 @@ def _buses_option(n: int) -> int:
 def _demo_buses(cfg: Any, channel: str | None = None) -> str:
     """`python-can virtual` (`virtual:CHANNEL` given its channel), or the buses and their nodes:
     `2 python-can virtual buses (cdpr-1: nodes 1-8, …)`."""
-    from bridge.buslinks import links_of, span
+    from bridge.buslinks import links_of
+    from drivers.protocol import node_span
 
     links = links_of(cfg)
     if len(links) == 1:
         return "python-can virtual" if channel is None else f"virtual:{channel}"
     return (f"{len(links)} python-can virtual buses ("
-            + ", ".join(f"{x.channel}: nodes {span(sorted(x.nodes))}" for x in links) + ")")
+            + ", ".join(f"{x.channel}: nodes {node_span(x.nodes)}" for x in links) + ")")
 
 
 def _demo(args: argparse.Namespace) -> int:

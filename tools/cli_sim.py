@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from bridge.canbus import add_bus_arguments
+from drivers.protocol import node_span
 from drivers.realtime import DEFAULT_RT_PRIORITY, fifo
 from tools.cli_run import rt_priority_option
 
@@ -136,7 +137,7 @@ def run_sim(args: argparse.Namespace) -> int:
     missing = [n for n in nodes if n not in known]
     if missing:
         where = f"carriages in {cfg.path}" if one is None else f"on bus {args.bus} ({cfg.buses[one]['channel']})"
-        raise UserError(f"--nodes: {missing} not {where} (nodes {_ranges(known)})", 2)
+        raise UserError(f"--nodes: {missing} not {where} (nodes {node_span(known)})", 2)
     faults = []
     for text in args.fault:
         try:
@@ -189,7 +190,7 @@ def run_sim(args: argparse.Namespace) -> int:
         kind = "" if args.vendor == "cdpr" else f" of vendor {args.vendor} (fixed PDO maps)"
         if args.factory_node_id is not None:
             kind += f", all at node id {args.factory_node_id}{' (unconfigured)' if args.factory_node_id == 255 else ''}"
-        print(f"cdpr sim: {len(nodes)} drives{kind} (nodes {_ranges(nodes)}) on {choice.describe()}; "
+        print(f"cdpr sim: {len(nodes)} drives{kind} (nodes {node_span(nodes)}) on {choice.describe()}; "
               f"{len(faults)} fault(s) scheduled; SIGINT/SIGTERM to stop", file=sys.stderr, flush=True)
         if dynamics is not None or args.verbose:
             print(f"cdpr sim: drive model {_models_text(params)}", file=sys.stderr, flush=True)
@@ -219,18 +220,6 @@ def factory_fleet(cfg: Any, params: dict, node_id: int) -> list:
     return at_one_node_id(params, node_id, serials, revisions)
 
 
-def _ranges(nodes: list[int]) -> str:
-    out, start, prev = [], nodes[0], nodes[0]
-    for n in nodes[1:] + [None]:
-        if n is not None and n == prev + 1:
-            prev = n
-            continue
-        out.append(f"{start}-{prev}" if prev != start else f"{start}")
-        if n is not None:
-            start = prev = n
-    return ",".join(out)
-
-
 def _models_text(params: dict) -> str:
     """The drives' CSP structures, runs of equal ones together: '1-8 τ 20 ms, delay 0, linear, vff off; …'."""
     runs: list[tuple[list[int], str]] = []
@@ -240,4 +229,4 @@ def _models_text(params: dict) -> str:
             runs[-1][0].append(node)
         else:
             runs.append(([node], text))
-    return "; ".join(f"{_ranges(ns)} {t}" for ns, t in runs)
+    return "; ".join(f"{node_span(ns)} {t}" for ns, t in runs)

@@ -24,26 +24,12 @@ from drivers.busproxy import ProxyBus
 from drivers.cia402 import Mode, State
 from drivers.errors import BootError, DriverError, StateError
 from drivers.master import ConfigureReport, Master
+from drivers.protocol import node_span
 from drivers.settings import MasterSettings
 
 #: 0x603F error codes worth a name in the one-line refusals (CiA 402 / 301).
 ERROR_CODE_TEXT = {0x0000: "no error", 0x8130: "heartbeat/life guard", 0x8611: "following error",
                    0x8612: "reference limit", 0x5441: "limit switch", 0x8210: "PDO length"}
-
-
-def node_ranges(nodes: Sequence[int]) -> str:
-    """[1,2,3,5] -> '1-3,5' (compact node lists for one-line messages)."""
-    ns = sorted(nodes)
-    if not ns:
-        return "none"
-    out, start, prev = [], ns[0], ns[0]
-    for n in ns[1:] + [-1]:
-        if n == prev + 1:
-            prev = n
-            continue
-        out.append(f"{start}-{prev}" if prev != start else f"{start}")
-        start = prev = n
-    return ",".join(out)
 
 
 class WatchBus(ProxyBus):
@@ -155,10 +141,10 @@ def no_answer(lk: Link, exc: BootError) -> UserError:
     """The one-line error for drives that did not boot: all silent names the bus and what was waited for."""
     t = lk.master.settings.boot_timeout_s
     if set(exc.missing) >= set(lk.master.nodes):
-        return UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_ranges(exc.missing)} "
+        return UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_span(exc.missing)} "
                          f"within {t:.1f} s after NMT reset communication (check wiring, power, bitrate "
                          f"{lk.cfg.bus.get('bitrate')} bit/s, node ids)", 1)
-    return UserError(f"on {lk.where}: node(s) {node_ranges(exc.missing)} sent no boot-up within {t:.1f} s "
+    return UserError(f"on {lk.where}: node(s) {node_span(exc.missing)} sent no boot-up within {t:.1f} s "
                      f"after NMT reset communication (others answered)", 1)
 
 
@@ -173,7 +159,7 @@ def bring_up(lk: Link, *, refuse_faults: bool = True) -> ConfigureReport:
     if refuse_faults:
         faulted = [n for n, s in zip(m.nodes, m.cycle.states) if s in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
         if faulted:
-            raise UserError(f"node(s) {node_ranges(faulted)} in FAULT ({fault_codes(m, faulted)}): "
+            raise UserError(f"node(s) {node_span(faulted)} in FAULT ({fault_codes(m, faulted)}): "
                             "run `cdpr commission fault-reset` first", 1)
     m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
     return rep

@@ -39,9 +39,10 @@ from drivers.identify import (
     fit_drives,
     residuals,
 )
+from drivers.protocol import node_span
 from drivers.realtime import DEFAULT_RT_PRIORITY
 from tools.commission.configfile import HEADER_MARK, identified_text, model_entry, write_text
-from tools.commission.connect import Link, bring_up, leave, node_ranges
+from tools.commission.connect import Link, bring_up, leave
 from tools.commission.table import format_table, hex32
 
 LIMIT_SHARE = 0.7          # of each carriage's max_speed_mm_s and max_accel_mm_s2
@@ -68,7 +69,7 @@ def rope_pairs(cfg: Config, nodes: Sequence[int]) -> list[tuple[int, int]]:
         a, b = cfg.nodes_of_rope(cfg.carriage(n).rope)
         if not {a, b} <= sel:
             other = b if n == a else a
-            raise UserError(f"--nodes {node_ranges(nodes)} splits rope {cfg.carriage(n).rope}: identify moves "
+            raise UserError(f"--nodes {node_span(nodes)} splits rope {cfg.carriage(n).rope}: identify moves "
                             f"its two carriages (nodes {a} and {b}) in antiphase, so select node {other} too", 2)
         if (a, b) not in pairs:
             pairs.append((a, b))
@@ -120,7 +121,7 @@ def describe_excitation(ex: Excitation, nodes: Sequence[int], pairs: Sequence[tu
     """What will move, how, and the bound on the ropes (printed before asking)."""
     T = ex.period_s
     closed = abs(PULLEY_GAIN) * (PRIOR_LAG_S[1] + 2 * T) * ex.peak_speed_mm_s
-    return [f"identify: nodes {node_ranges(nodes)} ({len(pairs)} rope(s), each rope's two carriages in antiphase: "
+    return [f"identify: nodes {node_span(nodes)} ({len(pairs)} rope(s), each rope's two carriages in antiphase: "
             f"s1 + s2 constant), SYNC {T * 1e3:g} ms",
             f"excitation: chirp {ex.f_lo_hz:.3g}-{ex.f_hi_hz:.3g} Hz over {ex.chirp_s:g} s ({ex.duration_s:.2f} s of "
             f"SYNC with lead-in and settling), amplitude {ex.amplitude_mm:.3f} mm, peak {ex.peak_speed_mm_s:.2f} mm/s, "
@@ -401,7 +402,7 @@ def section(ident: Identification, old: Mapping[str, Any] | None) -> tuple[dict[
 
 def header(ident: Identification, src: Path) -> str:
     """The copy's comment header: what was identified, when, at which SYNC, from which file."""
-    nodes = node_ranges([r.node for r in ident.results])
+    nodes = node_span([r.node for r in ident.results])
     when = ident.at.strftime("%Y-%m-%d %H:%M UTC")
     return (f"{HEADER_MARK}, {when}: the drive model of carriages {nodes} (carriages.overrides:\n"
             f"# lag_s, delay_periods, interpolation, velocity_feed_forward) measured at a "
@@ -464,7 +465,7 @@ def run_identify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     ex = plan(cfg, nodes, positions, lk.period_s)
     for line in describe_excitation(ex, nodes, pairs):
         say(line)
-    confirm(args, f"identify moves carriages {node_ranges(nodes)} by up to {ex.amplitude_mm:.2f} mm at up to "
+    confirm(args, f"identify moves carriages {node_span(nodes)} by up to {ex.amplitude_mm:.2f} mm at up to "
                   f"{ex.peak_speed_mm_s:.1f} mm/s, each rope's two in antiphase (ropes within "
                   f"{rope_inconsistency_mm(ex):.2f} mm of their length)", "identify")
     rep = bring_up(lk)
@@ -491,10 +492,10 @@ def run_identify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     if ident.refusals:
         return 1
     if written is not None:
-        say(f"wrote {written} (carriages.overrides of nodes {node_ranges(nodes)} and the identification section"
+        say(f"wrote {written} (carriages.overrides of nodes {node_span(nodes)} and the identification section"
             f"{'; comments kept' if kept else '; re-dumped, comments not kept'})")
     if dropped:
-        say(f"note: nodes {node_ranges(dropped)} were identified at another SYNC period: their entries in "
+        say(f"note: nodes {node_span(dropped)} were identified at another SYNC period: their entries in "
             "identification were dropped (identify them again)")
     yaml_ms = float(((yaml.safe_load(cfg.path.read_text(encoding="utf-8")) or {}).get("bus") or {})
                     .get("sync_period_ms", lk.period_s * 1e3))

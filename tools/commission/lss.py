@@ -22,7 +22,8 @@ from drivers.errors import BootError, SdoAbortError
 from drivers.lss import CONFIGURATION_STATE, NODE_ID_UNCONFIGURED, WAITING_STATE, LssAddress, LssError
 from drivers.master import Master
 from drivers.nmt import NmtCommand
-from tools.commission.connect import Link, commission_settings, node_ranges
+from drivers.protocol import node_span
+from tools.commission.connect import Link, commission_settings
 from tools.commission.table import format_table, hex32
 
 FAST_SCAN_TIMEOUT_MS = 25.0   # a Fastscan question nobody answers costs this; every unanswered bit one
@@ -198,12 +199,12 @@ def run_lss_assign(args: argparse.Namespace, lk: Link) -> int:
     where = lk.cfg.path.name
     ok = [n for n in expected if n not in wrong]
     print(f"{len(ok)} of {len(found)} drive(s) answer at the node id drives.nodes of {where} gives their serial "
-          f"(nodes {node_ranges(ok)})" + (f"; {len(wrong)} do not: {node_ranges(sorted(wrong))}" if wrong else ""))
+          f"(nodes {node_span(ok)})" + (f"; {len(wrong)} do not: {node_span(sorted(wrong))}" if wrong else ""))
     for a in left:
         print(f"still unconfigured after the assignment: {a} (run `lss assign` again)")
     missing = sorted(n for s, n in table.items() if s not in {a.serial_number for a in found} and n not in ok)
     if missing:
-        print(f"not found on the bus, in the table: node(s) {node_ranges(missing)} (their serials did not answer "
+        print(f"not found on the bus, in the table: node(s) {node_span(missing)} (their serials did not answer "
               f"Fastscan: configured already, or not powered)")
     return 1 if wrong or left else 0
 
@@ -220,7 +221,7 @@ def run_lss_unconfigure(args: argparse.Namespace, lk: Link) -> int:
     m.wait(lambda: False, 0.2)                       # later boot-ups of other nodes
     others = sorted(n for n in bus.bootups if n != node)
     if others:
-        raise UserError(f"lss unconfigure on {lk.where}: refused: node(s) {node_ranges(others)} booted too, and "
+        raise UserError(f"lss unconfigure on {lk.where}: refused: node(s) {node_span(others)} booted too, and "
                         f"LSS configure node id reaches every drive on the bus (unplug them, or give the drives at "
                         f"{node} their ids one by one)", 2)
     if node not in bus.bootups:
@@ -294,7 +295,7 @@ def _back(lk: Link, addresses: Mapping[int, LssAddress], old: int, delay_ms: int
     lss = lk.master.lss
     _each(lk, addresses, lambda: lss.configure_bit_timing(old))
     _, still = _switch_all(lk, old, delay_ms)
-    return f", node(s) {node_ranges(still)} silent at {old} too" if still else ""
+    return f", node(s) {node_span(still)} silent at {old} too" if still else ""
 
 
 def check_bitrate_arguments(args: argparse.Namespace) -> None:
@@ -339,7 +340,7 @@ def run_lss_bitrate(args: argparse.Namespace, lk: Link) -> int:
     print(note, flush=True)
     if silent:
         still = _back(lk, {n: a for n, a in addresses.items() if n not in silent}, old, delay)
-        raise UserError(f"{where}: node(s) {node_ranges(silent)} did not answer at {new} bit/s; all switched "
+        raise UserError(f"{where}: node(s) {node_span(silent)} did not answer at {new} bit/s; all switched "
                         f"back to {old} bit/s{still}; nothing stored", 1)
     stored: dict[int, LssAddress] = {}
     try:
@@ -351,7 +352,7 @@ def run_lss_bitrate(args: argparse.Namespace, lk: Link) -> int:
         _each(lk, stored, lss.store_configuration)
         raise UserError(f"{where}: {exc}; all switched back to {old} bit/s{still}, and {old} stored again in "
                         f"the {len(stored)} drive(s) that had stored {new}", 1) from None
-    print(f"{len(addresses)} drive(s) at node(s) {node_ranges(sorted(addresses))} and the link run at {new} "
+    print(f"{len(addresses)} drive(s) at node(s) {node_span(sorted(addresses))} and the link run at {new} "
           f"bit/s, stored in each drive (0x17); set bus.bitrate: {new} in {lk.cfg.path.name}; their heartbeat "
           f"watch of the master (0x1016) is cleared until `cdpr run` or `commission write` writes it")
     return 0

@@ -11,7 +11,8 @@ from bridge.errors import UserError
 from drivers.cia402 import State
 from drivers.errors import StateError
 from drivers.master import Master, StateReport
-from tools.commission.connect import Link, bring_up, fault_codes, node_ranges
+from drivers.protocol import node_span
+from tools.commission.connect import Link, bring_up, fault_codes
 from tools.commission.table import format_table
 
 DEFAULT_JOG_SPEED_MM_S = 10.0   # slow enough to watch the platform and stop it
@@ -25,7 +26,7 @@ def _report_failed(rep: StateReport, what: str) -> int:
     """One line per node that failed (stderr), a summary line (stdout); 1 if any failed."""
     for n, s in sorted(rep.failed.items()):
         print(f"node {n}: {what} failed ({s})", file=sys.stderr)
-    ok = f"{what}: {len(rep.ok)} drive(s) ok" + (f" (nodes {node_ranges(rep.ok)})" if rep.ok else "")
+    ok = f"{what}: {len(rep.ok)} drive(s) ok" + (f" (nodes {node_span(rep.ok)})" if rep.ok else "")
     print(ok + (f", {len(rep.failed)} failed" if rep.failed else "") + f" in {rep.cycles} SYNC cycles")
     return 1 if rep.failed else 0
 
@@ -68,7 +69,7 @@ def run_fault_reset(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int
     faulted = [n for n, s in zip(m.nodes, m.cycle.states)
                if n in nodes and s in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
     if not faulted:
-        print(f"no drive in fault (nodes {node_ranges(nodes)})")
+        print(f"no drive in fault (nodes {node_span(nodes)})")
         return 0
     print(f"in fault: {fault_codes(m, faulted)}")
     return _report_failed(m.fault_reset(faulted, check=False), "fault reset")
@@ -93,7 +94,7 @@ def run_home(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         rows.append([n, failed.get(n, "homed"), f"{c / cpm:.4f}", c])
     print(format_table(["node", "result", "position (mm)", "counts"], rows))
     print(f"homing method {m.settings.homing_method}: {len(nodes) - len(failed)} of {len(nodes)} drive(s) homed"
-          + (f", failed: nodes {node_ranges(sorted(failed))}" if failed else ""))
+          + (f", failed: nodes {node_span(sorted(failed))}" if failed else ""))
     return 1 if failed else 0
 
 
@@ -167,9 +168,9 @@ def run_jog(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     """Move one carriage by --mm in CSP (quintic profile at the SYNC rate), hold, report; partner holds."""
     cfg, node = lk.cfg, args.node
     if node not in cfg.nodes:
-        raise UserError(f"--node {node}: not a carriage of {cfg.path.name} (nodes {node_ranges(cfg.nodes)})", 2)
+        raise UserError(f"--node {node}: not a carriage of {cfg.path.name} (nodes {node_span(cfg.nodes)})", 2)
     if node not in nodes:
-        raise UserError(f"--node {node} is not among --nodes {node_ranges(nodes)}", 2)
+        raise UserError(f"--node {node} is not among --nodes {node_span(nodes)}", 2)
     if not (math.isfinite(args.mm) and args.mm != 0):
         raise UserError(f"--mm {args.mm:g}: expected a non-zero distance in mm", 2)
     speed = jog_limits(lk, node, args.speed)

@@ -16,7 +16,8 @@ from drivers import od as odlib
 from drivers.errors import SdoTimeoutError
 from drivers.master import Master
 from drivers.pdo import NodePlan, ObjectWrite
-from tools.commission.connect import Link, node_ranges
+from drivers.protocol import node_span
+from tools.commission.connect import Link
 from tools.commission.table import format_table
 
 #: names of the configured objects (CiA 301 / 402) for the diff table
@@ -65,7 +66,7 @@ def fixed_note(plans: dict[int, NodePlan]) -> str | None:
             by.setdefault(f"{text} (EDS {p.eds})", []).append(n)
     if not by:
         return None
-    return "; ".join(f"node(s) {node_ranges(ns)} run on their own PDO maps: {text}" for text, ns in by.items())
+    return "; ".join(f"node(s) {node_span(ns)} run on their own PDO maps: {text}" for text, ns in by.items())
 
 
 def decel_note(plans: dict[int, NodePlan], per_cycle: bool) -> str | None:
@@ -75,9 +76,9 @@ def decel_note(plans: dict[int, NodePlan], per_cycle: bool) -> str | None:
         return None
     on = sorted(n for n, p in plans.items() if p.layout.decel is not None)
     off = sorted(n for n in plans if n not in on)
-    parts = [f"node(s) {node_ranges(on)} take it in RPDO2 every SYNC"] if on else []
+    parts = [f"node(s) {node_span(on)} take it in RPDO2 every SYNC"] if on else []
     if off:
-        parts.append(f"node(s) {node_ranges(off)} keep the fixed value (their EDS or PDO maps cannot carry it)")
+        parts.append(f"node(s) {node_span(off)} keep the fixed value (their EDS or PDO maps cannot carry it)")
     return "quick-stop deceleration 0x6085: " + "; ".join(parts)
 
 
@@ -107,7 +108,7 @@ def probe(lk: Link, nodes: Sequence[int]) -> list[int]:
     silent = [t.node for t in trs if isinstance(t.error, SdoTimeoutError)]
     if nodes and len(silent) == len(nodes):
         s = m.settings
-        raise UserError(f"no drive answers on {lk.where}: SDO upload of 0x1000 from nodes {node_ranges(silent)} "
+        raise UserError(f"no drive answers on {lk.where}: SDO upload of 0x1000 from nodes {node_span(silent)} "
                         f"timed out ({s.sdo_retries + 1} attempts of {s.sdo_timeout_s * 1000:.0f} ms each)", 1)
     return silent
 
@@ -147,10 +148,10 @@ def print_diff(diffs: list[Diff], count: int, nodes: Sequence[int]) -> None:
     """The diff table, or one line saying everything matches."""
     if not diffs:
         print(f"configuration matches the YAML: {count} objects on {len(nodes)} drive(s) "
-              f"(nodes {node_ranges(nodes)})")
+              f"(nodes {node_span(nodes)})")
         return
     print(format_table(["node", "object", "name", "drive value", "wanted (YAML)"], [d.row() for d in diffs]))
-    print(f"{len(diffs)} of {count} objects differ on node(s) {node_ranges(sorted({d.node for d in diffs}))}; "
+    print(f"{len(diffs)} of {count} objects differ on node(s) {node_span(sorted({d.node for d in diffs}))}; "
           "`cdpr commission write` sets them")
 
 
@@ -167,7 +168,7 @@ def reaction_lines(lk: Link, nodes: Sequence[int]) -> list[str]:
              else "nothing: drives.holding_brake is false (refused on a real bus)")
     out = []
     for rows, ns in by.items():
-        out.append(f"what node{'s' if len(ns) > 1 else ''} {node_ranges(ns)} do on their own; once torque is off, "
+        out.append(f"what node{'s' if len(ns) > 1 else ''} {node_span(ns)} do on their own; once torque is off, "
                    f"the carriage is held by {brake}:")
         out += [f"  {when:<28} {what}" for when, what in rows]
     return out
@@ -182,7 +183,7 @@ def scaling_lines(lk: Link, nodes: Sequence[int]) -> tuple[list[str], bool]:
     by: dict[str, list[int]] = {}
     for n, v in values.items():
         by.setdefault(describe(v), []).append(n)
-    out = [f"position scaling of node{'s' if len(ns) > 1 else ''} {node_ranges(ns)}: {what}" for what, ns in by.items()]
+    out = [f"position scaling of node{'s' if len(ns) > 1 else ''} {node_span(ns)}: {what}" for what, ns in by.items()]
     s = lk.master.settings
     unknown = [(n, t) for n in nodes for t in missing_scaling(odlib.load_od(s.eds_file(n)))]
     out += odlib.group(unknown)
@@ -205,7 +206,7 @@ def run_check(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     for line in lines:
         print(line)
     if silent:
-        print(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out)")
+        print(f"no answer from node(s) {node_span(silent)} on {lk.where} (SDO 0x1000 timed out)")
     return 1 if diffs or silent or refused else 0
 
 
@@ -213,7 +214,7 @@ def run_write(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     """`write [--store]`: configure (remap, heartbeats, limits, …), verify by read-back, store if asked."""
     silent = probe(lk, nodes)
     if silent:
-        raise UserError(f"no answer from node(s) {node_ranges(silent)} on {lk.where} (SDO 0x1000 timed out); "
+        raise UserError(f"no answer from node(s) {node_span(silent)} on {lk.where} (SDO 0x1000 timed out); "
                         "nothing written", 1)
     out_dir = _dcf_dir(args)
     rep = lk.master.configure(store=args.store)

@@ -12,7 +12,8 @@ from bridge.errors import UserError
 from drivers.errors import BootError
 from drivers.identity import identity_problems
 from drivers.master import Master
-from tools.commission.connect import Link, commission_settings, node_ranges
+from drivers.protocol import node_span
+from tools.commission.connect import Link, commission_settings
 from tools.commission.table import format_table, hex32
 
 IDENTITY_OBJECTS = ((0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1018, 3), (0x1018, 4))
@@ -81,7 +82,7 @@ def write_node_table(lk: Link, dst: Path, ids: dict[int, list[int | None]], node
     text, kept = node_table_text(src.read_text(), src, dst, table,
                                  f"0x1018:4/3 read by `cdpr commission scan` on {lk.where}, {stamp}")
     write_text(dst, text)
-    print(f"wrote {dst}: drives.nodes {node_ranges(nodes)} with serial and revision numbers"
+    print(f"wrote {dst}: drives.nodes {node_span(nodes)} with serial and revision numbers"
           + ("" if kept else " (comments of the input not kept)"))
 
 
@@ -94,7 +95,7 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     booted = [n for n in nodes if n not in missing]
     extra = sorted(n for n in lk.bus.bootups if n not in lk.cfg.nodes and n != s.master_node_id)
     if not booted and not extra:
-        raise UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_ranges(nodes)} within "
+        raise UserError(f"no drive answers on {lk.where}: no boot-up from nodes {node_span(nodes)} within "
                         f"{s.boot_timeout_s:.1f} s after NMT reset communication (check wiring, power, bitrate "
                         f"{lk.cfg.bus.get('bitrate')} bit/s, node ids)", 1)
     ids = _identities(lk, booted, extra)
@@ -125,7 +126,7 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
                      "; ".join(problems) or "ok"])
     print(format_table(["node", "booted", "vendor", "product", "revision", "serial", "device type", "result"], rows))
     ok = len(nodes) - bad
-    tail = f"; {len(extra)} unexpected node(s) {node_ranges(extra)}" if extra else ""
+    tail = f"; {len(extra)} unexpected node(s) {node_span(extra)}" if extra else ""
     worse = f", {bad} missing or wrong" if bad else ""
     print(f"{ok} of {len(nodes)} expected drives ok on {lk.where}{worse}{tail}")
     if dst is not None:

@@ -9,10 +9,11 @@ import numpy as np
 
 from bridge.allocation import Allocator
 from bridge.errors import UserError
+from drivers.protocol import node_span
 from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
-from tools.commission.connect import Link, node_ranges
+from tools.commission.connect import Link
 from tools.commission.objects import probe
 from tools.commission.table import format_table
 
@@ -22,7 +23,7 @@ def run_verify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     cfg, m = lk.cfg, lk.master
     silent = probe(lk, nodes)
     if silent:
-        raise UserError(f"verify needs all {len(nodes)} positions: no answer from node(s) {node_ranges(silent)} "
+        raise UserError(f"verify needs all {len(nodes)} positions: no answer from node(s) {node_span(silent)} "
                         f"on {lk.where} (SDO 0x1000 timed out)", 1)
     pos = m.read_all(0x6064, 0, "i")
     counts = np.array([pos[n] for n in cfg.nodes], dtype=np.int64)
@@ -51,7 +52,7 @@ def run_verify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     outside = [n for j, n in enumerate(cfg.nodes)
                if not cfg.carriage(n).travel_mm[0] <= s[j] <= cfg.carriage(n).travel_mm[1]]
     if outside:
-        print(f"carriage(s) outside travel: nodes {node_ranges(outside)}")
+        print(f"carriage(s) outside travel: nodes {node_span(outside)}")
     verdict = "ok" if fk.residual_mm <= alarm else (
         f"ALARM: above fk.residual_alarm_mm; largest on rope {worst + 1} ({r[worst]:+.3f} mm): "
         "a slipped rope or a bad home")
