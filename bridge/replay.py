@@ -271,16 +271,25 @@ class _Cycles:
         self.hb_state: dict[int, int] = {}
         self.in_cycle = False
         self.in_window = False
-        self.bits = 0
+        self.bits = 0                     # this cycle's bits on the first bus (on the only one)
+        self.other_bits: dict[str, int] = {}   # several buses: the others' bits this cycle, by channel
+        self.channel = ""                 # the channel of the frame being decoded
         self.cycle_no = first_cycle - 1
 
     def _inside(self, t: float) -> bool:
         return self.lo <= t <= self.hi
 
+    def add_bits(self, n: int) -> None:
+        """A frame's bits, on the bus it came from: a cycle's load is its busiest bus's."""
+        if not self.buses or self.channel == self.buses[0]:
+            self.bits += n
+        else:
+            self.other_bits[self.channel] = self.other_bits.get(self.channel, 0) + n
+
     def on_pdo(self, j: int, node: int, codec: struct.Struct, fields: tuple[int, ...], label: str, data: bytes,
                t: float) -> None:
         """A PDO of drive column j: its fields taken (a TPDO1 by the master's rules: see the class doc)."""
-        self.bits += 47 + 8 * len(data)
+        self.add_bits(47 + 8 * len(data))
         if label == "tpdo1":
             if self.got_pos[j]:       # a second TPDO1 since the SYNC: dropped, as the master does
                 if self._inside(t):
@@ -326,8 +335,8 @@ class _Cycles:
 
     def on_bus_sync(self, t: float, size: int) -> None:
         """A SYNC on another bus than the first: the same cycle's SYNC there (the master sends one on every
-        bus); its bits count and its lag behind the first bus's is the skew."""
-        self.bits += frame_bits(size)
+        bus); its bits count on its bus and its lag behind the first bus's is the skew."""
+        self.add_bits(frame_bits(size))
         if self.in_cycle:
             skew = t - self.t[-1]
             self.sync_skew_max_s = skew if not skew <= self.sync_skew_max_s else self.sync_skew_max_s
@@ -342,6 +351,7 @@ class _Cycles:
         self.tgt_rows.append(self.tgt.copy())
         self.tgt_complete.append(all(self.have_tgt))
         self.bits = frame_bits(size)
+        self.other_bits = {}
         self.ferr_seen = False
         self.got_pos = [False] * len(self.nodes)
 
@@ -355,7 +365,7 @@ class _Cycles:
         self.complete.append(all(self.have_pos))
         self.sw_rows.append(self.sw.copy())
         self.ferr_rows.append(self.ferr.copy() if self.ferr_seen else None)
-        self.bits_rows.append(self.bits)
+        self.bits_rows.append(max(self.bits, *self.other_bits.values()) if self.other_bits else self.bits)
         if self.in_window:
             for k, ok in enumerate(self.got_pos):
                 if not ok and self.have_pos[k]:
@@ -508,6 +518,7 @@ class LogReplayer:
             return "unknown COB-ID"
         kind, node, dec = entry
         data = rec.data
+        cyc.channel = rec.channel
         if kind == _K_PDO:
             codec, fields, j, label = dec
             if len(data) != codec.size:
@@ -526,7 +537,7 @@ class LogReplayer:
             else:
                 cyc.on_sync(t, len(data))
             return None
-        cyc.bits += 47 + 8 * len(data)
+        cyc.add_bits(47 + 8 * len(data))
         if kind == _K_HB:
             if len(data) != 1 or (data[0] & 0x7F) not in NMT_STATES:
                 return "heartbeat with wrong length or state"

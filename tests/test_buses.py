@@ -263,6 +263,10 @@ def test_cdpr_demo_on_two_buses(tmp_path: Path) -> None:
     assert "bus load: 2 buses: virtual:cdpr-1" in p.stderr and "result" in p.stdout
     heads = {line.split()[1] for line in (tmp_path / "demo.log").read_text().splitlines()}
     assert heads == {"cdpr-1", "cdpr-2"}, heads
+    # the replay's bus load is each cycle's busiest bus (8 drives: about 23 %), not the two buses' sum (about 45 %)
+    cols, _, _ = LogReplayer(load_config(None)).run(read_log(tmp_path / "demo.log")[0])
+    load = float(np.nanmedian(np.asarray(cols.bus_load)))
+    assert 0.12 < load < 0.35, load
 
 
 @pytest.mark.parametrize("n", ["0", "9", "x"])
