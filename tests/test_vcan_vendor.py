@@ -8,7 +8,8 @@ from TPDOs + FK within 0.1 mm / 0.1 mrad of the commanded pose, as tests/test_vc
 default drive. The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master
 consumer time) are test_vcan_run.py's, for the same reasons (one guest CPU for both processes).
 
-Guest time: about 1 min (`cdpr run` 30-35 s, the replay 17 s).
+Guest time: about 1 min (`cdpr run` 30-35 s, the replay 17 s). A run the guest stalled (tests/host_stall.py
+`guest_stop`) is said and runs once more, which must then pass.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from tests.test_vcan_run import (
     SIM_HEARTBEAT_MS,
     SYNC_LOSS_PERIODS,
     constant_windows,
+    guest_stall,
     kept_on_failure,
     pose_error,
     replay_to_rrd,
@@ -63,9 +65,14 @@ def test_stride_on_vcan_with_the_other_vendors_drives(vcan_channel: str, tmp_pat
             cmd = [*cdpr_command(), "run", "--config", str(config), "--interface", "socketcan", "--channel",
                    vcan_channel, "--trajectory", "stride", "--duration", f"{STRIDE_S:g}", "--sync-ms", f"{PERIOD_MS:g}",
                    "--can-log", str(log), "--no-progress"]
-            t0 = time.monotonic()
-            p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
-            wall = time.monotonic() - t0
+            for attempt in (1, 2):   # a run the guest stalled is said and runs once more (test_vcan_run's rule)
+                t0 = time.monotonic()
+                p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+                wall = time.monotonic() - t0
+                stall = guest_stall(p) if attempt == 1 else None
+                if stall is None:
+                    break
+                print(f"vcan: the vendor run stopped on a guest stall ({stall[:140]}): once more")
         finally:
             sim_rc = stop_process(sim)
         (tmp_path / "vendor.stdout").write_text(p.stdout)
