@@ -375,9 +375,9 @@ class SimNetwork:
             self._on_lss(data)
             return
         if p.HEARTBEAT_BASE < cob_id <= p.HEARTBEAT_BASE + p.MAX_NODE_ID:
-            here = self._on_this_bus()
+            here = self._on_this_bus() if self._segments else None   # one bus: every watcher hears it
             for d in self._hb_watchers.get(cob_id - p.HEARTBEAT_BASE, ()):
-                if d in here:
+                if here is None or d in here:
                     d.on_heartbeat(cob_id - p.HEARTBEAT_BASE, data)
             return
         self.stats["ignored"] += 1
