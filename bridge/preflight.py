@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from bridge.allocation import Allocator
 from bridge.buslinks import links_of
+from bridge.busload import decel_every, decel_phases
 from bridge.errors import UserError, num
 from bridge.quickstop import QuickStop, quick_stop_decels, stop_inconsistency
 from bridge.windows import HeldTargets, held_targets
@@ -830,6 +831,10 @@ class _Pass:
         decel, stop_s = quick_stop_decels(self.cfg, dict(zip(self.alloc.nodes, self.vnom_peak.tolist())))
         amax = np.array([self.cfg.carriage(n).max_accel_mm_s2 for n in self.alloc.nodes], dtype=float)
         follow = self.cfg.quick_stop_per_cycle
+        every = decel_every(self.cfg, sync_period_s=self.T) if follow else 1
+        ph = decel_phases(self.cfg, every)
+        spread: dict[str, Any] = dict(follow_every=every,
+                                      follow_phase=np.array([ph[n] for n in self.alloc.nodes], dtype=np.int64))
         worst, t_worst, rope = 0.0, 0.0, 0
         fw: tuple[float, float, int] = (0.0, 0.0, 0)
         links = links_of(self.cfg)
@@ -844,22 +849,23 @@ class _Pass:
                 if w > worst:
                     worst, t_worst, rope = w, t, r
                 if follow:
-                    f = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax)
+                    f = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax,
+                                           **spread)
                     fw = max(fw, f)
                 if lost is not None:
-                    lost = max(lost, *(self._lost_bus(x, q, s_nom, vel, times, decel, stop_s, amax if follow else None)
-                                       for x in links))
+                    lost = max(lost, *(self._lost_bus(x, q, s_nom, vel, times, decel, stop_s, amax if follow else None,
+                                                      spread) for x in links))
         if want_qs:
-            qs = QuickStop(decel, stop_s, worst, t_worst, rope, fw if follow else None, lost)
+            qs = QuickStop(decel, stop_s, worst, t_worst, rope, fw if follow else None, lost, every, self.T)
         return held, qs
 
 
     def _lost_bus(self, link: Any, q: Any, s_nom: Any, vel: Any, times: Any, decel: Any, stop_s: float,
-                  amax: Any) -> tuple[float, float, int, str]:
+                  amax: Any, spread: dict[str, Any]) -> tuple[float, float, int, str]:
         """The quick stop of one block with `link`'s carriages held (that bus lost): (mm, time, rope, bus)."""
         held = np.array([n in link.nodes for n in self.alloc.nodes])
         w, t, r = stop_inconsistency(self.geom, self.alloc, q, s_nom, vel, times, decel, stop_s, follow_amax=amax,
-                                     held=held)
+                                     held=held, **spread)
         return w, t, r, link.name
 
 

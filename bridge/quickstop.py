@@ -14,7 +14,9 @@ With `drives.quick_stop_decel: per_cycle` the master writes 0x6085 every SYNC (R
 from the velocity each carriage has over the coming period: d_j = |v_j| / t_stop, t_stop = max_j
 |v_j| / a_max,j. A stop begun at any SYNC then takes every carriage to rest in the same time, along the
 current rope velocity (consistent to first order), wherever it comes on the path. Drives that cannot
-map 0x6085 keep the fixed decelerations above.
+map 0x6085 keep the fixed decelerations above. Where RPDO2 on every SYNC would crowd a bus (a short
+period, bridge/busload.py), each drive's goes on one SYNC in m, spread over the bus; a stop then starts
+from a value up to m − 1 periods old, and `stop_inconsistency(follow_every=m)` measures it so.
 
 Drives on several buses: when one bus is lost (bus-off) the master cannot command its drives, and
 they hold their last target (CSP without a new one) until their own watch stops them; the drives on
@@ -46,6 +48,8 @@ class QuickStop:
     rope: int = 0
     follow: tuple[float, float, int] | None = None   # the same with 0x6085 every SYNC (mm, path time, rope)
     lost_bus: tuple[float, float, int, str] | None = None   # several buses: one lost (mm, path time, rope, bus)
+    every: int = 1                     # 0x6085 on one SYNC in this many (RPDO2 spread, bridge/busload.py)
+    period_s: float = 0.0              # the SYNC period (for the age of a spread 0x6085)
 
     def describe(self, cap_mm: float | None = None, per_cycle: Sequence[int] = ()) -> str:
         """The summary's row; `per_cycle` = the nodes that took 0x6085 every SYNC."""
@@ -58,8 +62,11 @@ class QuickStop:
             return fixed
         mm, t, rope = self.follow
         rest = sorted(set(self.decel_mm_s2) - set(per_cycle))
-        head = (f"0x6085 every SYNC (RPDO2) on {len(per_cycle)} drives: every carriage stops in one time from its "
-                f"speed at that SYNC")
+        when = ("every SYNC" if self.every == 1 else
+                f"one SYNC in {self.every}, spread ({self.every * self.period_s * 1e3:g} ms old at most)")
+        at = "that SYNC" if self.every == 1 else "the SYNC it was sent"
+        head = (f"0x6085 {when} (RPDO2) on {len(per_cycle)} drives: every carriage stops in one time from its "
+                f"speed at {at}")
         if rest:
             return f"{head}; nodes {', '.join(map(str, rest))} cannot map it and keep {fixed}" + self._lost()
         return f"{head}; the ropes {mm:.3f} mm from one pose at worst (rope {rope}, t = {t:.2f} s){cap}" + self._lost()
@@ -115,6 +122,20 @@ def decel_counts(cfg: Any, decel_mm_s2: Mapping[int, float]) -> dict[int, int]:
     return {n: int(np.ceil(d * cfg.carriage(n).counts_per_mm)) for n, d in decel_mm_s2.items()}
 
 
+def stale_decels(v: NDArray[np.float64], amax: NDArray[np.float64], a: int, b: int, every: int,
+                 phase: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(decelerations, stop times) at samples a … b−1 of velocities v (N, 16) when carriage j's 0x6085
+    is sent on samples k ≡ phase_j (mod every) only: each holds the value of its last one (the first
+    samples, before any, the first sample's). Stop time: the latest carriage's at these values."""
+    lo = max(0, a - every + 1)
+    fresh, _ = follow_decels(v[lo:b], amax)
+    k = np.arange(a, b)[:, None]
+    src = np.maximum(k - (k - phase[None, :]) % every, lo) - lo
+    d = np.take_along_axis(fresh, src, axis=0)
+    t_stop = np.max(np.abs(v[a:b]) / d, axis=-1, keepdims=True)
+    return d, t_stop
+
+
 def stop_positions(s_mm: NDArray[np.float64], v_mm_s: NDArray[np.float64], decel_mm_s2: NDArray[np.float64],
                    after_s: float | NDArray[np.float64]) -> NDArray[np.float64]:
     """Carriage positions `after_s` (a time, or one per row) into a quick stop from positions s and
@@ -127,13 +148,16 @@ def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: 
                        v_mm_s: NDArray[np.float64], times_s: NDArray[np.float64], decel_mm_s2: Mapping[int, float],
                        stop_s: float, block: int = 4096,
                        follow_amax: NDArray[np.float64] | None = None,
-                       held: NDArray[np.bool_] | None = None) -> tuple[float, float, int]:
+                       held: NDArray[np.bool_] | None = None, follow_every: int = 1,
+                       follow_phase: NDArray[np.int64] | None = None) -> tuple[float, float, int]:
     """(max ‖P_N·δl‖₂ mm, its path time, its rope) of a quick stop started at any SYNC sample of the
     path: the stopping carriages' rope lengths against those at the start, with what a pose at the
     start explains taken out (the platform moving on along its tangent), at STOP_MOMENTS of the stop.
     With `follow_amax` (the carriages' acceleration limits, mm/s²) the decelerations are those of that
     sample's speeds (`follow_decels`, 0x6085 every SYNC) instead of `decel_mm_s2`. `held`: the carriages
-    that do not stop on the ramp but hold where they are (a lost bus's, module doc)."""
+    that do not stop on the ramp but hold where they are (a lost bus's, module doc). `follow_every` > 1:
+    each carriage's 0x6085 goes on one SYNC in that many, on its `follow_phase` (16,): the stop at a
+    sample uses the value of the last sample it was sent on (`stale_decels`)."""
     from bridge.windows import null_space_part
     from kinematics.jacobian import length_jacobian
 
@@ -144,7 +168,9 @@ def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: 
         b = slice(a, a + block)
         jac = length_jacobian(geom, poses[b]).reshape(-1, 8, 6)
         l_start = alloc.lengths_from_carriages(s_mm[b]).reshape(-1, 8)
-        if follow_amax is not None:
+        if follow_amax is not None and follow_every > 1 and follow_phase is not None:
+            d, t_stop = stale_decels(v_mm_s, follow_amax, a, min(a + block, len(times_s)), follow_every, follow_phase)
+        elif follow_amax is not None:
             d, t_stop = follow_decels(v_mm_s[b], follow_amax)
         for share in STOP_MOMENTS:
             x = stop_positions(s_mm[b], v_mm_s[b], d, share * t_stop)
@@ -159,4 +185,4 @@ def stop_inconsistency(geom: Any, alloc: Any, poses: NDArray[np.float64], s_mm: 
 
 
 __all__ = ["DECEL_FLOOR", "FOLLOW_FLOOR", "QuickStop", "STOP_MOMENTS", "StopDecel", "decel_counts", "follow_decels",
-           "quick_stop_decels", "stop_inconsistency", "stop_positions"]
+           "quick_stop_decels", "stale_decels", "stop_inconsistency", "stop_positions"]

@@ -15,7 +15,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -327,6 +327,7 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     allowed deviation beyond it; the master checks that same YAML window against its lag model. The
     quick-stop decelerations (0x6085) are `quick_stop`'s (a path's, bridge/quickstop.py), else one stop
     time from every carriage's speed limit."""
+    from bridge.busload import decel_every
     from bridge.quickstop import decel_counts, quick_stop_decels
     from drivers.settings import MasterSettings
 
@@ -342,7 +343,25 @@ def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] |
     decel = quick_stop.decel_mm_s2 if quick_stop is not None else quick_stop_decels(cfg)[0]
     settings = MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets,
                                             quick_stop_decel=decel_counts(cfg, decel))
-    return dataclasses.replace(settings, position_units={c.node: (c.counts_per_rev, c.polarity) for c in cl})
+    return dataclasses.replace(settings, position_units={c.node: (c.counts_per_rev, c.polarity) for c in cl},
+                               decel_every=decel_every(cfg, sync_period_s=period_s))
+
+
+def _silenced_buses(master: Any) -> list[str]:
+    """The buses of several a master sends nothing more on (one lost), while others remain; else []."""
+    g = getattr(master, "group", None)
+    if g is None or not 0 < len(g.silenced) < len(g.buses):
+        return []
+    return [g.names[i] for i in sorted(g.silenced)]
+
+
+def _on(master: Any, node: int, buses: Sequence[str]) -> bool:
+    """Whether `node` is on one of the named buses of the master's group (none named: False)."""
+    if not buses:
+        return False
+    g = master.group
+    i = g.bus_of(node)
+    return i is not None and g.names[i] in buses
 
 
 class Session:
@@ -445,7 +464,8 @@ class Session:
         decel = self.cfg.quick_stop_per_cycle
         if not layouts or all(lay.maps == default_layout(n, decel).maps for n, lay in layouts.items()):
             return
-        self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts)
+        self.load = check_bus_load(self.cfg, real_bus=self.real_bus, sync_period_s=self.T, layouts=layouts,
+                                   rpdo2_every=master.settings.decel_every)
         self.log(f"bus load with the drives' own PDO maps: {self.load.describe()}")
         if self.runner is not None:
             self.runner.bus_load = self.load.fraction   # what telemetry shows, as the summary
@@ -807,22 +827,28 @@ class Session:
     def _release_heartbeat_watch(self, stats: RunStats | None) -> None:
         """A deliberate stop is not a dead master: clear the master's 0x1016 entry on every drive that
         still answers, then stop the master heartbeat (`Master.release_heartbeat_watch`). Not when the
-        bus cannot be trusted (CAN send failure, bus error): there the drives' own watch is the stop."""
+        bus cannot be trusted (CAN send failure, bus error): there the drives' own watch is the stop.
+        Where one bus of several was lost (silenced), the drives of the others are released."""
         from bridge.cycle import BUS_DEAD_CAUSES
 
         m = self.master
         dead = sorted({f.cause for f in self.sup.faults if f.cause in BUS_DEAD_CAUSES})
-        if dead or (stats is not None and stats.quick_stop_fallback):
+        lost = _silenced_buses(m)
+        if (dead or (stats is not None and stats.quick_stop_fallback)) and not lost:
             self.log(f"heartbeat watch left set: the bus cannot be trusted ({', '.join(dead) or 'quick stop'}); "
                      f"the drives will report the master's heartbeat lost")
             return
         hb = m.heartbeat
-        nodes = [n for n in m.nodes if n not in hb.lost and hb.last_seen.get(n) is not None]
+        nodes = [n for n in m.nodes if n not in hb.lost and hb.last_seen.get(n) is not None and not _on(m, n, lost)]
+        if lost:
+            self.log(f"heartbeat watch left set on {', '.join(lost)} (lost: nothing is sent on it); released on "
+                     f"the other buses' drives")
         try:
             failed = m.release_heartbeat_watch(nodes)
         except Exception as exc:  # noqa: BLE001 - best effort at shut-down: the drives' watch stays
             failed = {n: str(exc) for n in nodes}
-        failed.update({n: "no heartbeat" for n in sorted(m.watching) if n not in nodes and n not in failed})
+        failed.update({n: "its bus was lost" if _on(m, n, lost) else "no heartbeat"
+                       for n in sorted(m.watching) if n not in nodes and n not in failed})
         self.released = failed
         if failed:
             self.log(f"heartbeat watch not released on node(s) {sorted(failed)} (they will report the master's "

@@ -24,8 +24,10 @@ from collections.abc import Iterable, Sequence
 
 import can
 
+from drivers.protocol import SYNC_COB_ID
+
 #: COB-IDs sent to every bus whatever their low 7 bits say
-BROADCAST_IDS = frozenset({0x000, 0x080, 0x100, 0x7E4, 0x7E5})
+BROADCAST_IDS = frozenset({0x000, SYNC_COB_ID, 0x100, 0x7E4, 0x7E5})
 POLL_S = 0.0002   # between polling rounds on members without a file descriptor (virtual)
 
 
@@ -60,6 +62,8 @@ class BusGroup(can.BusABC):
                 self.route[node] = i
         self._next = 0
         self.silenced: set[int] = set()          # members sent nothing (bus-off), by index
+        self.plain_sync: set[int] = set()        # members whose SYNC goes without the counter byte
+        self._plain = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
         self.sent_at = [0.0] * len(self.buses)   # wall-clock time each member last took a frame (the CAN log's)
         super().__init__(channel="+".join(self.names))
 
@@ -98,7 +102,8 @@ class BusGroup(can.BusABC):
         for i in self.members_of(msg):
             if i in self.silenced:
                 continue
-            self.buses[i].send(msg, timeout)
+            plain = i in self.plain_sync and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
+            self.buses[i].send(self._plain if plain else msg, timeout)
             self.sent_at[i] = time.time()
 
     def silence(self, name: str) -> bool:

@@ -36,7 +36,7 @@ from drivers.busgroup import group_of
 from drivers.cia402 import State, decode_statusword
 from drivers.errors import TargetError
 from drivers.events import Event, EventKind, EventStream
-from drivers.pdo import NodeLayout, default_layout
+from drivers.pdo import NodeLayout, default_layout, phases
 from drivers.protocol import SYNC_COB_ID
 
 _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
@@ -110,6 +110,8 @@ class CyclicExchange:
         self.lo = np.array([soft_limits[x][0] for x in self.nodes], dtype=np.int64)
         self.hi = np.array([soft_limits[x][1] for x in self.nodes], dtype=np.int64)
         self._sync_msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+        self.sync_overflow = 0          # the SYNC counter's 1..N (0x1019), 0: SYNC without (use_sync_counter)
+        self.decel_every = 1            # each deceleration RPDO on one SYNC in this many (set_decel_every)
         self.group = group_of(bus)      # drives on several buses: the master's BusGroup (drivers/busgroup.py)
         #: drives on several buses: the nodes on a bus after the first, whose SYNC goes out later (the skew)
         self.skewed = np.array([self.group is not None and (self.group.bus_of(x) or 0) > 0 for x in self.nodes],
@@ -142,6 +144,7 @@ class CyclicExchange:
         self._decel_msgs = [(i, can.Message(arbitration_id=lay.decel.cob_id, data=bytes(4), is_extended_id=False))
                             for i, lay in enumerate(lays) if lay.decel is not None]
         self._all_rpdo_msgs = self._rpdo_msgs + [m for _, m in self._decel_msgs]
+        self.set_decel_every(self.decel_every)
         self._tp1 = {lay.tpdo.cob_id: i for i, lay in enumerate(lays)}                 # cob_id → slot
         self._tp1_sizes = [lay.tpdo_codec[0].size for lay in lays]
         self._tp1_codecs = [(lay.tpdo_codec[0].unpack_from, lay.tpdo_codec[1]) for lay in lays]
@@ -152,6 +155,29 @@ class CyclicExchange:
         # (pack_into, controlword first) / (unpack_from, position first) shared by all nodes, or None
         self._rpdo_uniform = (lays[0].rpdo_codec[0].pack_into, lays[0].rpdo_codec[1]) if same_r and lays else None
         self._tp1_uniform = (lays[0].tpdo_codec[0].unpack_from, lays[0].tpdo_codec[1] == 1) if same_t and lays else None
+
+    def set_decel_every(self, every: int) -> None:
+        """Send each deceleration RPDO on one SYNC in `every` (1: all on every SYNC): the k-th of a bus
+        on the cycles where cycle mod every = k mod every, so a bus carries 1/every of them a SYNC."""
+        self.decel_every = every = max(1, int(every))
+        g = self.group
+        bus = {self.nodes[i]: (0 if g is None else g.bus_of(self.nodes[i]) or 0) for i, _ in self._decel_msgs}
+        by_node = {self.nodes[i]: (i, m) for i, m in self._decel_msgs}
+        phase: list[list[tuple[int, can.Message]]] = [[] for _ in range(every)]
+        for b in sorted(set(bus.values())):
+            for x, k in phases([x for x in bus if bus[x] == b], every).items():
+                phase[k].append(by_node[x])
+        self._decel_phase = phase
+        self._rpdo_phase = [self._rpdo_msgs + [m for _, m in ph] for ph in phase]
+
+    def use_sync_counter(self, overflow: int, counted: Sequence[bool]) -> None:
+        """SYNC with a counter 1..`overflow` (0x1019) on the buses `counted` says (per member of the
+        group, or the one bus), without one on the others; overflow < 2 or none counted: no counter."""
+        on = overflow >= 2 and any(counted)
+        self.sync_overflow = overflow if on else 0
+        self._sync_msg = can.Message(arbitration_id=SYNC_COB_ID, data=bytearray(1 if on else 0), is_extended_id=False)
+        if self.group is not None:
+            self.group.plain_sync = {i for i, ok in enumerate(counted) if not ok} if on else set()
 
     def _pack_each(self, cws: list[int], tgs: list[int]) -> None:
         """RPDOs of nodes with different layouts: each packed by its own codec."""
@@ -261,6 +287,8 @@ class CyclicExchange:
         self._send_rpdos(cws, tgs, now, decels)
         self.last_controlwords = cws
         sync_s = self._clock()
+        if self.sync_overflow:
+            self._sync_msg.data[0] = self.cycle % self.sync_overflow + 1
         self._send(self._sync_msg, now)
         skew = self._sync_skew()
         t0 = time.perf_counter()
@@ -336,9 +364,13 @@ class CyclicExchange:
             pack(m.data, 0, x, y)
         msgs = self._rpdo_msgs
         if decels is not None:
-            for i, m in self._decel_msgs:
+            if self.decel_every == 1:
+                due, msgs = self._decel_msgs, self._all_rpdo_msgs
+            else:
+                k = self.cycle % self.decel_every
+                due, msgs = self._decel_phase[k], self._rpdo_phase[k]
+            for i, m in due:
                 _U32_INTO(m.data, 0, decels[i])
-            msgs = self._all_rpdo_msgs
         failed = False
         for m in msgs:
             try:

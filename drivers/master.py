@@ -41,6 +41,7 @@ from drivers.pdo import Entries, NodePlan, ObjectWrite, config_plan
 from drivers.protocol import LSS_SLAVE_COB_ID, STORE_SIGNATURE, Kind, classify
 from drivers.sdo import SdoEngine, SdoTransfer
 from drivers.settings import MasterSettings
+from drivers.synccounter import countable_buses, sync_plan
 
 _U32 = struct.Struct("<I")
 _OE = State.OPERATION_ENABLED
@@ -110,6 +111,7 @@ class Master:
         self.cycle = CyclicExchange(bus, self.nodes, settings.soft_limits, self._dispatch, self.events,
                                     deadline_s=settings.tpdo_deadline_s, missing_limit=settings.missing_tpdo_limit,
                                     on_cycle_end=self._service, clock=self.clock.now)
+        self.cycle.set_decel_every(settings.decel_every)
         self.cyclic = False            # True after start(): waits run SYNC cycles
         self.watching: set[int] = set()   # drives whose 0x1016 entry for us `configure` wrote (not yet released)
         self.controlwords = [0] * len(self.nodes)
@@ -128,6 +130,11 @@ class Master:
         self.errors = self.bus_errors[names[0]]   # the only one on one bus
         self._next_state_poll = -float("inf")
         self.plans: dict[int, NodePlan] = {}     # what the last `configure` wrote, per node
+        #: the SYNC counter (drivers/synccounter.py): its overflow value (0: none), whether each bus runs
+        #: it, and each counted node's (0x1019, TPDO2 start value)
+        self.sync_overflow = 0
+        self.counted_buses: list[bool] = []
+        self.sync_starts: dict[int, tuple[int, int]] = {}
 
     # -- sending and dispatch ------------------------------------------------------------------
     @property
@@ -522,7 +529,32 @@ class Master:
             if p is not None:
                 plans[n] = p
         odlib.raise_problems(problems)
+        if self.settings.sync_counter and set(ns) == set(self.nodes):
+            self._plan_sync_counter(plans, ods, maps, store)
         return plans
+
+    def _bus_nodes(self) -> list[list[int]]:
+        """The node ids on each bus (one list where the drives are on one bus)."""
+        g = self.group
+        if g is None:
+            return [list(self.nodes)]
+        return [[n for n in self.nodes if g.bus_of(n) == i] for i in range(len(g.buses))]
+
+    def _answered(self, keys: Sequence[tuple[int, int, int]]) -> set[tuple[int, int, int]]:
+        """The (node, index, sub) uploads the drives answered with a value (an abort: not there)."""
+        return {k for k, t in zip(keys, self.sdo_batch(uploads=keys)) if t.error is None}
+
+    def _plan_sync_counter(self, plans: dict[int, NodePlan], ods: dict[int, odlib.DriveOd],
+                           maps: dict[int, dict[tuple[bool, int], Entries]], store: bool) -> None:
+        """Plan the SYNC counter on every bus whose drives all take it (drivers/synccounter.py): those
+        nodes' plans write 0x1019 and TPDO2's start value."""
+        buses = self._bus_nodes()
+        self.counted_buses = countable_buses(buses, plans, ods, self._answered)
+        self.sync_overflow, self.sync_starts = sync_plan(buses, plans, self.counted_buses)
+        for n, sy in self.sync_starts.items():
+            p, probs = odlib.plan_node(self.settings, n, ods[n], maps.get(n), store=store, sync=sy)
+            odlib.raise_problems(probs)
+            plans[n] = p   # type: ignore[assignment]  # no problems ⇒ a plan
 
     def _remap_refused(self, plans: dict[int, NodePlan], trs: Sequence[SdoTransfer]) -> dict[int, str]:
         """node → why, for nodes that refused a write to a mapping object with an abort meaning its maps
@@ -541,7 +573,11 @@ class Master:
         maps = self.read_maps(sorted(refused))
         problems: list[tuple[int, str]] = []
         for n in sorted(refused):
-            p, probs = odlib.plan_node(self.settings, n, odlib.load_od(self.settings.eds_file(n)), maps[n], store=store)
+            od = odlib.load_od(self.settings.eds_file(n))
+            sy = self.sync_starts.get(n)
+            p, probs = odlib.plan_node(self.settings, n, od, maps[n], store=store, sync=sy)
+            if probs and sy is not None:   # its own TPDO2 may take no start value: the counter, unspread
+                p, probs = odlib.plan_node(self.settings, n, od, maps[n], store=store, sync=(sy[0], 0))
             problems += probs
             if p is not None:
                 plans[n] = p
@@ -604,6 +640,7 @@ class Master:
                                                         for n in self.nodes]))
         self.plans = plans
         self.cycle.use_layouts({n: p.layout for n, p in plans.items()})
+        self.cycle.use_sync_counter(self.sync_overflow, self.counted_buses)
         return ConfigureReport(ids, writes + (len(self.nodes) if store else 0),
                                len(keys) + 5 * len(self.nodes), time.perf_counter() - t0, store, fixed)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import canopen
@@ -20,6 +21,8 @@ from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVari
 from drivers.errors import EdsError
 from drivers.pdo import (
     DUMMY_INDICES,
+    OBJ_SYNC_OVERFLOW,
+    SYNC_START_SUB,
     Entries,
     NodePlan,
     ObjectWrite,
@@ -303,19 +306,31 @@ def decel_mappable(od: DriveOd) -> bool:
     return writable and v is not None and bool(v.pdo_mappable) and v.writable and len(v) == 32
 
 
+def sync_countable(od: DriveOd, tpdo: int) -> bool:
+    """Whether the EDS lets the SYNC counter spread TPDO `tpdo` (1..4) over its cycles: the counter's
+    overflow value 0x1019 and the TPDO's SYNC start value 0x18xx:6, both writable UNSIGNED8."""
+    need = ((OBJ_SYNC_OVERFLOW, 0), (0x1800 + tpdo - 1, SYNC_START_SUB))
+    return all((v := od.var(i, sub)) is not None and v.writable and len(v) == 8 for i, sub in need)
+
+
 def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[bool, int], Entries] | None = None,
-              *, store: bool = False) -> tuple[NodePlan | None, list[tuple[int, str]]]:
+              *, store: bool = False,
+              sync: tuple[int, int] | None = None) -> tuple[NodePlan | None, list[tuple[int, str]]]:
     """The configuration of one node, checked against its EDS: (plan, []) or (None, problems).
     `maps` = the node's own PDO maps (read back from a drive that cannot be remapped): the plan then
-    switches them on instead of remapping. Writes take the EDS's types."""
+    switches them on instead of remapping. `sync` = (0x1019, TPDO2's SYNC start value) where the bus
+    runs the SYNC counter (drivers/pdo.py). Writes take the EDS's types."""
     fixed = maps is not None
     own = maps if maps is not None else default_maps(s.quick_stop_per_cycle and decel_mappable(od))
     layout, lp = layout_from_maps(node, own, fixed=fixed, signed=od.signed, name=od.name)
     problems = [(node, t) for t in lp]
     if layout is None:
         return None, problems
+    if sync is not None and sync[1] and layout.aux is not None:
+        layout = replace(layout, aux=replace(layout.aux, sync_start=sync[1]))
     problems += check_maps(od, node, layout.maps)
-    writes = [od.typed(w) for w in config_plan(s, node, layout, present=od.has) if not _read_only_reaction(od, w)]
+    plan = config_plan(s, node, layout, present=od.has, sync_overflow=None if sync is None else sync[0])
+    writes = [od.typed(w) for w in plan if not _read_only_reaction(od, w)]
     extra = [ObjectWrite(0x1010, 1, "I", STORE_SIGNATURE)] if store else []
     problems += check_writes(od, node, writes + extra)
     problems += reaction_problems(od, node)

@@ -8,11 +8,17 @@ bit 31 set, map sub0 = 0, entries, sub0 = n, COB-ID bit 31 cleared. A drive whos
 changed (read-only in its EDS, or the remap refused) runs on its own maps: `layout_from_maps` finds
 the cycle's objects in them, and `NodeLayout` holds the precompiled codecs the cyclic exchange uses.
 Also the bus-load estimate.
+
+TPDO2 spread over its cycles: where every drive of a bus has the SYNC counter (0x1019) and TPDO2's SYNC
+start value (0x18xx:6), the master sends SYNC with a counter 1..N (N = 0x1019, written on every drive of
+that bus) and gives the k-th drive of the bus the start value 1 + k mod type (`sync_starts`): the drive
+counts its type-n SYNCs from the SYNC whose counter equals that value (CiA 301), so one drive in n sends
+TPDO2 on any one SYNC instead of all of them on the same one.
 """
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from drivers.protocol import (
@@ -34,6 +40,8 @@ TPDO2_MAP = ((0x60F4, 0, 32), (0x6077, 0, 16))
 TPDO1_TYPE = 1
 TPDO2_TYPE = 10
 RPDO_TYPE = 1
+OBJ_SYNC_OVERFLOW = 0x1019      # synchronous counter overflow value: 0 = SYNC without a counter, 2..240
+SYNC_START_SUB = 6              # TPDO communication parameter: SYNC start value
 
 #: Hot-path codecs of the default layout (precompiled).
 RPDO1 = RPDO1_STRUCT   # controlword u16, target position i32
@@ -104,6 +112,7 @@ class PdoMap:
     cob_id: int
     trans_type: int
     entries: Entries
+    sync_start: int = 0        # TPDO: the SYNC counter value it starts counting on (0x18xx:6), 0 = none
 
     @property
     def label(self) -> str:
@@ -250,21 +259,26 @@ def default_layout(node: int, decel: bool = False) -> NodeLayout:
 
 
 # -- the configuration plan -----------------------------------------------------------------------
-def _remap(comm: int, mapping: int, cob_id: int, entries: Entries, trans_type: int) -> list[ObjectWrite]:
-    w = [ObjectWrite(comm, 1, "I", PDO_DISABLED | cob_id, verify=False),
-         ObjectWrite(mapping, 0, "B", 0, verify=False)]
-    w += [ObjectWrite(mapping, i + 1, "I", map_entry(*e)) for i, e in enumerate(entries)]
-    w += [ObjectWrite(mapping, 0, "B", len(entries)),
-          ObjectWrite(comm, 2, "B", trans_type),
-          ObjectWrite(comm, 1, "I", cob_id)]
+def _comm(comm: int, p: PdoMap) -> list[ObjectWrite]:
+    """Transmission type and, where the PDO has one, its SYNC start value (written while it is invalid)."""
+    w = [ObjectWrite(comm, 2, "B", p.trans_type)]
+    if p.sync_start:
+        w.append(ObjectWrite(comm, SYNC_START_SUB, "B", p.sync_start, source="TPDO2 spread over its cycles"))
     return w
 
 
-def _enable(comm: int, cob_id: int, trans_type: int) -> list[ObjectWrite]:
+def _remap(comm: int, mapping: int, p: PdoMap) -> list[ObjectWrite]:
+    w = [ObjectWrite(comm, 1, "I", PDO_DISABLED | p.cob_id, verify=False),
+         ObjectWrite(mapping, 0, "B", 0, verify=False)]
+    w += [ObjectWrite(mapping, i + 1, "I", map_entry(*e)) for i, e in enumerate(p.entries)]
+    w += [ObjectWrite(mapping, 0, "B", len(p.entries)), *_comm(comm, p), ObjectWrite(comm, 1, "I", p.cob_id)]
+    return w
+
+
+def _enable(comm: int, p: PdoMap) -> list[ObjectWrite]:
     """A fixed-map PDO switched on: COB-ID invalid, transmission type, COB-ID valid (no map writes)."""
-    return [ObjectWrite(comm, 1, "I", PDO_DISABLED | cob_id, verify=False),
-            ObjectWrite(comm, 2, "B", trans_type),
-            ObjectWrite(comm, 1, "I", cob_id)]
+    return [ObjectWrite(comm, 1, "I", PDO_DISABLED | p.cob_id, verify=False), *_comm(comm, p),
+            ObjectWrite(comm, 1, "I", p.cob_id)]
 
 
 def pdo_plan(node: int, layout: NodeLayout | None = None,
@@ -284,10 +298,29 @@ def pdo_plan(node: int, layout: NodeLayout | None = None,
                 if has(comm):
                     w.append(ObjectWrite(comm, 1, "I", PDO_DISABLED | cob))
             elif lay.fixed:
-                w += _enable(comm, cob, p.trans_type)
+                w += _enable(comm, p)
             else:
-                w += _remap(comm, map0 + k - 1, cob, p.entries, p.trans_type)
+                w += _remap(comm, map0 + k - 1, p)
     return w
+
+
+def sync_counter_writes(overflow: int) -> list[ObjectWrite]:
+    """The SYNC counter's overflow value 0x1019 (0: none): written while 0x1006 is 0, as CiA 301 asks
+    (the parameter writes set the period again)."""
+    return [ObjectWrite(0x1006, 0, "I", 0, verify=False),
+            ObjectWrite(OBJ_SYNC_OVERFLOW, 0, "B", overflow, source="TPDO2 spread over its cycles")]
+
+
+def phases(nodes: Sequence[int], every: int) -> dict[int, int]:
+    """A frame each of `nodes` (one bus's) sent on one SYNC in `every`: the k-th in id order on the
+    SYNCs where the cycle count mod every is k mod every."""
+    return {x: k % every for k, x in enumerate(sorted(nodes))}
+
+
+def sync_starts(nodes: Sequence[int], trans_type: int) -> dict[int, int]:
+    """SYNC start values (0x18xx:6) that spread one TPDO of type `trans_type` over its cycles: the k-th
+    node of the bus (in id order) starts on SYNC counter 1 + k mod type."""
+    return {x: 1 + k for x, k in phases(nodes, trans_type).items()}
 
 
 def parameter_plan(s: MasterSettings, node: int) -> list[ObjectWrite]:
@@ -317,13 +350,14 @@ def parameter_plan(s: MasterSettings, node: int) -> list[ObjectWrite]:
 
 
 def config_plan(s: MasterSettings, node: int, layout: NodeLayout | None = None,
-                present: Callable[[int], bool] | None = None) -> list[ObjectWrite]:
+                present: Callable[[int], bool] | None = None, sync_overflow: int | None = None) -> list[ObjectWrite]:
     """All configuration writes for one node, in the order they must be sent (types as CiA 301/402
     give them; `drivers.od.plan_node` retypes them from the node's EDS), with the reactions of
-    drivers/reactions.py the EDS has."""
+    drivers/reactions.py the EDS has; with `sync_overflow`, the SYNC counter's 0x1019 first."""
     from drivers.reactions import reaction_writes
 
-    return pdo_plan(node, layout, present) + parameter_plan(s, node) + reaction_writes(present)
+    head = [] if sync_overflow is None else sync_counter_writes(sync_overflow)
+    return head + pdo_plan(node, layout, present) + parameter_plan(s, node) + reaction_writes(present)
 
 
 @dataclass

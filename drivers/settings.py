@@ -114,6 +114,10 @@ class MasterSettings:
     quick_stop_decel: dict[int, int] = field(default_factory=dict)   # node → 0x6085 counts/s² (none: not written)
     #: drives.quick_stop_decel: per_cycle: 0x6085 in RPDO2, written every SYNC where the drive maps it
     quick_stop_per_cycle: bool = False
+    #: the k-th RPDO2 of a bus goes out on SYNCs where the cycle count mod this is k mod this (1: every SYNC)
+    decel_every: int = 1
+    #: spread TPDO2 over its cycles with the SYNC counter on every bus whose drives all have it (drivers/pdo.py)
+    sync_counter: bool = True
     holding_brake: bool = True            # drives.holding_brake: the carriages hold by brakes without torque
     node_identity: dict[int, dict[str, int]] = field(default_factory=dict)  # node → serial_number/revision_number
     error_passive_limit_s: float = 0.5    # error-passive lasting longer is a fault (drivers/canerror.py)

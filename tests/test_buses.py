@@ -386,6 +386,10 @@ def test_bus_off_on_one_of_two_buses_silences_that_bus_and_quick_stops_the_other
     assert "off2-2: 1 error frame" in format_summary(result.summary, result.reason).replace("frames", "frame")
     assert "one bus lost" in format_summary(result.summary, result.reason)
     assert "bus lost                         off2-2: bus_off" in format_summary(result.summary, result.reason)
+    # at the end the drives of bus 1 no longer watch the master's heartbeat; bus 2's, not reached, still do
+    watch = {n: int(rig.net.drives[n].od.get((0x1016, 1), 0)) for n in cfg.nodes}
+    assert all(watch[n] == 0 for n in range(1, 9)) and all(watch[n] != 0 for n in range(9, 17)), watch
+    assert any("heartbeat watch left set on off2-2" in line for line in lines), lines
 
 
 # --------------------------------------------------------------------------- drives lost on the second bus

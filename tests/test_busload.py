@@ -32,19 +32,23 @@ def test_pdo_frames_are_95_and_115_bits() -> None:
     load = bus_load(load_config())
     for pdo in ("RPDO1", "TPDO1", "TPDO2"):
         assert load.pdo_frame_bits[pdo] == (95, 115), pdo
-    assert load.pdo_frame_bits["SYNC"][0] == 47          # 0 data bytes: 47 + 8·0
+    assert load.pdo_frame_bits["SYNC"][0] == 55          # the counter byte (TPDO2 spread): 47 + 8·1
     assert load.pdo_frame_bits["heartbeat"][0] == 55
+    plain = bus_load(load_config(), layouts=_layouts(spread=False))   # drives without the SYNC counter
+    assert plain.pdo_frame_bits["SYNC"][0] == 47         # 0 data bytes: 47 + 8·0
 
 
 def test_cycle_time_at_1_mbit_is_3_2_to_3_9_ms() -> None:
     load = bus_load(_fixed())
     assert load.bitrate == 1_000_000 and load.nodes == 16
     assert 3.2e-3 <= load.cycle_time_s < load.cycle_time_worst_s <= 3.95e-3
-    # SYNC + 16 RPDO1 + 16 TPDO1 + 1.6 TPDO2 per cycle, counted from the maps
-    assert load.cycle_bits == pytest.approx(47 + 32 * 95 + 1.6 * 95)
-    assert load.cycle_bits_worst == pytest.approx(55 + 32 * 115 + 1.6 * 115)
-    # the 10th-SYNC burst where every TPDO2 is due too
-    assert load.peak_cycle_bits == pytest.approx(47 + 48 * 95)
+    # SYNC (with its counter) + 16 RPDO1 + 16 TPDO1 + 1.6 TPDO2 per cycle, counted from the maps
+    assert load.cycle_bits == pytest.approx(55 + 32 * 95 + 1.6 * 95)
+    assert load.cycle_bits_worst == pytest.approx(65 + 32 * 115 + 1.6 * 115)
+    # TPDO2 spread by the SYNC counter: 2 of the 16 on the busiest SYNC
+    assert load.peak_cycle_bits == pytest.approx(55 + 34 * 95)
+    # without the counter every TPDO2 is due on the same 10th SYNC
+    assert bus_load(_fixed(), layouts=_layouts(spread=False)).peak_cycle_bits == pytest.approx(47 + 48 * 95)
 
 
 def test_load_fraction_at_10_ms_includes_heartbeats() -> None:
@@ -60,13 +64,13 @@ def test_load_fraction_at_10_ms_includes_heartbeats() -> None:
 
 
 def test_load_scales_with_period_and_bitrate(tmp_path: Path) -> None:
-    cfg = load_config()
+    cfg = _fixed()   # (RPDO2 on every SYNC would be spread at 5 ms: test_quick_stop_decel_spread…)
     fast = bus_load(cfg, sync_period_s=0.005)
     slow = bus_load(cfg, sync_period_s=0.020)
     assert fast.fraction == pytest.approx(4 * slow.fraction, rel=0.05)   # heartbeats do not scale
-    half = bus_load(_config_with(tmp_path, bitrate=500_000))
-    assert half.cycle_time_s == pytest.approx(2 * bus_load(cfg).cycle_time_s)
-    assert half.fraction == pytest.approx(2 * bus_load(cfg).fraction)
+    half = bus_load(_config_with(tmp_path, bitrate=500_000), rpdo2_every=1)   # (it would spread RPDO2)
+    assert half.cycle_time_s == pytest.approx(2 * bus_load(load_config()).cycle_time_s)
+    assert half.fraction == pytest.approx(2 * bus_load(load_config()).fraction)
 
 
 def test_1_ms_sync_refused_on_a_real_bus() -> None:
@@ -112,27 +116,33 @@ def test_bad_sync_period_is_a_user_error(bad: float) -> None:
 
 
 def test_busiest_cycle_must_fit_in_the_period() -> None:
-    cfg = _fixed()
-    load = bus_load(cfg, sync_period_s=0.005)
+    cfg, plain = _fixed(), _layouts(spread=False)   # drives without the SYNC counter: TPDO2 all on one SYNC
+    load = bus_load(cfg, sync_period_s=0.005, layouts=plain)
     # 5 ms keeps the average under 80 %, but the cycle with every TPDO2 due does not fit in 5 ms
     assert load.fraction_worst < MAX_LOAD_REAL_BUS < load.peak_cycle_time_worst_s / 0.005
     with pytest.raises(UserError, match="busiest cycle"):
-        check_bus_load(cfg, real_bus=True, sync_period_s=0.005)
-    assert check_bus_load(cfg, real_bus=False, sync_period_s=0.005).virtual
+        check_bus_load(cfg, real_bus=True, sync_period_s=0.005, layouts=plain)
+    assert check_bus_load(cfg, real_bus=False, sync_period_s=0.005, layouts=plain).virtual
+    # spread by the counter, the same drives fit
+    spread = check_bus_load(cfg, real_bus=True, sync_period_s=0.005)
+    assert spread.peak_cycle_time_worst_s < 0.8 * 0.005
 
 
-def _layouts(tpdo_extra_bits: int = 0, aux_type: int = 10) -> dict:
+def _layouts(tpdo_extra_bits: int = 0, aux_type: int = 10, spread: bool = True, decel: bool = False) -> dict:
     """Every node on a layout like the default one, TPDO1 longer by `tpdo_extra_bits` of a vendor
-    object, TPDO2 sent every `aux_type`-th SYNC."""
-    from drivers.pdo import NodeLayout, PdoMap, default_layout
+    object, TPDO2 sent every `aux_type`-th SYNC from the start value the master gives it where the bus
+    runs the SYNC counter (`spread`), RPDO2 with 0x6085 where `decel`."""
+    from drivers.pdo import NodeLayout, PdoMap, default_layout, sync_starts
 
+    starts = sync_starts(range(1, 17), aux_type) if spread else {}
     out = {}
     for n in range(1, 17):
-        d = default_layout(n)
+        d = default_layout(n, decel)
         tpdo = d.tpdo.entries + (((0x2100, 0, tpdo_extra_bits),) if tpdo_extra_bits else ())
         assert d.aux is not None
         out[n] = NodeLayout(n, d.rpdo, PdoMap(False, d.tpdo.n, d.tpdo.cob_id, d.tpdo.trans_type, tpdo),
-                            PdoMap(False, d.aux.n, d.aux.cob_id, aux_type, d.aux.entries))
+                            PdoMap(False, d.aux.n, d.aux.cob_id, aux_type, d.aux.entries, starts.get(n, 0)),
+                            d.decel)
     return out
 
 
@@ -149,7 +159,7 @@ def test_longer_fixed_maps_and_another_transmission_type_count() -> None:
     longer = bus_load(cfg, layouts=_layouts(tpdo_extra_bits=16))       # TPDO1 of 8 bytes: 111 bits
     assert longer.pdo_frame_bits["TPDO1"] == (111, 135)
     assert longer.cycle_bits == pytest.approx(base.cycle_bits + 16 * 16)
-    every = bus_load(cfg, layouts=_layouts(aux_type=1))                # TPDO2 on every SYNC
+    every = bus_load(cfg, layouts=_layouts(aux_type=1, spread=False))   # TPDO2 on every SYNC
     assert every.cycle_bits == pytest.approx(47 + 48 * 95)
 
 
@@ -173,5 +183,26 @@ def test_the_quick_stop_deceleration_every_sync_adds_one_4_byte_rpdo_per_drive()
     assert per.cycle_bits_worst == pytest.approx(fixed.cycle_bits_worst + 16 * 95)
     assert per.frames_per_cycle == pytest.approx(fixed.frames_per_cycle + 16)
     assert 0.45 < per.fraction < per.fraction_worst < 0.56
-    lays = {n: default_layout(n, decel=True) for n in range(1, 17)}
-    assert bus_load(_fixed(), layouts=lays).cycle_bits == pytest.approx(per.cycle_bits)
+    assert bus_load(_fixed(), layouts=_layouts(decel=True)).cycle_bits == pytest.approx(per.cycle_bits)
+    assert default_layout(1, decel=True).decel is not None
+
+
+def test_quick_stop_decel_spread_where_every_sync_would_crowd_the_busiest_cycle() -> None:
+    """16 drives on 2 buses at 4 ms: RPDO2 on every SYNC puts the busiest cycle of a bus at 70 %; spread
+    over 2 SYNCs it is 60 % (worst-case stuffing: SYNC 65 + 8 × (115 + 115) + 4 × 95 + one TPDO2 115 =
+    2400 bits of 4000), TPDO2 spread by the counter. At 10 ms on one bus nothing needs spreading."""
+    from bridge.buslinks import links_of
+    from bridge.busload import BUSIEST_TARGET, bus_loads, decel_every, decel_phases
+    from bridge.demo import split_over_buses
+
+    two = split_over_buses(load_config(), 2, "t")
+    assert decel_every(two, sync_period_s=0.004) == 2
+    assert decel_every(load_config()) == 1 and decel_every(_fixed(), sync_period_s=0.004) == 1
+    for load in bus_loads(two, sync_period_s=0.004):
+        assert load.decel_every == 2 and load.peak_cycle_bits_worst == 2400
+        assert load.busiest_fraction_worst <= BUSIEST_TARGET + 1e-9
+        link = next(x for x in links_of(two) if x.name == load.link)
+        crowded = bus_load(two, sync_period_s=0.004, link=link, rpdo2_every=1)
+        assert crowded.busiest_fraction_worst > 0.65
+    ph = decel_phases(two, 2)
+    assert sorted(ph[n] for n in range(9, 17)) == [0, 0, 0, 0, 1, 1, 1, 1]   # 4 of a bus per SYNC

@@ -85,11 +85,11 @@ def _stallable(d):
         d._stall_next = 0.0
         orig = d.on_sync
 
-        def on_sync(out, d=d, orig=orig):
+        def on_sync(out, *counter, d=d, orig=orig):
             if d._stall_next:
                 dt, d._stall_next = d._stall_next, 0.0
                 time.sleep(dt)
-            orig(out)
+            orig(out, *counter)
         d.on_sync = on_sync
     return d
 

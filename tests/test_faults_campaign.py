@@ -67,3 +67,19 @@ def test_the_table_and_its_json(campaign, tmp_path) -> None:
     doc = json.loads(out.read_text())
     assert [row["id"] for row in doc["rows"]] == [r.id for r in results]
     assert doc["residual_bound_mm"] == env.residual_bound_mm and doc["rows"][0]["cause"] == "heartbeat_lost"
+
+
+def test_the_drives_own_stop_states_the_ropes_and_does_not_gate_them(tmp_path) -> None:
+    """Bus-off at the fastest point: the master cannot command the drives, which stop on their own watches
+    (held targets, then their quick-stop ramp). The row passes on what the master does (detection, the
+    drives' stop within their watch, no target after standstill, files, recovery); the ropes' and the
+    tensions' figures of that unsynchronised stop are stated, with a note where they pass the bounds."""
+    env = Env.create(tmp_path, rrd_rows="none")
+    (r,), _ = run_campaign(select_rows("bus-off/-/fastest"), env)
+    assert r.ok, (r.failures, r.notes)
+    assert r.ropes_stated and r.residual_mm is not None and r.tension_min_n is not None
+    assert "(own stop: stated)" in cells(r)[4]
+    if r.residual_mm > env.residual_bound_mm or not r.tension_ok:
+        assert any("stated, not gated" in n for n in r.notes), r.notes
+    print(f"bus-off at the fastest point: healthy ropes {r.residual_mm:.3f} mm from one pose "
+          f"(cap {env.residual_bound_mm:.3f} mm), tensions {r.tension_min_n:.0f}–{r.tension_max_n:.0f} N")

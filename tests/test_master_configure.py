@@ -57,7 +57,10 @@ def test_configure_all_16_remaps_and_verifies(slaves) -> None:
         assert _u32(node, 0x1016, 1) == (127 << 16) | 250
         assert struct.unpack("<i", node.get_data(0x607D, 2))[0] == LIMITS[n][1]
         assert _u32(node, 0x1006, 0) == 10_000
-    assert rep.writes == 16 * len(config_plan(m.settings, 1, m.plans[1].layout))
+        # TPDO2 spread over its 10 SYNCs: the SYNC counter 1..10, the k-th drive starts on counter 1 + k mod 10
+        assert node.get_data(0x1019, 0) == b"\x0a" and node.get_data(0x1801, 6)[0] == 1 + (n - 1) % 10
+    assert m.cycle.sync_overflow == 10 and m.counted_buses == [True]
+    assert rep.writes == 16 * len(config_plan(m.settings, 1, m.plans[1].layout, sync_overflow=10))
     assert rep.duration_s < 5.0
     print(f"configure 16 drives: {rep.writes} writes + {rep.reads} reads in {rep.duration_s * 1000:.0f} ms")
     assert not any(0x1010 in node.data_store for node in nodes.values())  # no store unless asked

@@ -49,20 +49,21 @@ def _capped(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
 # --------------------------------------------------------------------------- bus load
 
 def test_low_bitrate_on_a_real_interface_names_the_key(tmp_path: Path, capsys) -> None:
-    """Refused before the bus is opened (the slcan channel does not exist): 5550 % at 10
-    kbit/s (RPDO2 with 0x6085 included)."""
+    """Refused before the bus is opened (the slcan channel does not exist): 4800 % at 10
+    kbit/s (RPDO2 with 0x6085 included, spread over 2 SYNCs as the crowded bus asks)."""
     path = _config(tmp_path, bitrate=10_000)
     line = _one_line(capsys, ["run", "--config", str(path), "--interface", "slcan", "--channel", "/dev/no-such-cdpr"],
                      2)
-    assert "bus load 5550 % (worst case" in line and "above the 80 % limit" in line, line
+    assert "bus load 4800 % (worst case" in line and "above the 80 % limit" in line, line
     assert "(bus.sync_period_ms in robot.yaml)" in line and "(bus.bitrate in robot.yaml)" in line, line
     assert "the heartbeats alone need 110 % of it: use a higher bitrate" in line, line
 
 
 def test_short_sync_on_a_real_interface_names_the_argument(capsys) -> None:
     line = _one_line(capsys, ["run", "--sync-ms", "1", "--interface", "slcan", "--channel", "/dev/no-such-cdpr"], 2)
-    assert "bus load 545 %" in line and "at a 1 ms SYNC (--sync-ms)" in line, line
-    assert "use a SYNC period of at least 7.1 ms (--sync-ms)" in line, line
+    assert "bus load 470 %" in line and "at a 1 ms SYNC (--sync-ms)" in line, line
+    # at 6 ms RPDO2 goes on one SYNC in 2 (the busiest cycle would be above 60 %), and the average fits
+    assert "use a SYNC period of at least 6 ms (--sync-ms)" in line, line
 
 
 def test_virtual_bus_above_100_percent_warns_and_goes_on(tmp_path: Path) -> None:
@@ -72,11 +73,11 @@ def test_virtual_bus_above_100_percent_warns_and_goes_on(tmp_path: Path) -> None
     cfg = load_config(None)
     warning = _bus_load_gate(cfg, 0.001, False, "--sync-ms", "bus.bitrate")
     assert warning is not None and "\n" not in warning
-    assert warning.startswith("warning: bus load 545 % (worst case; 451 % nominal) at a 1 ms SYNC (--sync-ms)")
+    assert warning.startswith("warning: bus load 470 % (worst case; 389 % nominal) at a 1 ms SYNC (--sync-ms)")
     assert "going on, the bus is virtual" in warning
     assert _bus_load_gate(cfg, 0.010, False, "--sync-ms", "bus.bitrate") is None     # 56 %: nothing to say
     slow = load_config(_config(tmp_path, bitrate=10_000))
-    assert "5550 %" in _bus_load_gate(slow, 0.010, False, "bus.sync_period_ms", "bus.bitrate")
+    assert "4800 %" in _bus_load_gate(slow, 0.010, False, "bus.sync_period_ms", "bus.bitrate")
 
 
 # --------------------------------------------------------------------------- CSV and echoed numbers

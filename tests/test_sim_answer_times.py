@@ -24,11 +24,11 @@ def _answers_with_stalls(stall_at: set[int], n_sync: int = 12, budget_s: float =
     seen = {"n": 0}
     on_sync = net.fleet[0].on_sync
 
-    def slow(out):
+    def slow(out, *counter):
         seen["n"] += 1
         if seen["n"] in stall_at:
             time.sleep(0.08)
-        on_sync(out)
+        on_sync(out, *counter)
 
     net.fleet[0].on_sync = slow
     net.answers.budget_s = budget_s

@@ -2,12 +2,12 @@
 (nodes 1-8 on vcan0) and `cdpr sim --bus 2` (nodes 9-16 on vcan1), then `cdpr commission identify` over
 both buses, then `cdpr run` of a stride at a 20 ms SYNC on the identified copy, which names no interface
 or channel on its command line: the YAML's `buses:` does. The CAN log holds both buses, each line with
-its channel, and `cdpr replay` reads it back with one cycle per SYNC.
+its channel, and `cdpr replay` reads it back with one cycle per SYNC, to the live poses.
 
 The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master consumer time, SDO
 timeout) are test_vcan_run.py's, for the same reasons (one guest CPU for every process).
 
-Guest time: about 1.5 min (identify 15-20 s, the run 30-40 s, the replay 15 s).
+Guest time: about 1.5 min (identify 15-20 s, the run 30-40 s, the replay 15 s, the pose comparison 10 s).
 """
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from bridge.config import load_config
+from tests.test_demo_replay import check, compare
 from tests.test_vcan_identify import IDENTIFY_TIMEOUT_S, STRIDE_S
 from tests.test_vcan_run import (
     MISSING_TPDO_LIMIT,
@@ -65,9 +67,10 @@ def _start_sims(first: str, second: str, config: Path, second_extra: tuple[str, 
     return sims
 
 
-def _stride(config: Path, log: Path) -> list[str]:
+def _stride(config: Path, log: Path, rrd: Path | None = None) -> list[str]:
     return [*cdpr_command(), "run", "--config", str(config), "--trajectory", "stride", "--duration", f"{STRIDE_S:g}",
-            "--sync-ms", f"{PERIOD_MS:g}", "--can-log", str(log), "--no-progress"]
+            "--sync-ms", f"{PERIOD_MS:g}", "--can-log", str(log), "--no-progress",
+            *(["--rrd", str(rrd)] if rrd is not None else [])]
 
 
 def _once_more_on_a_guest_stall(cmd: list[str], which: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
@@ -94,7 +97,7 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
             assert q.returncode == 0, f"identify exit {q.returncode}:\n{q.stdout[-2500:]}\n{q.stderr[-2500:]}"
             assert "16 of 16 drive(s) identified at a 20 ms SYNC" in q.stdout + q.stderr, q.stdout[-2500:]
             assert f"2 buses: socketcan:{vcan_channel}" in q.stdout + q.stderr, q.stdout[:800]
-            p = _once_more_on_a_guest_stall(_stride(ident, log), "run", RUN_TIMEOUT_S)
+            p = _once_more_on_a_guest_stall(_stride(ident, log, tmp_path / "live.rrd"), "run", RUN_TIMEOUT_S)
             (tmp_path / "two.stdout").write_text(p.stdout)
             (tmp_path / "two.stderr").write_text(p.stderr)
         finally:
@@ -107,7 +110,8 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         assert codes == [0, 0], f"cdpr sim exit codes on SIGINT: {codes}"
         heads = {line.split()[1] for line in log.read_text().splitlines() if line.startswith("(")}
         assert heads == {vcan_channel, vcan_second_channel}, heads
-        r = subprocess.run([*cdpr_command(), "replay", "--config", str(ident), "--summary", "--no-progress", str(log)],
+        r = subprocess.run([*cdpr_command(), "replay", "--config", str(ident), "--summary", "--no-progress",
+                            "-o", str(tmp_path / "replay.rrd"), str(log)],
                            cwd=ROOT, capture_output=True, text=True, timeout=REPLAY_TIMEOUT_S)
         assert r.returncode == 0, r.stdout + r.stderr
         assert f"2 buses ({vcan_channel}, {vcan_second_channel})" in r.stdout + r.stderr, r.stderr[-1500:]
@@ -117,10 +121,15 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         replayed = int(m.group(1))
         # one replayed cycle per SYNC of the first bus (twice the cycles would be one per bus and SYNC)
         assert 0.95 * cycles <= replayed < 1.5 * cycles, (cycles, replayed)
+        # the log replays to the live poses, cycle by cycle (a cycle the live side estimated, and those
+        # settling after it, are left out as in the single-bus replay tests)
+        c = compare(tmp_path / "live.rrd", tmp_path / "replay.rrd", load_config(ident))
+        check(c, max_estimated=0.05)
         record_property("two_buses_cycles", str(cycles))
         record_property("two_buses_missing_tpdos", missing.group(1))
         print(f"two buses: identified 16 drives over {vcan_channel} + {vcan_second_channel}; stride {cycles} cycles, "
-              f"{missing.group(1)} missing TPDOs; replay {replayed} SYNC cycles")
+              f"{missing.group(1)} missing TPDOs; replay {replayed} SYNC cycles, poses of {c.compared} cycles equal "
+              f"(max {c.max_pos_mm:.2g} mm, {c.max_ang_rad:.2g} rad)")
 
 
 def _faulted_run(first: str, second: str, out: Path, faults: list[str], name: str) -> subprocess.CompletedProcess[str]:

@@ -351,8 +351,9 @@ class SimNetwork:
         if cob_id == p.SYNC_COB_ID:
             self.stats["sync"] += 1
             out = self._sync_out
+            counter = data[0] if data else 0
             for d in self._on_this_bus():
-                d.on_sync(out)
+                d.on_sync(out, counter)
             if out:
                 self.stats["tx"] += len(out)
                 self.io.send_many(out)

@@ -94,6 +94,7 @@ def _tpdo_comm(n: int, cob: int, valid: bool, ttype: int) -> Obj:
         (2, "Transmission type", UNSIGNED8, "rw", ttype),
         (3, "Inhibit time", UNSIGNED16, "rw", 0),
         (5, "Event timer", UNSIGNED16, "rw", 0),
+        (6, "SYNC start value", UNSIGNED8, "rw", 0),
     ])
 
 
@@ -134,6 +135,7 @@ OBJECTS: tuple[Obj, ...] = (
     _rec(0x1016, "Consumer heartbeat time", "ARRAY",
          [(i, f"Consumer heartbeat time {i}", U32, "rw", 0) for i in range(1, 5)]),
     _var(0x1017, "Producer heartbeat time", U16, "rw", 0, attr="heartbeat_ms"),
+    _var(0x1019, "Synchronous counter overflow value", U8, "rw", 0, attr="sync_overflow", low=0, high=240),
     _rec(0x1018, "Identity object", "RECORD", [
         (1, "Vendor-ID", U32, "ro", 0x00000CDA),
         (2, "Product code", U32, "ro", 0x00402016),
@@ -239,7 +241,8 @@ OTHER_NAMES = {0x6040: "Control word", 0x6041: "Status word", 0x6064: "Actual po
                0x607A: "Position setpoint", 0x60F4: "Position deviation", 0x6077: "Actual torque"}
 
 
-OTHER_LACKS = frozenset({0x1029, 0x6007})   # the second drive type has no error behaviour, no abort option
+#: the second drive type has no error behaviour, no abort option, no SYNC counter
+OTHER_LACKS = frozenset({0x1029, 0x6007, 0x1019})
 
 
 def _other_objects() -> tuple[Obj, ...]:

@@ -141,7 +141,8 @@ class _Rpdo:
 
 
 class _Tpdo:
-    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "getter", "count", "last", "event_ms", "last_sent")
+    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "getter", "count", "last", "event_ms", "last_sent",
+                 "start", "armed")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -154,6 +155,8 @@ class _Tpdo:
         self.last: bytes | None = None
         self.event_ms = 0
         self.last_sent = 0.0
+        self.start = 0          # SYNC start value (0x18xx:6): with a counter, count from the SYNC carrying it
+        self.armed = True       # not yet counting since it became valid or the node operational
 
 
 class SimDrive:
@@ -190,6 +193,7 @@ class SimDrive:
     quick_stop_option: int
     shutdown_option: int
     sync_loss_periods: int
+    sync_overflow: int = 0   # 0x1019 (a drive type without it: SYNC without a counter)
 
     def __init__(self, node: int, params: SimDriveParams, send: SendFn, clock: Callable[[], float],
                  on_event: EventFn | None = None, on_reroute: Callable[[], None] | None = None) -> None:
@@ -359,6 +363,8 @@ class SimDrive:
         if new == p.NmtState.OPERATIONAL:
             self.last_sync = None
             self.sync_lost = False
+            for t in self.tpdos:
+                t.armed, t.count = True, 0
 
     # --- heartbeat -------------------------------------------------------------------------------
     def _rebuild_consumers(self) -> None:
@@ -422,8 +428,10 @@ class SimDrive:
         if cw_seen:
             self.write_controlword(values[slot.attrs.index("controlword")])
 
-    def on_sync(self, out: list[tuple[int, bytes]]) -> None:
-        """SYNC: latch RPDOs, run one interpolation period of motion, append due TPDOs to `out`.
+    def on_sync(self, out: list[tuple[int, bytes]], counter: int = 0) -> None:
+        """SYNC (`counter`: its counter byte, 0 without): latch RPDOs, run one interpolation period of
+        motion, append due TPDOs to `out` (a synchronous TPDO with a start value waits, where 0x1019 > 1,
+        for the SYNC whose counter equals it and counts its type-n SYNCs from that one, CiA 301).
 
         Fast path for the cyclic case (operation enabled in CSP, controlword keeps it there): the
         RPDO latch and the motion step skip the generic bookkeeping; anything else takes the
@@ -468,6 +476,10 @@ class SimDrive:
                 continue
             tt = t.ttype
             if 1 <= tt <= _TT_SYNC_MAX:
+                if t.armed:
+                    if t.start and self.sync_overflow > 1 and counter != t.start:
+                        continue
+                    t.armed = False
                 t.count += 1
                 if t.count < tt:
                     continue
@@ -597,6 +609,8 @@ class SimDrive:
         slot.valid = not cob & p.COB_ID_INVALID
         slot.ttype = int(self.od[(comm, 2)])
         slot.event_ms = int(self.od[(comm, 5)])
+        slot.start = int(self.od.get((comm, 6), 0))
+        slot.armed = True
         slot.codec, attrs = self._codec_for(self._mapping(p.tpdo_map_index(n)))
         if len(attrs) > 1:
             slot.getter = attrgetter(*attrs)

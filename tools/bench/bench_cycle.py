@@ -15,7 +15,8 @@
    work (sleep to the deadline, a SYNC through a queue, 16 answers back) counts its own missed cycles.
 3. With `--buses N`: parts 1 and 2 with the drives split over N virtual buses (one master cycle over a
    BusGroup, drivers/busgroup.py; the floor on the same N buses), and each bus's load at every period of
-   part 2: nominal and the busiest cycle (every TPDO due), worst-case bit stuffing.
+   part 2: nominal and worst-case bit stuffing, on average and in the busiest cycle (TPDO2 spread by the
+   SYNC counter, RPDO2 spread where the cycle spreads it: bridge/busload.py).
 Usage: .venv/bin/python tools/bench/bench_cycle.py [--cycles 2000] [--seconds 60] [--periods 4,3,2.5] [--buses 2]
 (--cycles 0 or --seconds 0 skips that part)
 """
@@ -310,11 +311,14 @@ def missed_times(stats) -> np.ndarray:
 
 
 def print_loads(cfg: Config, period_s: float) -> None:
-    """Each bus's load at `period_s`: nominal, worst-case stuffing, and the busiest cycle's share of the period."""
+    """Each bus's load at `period_s`: nominal, worst-case stuffing, and the busiest cycle's share of the
+    period (nominal and worst case), TPDO2 spread by the SYNC counter, RPDO2 as the cycle spreads it."""
     for load in bus_loads(cfg, sync_period_s=period_s):
+        rpdo2 = "" if load.decel_every == 1 else f", RPDO2 on one SYNC in {load.decel_every}"
         print(f"  bus load at {period_s * 1e3:g} ms{' on ' + load.link if load.link else ''} ({load.nodes} drives): "
-              f"{100 * load.fraction:.0f} % nominal, {100 * load.fraction_worst:.0f} % worst case; busiest cycle "
-              f"{100 * load.peak_cycle_time_worst_s / period_s:.0f} % of the period (every TPDO due)")
+              f"{100 * load.fraction:.1f} % nominal, {100 * load.fraction_worst:.1f} % worst case; busiest cycle "
+              f"{100 * load.peak_cycle_bits / load.bitrate / period_s:.1f} % nominal, "
+              f"{100 * load.busiest_fraction_worst:.1f} % worst case (TPDO2 spread by the SYNC counter{rpdo2})")
 
 
 def sustained(seconds: float, periods_ms: list[float], rt_priority: int, buses: int = 1) -> None:

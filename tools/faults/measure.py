@@ -65,6 +65,7 @@ class RowResult:
     tension_min_n: float | None = None
     tension_max_n: float | None = None
     tension_ok: bool | None = None
+    ropes_stated: bool = False            # the drives' own stop: ropes and tension stated, not gated
     targets_after: int | None = None
     end_wait_s: float | None = None      # a blocked stderr: how long the end of the run waited for it
     log: str = ""
@@ -358,7 +359,8 @@ def _session(run: RowRun, env: Env, ropes: Ropes, ref: RowRun | None, out: RowRe
     # ropes during the stop: the drives' own positions after each cycle from the trip to the end
     h0 = out.k_trip + 1
     poses = [rec["pose"][min(h - 1, len(rec["pose"]) - 1)] for h in range(h0, len(run.trace.pos))]
-    _ropes(out, ropes, run.trace.pos[h0:], poses, ropes.healthy(run.row.nodes), env, run.caps)
+    _ropes(out, ropes, run.trace.pos[h0:], poses, ropes.healthy(run.row.nodes), env, run.caps,
+           gated=trig.reaction == "ramp")
     _targets(run, rec, out)
 
 
@@ -369,9 +371,10 @@ def _drives_bound(run: RowRun) -> float:
 
 
 def _ropes(out: RowResult, ropes: Ropes, counts: list[np.ndarray], poses: list[Any], mask: np.ndarray,
-           env: Env, caps: Any) -> None:
+           env: Env, caps: Any, *, gated: bool = True) -> None:
     """The healthy ropes' residual against the run's residual cap (the campaign's bound where the run
-    has none) and the tensions it costs."""
+    has none) and the tensions it costs. Not `gated` (the drives' own stop, which the master cannot
+    command: unreachable, or gone): both stated, and a note says where they are past the bounds."""
     if not counts:
         out.failures.append("no samples of the stop")
         return
@@ -380,10 +383,15 @@ def _ropes(out: RowResult, ropes: Ropes, counts: list[np.ndarray], poses: list[A
     out.residual_mm, out.tension_min_n, out.tension_max_n = worst, lo, hi
     out.residual_bound_mm = caps.residual_mm if caps is not None else env.residual_bound_mm
     out.tension_ok = feasible and lo >= ropes.t_min and hi <= ropes.t_max
-    if worst > out.residual_bound_mm:
-        out.failures.append("ropes")
-    if not out.tension_ok:
-        out.failures.append("tension")
+    past = [w for w, bad in (("ropes", worst > out.residual_bound_mm), ("tension", not out.tension_ok)) if bad]
+    if not gated:
+        out.ropes_stated = True
+        if past:
+            out.notes.append(f"the drives' own stop (the master cannot command them): healthy ropes {worst:.3f} mm "
+                             f"from one pose (cap {out.residual_bound_mm:.3f} mm), tensions {lo:.0f}–{hi:.0f} N: "
+                             f"stated, not gated (docs/reliability.md, Findings)")
+        return
+    out.failures += past
 
 
 def _targets(run: RowRun, rec: dict[str, np.ndarray], out: RowResult) -> None:
@@ -455,5 +463,5 @@ def _killed(run: RowRun, ropes: Ropes, out: RowResult, env: Env) -> None:
                      f"kill -9): 250–261 ms after the last heartbeat, 180–225 ms after the kill")
     if not k["standstill"]:
         fail.append("drives still moving at the end")
-    _ropes(out, ropes, k["pos"], [None] * len(k["pos"]), np.ones(8, dtype=bool), env, run.caps)
+    _ropes(out, ropes, k["pos"], [None] * len(k["pos"]), np.ones(8, dtype=bool), env, run.caps, gated=False)
     out.targets_after = 0           # nothing is sent after the kill: the bus object is gone

@@ -43,7 +43,10 @@ a 3 s stride at 88 % of the carriage speed limit after the start-up ramp from th
   the faulty rope's residual is the fault itself): from the drives' own positions after every cycle from
   the trip to the end, the pose fitted to the healthy ropes; its rms residual (max over the stop) must
   stay within {bound_text}.
-  The fault-free run's maximum in motion: {ref:.4f} mm.
+  The fault-free run's maximum in motion: {ref:.4f} mm. Where the drives stop on their own because
+  the master cannot command them (CAN send failure, bus-off, master killed), the residual and the
+  tensions of that unsynchronised stop are stated ("own stop: stated"), not gated: the master has no
+  part in them (docs/reliability.md, Findings, says what decides them).
 - tension min–max: the max-margin tensions at the fitted pose, widened by k_max·‖residual‖₂ (the most
   an inconsistency of the ropes changes them, docs/windows.md), min and max over the stop: within
   [{tmin:g}, {tmax:g}] N.
@@ -134,6 +137,8 @@ def cells(r: RowResult) -> list[str]:
     ten = "—" if r.tension_min_n is None else f"{_num(r.tension_min_n, '.0f')}–{_num(r.tension_max_n, '.0f')} N"
     if r.tension_ok is False:
         ten += " (OUT)"
+    if r.ropes_stated and r.residual_mm is not None:
+        res += " (own stop: stated)"
     log = "ok" if r.log.startswith("ok") else r.log
     if ".part" in r.log:
         log = "ok (.part)"
