@@ -110,7 +110,7 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         assert codes == [0, 0], f"cdpr sim exit codes on SIGINT: {codes}"
         heads = {line.split()[1] for line in log.read_text().splitlines() if line.startswith("(")}
         assert heads == {vcan_channel, vcan_second_channel}, heads
-        r = subprocess.run([*cdpr_command(), "replay", "--config", str(ident), "--summary", "--no-progress",
+        r = subprocess.run([*cdpr_command(), "replay", "--config", str(ident), "--no-progress",
                             "-o", str(tmp_path / "replay.rrd"), str(log)],
                            cwd=ROOT, capture_output=True, text=True, timeout=REPLAY_TIMEOUT_S)
         assert r.returncode == 0, r.stdout + r.stderr
@@ -126,6 +126,8 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         c = compare(tmp_path / "live.rrd", tmp_path / "replay.rrd", load_config(ident))
         check(c, max_estimated=0.05)
         record_property("two_buses_cycles", str(cycles))
+        record_property("two_buses_replayed_poses", f"{c.compared} cycles equal, max {c.max_pos_mm:.2g} mm, "
+                                                    f"{c.max_ang_rad:.2g} rad")
         record_property("two_buses_missing_tpdos", missing.group(1))
         print(f"two buses: identified 16 drives over {vcan_channel} + {vcan_second_channel}; stride {cycles} cycles, "
               f"{missing.group(1)} missing TPDOs; replay {replayed} SYNC cycles, poses of {c.compared} cycles equal "
