@@ -1,4 +1,5 @@
-"""The simulator's SYNC fast path (CSP, operation enabled) is bit-identical to its general path.
+"""The simulator's SYNC fast path (its RPDO latch in CSP, operation enabled; the motion step is one code
+path, `SimDrive._csp_step`) is bit-identical to its general path.
 
 A random 16-drive scenario (controlword changes, mode switches, target jumps into the speed and
 acceleration limits, following-error faults, software limits, stuck / jump / silence / EMCY faults)

@@ -23,7 +23,7 @@ SUPPORTED_MODES = frozenset({int(c.Mode.PROFILE_POSITION), int(c.Mode.HOMING), i
 HOMING_METHODS = frozenset({17, 18, 35, 37})
 _ENABLED_LIKE = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
 
-# constants of the SYNC fast path (on_sync / _csp_sync)
+# constants of the SYNC fast path (on_sync's RPDO latch, _csp_step, _csp_statusword)
 _OE = State.OPERATION_ENABLED
 _NMT_OPERATIONAL = p.NmtState.OPERATIONAL
 _TT_SYNC_MAX = p.TT_SYNC_MAX
@@ -434,8 +434,8 @@ class SimDrive:
         for the SYNC whose counter equals it and counts its type-n SYNCs from that one, CiA 301).
 
         Fast path for the cyclic case (operation enabled in CSP, controlword keeps it there): the
-        RPDO latch and the motion step skip the generic bookkeeping; anything else takes the
-        general path, with the same result bit for bit."""
+        RPDO latch skips the generic bookkeeping, with the same result bit for bit; the motion step is
+        one code path either way (`_integrate` → `_csp_step`)."""
         if self.nmt != _NMT_OPERATIONAL or not self.powered:
             return
         now = self.clock()
@@ -464,10 +464,7 @@ class SimDrive:
         dt = self.interp_mantissa * 10.0 ** self.interp_exponent
         if not dt > 0:
             dt = self.cycle_period_us / 1e6 if self.cycle_period_us > 0 else 0.01
-        if fast and self.state is _OE and self.mode_display == 8 and self.slow_down is None:   # set by an RPDO
-            self._csp_sync(dt)
-        else:
-            self._integrate(dt)
+        self._integrate(dt)
         self.last_motion_wall = now
         if self.tpdo_silent:
             return
@@ -493,74 +490,14 @@ class SimDrive:
             t.last_sent = now
             out.append((t.cob_id, data))
 
-    def _csp_sync(self, dt: float) -> None:
-        """`_integrate(dt)` for OPERATION ENABLED in CSP, inlined: clamp, CSP step, following-error
-        watch and the outputs with the CSP statusword bits (memoised encode)."""
-        axis = self.axis
+    def _csp_step(self, dt: float) -> None:
+        """One interpolation period in OPERATION ENABLED, CSP: the target clamped to the software limits,
+        the axis's CSP step, the following-error watch and the outputs. The one code path of every
+        SYNC in CSP, whichever way the RPDOs were latched."""
         self.motion_time += dt
-        target = float(self.target_position)
-        lo, hi = self.limit_min, self.limit_max
-        limit_active = False
-        if lo < hi:
-            if target < lo:
-                limit_active = True
-                target = float(lo)
-            elif target > hi:
-                limit_active = True
-                target = float(hi)
-        self.limit_active = limit_active
-        axis.csp_step(target, dt)
-        # following error (as _check_following_error)
-        window = self.following_error_window
-        fe_f = axis.demand - axis.actual
-        if window != 0xFFFFFFFF and abs(fe_f) > window:
-            if self.fe_since is None:
-                self.fe_since = self.motion_time
-            elif self.motion_time - self.fe_since >= self.following_error_timeout_ms / 1000.0 - 1e-9:
-                self.fault(p.EMCY_FOLLOWING_ERROR, p.ERR_REG_MANUFACTURER,
-                           data=struct.pack("<i", int(fe_f))[:4])
-        else:
-            self.fe_since = None
-        if self.state is not _OE:  # faulted just now
-            self._update_outputs()
-            return
-        # outputs (as _update_outputs for OPERATION ENABLED, mode 8)
-        actual = axis.actual
-        pos = int(round(actual))
-        demand = int(round(axis.demand))
-        self.position_actual = pos
-        self.position_demand = demand
-        self.velocity_actual = int(axis.velocity)
-        self.following_error = demand - pos
-        prm = self.params
-        amax = prm.amax
-        if amax:
-            tq = int(1000.0 * axis.accel / amax)
-            self.torque_actual = -3000 if tq < -3000 else (3000 if tq > 3000 else tq)
-        else:
-            self.torque_actual = 0
-        x = actual - self.encoder_offset
-        di = 0
-        sw = prm.neg_switch
-        if sw is not None and x <= sw:
-            di |= _DI_NEG
-        sw = prm.pos_switch
-        if sw is not None and x >= sw:
-            di |= _DI_POS
-        self.digital_inputs = di
-        extra = _CSP_EXTRA
-        if self.error_register & _NOT_GENERIC:
-            extra |= _SW_WARNING
-        if limit_active:
-            extra |= _SW_INTERNAL_LIMIT
-        if self.fe_since is not None:
-            extra |= _SW_CSP_FE
-        if abs(self.target_position - pos) <= self.position_window:
-            extra |= _SW_TARGET_REACHED
-        word = _OE_STATUSWORD.get(extra)
-        if word is None:
-            word = _OE_STATUSWORD[extra] = c.encode_statusword(_OE, extra)
-        self.statusword = word
+        self.axis.csp_step(self._clamp(float(self.target_position)), dt)
+        self._check_following_error()
+        self._update_outputs()
 
     def _event_tpdos(self, now: float) -> None:
         if self.nmt != p.NmtState.OPERATIONAL or self.tpdo_silent:
@@ -847,8 +784,11 @@ class SimDrive:
         return target
 
     def _integrate(self, dt: float) -> None:
-        axis = self.axis
         state = self.state
+        if state is _OE and self.slow_down is None and self.mode_display == 8:
+            self._csp_step(dt)
+            return
+        axis = self.axis
         self.motion_time += dt
         if state is State.OPERATION_ENABLED and self.slow_down is not None:
             if axis.stop_step(float(self.profile_deceleration), dt):
@@ -856,9 +796,7 @@ class SimDrive:
                 self.slow_down = None
         elif state is State.OPERATION_ENABLED:
             mode = self.mode_display
-            if mode == 8:
-                axis.csp_step(self._clamp(float(self.target_position)), dt)
-            elif mode == 1:
+            if mode == 1:
                 if self.pp_active and not self.controlword & c.CW_BIT_HALT:
                     if axis.profile_step(self.pp_target, float(self.profile_velocity),
                                          float(self.profile_acceleration), float(self.profile_deceleration), dt):
@@ -908,39 +846,41 @@ class SimDrive:
             self.fe_since = None
 
     def _update_outputs(self) -> None:
+        """The objects the drive reports (positions, velocity, following error, torque, digital inputs,
+        statusword) from its axis and state; in CSP the statusword of the few bit sets it takes, memoised."""
         axis = self.axis
         pos = int(round(axis.actual))
         demand = int(round(axis.demand))
         self.position_actual = pos
         self.position_demand = demand
         self.velocity_actual = int(axis.velocity)
-        fe = demand - pos
-        self.following_error = fe
+        self.following_error = demand - pos
         amax = self.params.amax
-        self.torque_actual = max(-3000, min(3000, int(1000.0 * axis.accel / amax))) if amax else 0
-        x = self._physical()
+        if amax:
+            tq = int(1000.0 * axis.accel / amax)
+            self.torque_actual = -3000 if tq < -3000 else (3000 if tq > 3000 else tq)
+        else:
+            self.torque_actual = 0
+        x = axis.actual - self.encoder_offset
         prm = self.params
         di = 0
         if prm.neg_switch is not None and x <= prm.neg_switch:
-            di |= p.DIGITAL_INPUT_NEG_LIMIT
+            di |= _DI_NEG
         if prm.pos_switch is not None and x >= prm.pos_switch:
-            di |= p.DIGITAL_INPUT_POS_LIMIT
+            di |= _DI_POS
         self.digital_inputs = di
+        if self.state is _OE and self.mode_display == 8:
+            self.statusword = self._csp_statusword(pos)
+            return
         extra = c.SW_VOLTAGE_ENABLED | c.SW_REMOTE
         state = self.state
         if self.error_register & ~p.ERR_REG_GENERIC and state is not State.FAULT:
             extra |= c.SW_WARNING
         if self.limit_active:
             extra |= c.SW_INTERNAL_LIMIT
-        if state is State.OPERATION_ENABLED:
+        if state is State.OPERATION_ENABLED:   # CSP (mode 8): `_csp_statusword`
             mode = self.mode_display
-            if mode == 8:
-                extra |= c.SW_CSP_FOLLOWS_COMMAND
-                if self.fe_since is not None:
-                    extra |= c.SW_CSP_FOLLOWING_ERROR
-                if abs(self.target_position - pos) <= self.position_window:
-                    extra |= c.SW_TARGET_REACHED
-            elif mode == 1:
+            if mode == 1:
                 if self.pp_ack:
                     extra |= c.SW_PP_SETPOINT_ACK
                 if (self.pp_reached and abs(self.pp_target - pos) <= self.position_window
@@ -956,6 +896,22 @@ class SimDrive:
         elif state is State.QUICK_STOP_ACTIVE and axis.velocity == 0.0:
             extra |= c.SW_TARGET_REACHED
         self.statusword = c.encode_statusword(state, extra)
+
+    def _csp_statusword(self, pos: int) -> int:
+        """The statusword in OPERATION ENABLED, CSP: memoised per set of extra bits (a handful)."""
+        extra = _CSP_EXTRA
+        if self.error_register & _NOT_GENERIC:
+            extra |= _SW_WARNING
+        if self.limit_active:
+            extra |= _SW_INTERNAL_LIMIT
+        if self.fe_since is not None:
+            extra |= _SW_CSP_FE
+        if abs(self.target_position - pos) <= self.position_window:
+            extra |= _SW_TARGET_REACHED
+        word = _OE_STATUSWORD.get(extra)
+        if word is None:
+            word = _OE_STATUSWORD[extra] = c.encode_statusword(_OE, extra)
+        return word
 
     # --- timers ----------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
