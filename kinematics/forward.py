@@ -93,6 +93,11 @@ def _single(checked: tuple[NDArray[np.float64], bool], name: str, width: int) ->
     return row
 
 
+def _outputs(n: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
+    """The kernels' output arrays for n rows: poses (n, 6), costs, iterations, converged flags."""
+    return np.empty((n, 6)), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.bool_)
+
+
 def forward_kinematics_batch(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, *,
                              residual_tol_mm: float = RESIDUAL_TOL_MM, xtol: float = XTOL_MM,
                              max_iter: int = MAX_ITER_WARM) -> FKBatchResult:
@@ -102,11 +107,7 @@ def forward_kinematics_batch(geom: Geometry, lengths: ArrayLike, q0: ArrayLike, 
     if not single_q:
         raise ValueError(f"q0: expected shape (6,), got {q.shape}")
     _check_tol(residual_tol_mm, xtol, max_iter)
-    n = l.shape[0]
-    out_q = np.empty((n, 6))
-    out_cost = np.empty(n)
-    out_it = np.empty(n, dtype=np.int64)
-    out_ok = np.empty(n, dtype=np.bool_)
+    out_q, out_cost, out_it, out_ok = _outputs(l.shape[0])
     _k.fk_batch_warm(geom.frame_anchors, geom.platform_points, l, q[0], float(xtol), int(max_iter),
                      out_q, out_cost, out_it, out_ok)
     res = _rms(out_cost)
@@ -153,11 +154,7 @@ def forward_kinematics_cold(geom: Geometry, lengths: ArrayLike, *, workspace: Ma
     l, single = as_lengths(lengths)
     s = cold_start_seeds(geom, workspace) if seeds is None else as_poses(seeds, "seeds")[0]
     _check_tol(residual_tol_mm, xtol, max_iter)
-    n = l.shape[0]
-    out_q = np.empty((n, 6))
-    out_cost = np.empty(n)
-    out_it = np.empty(n, dtype=np.int64)
-    out_ok = np.empty(n, dtype=np.bool_)
+    out_q, out_cost, out_it, out_ok = _outputs(l.shape[0])
     gate = 8.0 * residual_tol_mm ** 2
     _k.fk_batch_cold(geom.frame_anchors, geom.platform_points, l, s, float(xtol), int(max_iter), gate,
                      out_q, out_cost, out_it, out_ok)

@@ -123,14 +123,22 @@ class SdoServer:
         self.mode, self.key, self.buf, self.pos, self.toggle = "upload", (index, sub), raw, 0, 0
         self._send(sc.upload_initiate_response(index, sub, len(raw)))
 
-    def _upload_segment(self, data: bytes) -> None:
+    def _segment_toggle(self, data: bytes, mode: str) -> int | None:
+        """The toggle bit of a segment request of a `mode` transfer in progress; None (aborted) when no
+        such transfer runs or the toggle is not the one due."""
         index, sub = self.key
-        if self.mode != "upload":
+        if self.mode != mode:
             self._abort(index, sub, p.SDO_ABORT_COMMAND)
-            return
+            return None
         toggle = sc.toggle(data)
         if toggle != self.toggle:
             self._abort(index, sub, p.SDO_ABORT_TOGGLE)
+            return None
+        return toggle
+
+    def _upload_segment(self, data: bytes) -> None:
+        toggle = self._segment_toggle(data, "upload")
+        if toggle is None:
             return
         chunk = self.buf[self.pos:self.pos + sc.SEGMENT_MAX]
         self.pos += len(chunk)
@@ -155,14 +163,10 @@ class SdoServer:
         self._send(sc.download_response(index, sub))
 
     def _download_segment(self, data: bytes) -> None:
+        toggle = self._segment_toggle(data, "download")
+        if toggle is None:
+            return
         index, sub = self.key
-        if self.mode != "download":
-            self._abort(index, sub, p.SDO_ABORT_COMMAND)
-            return
-        toggle = sc.toggle(data)
-        if toggle != self.toggle:
-            self._abort(index, sub, p.SDO_ABORT_TOGGLE)
-            return
         chunk, last = sc.segment_data(data)
         self.buf += chunk
         self.toggle ^= 1
