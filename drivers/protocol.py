@@ -496,6 +496,20 @@ def classify(cob_id: int) -> tuple[Kind, int]:
     return _UNKNOWN
 
 
+def node_range(part: str) -> tuple[int, int]:
+    """'5' or '9-16' → (low, high) node ids, 1 ≤ low ≤ high ≤ 127; ValueError saying what it is not
+    (for the caller to put after what it names)."""
+    lo_s, sep, hi_s = part.strip().partition("-")
+    try:
+        lo = int(lo_s)
+        hi = int(hi_s) if sep else lo
+    except ValueError:
+        raise ValueError("is not a node id or range like 1-16") from None
+    if not 1 <= lo <= hi <= MAX_NODE_ID:
+        raise ValueError(f"must lie within 1..{MAX_NODE_ID}, low to high")
+    return lo, hi
+
+
 def node_span(nodes: Iterable[int]) -> str:
     """Node ids in runs, for one-line messages: [1, 2, 3, 5] → '1-3,5' (sorted, each once; 'none' for none)."""
     out: list[str] = []

@@ -55,20 +55,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 def parse_nodes(text: str) -> list[int]:
     """'1-16' / '1,3,5-8' -> sorted node ids; ValueError naming the bad part (echoed cut to 40 characters)."""
     from bridge.errors import text as echo
+    from drivers.protocol import node_range
 
     nodes: set[int] = set()
     for part in text.split(","):
         part = part.strip()
         if not part:
             raise ValueError(f"--nodes {echo(text)}: empty item")
-        lo_s, sep, hi_s = part.partition("-")
         try:
-            lo = int(lo_s)
-            hi = int(hi_s) if sep else lo
-        except ValueError:
-            raise ValueError(f"--nodes {echo(text)}: {echo(part)} is not a node id or range like 1-16") from None
-        if not (1 <= lo <= hi <= 127):
-            raise ValueError(f"--nodes {echo(text)}: {echo(part)} must lie within 1..127, low to high")
+            lo, hi = node_range(part)
+        except ValueError as exc:
+            raise ValueError(f"--nodes {echo(text)}: {echo(part)} {exc}") from None
         nodes.update(range(lo, hi + 1))
     return sorted(nodes)
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from drivers.drive_model import DELAY_PERIODS_RANGE, INTERPOLATIONS, LAG_S_RANGE, DriveModel
+from drivers.protocol import node_range
 
 _KEYS = ("tau_ms", "delay", "interp", "vff")
 _SWITCH = {"on": True, "off": False}
@@ -46,15 +47,10 @@ def _number(text: str, what: str) -> float:
 
 
 def _nodes(text: str) -> tuple[int, int]:
-    lo_s, sep, hi_s = text.partition("-")
     try:
-        lo = int(lo_s)
-        hi = int(hi_s) if sep else lo
-    except ValueError:
-        raise ValueError(f"nodes {text!r} are not a node id or range like 9-16") from None
-    if not 1 <= lo <= hi <= 127:
-        raise ValueError(f"nodes {text!r} must lie within 1..127, low to high")
-    return lo, hi
+        return node_range(text)
+    except ValueError as exc:
+        raise ValueError(f"nodes {text!r} {exc}") from None
 
 
 def _group(text: str) -> DynamicsGroup:
