@@ -88,7 +88,7 @@ def test_node_texts() -> None:
         with pytest.raises(ValueError):
             parse_nodes(bad, fail, (1, 127))
     assert split_evenly(list(range(1, 17)), 3) == [tuple(range(1, 7)), tuple(range(7, 12)), tuple(range(12, 17))]
-    from drivers.protocol import node_range    # one range of the command line's and `cdpr sim --dynamics`'s
+    from drivers.protocol import node_range  # one range of the command line's and `cdpr sim --dynamics`'s
     assert node_range(" 9-16") == (9, 16) and node_range("5") == (5, 5)
     for bad, says in (("x", "is not a node id"), ("9-", "is not a node id"), ("12-3", "low to high"), ("0", "1..127")):
         with pytest.raises(ValueError, match=says):

@@ -115,45 +115,10 @@ class FaultSpec:
 
 
 def apply_fault(drive: SimDrive, spec: FaultSpec) -> None:
-    """Make `spec` happen on `drive` now."""
-    kind = spec.kind
-    drive._event("inject", str(spec))
-    if kind == "heartbeat_stop":
-        drive.heartbeat_silent = True
-    elif kind == "emcy":
-        if spec.code == p.EMCY_NO_ERROR:
-            drive._emcy(p.EMCY_NO_ERROR, 0, fault=False)
-        else:
-            drive.fault(spec.code, p.ERR_REG_MANUFACTURER)
-    elif kind == "stuck":
-        drive.axis.stuck = True
-    elif kind == "jump":
-        # encoder glitch: the measured position jumps; the position loop then sees the error
-        drive.axis.actual += spec.counts
-        drive.encoder_offset += spec.counts
-        drive._update_outputs()
-    elif kind == "reboot":
-        drive.boot()
-    elif kind == "silence":
-        drive.tpdo_silent = True
-    elif kind == "slow_sdo":
-        drive.sdo_delay_s = spec.ms / 1000.0
-    elif kind == "power_off":
-        drive.powered = False
+    """Make `spec` happen on `drive` now (`SimDrive.inject`)."""
+    drive.inject(spec)
 
 
 def clear_fault(drive: SimDrive, spec: FaultSpec) -> None:
-    """End a lasting fault (its `for=` time is over)."""
-    kind = spec.kind
-    drive._event("inject", f"end of {spec}")
-    if kind == "heartbeat_stop":
-        drive.heartbeat_silent = False
-    elif kind == "stuck":
-        drive.axis.stuck = False
-    elif kind == "silence":
-        drive.tpdo_silent = False
-    elif kind == "slow_sdo":
-        drive.sdo_delay_s = 0.0
-    elif kind == "power_off":
-        drive.powered = True
-        drive.boot()
+    """End a lasting fault (its `for=` time is over: `SimDrive.end_fault`)."""
+    drive.end_fault(spec)

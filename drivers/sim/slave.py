@@ -6,7 +6,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from operator import attrgetter
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State
@@ -15,6 +15,9 @@ from drivers.sim import objects as ob
 from drivers.sim.lss_slave import LssSlave
 from drivers.sim.motion import Axis, AxisLimits
 from drivers.sim.sdo_server import SdoServer
+
+if TYPE_CHECKING:
+    from drivers.sim.faults import FaultSpec
 
 SendFn = Callable[[int, bytes], None]
 EventFn = Callable[[int, str, str], None]  # (node, kind, text)
@@ -959,76 +962,152 @@ class SimDrive:
         return self.od[key]
 
     def write_value(self, entry: ob.Entry, value: int | str) -> int:
-        """Write a decoded value to an entry through its side effects; 0 or a CiA 301 abort code."""
-        key = (entry.index, entry.sub)
-        index, sub = key
+        """Write a decoded value to an entry through its side effects; 0 or a CiA 301 abort code. The
+        objects with side effects have a handler (`_WRITES`, by index): it returns an abort code, 0 when
+        it has done the write, or None to store the value as any other object's."""
         if entry.low is not None and isinstance(value, int) and value < entry.low:
             return p.SDO_ABORT_VALUE_LOW
         if entry.high is not None and isinstance(value, int) and value > entry.high:
             return p.SDO_ABORT_VALUE_HIGH
-        if 0x1400 <= index <= 0x1403 or 0x1800 <= index <= 0x1803:
-            return self._write_pdo_comm(entry, int(value))
-        if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
-            return self._write_pdo_map(entry, int(value))
-        if index == 0x1003:
-            if value != 0:
-                return p.SDO_ABORT_INVALID_VALUE
-            for s in range(0, 9):
-                self.od[(0x1003, s)] = 0
-            return 0
-        if index == 0x1010:
-            if value != p.STORE_SIGNATURE:
-                return p.SDO_ABORT_DATA_TRANSFER
-            self.stored = {k: self.read_value(k) for k, e in self.entries.items()
-                           if e.access == "rw" and not e.mappable and k[0] not in (0x2F00, 0x1010, 0x1011, 0x1003)}
-            self._event("store", "parameters saved")
-            return 0
-        if index == 0x1011:
-            if value != p.RESTORE_SIGNATURE:
-                return p.SDO_ABORT_DATA_TRANSFER
-            self.stored = None
-            return 0
-        if index == 0x1016:
-            node, ms = p.decode_consumer_heartbeat(int(value))
-            for s in range(1, 5):
-                other = p.decode_consumer_heartbeat(int(self.od.get((0x1016, s), 0)))
-                if s != sub and node and ms and other[0] == node and other[1]:
-                    return p.SDO_ABORT_PARAM_INCOMPATIBLE
-            self.od[key] = value
-            self._rebuild_consumers()
-            if self.on_reroute:
-                self.on_reroute()
-            return 0
-        if index == 0x1005 and int(value) & 0x7FF != p.SYNC_COB_ID:
-            return p.SDO_ABORT_INVALID_VALUE
-        if index == 0x6060:
-            if value not in SUPPORTED_MODES:
-                return p.SDO_ABORT_INVALID_VALUE
-            self._set_mode(int(value))
-            self._update_outputs()
-            return 0
-        if index == 0x6098 and value not in HOMING_METHODS:
-            return p.SDO_ABORT_INVALID_VALUE
-        if index == 0x2F00:
-            from drivers.sim.faults import FaultSpec, apply_fault
-            try:
-                spec = FaultSpec.parse(str(value))
-            except ValueError:
-                return p.SDO_ABORT_INVALID_VALUE
-            self.od[key] = value
-            apply_fault(self, spec)
-            return 0
-        if index == 0x6040:
-            self.write_controlword(int(value))
-            return 0
-        attr = entry.attr
-        if attr:
-            setattr(self, attr, value)
+        name = _WRITES.get(entry.index)
+        if name is not None:
+            code = getattr(self, name)(entry, value)
+            if code is not None:
+                return int(code)
+        self._store_value(entry, value)
+        return 0
+
+    def _store_value(self, entry: ob.Entry, value: int | str) -> None:
+        """A plain write: the attribute the entry stands for, or the object dictionary; then the outputs."""
+        if entry.attr:
+            setattr(self, entry.attr, value)
         else:
-            self.od[key] = value
-        if index == 0x1017:
-            self.hb_next = self.clock() + int(value) / 1000.0
+            self.od[(entry.index, entry.sub)] = value
         self._update_outputs()
+
+    def _write_comm_param(self, entry: ob.Entry, value: int | str) -> int:
+        return self._write_pdo_comm(entry, int(value))
+
+    def _write_map_param(self, entry: ob.Entry, value: int | str) -> int:
+        return self._write_pdo_map(entry, int(value))
+
+    def _clear_error_field(self, entry: ob.Entry, value: int | str) -> int:
+        """0x1003: writing 0 clears the pre-defined error field."""
+        if value != 0:
+            return p.SDO_ABORT_INVALID_VALUE
+        for s in range(0, 9):
+            self.od[(0x1003, s)] = 0
+        return 0
+
+    def _store_parameters(self, entry: ob.Entry, value: int | str) -> int:
+        """0x1010: the 'save' signature keeps the writable parameters for the next boot."""
+        if value != p.STORE_SIGNATURE:
+            return p.SDO_ABORT_DATA_TRANSFER
+        self.stored = {k: self.read_value(k) for k, e in self.entries.items()
+                       if e.access == "rw" and not e.mappable and k[0] not in (0x2F00, 0x1010, 0x1011, 0x1003)}
+        self._event("store", "parameters saved")
+        return 0
+
+    def _restore_defaults(self, entry: ob.Entry, value: int | str) -> int:
+        """0x1011: the 'load' signature drops the saved parameters."""
+        if value != p.RESTORE_SIGNATURE:
+            return p.SDO_ABORT_DATA_TRANSFER
+        self.stored = None
+        return 0
+
+    def _write_consumer(self, entry: ob.Entry, value: int | str) -> int:
+        """0x1016: a heartbeat consumer entry (one node watched once), the watch rebuilt."""
+        node, ms = p.decode_consumer_heartbeat(int(value))
+        for s in range(1, 5):
+            other = p.decode_consumer_heartbeat(int(self.od.get((0x1016, s), 0)))
+            if s != entry.sub and node and ms and other[0] == node and other[1]:
+                return p.SDO_ABORT_PARAM_INCOMPATIBLE
+        self.od[(entry.index, entry.sub)] = value
+        self._rebuild_consumers()
+        if self.on_reroute:
+            self.on_reroute()
+        return 0
+
+    def _write_producer(self, entry: ob.Entry, value: int | str) -> int:
+        """0x1017: the heartbeat producer time, the next beat from now."""
+        self._store_value(entry, value)
+        self.hb_next = self.clock() + int(value) / 1000.0
+        return 0
+
+    def _check_sync_cob(self, entry: ob.Entry, value: int | str) -> int | None:
+        """0x1005: only the standard SYNC COB-ID."""
+        return p.SDO_ABORT_INVALID_VALUE if int(value) & 0x7FF != p.SYNC_COB_ID else None
+
+    def _write_mode(self, entry: ob.Entry, value: int | str) -> int:
+        """0x6060: a supported mode of operation."""
+        if value not in SUPPORTED_MODES:
+            return p.SDO_ABORT_INVALID_VALUE
+        self._set_mode(int(value))
+        self._update_outputs()
+        return 0
+
+    def _check_homing_method(self, entry: ob.Entry, value: int | str) -> int | None:
+        """0x6098: a homing method the simulator has."""
+        return p.SDO_ABORT_INVALID_VALUE if value not in HOMING_METHODS else None
+
+    def _write_fault(self, entry: ob.Entry, value: int | str) -> int:
+        """0x2F00: the simulator's fault injection (drivers/sim/faults.py)."""
+        from drivers.sim.faults import FaultSpec
+
+        try:
+            spec = FaultSpec.parse(str(value))
+        except ValueError:
+            return p.SDO_ABORT_INVALID_VALUE
+        self.od[(entry.index, entry.sub)] = value
+        self.inject(spec)
+        return 0
+
+    # --- fault injection (drivers/sim/faults.py's specs) --------------------------------------------
+    def inject(self, spec: FaultSpec) -> None:
+        """Make the fault `spec` happen now: its kind says what the drive does (drivers/sim/faults.py)."""
+        kind = spec.kind
+        self._event("inject", str(spec))
+        if kind == "heartbeat_stop":
+            self.heartbeat_silent = True
+        elif kind == "emcy":
+            if spec.code == p.EMCY_NO_ERROR:
+                self._emcy(p.EMCY_NO_ERROR, 0, fault=False)
+            else:
+                self.fault(spec.code, p.ERR_REG_MANUFACTURER)
+        elif kind == "stuck":
+            self.axis.stuck = True
+        elif kind == "jump":
+            # encoder glitch: the measured position jumps; the position loop then sees the error
+            self.axis.actual += spec.counts
+            self.encoder_offset += spec.counts
+            self._update_outputs()
+        elif kind == "reboot":
+            self.boot()
+        elif kind == "silence":
+            self.tpdo_silent = True
+        elif kind == "slow_sdo":
+            self.sdo_delay_s = spec.ms / 1000.0
+        elif kind == "power_off":
+            self.powered = False
+
+    def end_fault(self, spec: FaultSpec) -> None:
+        """End a lasting fault `spec` (its `for=` time is over)."""
+        kind = spec.kind
+        self._event("inject", f"end of {spec}")
+        if kind == "heartbeat_stop":
+            self.heartbeat_silent = False
+        elif kind == "stuck":
+            self.axis.stuck = False
+        elif kind == "silence":
+            self.tpdo_silent = False
+        elif kind == "slow_sdo":
+            self.sdo_delay_s = 0.0
+        elif kind == "power_off":
+            self.powered = True
+            self.boot()
+
+    def _write_controlword_sdo(self, entry: ob.Entry, value: int | str) -> int:
+        self.write_controlword(int(value))
         return 0
 
     def _write_pdo_comm(self, entry: ob.Entry, value: int) -> int:
@@ -1094,3 +1173,13 @@ class SimDrive:
 
     def __repr__(self) -> str:
         return f"SimDrive(node={self.node}, nmt={self.nmt.name}, state={self.state.value}, pos={self.position_actual})"
+
+
+#: the objects whose write has a side effect: index → the SimDrive method that handles it (`write_value`)
+_WRITES: dict[int, str] = {
+    **{i: "_write_comm_param" for i in (*range(0x1400, 0x1404), *range(0x1800, 0x1804))},
+    **{i: "_write_map_param" for i in (*range(0x1600, 0x1604), *range(0x1A00, 0x1A04))},
+    0x1003: "_clear_error_field", 0x1005: "_check_sync_cob", 0x1010: "_store_parameters",
+    0x1011: "_restore_defaults", 0x1016: "_write_consumer", 0x1017: "_write_producer", 0x2F00: "_write_fault",
+    0x6040: "_write_controlword_sdo", 0x6060: "_write_mode", 0x6098: "_check_homing_method",
+}
