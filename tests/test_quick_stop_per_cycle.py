@@ -147,7 +147,8 @@ def test_the_drives_own_stop_at_the_ramp_in_stays_one_pose_only_per_cycle(tmp_pa
     """The send-failure row at the ramp-in (the master cannot send; each drive stops on its own SYNC
     watch and quick-stop ramp, from the velocity of the last period): with 0x6085 per cycle the healthy
     ropes stay within the campaign's bound; with the fixed decelerations (from the path's peak speeds,
-    which the carriages do not have at the ramp-in) they leave it."""
+    which the carriages do not have at the ramp-in) they leave it (stated by the row, which does not gate
+    the drives' own stop)."""
     cfg = load_config(_yaml_with(tmp_path, mode))
     env = Env.create(tmp_path / "out", rrd_rows="none")
     env = dataclasses.replace(env, cfg=cfg)
@@ -157,4 +158,6 @@ def test_the_drives_own_stop_at_the_ramp_in_stays_one_pose_only_per_cycle(tmp_pa
         assert row.ok, (row.failures, row.residual_mm)
         assert row.residual_mm < 0.1 * env.residual_bound_mm
     else:
-        assert "ropes" in row.failures and row.residual_mm > env.residual_bound_mm, row.residual_mm
+        # the drives' own stop: the campaign states it (not gated) and says it left the bound
+        assert row.ropes_stated and row.residual_mm > env.residual_bound_mm, row.residual_mm
+        assert any("stated, not gated" in n for n in row.notes), row.notes
