@@ -234,7 +234,8 @@ def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s
     `rt_priority`: SCHED_FIFO for the cycle and (threaded) simulator threads, if permitted (0 = off).
     The rig is closed on return; its drives stay readable (`rig.net.drives`).
     """
-    from bridge.session import Session, master_settings
+    from bridge.assembly import master_settings
+    from bridge.session import Session
 
     lines: list[str] = []
     rig = SimRig(cfg, mode=mode, can_log=can_log, dynamics=dynamics, vendor=vendor, links=links)

@@ -3,13 +3,11 @@ configure, bus load, home, enable, pose from the encoders, a C2 ramp to the traj
 the run, the stop, disable, and the logs closed (telemetry and CAN log renamed atomically).
 
 SIGINT/SIGTERM during a session is a controlled stop (the same synchronised ramp), then disable,
-flush and exit 130/143. Trajectory builders for `cdpr run`/`cdpr demo` live here too: the demo
-stride (scaled to 80–95 % of the carriage speed limit), the paper's Table 1 poses, CSV files.
+flush and exit 130/143. The trajectories are built in bridge/trajectories.py; what the session hands the
+layers below it (safety limits, the master's settings) in bridge/assembly.py.
 """
 from __future__ import annotations
 
-import csv
-import dataclasses
 import gc
 import math
 import signal
@@ -17,24 +15,24 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bridge.allocation import Allocator
+from bridge.assembly import master_settings, safety_limits, unknown_reaction_lines
 from bridge.canbus import check_holding_brake
 from bridge.config import Config
 from bridge.cycle import SYNC_STALL_PERIODS, CycleRunner, RunStats
 from bridge.display import CLOSE_TIMEOUT_S, Display
-from bridge.errors import UserError, num, text as echo
+from bridge.errors import UserError
 from bridge.feedforward import FeedForward
 from bridge.homing import home_offsets_counts
-from bridge.preflight import MAX_PATH_SAMPLES, max_path_s, path_limit_text
 from bridge.residual import LagModel
-from bridge.safety import SafetyLimits, SafetyMonitor
+from bridge.safety import SafetyMonitor
 from bridge.safety_ranges import describe_overrides
 from bridge.supervisor import Fault, FaultCause, State, Supervisor
+from bridge.trajectories import ChainedPath, pose_speed_peaks
 from bridge.windows import (
     WindowError,
     Windows,
@@ -54,228 +52,16 @@ from kinematics.forward import forward_kinematics_cold
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
-from kinematics.trajectory import PosePath, SkatingStride, smoothstep5
+from kinematics.trajectory import PosePath
 
 #: what a drive may report in the start-up's hold cycles that makes it unfit to run (`_check_still_enabled`)
 _HOLD_FAULTS = frozenset({EventKind.EMCY, EventKind.DRIVE_FAULT, EventKind.HEARTBEAT_LOST})
 
-#: the paper's Table 1 poses [x, y, z (mm), α, β, γ (rad)]
-TABLE1_POSES = np.array([[142, 231, 1275, 0.120, 0.160, 0.210], [279, -361, 1342, 0.181, 0.239, 0.171],
-                         [-299, 182, 1538, 0.117, 0.144, 0.253], [152, 203, 1603, 0.214, 0.233, 0.190],
-                         [141, -179, 1751, 0.142, 0.214, 0.167]], dtype=float)
 EXIT_FAULT = 3            # a safety fault stopped the run
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
-CSV_HEADER = ("t", "x", "y", "z", "alpha", "beta", "gamma")
-STRIDE_SPEED_FRACTION = (0.80, 0.95)
 RAMP_SPEED_MM_S = 150.0   # pose speed of the start-up ramp
 RAMP_RATE_RAD_S = 0.3
 RAMP_DWELL_S = (0.2, 0.1)  # at the measured pose and at the start (the latter + the largest feed-forward lead)
-POSES_DWELL_S = 1.0       # `--trajectory poses` defaults: dwell at each Table 1 pose,
-POSES_SPEED_MM_S = 200.0  # peak pose speed of a leg
-POSES_RATE_RAD_S = 0.3    # and peak rate of a leg
-POSES_MAX_DURATION_S = 3600.0  # the pre-flight samples the whole path at the SYNC period
-
-
-# =========================================================================== trajectories
-
-class TimedPath:
-    """Rest-to-rest quintic legs between timed waypoints (from a CSV), C2; holds the first pose before t0."""
-
-    def __init__(self, times: np.ndarray, poses: np.ndarray) -> None:
-        self.times = np.asarray(times, dtype=float)
-        self.poses = np.asarray(poses, dtype=float)
-        self.duration = float(self.times[-1])
-
-    def _state(self, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
-        if len(self.times) == 1:
-            z = np.zeros(len(tt), dtype=np.intp)
-            return z, np.zeros(len(tt)), np.zeros(len(tt))
-        k = np.clip(np.searchsorted(self.times, tt, side="right") - 1, 0, len(self.times) - 2)
-        h = self.times[k + 1] - self.times[k]
-        u = np.where(tt < self.times[0], 0.0, (tt - self.times[k]) / h)
-        s, ds = smoothstep5(u)
-        return k, s, np.where((u > 0) & (u < 1), ds / h, 0.0)
-
-    def sample(self, t: Any) -> np.ndarray:
-        """Poses (N, 6) at times t."""
-        k, s, _ = self._state(t)
-        if len(self.times) == 1:
-            return np.repeat(self.poses, len(k), axis=0)
-        return self.poses[k] + s[:, None] * (self.poses[k + 1] - self.poses[k])
-
-    def sample_velocity(self, t: Any) -> np.ndarray:
-        """Pose rates (N, 6) at times t."""
-        k, _, ds = self._state(t)
-        if len(self.times) == 1:
-            return np.zeros((len(k), 6))
-        return ds[:, None] * (self.poses[k + 1] - self.poses[k])
-
-
-class ChainedPath:
-    """A start-up ramp followed by the main trajectory, one path time (both C2 and ending at rest)."""
-
-    def __init__(self, first: Any, second: Any) -> None:
-        self.first = first
-        self.second = second
-        self.split_s = float(first.duration)
-        self.duration = self.split_s + float(second.duration)
-
-    def _parts(self, t: Any) -> tuple[np.ndarray, np.ndarray]:
-        tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
-        return tt, tt < self.split_s
-
-    def sample(self, t: Any) -> np.ndarray:
-        """Poses (N, 6)."""
-        tt, a = self._parts(t)
-        out = np.empty((len(tt), 6))
-        if a.any():
-            out[a] = self.first.sample(tt[a])
-        if (~a).any():
-            out[~a] = self.second.sample(tt[~a] - self.split_s)
-        return out
-
-    def sample_velocity(self, t: Any) -> np.ndarray:
-        """Pose rates (N, 6)."""
-        tt, a = self._parts(t)
-        out = np.empty((len(tt), 6))
-        if a.any():
-            out[a] = self.first.sample_velocity(tt[a])
-        if (~a).any():
-            out[~a] = self.second.sample_velocity(tt[~a] - self.split_s)
-        return out
-
-
-def carriage_speed_fraction(cfg: Config, traj: Any, period_s: float) -> float:
-    """Peak |Δs|/T over the nodes' limits for `traj` sampled at the SYNC period (IK + allocation)."""
-    geom = Geometry.from_dict(cfg.geometry)
-    alloc = Allocator.from_config(cfg)
-    t = np.arange(0.0, traj.duration + 0.5 * period_s, period_s)
-    s = alloc.allocate(inverse_kinematics(geom, traj.sample(t)))
-    v = np.abs(np.diff(s, axis=0)).max(axis=0) / period_s
-    vmax = np.array([c.max_speed_mm_s for c in cfg.carriage_list])
-    return float(np.max(v / vmax))
-
-
-def demo_stride(cfg: Config, duration_s: float = 20.0, period_s: float = 0.01,
-                target_fraction: float = 0.88) -> SkatingStride:
-    """A skating stride of about `duration_s` whose peak carriage speed is ≈ target_fraction of the limit."""
-    if not (math.isfinite(duration_s) and duration_s >= 3.0):
-        raise UserError(f"--duration {duration_s:g}: a stride needs at least 3 s (one stride plus ramps)", 2)
-    if duration_s > max_path_s(period_s):
-        raise UserError(f"--duration {duration_s:g}: a stride that long is past the longest path: "
-                        f"{path_limit_text(period_s)}", 2)
-    period = 2.0
-    strides = max(1, int(round(duration_s / period)) - 2)
-    period = duration_s / (strides + 2)
-    scale = 1.0
-    for _ in range(4):
-        traj = SkatingStride(amplitude_mm=250.0 * scale, period_s=period, height_mm=50.0 * scale,
-                             tilt_rad=0.15 * scale, strides=strides)
-        f = carriage_speed_fraction(cfg, traj, period_s)
-        if abs(f - target_fraction) < 0.01:
-            break
-        scale *= target_fraction / f
-        scale = min(scale, 1.4)  # y amplitude 350 mm: stays inside the ±400 mm workspace
-    return traj
-
-
-def load_csv_path(path: str | Path, max_t_s: float | None = None) -> TimedPath:
-    """A TimedPath from a CSV with header t,x,y,z,alpha,beta,gamma (a UTF-8 byte-order mark before it is
-    fine); errors name file, row and column. `max_t_s`: the latest time a row may have (the longest path
-    the pre-flight holds)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise UserError(f"{p}: trajectory file not found", 2) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{p}: cannot read trajectory file: {exc}", 2) from None
-    rows = list(csv.reader(text.splitlines()))
-    if not rows:
-        raise UserError(f"{p}: empty trajectory file (expected header {','.join(CSV_HEADER)})", 2)
-    header = tuple(h.strip() for h in rows[0])
-    if header != CSV_HEADER:
-        raise UserError(f"{p}: row 1: header must be {','.join(CSV_HEADER)}, got {echo(','.join(header), 80)}", 2)
-    data = []
-    for r, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != 7:
-            raise UserError(f"{p}: row {r}: expected 7 values, got {len(row)}", 2)
-        vals = []
-        for c, cell in enumerate(row):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not a number",
-                                2) from None
-            if not math.isfinite(v):
-                raise UserError(f"{p}: row {r}, column {CSV_HEADER[c]}: {echo(cell.strip())} is not finite", 2)
-            vals.append(v)
-        if data and vals[0] <= data[-1][0]:
-            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is not after the previous row's "
-                            f"{num(data[-1][0])} s", 2)
-        if not data and vals[0] < 0:
-            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is negative", 2)
-        if max_t_s is not None and vals[0] > max_t_s:
-            raise UserError(f"{p}: row {r}, column t: {num(vals[0])} s is past the longest path, {num(max_t_s)} s "
-                            f"(the pre-flight holds the whole path in memory, at most {MAX_PATH_SAMPLES:,} SYNC "
-                            "samples)", 2)
-        data.append(vals)
-    if not data:
-        raise UserError(f"{p}: no poses after the header", 2)
-    a = np.array(data)
-    return TimedPath(a[:, 0], a[:, 1:])
-
-
-def build_trajectory(kind: str, cfg: Config, duration_s: float | None, period_s: float, *,
-                     dwell_s: float | None = None, speed_mm_s: float | None = None,
-                     rate_rad_s: float | None = None) -> tuple[Any, str]:
-    """`stride` | `poses` | FILE.csv → (trajectory, description).
-
-    `dwell_s`, `speed_mm_s`, `rate_rad_s` (None = POSES_DWELL_S, POSES_SPEED_MM_S, POSES_RATE_RAD_S) time
-    the Table 1 poses: the dwell at each pose and the peak pose speed and rate of each leg (the legs are
-    sized to them, at least 0.5 s). A stride and a CSV carry their own timing: given there, refused."""
-    given = [f"--{name}" for name, v in (("dwell", dwell_s), ("speed", speed_mm_s), ("rate", rate_rad_s))
-             if v is not None]
-    if given and kind != "poses":
-        raise UserError(f"{' '.join(given)}: only for --trajectory poses (a stride or a CSV file sets its own "
-                        f"timing), got --trajectory {kind}", 2)
-    if kind == "stride":
-        traj = demo_stride(cfg, 20.0 if duration_s is None else duration_s, period_s)
-        return traj, (f"skating stride: {traj.strides} strides of {traj.period_s:.2f} s, amplitude "
-                      f"{traj.amplitude_mm:.0f} mm")
-    if kind == "poses":
-        dwell = POSES_DWELL_S if dwell_s is None else _pose_option("--dwell", dwell_s, "s", zero_ok=True)
-        speed = POSES_SPEED_MM_S if speed_mm_s is None else _pose_option("--speed", speed_mm_s, "mm/s")
-        rate = POSES_RATE_RAD_S if rate_rad_s is None else _pose_option("--rate", rate_rad_s, "rad/s")
-        with np.errstate(all="ignore"):   # a tiny --speed: an overflow is a refusal below, not a warning
-            traj = PosePath(TABLE1_POSES, dwell_s=dwell, max_speed_mm_s=speed, max_rate_rad_s=rate)
-        if not traj.duration <= POSES_MAX_DURATION_S:
-            raise UserError(f"--dwell {dwell:g} --speed {speed:g} --rate {rate:g}: the poses would take "
-                            f"{traj.duration:.3g} s, more than {POSES_MAX_DURATION_S:g} s", 2)
-        return traj, (f"the paper's Table 1 poses, {dwell:g} s dwell each, legs at ≤ {speed:g} mm/s and "
-                      f"≤ {rate:g} rad/s ({traj.duration:.1f} s)")
-    if kind.lower().endswith(".csv"):
-        return load_csv_path(kind, max_path_s(period_s)), f"poses from {kind}"
-    raise UserError(f"--trajectory {echo(kind)}: expected stride, poses or a FILE.csv", 2)
-
-
-def _pose_option(name: str, value: float, unit: str, zero_ok: bool = False) -> float:
-    """A finite number > 0 (≥ 0 with zero_ok), else the one-line UserError naming the option."""
-    v = float(value)
-    if not (math.isfinite(v) and (v >= 0 if zero_ok else v > 0)):
-        want = "≥ 0" if zero_ok else "> 0"
-        raise UserError(f"{name} {value:g}: expected a finite number {want} ({unit})", 2)
-    return v
-
-
-def pose_speed_peaks(traj: Any, period_s: float) -> tuple[float, float]:
-    """Peak translational (mm/s) and angular (rad/s) speed of a trajectory at the SYNC samples."""
-    t = np.arange(0.0, traj.duration + 0.5 * period_s, period_s)
-    v = traj.sample_velocity(t)
-    return float(np.max(np.linalg.norm(v[:, :3], axis=1))), float(np.max(np.linalg.norm(v[:, 3:], axis=1)))
 
 
 # =========================================================================== the session
@@ -292,59 +78,6 @@ class SessionResult:
     ramp_s: float = 0.0
     messages: list[str] = field(default_factory=list)
     cfg: Config | None = None
-
-
-def safety_limits(cfg: Config) -> SafetyLimits:
-    """The per-cycle thresholds from the YAML (carriages, ropes, drives, fk sections)."""
-    cl = cfg.carriage_list
-    cpm = np.array([c.counts_per_mm for c in cl])
-    return SafetyLimits(
-        rope_max_speed_mm_s=float(cfg.ropes["max_speed_mm_s"]),
-        carriage_vmax_mm_s=np.array([c.max_speed_mm_s for c in cl]),
-        carriage_amax_mm_s2=np.array([c.max_accel_mm_s2 for c in cl]),
-        travel_lo_mm=np.array([c.travel_mm[0] for c in cl]), travel_hi_mm=np.array([c.travel_mm[1] for c in cl]),
-        following_window_mm=cfg.drives["following_error_window_counts"] / cpm,
-        residual_alarm_mm=float(cfg.fk["residual_alarm_mm"]))
-
-
-def unknown_reaction_lines(master: Any) -> list[str]:
-    """One line per thing the drives decide on their own that their EDS does not let the master set
-    (drivers/reactions.py) or check (their polarity and position unit: drivers/scaling.py), the nodes
-    sharing it named together."""
-    from drivers import od as odlib
-    from drivers.reactions import unknown_reactions
-    from drivers.scaling import missing_scaling
-
-    ods = {n: odlib.load_od(master.settings.eds_file(n)) for n in master.nodes}
-    probs = [(n, t) for n, od in ods.items() for t in (*unknown_reactions(od), *missing_scaling(od))]
-    return odlib.group(probs)
-
-
-def master_settings(cfg: Config, period_s: float, home_offsets: dict[int, int] | None = None,
-                    quick_stop: Any = None) -> Any:
-    """MasterSettings from the YAML. The drives' own following-error window is widened by the nominal
-    lag at full speed (v_max·τ): a first-order-lag drive lags by v·τ, so the YAML window is the
-    allowed deviation beyond it; the master checks that same YAML window against its lag model. The
-    quick-stop decelerations (0x6085) are `quick_stop`'s (a path's, bridge/quickstop.py), else one stop
-    time from every carriage's speed limit."""
-    from bridge.busload import decel_every
-    from bridge.quickstop import decel_counts, quick_stop_decels
-    from drivers.settings import MasterSettings
-
-    cl = cfg.carriage_list
-    limits = {c.node: (int(math.ceil(c.travel_mm[0] * c.counts_per_mm)),
-                       int(math.floor(c.travel_mm[1] * c.counts_per_mm)))
-              for c in cl}
-    lag_counts = max(c.max_speed_mm_s * c.lag_s * c.counts_per_mm for c in cl)
-    drives = dict(cfg.drives)
-    drives["following_error_window_counts"] = int(cfg.drives["following_error_window_counts"] + math.ceil(lag_counts))
-    bus = dict(cfg.bus)
-    bus["sync_period_ms"] = period_s * 1000.0
-    decel = quick_stop.decel_mm_s2 if quick_stop is not None else quick_stop_decels(cfg)[0]
-    settings = MasterSettings.from_sections(bus, drives, cfg.nodes, limits, home_offsets=home_offsets,
-                                            quick_stop_decel=decel_counts(cfg, decel))
-    return dataclasses.replace(settings, position_units={c.node: (c.counts_per_rev, c.polarity) for c in cl},
-                               decel_every=decel_every(cfg, sync_period_s=period_s))
 
 
 def _silenced_buses(master: Any) -> list[str]:

@@ -24,8 +24,8 @@ class VendorSim:
 
         import can
 
+        from bridge.assembly import master_settings
         from bridge.homing import home_positions_mm
-        from bridge.session import master_settings
         from drivers.sim import SimNetwork, drive_params_from_mm
 
         self.channel = f"vendor-{uuid.uuid4().hex[:10]}"

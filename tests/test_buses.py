@@ -19,8 +19,9 @@ from bridge.config import Config, load_config, parse_config
 from bridge.demo import SimRig, run_on_rig, split_over_buses
 from bridge.errors import ConfigError, UserError
 from bridge.replay import LogReplayer, replay_log
-from bridge.session import demo_stride, format_summary
+from bridge.session import format_summary
 from bridge.telemetry import SinkSpec, TelemetryWriter
+from bridge.trajectories import demo_stride
 from drivers.busgroup import BusGroup, node_of
 from drivers.busproxy import ProxyBus
 from tests.host_stall import host_stop

@@ -177,7 +177,7 @@ def _stride_with(frames_at: dict[float, list[can.Message]], limit_ms: float | No
 
     from bridge.config import load_config
     from bridge.demo import run_on_rig
-    from bridge.session import demo_stride
+    from bridge.trajectories import demo_stride
 
     cfg = load_config(None)
     if limit_ms is not None:

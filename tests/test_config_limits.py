@@ -118,7 +118,7 @@ def test_homing_offset_is_ranged_by_the_travel(tmp_path: Path, base: dict[str, A
     lo, hi = float(m.group(1)), float(m.group(2))
     assert -400 < lo < 0 < hi < 400
     # inside the range the config loads, and every drive's home offset packs as the int32 0x607C
-    from bridge.session import master_settings
+    from bridge.assembly import master_settings
     from drivers.pdo import config_plan
 
     doc = copy.deepcopy(base)

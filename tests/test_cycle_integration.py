@@ -12,7 +12,7 @@ from needs import need_tool
 from bridge.canlog import CanLogWriter, load_log
 from bridge.config import load_config
 from bridge.demo import run_on_rig
-from bridge.session import TABLE1_POSES, demo_stride
+from bridge.trajectories import TABLE1_POSES, demo_stride
 from kinematics.trajectory import PosePath
 
 T = 0.01

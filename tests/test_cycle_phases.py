@@ -11,14 +11,15 @@ import pytest
 
 import bridge.cycle as cycle_mod
 from bridge.allocation import Allocator
+from bridge.assembly import safety_limits
 from bridge.config import load_config
 from bridge.cycle import CycleRecord, CycleRunner, CycleState
 from bridge.demo import run_on_rig
 from bridge.pathclock import PathClock
 from bridge.residual import LagModel
 from bridge.safety import SafetyMonitor
-from bridge.session import demo_stride, safety_limits
 from bridge.supervisor import Fault, State, Supervisor
+from bridge.trajectories import demo_stride
 from drivers import cia402
 from drivers.cia402 import State as DriveState
 from drivers.cycle import CycleResult

@@ -11,7 +11,7 @@ import pytest
 from bridge.config import load_config
 from bridge.demo import run_on_rig
 from bridge.residual import LagModel
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 
 T = 0.01
 

@@ -25,8 +25,8 @@ from bridge.canlog import CanLogWriter
 from bridge.config import Config, load_config
 from bridge.demo import run_on_rig
 from bridge.replay import replay_log
-from bridge.session import demo_stride
 from bridge.telemetry import RrdContents, SinkSpec, TelemetryWriter, read_rrd
+from bridge.trajectories import demo_stride
 from tools import cli
 
 POS_TOL_MM = 1e-9

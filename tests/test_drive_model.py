@@ -20,7 +20,7 @@ from bridge.config import default_config_path, load_config, parse_config
 from bridge.demo import run_on_rig
 from bridge.errors import ConfigError
 from bridge.residual import LagModel
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from bridge.windows import WindowError
 from drivers import cia402 as c, protocol as p
 from drivers.cia402 import State

@@ -15,12 +15,13 @@ import yaml
 from other_vendor import EDS as OTHER_EDS
 from test_sim_drive import Rig, enable_csp, sdo_write
 
+from bridge.assembly import master_settings
 from bridge.canbus import HOLDING_BRAKE_REFUSAL
 from bridge.config import ConfigError, default_config_path, load_config
 from bridge.demo import run_on_rig
 from bridge.preflight import preflight
 from bridge.quickstop import DECEL_FLOOR, quick_stop_decels, stop_positions
-from bridge.session import demo_stride, master_settings
+from bridge.trajectories import demo_stride
 from drivers import od as odlib, protocol as p
 from drivers.cia402 import State
 from drivers.errors import EdsError

@@ -15,7 +15,7 @@ from bridge.config import load_config
 from bridge.demo import run_on_rig
 from bridge.preflight import PreflightError
 from bridge.residual import LagModel
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from kinematics.forward import forward_kinematics
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics

@@ -25,7 +25,7 @@ from bridge.config import Config, default_config_path, load_config, parse_config
 from bridge.demo import SimRig, run_on_rig
 from bridge.errors import ConfigError, UserError
 from bridge.homing import home_positions_mm
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from drivers.drive_model import DriveModel
 from drivers.identify import (
     PRIOR_LAG_S,

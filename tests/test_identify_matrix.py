@@ -36,7 +36,8 @@ from test_windows import JUMP_COUNTS, JUMP_SYNCS, _fastest
 from bridge.config import Config, load_config
 from bridge.demo import run_on_rig
 from bridge.errors import UserError
-from bridge.session import EXIT_FAULT, demo_stride
+from bridge.session import EXIT_FAULT
+from bridge.trajectories import demo_stride
 from bridge.windows import WindowError
 from drivers.sim import FaultSpec
 

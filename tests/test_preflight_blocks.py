@@ -17,7 +17,7 @@ import bridge.preflight as pf
 from bridge.config import Config, default_config_path, load_config
 from bridge.feedforward import FeedForward
 from bridge.preflight import preflight
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from kinematics.geometry import Geometry
 from kinematics.tension import TensionCheck, TensionLimits, load_sets
 from kinematics.trajectory import PosePath, SkatingStride

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from other_vendor import EDS as OTHER_EDS
 
+from bridge.assembly import master_settings
 from bridge.config import default_config_path, load_config
 from bridge.quickstop import FOLLOW_FLOOR, StopDecel, follow_decels, stop_positions
-from bridge.session import master_settings
 from drivers import od as odlib
 from drivers.cycle import CyclicExchange
 from drivers.errors import TargetError

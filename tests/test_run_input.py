@@ -83,7 +83,7 @@ def test_virtual_bus_above_100_percent_warns_and_goes_on(tmp_path: Path) -> None
 # --------------------------------------------------------------------------- CSV and echoed numbers
 
 def test_csv_with_a_byte_order_mark_reads(tmp_path: Path, capsys) -> None:
-    from bridge.session import load_csv_path
+    from bridge.trajectories import load_csv_path
 
     f = tmp_path / "bom.csv"
     f.write_bytes(b"\xef\xbb\xbft,x,y,z,alpha,beta,gamma\r\n0,0,0,1400,0,0,0\r\n2,50,0,1400,0,0,0\r\n")

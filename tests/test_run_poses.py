@@ -11,7 +11,7 @@ import can
 import pytest
 
 from bridge.config import load_config
-from bridge.session import POSES_DWELL_S, TABLE1_POSES, build_trajectory
+from bridge.trajectories import POSES_DWELL_S, TABLE1_POSES, build_trajectory
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,7 +65,7 @@ def test_speed_and_rate_size_the_legs(cfg) -> None:
     slow, _ = build_trajectory("poses", cfg, None, T, speed_mm_s=100.0, rate_rad_s=0.1)
     fast, _ = build_trajectory("poses", cfg, None, T, speed_mm_s=400.0, rate_rad_s=1.0)
     assert (slow.leg_s > fast.leg_s).all()
-    from bridge.session import pose_speed_peaks
+    from bridge.trajectories import pose_speed_peaks
 
     v, w = pose_speed_peaks(slow, T)
     assert v <= 100.0 * 1.001 and w <= 0.1 * 3 ** 0.5 * 1.001   # rate is per angle: |ω| ≤ √3 · rate

@@ -13,7 +13,8 @@ import bridge.runstats as rs
 from bridge.config import load_config
 from bridge.demo import run_on_rig
 from bridge.runstats import PREFAULT_CYCLES, CycleRecord, LogHistogram
-from bridge.session import demo_stride, format_summary
+from bridge.session import format_summary
+from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
 T = 0.01

@@ -13,7 +13,8 @@ import pytest
 from bridge.config import load_config
 from bridge.demo import SimRig
 from bridge.homing import home_pose
-from bridge.session import EXIT_FAULT, Session, TimedPath
+from bridge.session import EXIT_FAULT, Session
+from bridge.trajectories import TimedPath
 from drivers.master import Master
 from drivers.protocol import EMCY_HEARTBEAT
 from drivers.sim import FaultSpec

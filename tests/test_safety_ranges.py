@@ -164,7 +164,7 @@ def test_the_run_summary_has_a_safety_overrides_row(base: dict[str, Any]) -> Non
     assert re.search(r"^  safety overrides +none$", _summary("none"), re.MULTILINE)
     from bridge.demo import run_on_rig
     from bridge.homing import home_pose
-    from bridge.session import TimedPath
+    from bridge.trajectories import TimedPath
 
     cfg = load(base, _set("bus.missing_tpdo_limit", 20), _set("overrides_safety", ["bus.missing_tpdo_limit"]))
     q0 = home_pose(cfg)

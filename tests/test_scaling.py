@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from bridge.assembly import master_settings
 from bridge.config import load_config
 from bridge.demo import SimRig
-from bridge.session import master_settings
 from drivers.errors import EdsError
 from drivers.master import Master
 from drivers.scaling import Expected, describe, missing_scaling, scaling_problems

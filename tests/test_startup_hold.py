@@ -8,7 +8,8 @@ import pytest
 from bridge.config import load_config
 from bridge.demo import SimRig, run_on_rig
 from bridge.errors import UserError
-from bridge.session import Session, demo_stride
+from bridge.session import Session
+from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
 CFG = load_config(None)

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridge.assembly import master_settings
 from bridge.config import load_config
 from bridge.demo import SimRig, split_over_buses
 from bridge.quickstop import follow_decels, stale_decels
-from bridge.session import master_settings
 from drivers.master import Master
 from drivers.pdo import phases, sync_starts
 

@@ -30,8 +30,8 @@ import pytest
 
 from bridge.canlog import load_log
 from bridge.config import load_config
-from bridge.session import TABLE1_POSES, TimedPath, carriage_speed_fraction
 from bridge.telemetry.readback import read_rrd
+from bridge.trajectories import TABLE1_POSES, TimedPath, carriage_speed_fraction
 from tests.host_stall import guest_stop
 from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 

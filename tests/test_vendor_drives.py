@@ -15,7 +15,7 @@ from bridge.canlog import CanLogWriter, load_log
 from bridge.config import load_config
 from bridge.demo import run_on_rig
 from bridge.replay import LogReplayer
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from drivers.sim.objects import OTHER
 from tests.host_stall import host_stop
 from tools.cli import main

@@ -17,11 +17,11 @@ import pytest
 import yaml
 from other_vendor import EDS as OTHER_EDS, VendorSim, other_vendor_config
 
+from bridge.assembly import master_settings
 from bridge.canlog import CanRecord
 from bridge.config import ConfigError, load_config
 from bridge.demo import SimRig
 from bridge.replay import LogReplayer
-from bridge.session import master_settings
 from drivers import od as odlib, sdo_codec as sc
 from drivers.errors import EdsError
 from drivers.events import EventKind

@@ -395,10 +395,12 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
+    from bridge.assembly import master_settings
     from bridge.config import load_config
     from bridge.demo import SimRig, split_over_buses
     from bridge.display import Display
-    from bridge.session import Progress, Session, demo_stride, master_settings
+    from bridge.session import Progress, Session
+    from bridge.trajectories import demo_stride
 
     period = _period(args.sync_ms, 10.0)
     _duration(args.duration)
@@ -449,7 +451,8 @@ def _run_in(args: argparse.Namespace, signals: StopSignals) -> int:
     from bridge.canbus import open_bus, resolve_bus
     from bridge.config import load_config
     from bridge.display import Display
-    from bridge.session import Progress, Session, build_trajectory
+    from bridge.session import Progress, Session
+    from bridge.trajectories import build_trajectory
 
     cfg = load_config(args.config)
     period = _period(args.sync_ms, float(cfg.bus["sync_period_ms"]))

@@ -44,9 +44,9 @@ from bridge.busload import bus_loads
 from bridge.config import Config, load_config
 from bridge.cycle import CycleRunner
 from bridge.demo import LockstepBus, SimRig, run_on_rig, split_over_buses
-from bridge.session import demo_stride
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
 from bridge.telemetry.process import TelemetryProcess
+from bridge.trajectories import demo_stride
 from drivers.pdo import RPDO1, TPDO1
 
 _U32 = struct.Struct("<I")
@@ -161,7 +161,7 @@ def _robot(buses: int) -> Config:
 
 def cpu_cost(cycles: int, repeats: int = 3, buses: int = 1) -> float:
     """Part 1: bridge cycle vs bare I/O, CPU per cycle; returns the ratio."""
-    from bridge.session import master_settings
+    from bridge.assembly import master_settings
     from drivers.master import Master
 
     cfg = _robot(buses)

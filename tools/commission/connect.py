@@ -2,7 +2,7 @@
 drives up for cyclic work, and leave them safe on exit (disabled, pre-operational, master watch off).
 
 `bridge/session.py` has no reusable "connect" helper (its Session does boot → run in one go), so this
-module holds the commissioning one; the Master's settings come from `bridge.session.master_settings`
+module holds the commissioning one; the Master's settings come from `bridge.assembly.master_settings`
 so that `check` compares against exactly what `cdpr run` writes.
 """
 from __future__ import annotations
@@ -84,8 +84,8 @@ class Link:
 def commission_settings(cfg: Config, nodes: Sequence[int], extra_nodes: Sequence[int] = ()) -> MasterSettings:
     """MasterSettings for `nodes` (the same values `cdpr run` writes) plus `extra_nodes` (unknown ids
     found by a scan: no limits of their own, so the full int32 range)."""
+    from bridge.assembly import master_settings
     from bridge.homing import home_offsets_counts
-    from bridge.session import master_settings
 
     period = float(cfg.bus["sync_period_ms"]) / 1000.0
     s = master_settings(cfg, period, home_offsets_counts(cfg))

@@ -26,7 +26,7 @@ import can
 import numpy as np
 
 from bridge.config import Config, load_config
-from bridge.session import demo_stride
+from bridge.trajectories import demo_stride
 from tools.faults.matrix import Injection, Row
 
 T = 0.01

@@ -351,8 +351,8 @@ class _NullBus:
 
 @functools.lru_cache(maxsize=1)
 def _settings() -> Any:
+    from bridge.assembly import master_settings
     from bridge.config import load_config
-    from bridge.session import master_settings
 
     return master_settings(load_config(None), 0.01)
 

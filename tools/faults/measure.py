@@ -242,7 +242,7 @@ def recover(run: RowRun, ropes: Ropes) -> tuple[bool, str]:
     """`fault-reset` and a short re-enable on the rig: the fault removed (the repair), a new master
     resets communication, configures, starts, resets the faulted drives, enables all 16 and holds
     0.2 s; recovered when all 16 are in operation enabled, no fault event came, and none moved."""
-    from bridge.session import master_settings
+    from bridge.assembly import master_settings
     from drivers.cia402 import Mode
     from drivers.master import Master
     from drivers.sim.faults import clear_fault

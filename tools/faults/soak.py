@@ -200,7 +200,8 @@ def segment(cfg: Any, duration_s: float, period_s: float, out: Path, index: int,
     from bridge.canlog import CanLogWriter
     from bridge.demo import SimRig
     from bridge.errors import UserError
-    from bridge.session import Session, demo_stride
+    from bridge.session import Session
+    from bridge.trajectories import demo_stride
     from tools.cli_run import DEMO_CHANNEL, _close_outputs, _telemetry
 
     traj = demo_stride(cfg, duration_s, period_s)
