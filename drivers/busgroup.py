@@ -102,7 +102,7 @@ class BusGroup(can.BusABC):
         for i in self.members_of(msg):
             if i in self.silenced:
                 continue
-            plain = i in self.plain_sync and msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
+            plain = msg.arbitration_id == SYNC_COB_ID and i in self.plain_sync and not msg.is_extended_id
             self.buses[i].send(self._plain if plain else msg, timeout)
             self.sent_at[i] = time.time()
 

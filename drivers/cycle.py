@@ -143,7 +143,6 @@ class CyclicExchange:
         # the quick-stop deceleration RPDO (0x6085 alone, u32) of the nodes that map one: (slot, frame)
         self._decel_msgs = [(i, can.Message(arbitration_id=lay.decel.cob_id, data=bytes(4), is_extended_id=False))
                             for i, lay in enumerate(lays) if lay.decel is not None]
-        self._all_rpdo_msgs = self._rpdo_msgs + [m for _, m in self._decel_msgs]
         self.set_decel_every(self.decel_every)
         self._tp1 = {lay.tpdo.cob_id: i for i, lay in enumerate(lays)}                 # cob_id → slot
         self._tp1_sizes = [lay.tpdo_codec[0].size for lay in lays]
@@ -162,11 +161,12 @@ class CyclicExchange:
         self.decel_every = every = max(1, int(every))
         g = self.group
         bus = {self.nodes[i]: (0 if g is None else g.bus_of(self.nodes[i]) or 0) for i, _ in self._decel_msgs}
-        by_node = {self.nodes[i]: (i, m) for i, m in self._decel_msgs}
+        of: dict[int, int] = {}
+        for b in set(bus.values()):
+            of.update(phases([x for x in bus if bus[x] == b], every))
         phase: list[list[tuple[int, can.Message]]] = [[] for _ in range(every)]
-        for b in sorted(set(bus.values())):
-            for x, k in phases([x for x in bus if bus[x] == b], every).items():
-                phase[k].append(by_node[x])
+        for i, m in self._decel_msgs:   # in node order, as every SYNC's RPDO2s went before
+            phase[of[self.nodes[i]]].append((i, m))
         self._decel_phase = phase
         self._rpdo_phase = [self._rpdo_msgs + [m for _, m in ph] for ph in phase]
 
@@ -364,11 +364,8 @@ class CyclicExchange:
             pack(m.data, 0, x, y)
         msgs = self._rpdo_msgs
         if decels is not None:
-            if self.decel_every == 1:
-                due, msgs = self._decel_msgs, self._all_rpdo_msgs
-            else:
-                k = self.cycle % self.decel_every
-                due, msgs = self._decel_phase[k], self._rpdo_phase[k]
+            k = self.cycle % self.decel_every
+            due, msgs = self._decel_phase[k], self._rpdo_phase[k]
             for i, m in due:
                 _U32_INTO(m.data, 0, decels[i])
         failed = False

@@ -21,8 +21,6 @@ from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVari
 from drivers.errors import EdsError
 from drivers.pdo import (
     DUMMY_INDICES,
-    OBJ_SYNC_OVERFLOW,
-    SYNC_START_SUB,
     Entries,
     NodePlan,
     ObjectWrite,
@@ -30,6 +28,7 @@ from drivers.pdo import (
     default_maps,
     layout_from_maps,
     pdo_name,
+    sync_counter_objects,
 )
 from drivers.protocol import STORE_SIGNATURE, node_span
 from drivers.reactions import OPTIONAL, reaction_problems
@@ -309,8 +308,8 @@ def decel_mappable(od: DriveOd) -> bool:
 def sync_countable(od: DriveOd, tpdo: int) -> bool:
     """Whether the EDS lets the SYNC counter spread TPDO `tpdo` (1..4) over its cycles: the counter's
     overflow value 0x1019 and the TPDO's SYNC start value 0x18xx:6, both writable UNSIGNED8."""
-    need = ((OBJ_SYNC_OVERFLOW, 0), (0x1800 + tpdo - 1, SYNC_START_SUB))
-    return all((v := od.var(i, sub)) is not None and v.writable and len(v) == 8 for i, sub in need)
+    return all((v := od.var(i, sub)) is not None and v.writable and len(v) == 8
+               for i, sub in sync_counter_objects(tpdo))
 
 
 def plan_node(s: MasterSettings, node: int, od: DriveOd, maps: Mapping[tuple[bool, int], Entries] | None = None,

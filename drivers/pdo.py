@@ -304,6 +304,12 @@ def pdo_plan(node: int, layout: NodeLayout | None = None,
     return w
 
 
+def sync_counter_objects(tpdo: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(index, sub) of what the SYNC counter needs on a drive to spread TPDO `tpdo` (1..4): the
+    overflow value 0x1019 and that TPDO's SYNC start value 0x18xx:6."""
+    return (OBJ_SYNC_OVERFLOW, 0), (0x1800 + tpdo - 1, SYNC_START_SUB)
+
+
 def sync_counter_writes(overflow: int) -> list[ObjectWrite]:
     """The SYNC counter's overflow value 0x1019 (0: none): written while 0x1006 is 0, as CiA 301 asks
     (the parameter writes set the period again)."""

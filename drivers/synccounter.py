@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 
 from drivers import od as odlib
-from drivers.pdo import OBJ_SYNC_OVERFLOW, SYNC_START_SUB, NodePlan, sync_starts
+from drivers.pdo import NodePlan, sync_counter_objects, sync_starts
 from drivers.protocol import TT_SYNC_MAX
 
 #: (node, index, sub) uploads → the ones that answered
@@ -24,7 +24,7 @@ def _objects(plan: NodePlan) -> list[tuple[int, int]] | None:
     aux = plan.layout.aux
     if aux is None or not 2 <= aux.trans_type <= TT_SYNC_MAX:
         return None
-    return [(OBJ_SYNC_OVERFLOW, 0), (0x1800 + aux.n - 1, SYNC_START_SUB)]
+    return list(sync_counter_objects(aux.n))
 
 
 def countable_buses(buses: Sequence[Sequence[int]], plans: Mapping[int, NodePlan],
