@@ -674,53 +674,6 @@ class _Interrupted(Exception):
         self.text = text
 
 
-def format_summary(s: dict[str, Any], reason: Fault | None) -> str:
-    """The end-of-run table (cdpr run / demo)."""
-    nx = int(s.get("residual_excluded_cycles", 0))
-    excluded = f" ({nx} cycle{'s' if nx != 1 else ''} without all TPDOs excluded)" if nx else ""
-    bound = "no-feed-forward " if s.get("feed_forward") else ""   # the error is against the path, unshifted
-    rows = [
-        ("cycles", f"{s['cycles']}"),
-        ("missed cycles", f"{s['missed_cycles']} (late {s['late_starts']}, overrun {s['overruns']}, "
-                          f"missing TPDOs {s['missing_tpdo_cycles']})"),
-        ("drive clock re-identified", f"{s.get('drives_ahead_cycles', 0)} cycles with drives periods ahead, "
-                                      f"{s.get('stale_tpdos', 0)} stale TPDOs recognised"),
-        *([("SYNC skew between buses", s["sync_skew_text"])] if s.get("sync_skew_text") else []),
-        *([("bus lost", s["lost_bus_text"])] if s.get("lost_bus_text") else []),
-        ("pose tracking error, position", f"max {s['track_max_mm']:.3f} mm, rms {s['track_rms_mm']:.3f} mm "
-                                          f"({bound}bound (τ+(d+1)·T)·v = {s['bound_mm']:.3f} mm)"),
-        ("pose tracking error, rotation", f"max {s['track_max_mrad']:.3f} mrad, rms {s['track_rms_mrad']:.3f} mrad "
-                                          f"({bound}bound (τ+(d+1)·T)·ω = {s['bound_mrad']:.3f} mrad)"),
-        ("FK residual (raw)", (f"max {s['residual_max_mm']:.4f} mm" if math.isfinite(s['residual_max_mm'])
-                               else "none: no cycle with all TPDOs") + excluded),
-        ("FK residual (lag-compensated)", (f"max {s['residual_comp_max_mm']:.5f} mm, "
-                                           f"p99 {s['residual_comp_p99_mm']:.5f} mm"
-                                           if math.isfinite(s['residual_comp_max_mm'])
-                                           else "none: no cycle with all TPDOs") + excluded),
-        ("following error vs lag model", f"max {s['following_max_mm']:.4f} mm"),
-        *[(label, s[key]) for label, key in (("model check window", "window_following"),
-                                             ("FK residual alarm", "window_residual"),
-                                             ("drive timing vs model (ramp-in)", "ramp_in"),
-                                             ("feed-forward", "feed_forward_text"),
-                                             ("drives' own quick stop", "quick_stop_text")) if s.get(key)],
-        ("rope tension (max-margin model)", f"min {s['tension_min_n']:.1f} N, max {s['tension_max_n']:.1f} N; "
-                                            f"min margin {s['margin_min_n']:.1f} N"),
-        ("bus load", f"{100 * s['bus_load']:.1f} %"),
-        ("bus errors", s.get("bus_errors") or "0 error frames"),
-        ("peak carriage speed", f"{100 * s['peak_carriage_fraction']:.0f} % of the limit"),
-        ("cycle work", f"mean {s['work_mean_ms']:.2f} ms, max {s['work_max_ms']:.2f} ms"
-                       + (f" ({s['rt_note']})" if s.get("rt_note") else "")),
-        ("safety overrides", s.get("safety_overrides") or "none"),   # overrides_safety of the YAML
-        ("result", "ok" if reason is None else f"STOPPED: {reason}"),
-    ]
-    if s.get("simulated_drives"):   # the demo: how its in-process simulator kept time (a busy host shows here)
-        rows.insert(-1, ("simulated drives", str(s["simulated_drives"])))
-    if s.get("bus"):   # which bus, and which source (flag, YAML, environment) gave it
-        rows.insert(0, ("bus", str(s["bus"])))
-    w = max(len(a) for a, _ in rows)
-    return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
-
-
 class Progress:
     """Progress for a person: one line rewritten ≤ 4×/s on a terminal, else a line every `every_s`.
 

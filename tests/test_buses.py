@@ -19,7 +19,7 @@ from bridge.config import Config, load_config, parse_config
 from bridge.demo import SimRig, run_on_rig, split_over_buses
 from bridge.errors import ConfigError, UserError
 from bridge.replay import LogReplayer, replay_log
-from bridge.session import format_summary
+from bridge.summary import format_summary
 from bridge.telemetry import SinkSpec, TelemetryWriter
 from bridge.trajectories import demo_stride
 from drivers.busgroup import BusGroup, node_of

@@ -212,7 +212,7 @@ MASTER_IDS = (0x000, 0x080, *range(0x201, 0x211), *range(0x601, 0x611), 0x77F)  
 
 
 def test_error_warning_mid_stride_runs_on_to_result_ok_and_is_counted() -> None:
-    from bridge.session import format_summary
+    from bridge.summary import format_summary
 
     result, _, _, ks, _ = _stride_with({1.3: [err(CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING)],
                                      1.6: [err(CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE)]})

@@ -14,6 +14,7 @@ and left out of the equality check.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,10 +134,17 @@ def check_events_on_the_run_timeline(rrd: Path, *, required: bool) -> int:
     return int(t_events.size)
 
 
-def test_cdpr_demo_log_replays_to_the_live_pose(tmp_path: Path, cfg: Config) -> None:
-    """What the user runs: `cdpr demo` (threaded simulator, real time) then `cdpr replay demo.log -o …`."""
-    code = cli.main(["demo", "--out", str(tmp_path), "--duration", "4", "--no-progress"])
+def test_cdpr_demo_log_replays_to_the_live_pose(tmp_path: Path, cfg: Config,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """What the user runs: `cdpr demo` (threaded simulator, real time) then `cdpr replay demo.log -o …`;
+    the demo with `--json`, whose stdout is its summary document alone."""
+    code = cli.main(["demo", "--out", str(tmp_path), "--duration", "4", "--no-progress", "--json"])
     assert code in (0, 3), f"cdpr demo exit {code}"      # 3: a fault stopped it early, the files are valid
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    assert doc["title"] == "cdpr demo summary" and doc["exit_code"] == code and "cdpr demo summary:" in err
+    assert doc["rows"]["simulated drives"].startswith("answered")
+    assert doc["figures"]["cycles"] >= (300 if code == 0 else 1)
     assert cli.main(["replay", str(tmp_path / "demo.log"), "-o", str(tmp_path / "replay.rrd"),
                      "--no-progress"]) == 0
     check_events_on_the_run_timeline(tmp_path / "demo.rrd", required=code != 0)

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from bridge.config import load_config
-from bridge.session import Progress, Session, format_summary
+from bridge.session import Progress, Session
+from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from tests.host_stall import host_stop
 

@@ -19,7 +19,8 @@ from bridge.assembly import master_settings
 from bridge.canlog import CanLogWriter
 from bridge.config import load_config
 from bridge.demo import run_on_rig
-from bridge.session import EXIT_FAULT, format_summary
+from bridge.session import EXIT_FAULT
+from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from tests.test_faults_triggers import T, _at, _check_consistent_stop, _check_stop
 

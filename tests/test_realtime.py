@@ -78,7 +78,7 @@ def test_the_cycle_reports_its_scheduling(priority: int) -> None:
     (granted or refused, never an exception), and the calling thread leaves with its policy unchanged."""
     from bridge.config import load_config
     from bridge.demo import run_on_rig
-    from bridge.session import format_summary
+    from bridge.summary import format_summary
     from bridge.trajectories import demo_stride
 
     cfg = load_config(None)

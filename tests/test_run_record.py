@@ -13,7 +13,7 @@ import bridge.runstats as rs
 from bridge.config import load_config
 from bridge.demo import run_on_rig
 from bridge.runstats import PREFAULT_CYCLES, CycleRecord, LogHistogram
-from bridge.session import format_summary
+from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 

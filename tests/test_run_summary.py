@@ -9,7 +9,8 @@ import pytest
 
 from bridge.config import load_config
 from bridge.demo import run_on_rig
-from bridge.session import EXIT_FAULT, format_summary
+from bridge.session import EXIT_FAULT
+from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 

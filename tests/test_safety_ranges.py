@@ -15,7 +15,7 @@ import yaml
 
 from bridge.config import load_config, parse_config
 from bridge.errors import ConfigError
-from bridge.session import format_summary
+from bridge.summary import format_summary
 
 REPO = Path(__file__).resolve().parent.parent
 SKATEBOT = REPO / "config" / "skatebot.yaml"

@@ -24,7 +24,8 @@ from bridge.config import Config, default_config_path, load_config
 from bridge.demo import run_on_rig
 from bridge.feedforward import FeedForward, response_coefficients
 from bridge.preflight import preflight
-from bridge.session import EXIT_FAULT, format_summary
+from bridge.session import EXIT_FAULT
+from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from bridge.windows import (
     PRIOR_WORST_MM,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import signal
 import sys
@@ -41,6 +42,10 @@ RT_HELP = ("SCHED_FIFO priority of the cycle thread while the trajectory runs, i
            "default %(default)s.")
 
 
+JSON_HELP = ("print the summary as one JSON document on stdout: result, fault, each row's text and the figures "
+             "behind them (the table and every other line go to stderr)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `run` and `demo` sub-commands."""
     pr = sub.add_parser("run", help="execute a trajectory on the drives (SYNC cycle, safe stops, logs)",
@@ -68,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pr.add_argument("--no-progress", action="store_true", help="no progress output")
     pr.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
                     help=RT_HELP)
+    pr.add_argument("--json", action="store_true", help=JSON_HELP)
     pr.set_defaults(func=_run)
 
     pd = sub.add_parser("demo", help="the main job on 16 simulated drives in-process (writes demo.rrd, demo.log)",
@@ -82,6 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "cycle over all (default 1); the bus load is then each bus's")
     pd.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
                     help=RT_HELP + " The simulator thread gets the same.")
+    pd.add_argument("--json", action="store_true", help=JSON_HELP)
     pd.set_defaults(func=_demo)
 
 
@@ -325,24 +332,31 @@ def _close_log(log: Any) -> tuple[Path | None, str]:
         return None, f"{exc}; kept {log.part_path}"
 
 
-def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text: str | None = None) -> int:
+def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text: str | None = None,
+            as_json: bool = False) -> int:
     """Close the outputs (see `_close_outputs`), print the summary (with `sim_text`, how the in-process
     simulator kept its time, as its `simulated drives` row) and what was written; the exit code. A
-    recording or log that should have been written and was not makes a completed run exit 1."""
-    from bridge.session import format_summary
+    recording or log that should have been written and was not makes a completed run exit 1. With
+    `as_json` the summary is one JSON document on stdout and its table goes to stderr."""
+    from bridge.summary import RunSummary
 
     moved = result is not None and result.stats is not None
     lines, lost = _close_outputs(tel, log, moved)
-    if result is not None and result.stats is not None:
-        print(f"{title}:")
-        print(format_summary({**result.summary, "bus": bus_text, "simulated_drives": sim_text}, result.reason))
+    summary = None if result is None else RunSummary(
+        {**result.summary, "bus": bus_text, "simulated_drives": sim_text} if moved else {}, result.reason)
+    if moved and summary is not None:
+        print(f"{title}:\n{summary.text()}", file=sys.stderr if as_json else sys.stdout)
     for line in lines:
         _err(line)
     if result is None:
         return 1
     if result.reason is not None:
         _err(f"stopped: {result.reason}")
-    return int(result.exit_code) or (1 if lost else 0)
+    code = int(result.exit_code) or (1 if lost else 0)
+    if as_json and summary is not None:
+        doc = summary.as_json(title) if moved else {**summary.as_json(title), "rows": {}}
+        print(json.dumps({**doc, "moved": moved, "exit_code": code, "notes": lines}, indent=2, allow_nan=False))
+    return code
 
 
 def _indented(display: Any) -> Callable[[str], None]:
@@ -352,17 +366,18 @@ def _indented(display: Any) -> Callable[[str], None]:
     return log
 
 
-def _demo_identify(cfg: Any, rig: Any, period: float, display: Any, rt: int) -> Any:
+def _demo_identify(cfg: Any, rig: Any, period: float, display: Any, rt: int, out: Any = None) -> Any:
     """The demo's bring-up before the stride: boot, home and `cdpr commission identify` on the rig (its
-    frames stay out of demo.log, which holds the run); prints the table, returns the identified config."""
+    frames stay out of demo.log, which holds the run); prints the table (to `out`, default stdout),
+    returns the identified config."""
     from tools.commission.identify import describe_excitation, format_identification, identify_in_process
 
     display.put(f"  identify: drives {demo_dynamics(period).split(';')[0]}, even nodes interp=none (the YAML "
                 f"guesses τ 20 ms, delay 0, linear)\n")
     run_cfg, ident = identify_in_process(cfg, rig.bus.inner, rig.clock, period, rt_priority=rt)
     pairs = [cfg.nodes_of_rope(r) for r in range(1, 9)]
-    print("\n".join(describe_excitation(ident.excitation, cfg.nodes, pairs)))
-    print(format_identification(ident), flush=True)
+    print("\n".join(describe_excitation(ident.excitation, cfg.nodes, pairs)), file=out or sys.stdout)
+    print(format_identification(ident), flush=True, file=out or sys.stdout)
     return dataclasses.replace(run_cfg, buses=cfg.buses)   # the demo's own split (--buses), not in the YAML text
 
 
@@ -423,7 +438,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
             display.put(f"cdpr demo: {warning}\n")
         if rig.net.rt_status is not None:
             display.put(f"  simulator thread: {rig.net.rt_status.note}\n")
-        cfg = _demo_identify(cfg, rig, period, display, rt)
+        cfg = _demo_identify(cfg, rig, period, display, rt, sys.stderr if args.json else None)
         sess = Session(cfg, rig.bus, period_s=period, clock=rig.clock, home_offsets=rig.home_offsets,
                        telemetry=tel, progress=progress, log=_indented(display), rt_priority=rt,
                        handle_signals=False)
@@ -437,7 +452,7 @@ def _demo_in(args: argparse.Namespace, signals: StopSignals) -> int:
         rig.close()
         code = _finish(result, tel, log, "cdpr demo summary",
                        f"{_demo_buses(cfg, DEMO_CHANNEL)} in-process (the demo's own; the environment does not count)",
-                       rig.net.answers.describe())
+                       rig.net.answers.describe(), as_json=args.json)
     return code
 
 
@@ -492,5 +507,5 @@ def _run_in(args: argparse.Namespace, signals: StopSignals) -> int:
             progress.done()
         display.close()
         raw.shutdown()
-        code = _finish(result, tel, log, "cdpr run summary", bus.describe())
+        code = _finish(result, tel, log, "cdpr run summary", bus.describe(), as_json=args.json)
     return code

@@ -4,11 +4,14 @@ the factory without their node ids (docs/commissioning.md)."""
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Callable
 from typing import Any
 
 from bridge.canbus import add_bus_arguments
+from tools.commission.table import run_reported
+
+JSON_HELP = ("print the result as one JSON document on stdout when the command ends: its tables (a row per "
+             "node or rope, keyed by column), its lines and exit code (every line also goes to stderr)")
 
 #: sub-command -> (module, function, starts the SYNC cycle, takes --nodes, help)
 COMMANDS: dict[str, tuple[str, str, bool, bool, str]] = {
@@ -41,10 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         if has_nodes:
             p.add_argument("--nodes", default=None, help="node ids, e.g. 1-16 or 1,3,5-8 (default: every carriage)")
         _extra_args(name, p)
+        p.add_argument("--json", action="store_true", help=JSON_HELP)
         p.set_defaults(func=_command(name))
     p = cs.add_parser("bus-restart", help=BUS_RESTART_HELP, description=BUS_RESTART_HELP)
     p.add_argument("--config", default=None, help="robot YAML (default config/skatebot.yaml, or a name: paper)")
     add_bus_arguments(p)
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
     p.set_defaults(func=_bus_restart)
     _register_lss(cs, type(pc))
 
@@ -85,30 +90,36 @@ def _register_lss(cs: argparse._SubParsersAction, parser_class: type) -> None:
             p.add_argument("--delay-ms", type=int, default=None, metavar="MS",
                            help="activate bit timing's switch delay (default 100 ms): silent this long before "
                                 "and after the switch")
+        p.add_argument("--json", action="store_true", help=JSON_HELP)
         p.set_defaults(func=_lss_command(name, func))
 
 
 def _lss_command(name: str, func: str) -> Callable[[argparse.Namespace], int]:
     def fn(args: argparse.Namespace) -> int:
-        from bridge.canbus import resolve_bus
-        from bridge.config import load_config
-        from bridge.errors import UserError
-        from tools.commission import lss
-        from tools.commission.connect import link
-
-        cfg = load_config(args.config)
-        lss.fast_scan_timeout_s(args.timeout_ms)     # bad input: exit 2 before the bus is opened
-        if name == "assign":
-            lss.serial_table(cfg)
-        if name == "unconfigure" and not 1 <= args.node <= 127:
-            raise UserError(f"--node {args.node}: a node id is 1..127", 2)
-        if name == "bitrate":
-            lss.check_bitrate_arguments(args)
-        cfg, choice = resolve_bus(cfg, args)
-        print(f"bus: {choice.describe()}", flush=True)
-        with link(cfg, choice, cfg.nodes, release=False) as lk:
-            return int(getattr(lss, func)(args, lk))
+        return run_reported(f"lss {name}", args.json, lambda: _lss(name, func, args))
     return fn
+
+
+def _lss(name: str, func: str, args: argparse.Namespace) -> int:
+    """One `commission lss` sub-command: its arguments checked before the bus is opened, then run."""
+    from bridge.canbus import resolve_bus
+    from bridge.config import load_config
+    from bridge.errors import UserError
+    from tools.commission import lss
+    from tools.commission.connect import link
+
+    cfg = load_config(args.config)
+    lss.fast_scan_timeout_s(args.timeout_ms)     # bad input: exit 2 before the bus is opened
+    if name == "assign":
+        lss.serial_table(cfg)
+    if name == "unconfigure" and not 1 <= args.node <= 127:
+        raise UserError(f"--node {args.node}: a node id is 1..127", 2)
+    if name == "bitrate":
+        lss.check_bitrate_arguments(args)
+    cfg, choice = resolve_bus(cfg, args)
+    print(f"bus: {choice.describe()}", flush=True)
+    with link(cfg, choice, cfg.nodes, release=False) as lk:
+        return int(getattr(lss, func)(args, lk))
 
 
 BUS_RESTART_HELP = ("restart the CAN controller after bus-off (socketcan: ip link … restart, needs CAP_NET_ADMIN); "
@@ -120,9 +131,11 @@ def _bus_restart(args: argparse.Namespace) -> int:
     from bridge.canbus import choose_bus, restart_link
     from bridge.config import load_config
 
-    cfg = load_config(args.config)
-    print(restart_link(choose_bus(cfg, args.interface, args.channel, args.bitrate)))
-    return 0
+    def restart() -> int:
+        cfg = load_config(args.config)
+        print(restart_link(choose_bus(cfg, args.interface, args.channel, args.bitrate)))
+        return 0
+    return run_reported("bus-restart", args.json, restart)
 
 
 def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
@@ -153,7 +166,6 @@ def _extra_args(name: str, p: argparse.ArgumentParser) -> None:
         p.add_argument("--write-config", default=None, metavar="FILE",
                        help="write a copy of the config with the identified models (FILE must not exist)")
         p.add_argument("--in-place", action="store_true", help="rewrite the input config instead (not a shipped one)")
-        p.add_argument("--json", action="store_true", help="the result as JSON on stdout (other lines on stderr)")
 
 
 def _no_subcommand(parser: argparse.ArgumentParser, names: list[str]) -> Callable[[argparse.Namespace], int]:
@@ -193,20 +205,25 @@ def with_sync_period(cfg: Any, sync_ms: float) -> Any:
 
 def _command(name: str) -> Callable[[argparse.Namespace], int]:
     def fn(args: argparse.Namespace) -> int:
-        import importlib
-
-        from bridge.canbus import resolve_bus
-        from bridge.config import load_config
-        from tools.commission.connect import link
-
-        module, func, cyclic, _, _ = COMMANDS[name]
-        run: Any = getattr(importlib.import_module(f"tools.commission.{module}"), func)
-        cfg = load_config(args.config)
-        nodes = select_nodes(getattr(args, "nodes", None), cfg.nodes)
-        if getattr(args, "sync_ms", None) is not None:
-            cfg = with_sync_period(cfg, args.sync_ms)
-        cfg, choice = resolve_bus(cfg, args)
-        print(f"bus: {choice.describe()}", flush=True, file=sys.stderr if getattr(args, "json", False) else sys.stdout)
-        with link(cfg, choice, nodes, release=cyclic) as lk:
-            return int(run(args, lk, nodes))
+        return run_reported(name, args.json, lambda: _run_command(name, args))
     return fn
+
+
+def _run_command(name: str, args: argparse.Namespace) -> int:
+    """One commissioning sub-command: the YAML, the nodes and the bus resolved, then run on its link."""
+    import importlib
+
+    from bridge.canbus import resolve_bus
+    from bridge.config import load_config
+    from tools.commission.connect import link
+
+    module, func, cyclic, _, _ = COMMANDS[name]
+    run: Any = getattr(importlib.import_module(f"tools.commission.{module}"), func)
+    cfg = load_config(args.config)
+    nodes = select_nodes(getattr(args, "nodes", None), cfg.nodes)
+    if getattr(args, "sync_ms", None) is not None:
+        cfg = with_sync_period(cfg, args.sync_ms)
+    cfg, choice = resolve_bus(cfg, args)
+    print(f"bus: {choice.describe()}", flush=True)
+    with link(cfg, choice, nodes, release=cyclic) as lk:
+        return int(run(args, lk, nodes))

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -43,7 +42,7 @@ from drivers.protocol import node_span
 from drivers.realtime import DEFAULT_RT_PRIORITY
 from tools.commission.configfile import HEADER_MARK, identified_text, model_entry, write_text
 from tools.commission.connect import Link, bring_up, leave
-from tools.commission.table import format_table, hex32
+from tools.commission.table import current_report, format_table, hex32
 
 LIMIT_SHARE = 0.7          # of each carriage's max_speed_mm_s and max_accel_mm_s2
 ROPE_BUDGET_MM = 0.5       # rope-length inconsistency allowed within a pair during the excitation
@@ -457,14 +456,13 @@ def run_identify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
     from tools.commission.motion import confirm
 
     cfg, m = lk.cfg, lk.master
-    say = (lambda s: print(s, file=sys.stderr)) if args.json else print
     pairs = rope_pairs(cfg, nodes)
     dst = _output(args, cfg)
     check_bus_load(cfg, real_bus=lk.interface != "virtual", sync_period_s=lk.period_s)
     positions = m.read_all(0x6064, 0, "i", nodes)
     ex = plan(cfg, nodes, positions, lk.period_s)
     for line in describe_excitation(ex, nodes, pairs):
-        say(line)
+        print(line)
     confirm(args, f"identify moves carriages {node_span(nodes)} by up to {ex.amplitude_mm:.2f} mm at up to "
                   f"{ex.peak_speed_mm_s:.1f} mm/s, each rope's two in antiphase (ropes within "
                   f"{rope_inconsistency_mm(ex):.2f} mm of their length)", "identify")
@@ -483,25 +481,25 @@ def run_identify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         text, kept, dropped = config_text(cfg, ident, dst)
         parse_config(text, file=str(dst), path=dst)      # what is written loads
     written = write_text(dst, text) if text is not None and dst is not None else None
-    if args.json:
-        print(json.dumps(as_json(ident, written), indent=2))
-    else:
-        print(format_identification(ident))
+    report = current_report()
+    if report is not None:   # --json: the identification is the document's result
+        report.values.update(as_json(ident, written))
+    print(format_identification(ident))
     for line in ident.refusals:
         print(f"cdpr commission identify: {line}", file=sys.stderr)
     if ident.refusals:
         return 1
     if written is not None:
-        say(f"wrote {written} (carriages.overrides of nodes {node_span(nodes)} and the identification section"
+        print(f"wrote {written} (carriages.overrides of nodes {node_span(nodes)} and the identification section"
             f"{'; comments kept' if kept else '; re-dumped, comments not kept'})")
     if dropped:
-        say(f"note: nodes {node_span(dropped)} were identified at another SYNC period: their entries in "
+        print(f"note: nodes {node_span(dropped)} were identified at another SYNC period: their entries in "
             "identification were dropped (identify them again)")
     yaml_ms = float(((yaml.safe_load(cfg.path.read_text(encoding="utf-8")) or {}).get("bus") or {})
                     .get("sync_period_ms", lk.period_s * 1e3))
     if abs(yaml_ms - lk.period_s * 1e3) > 1e-9:
-        say(f"note: identified at {lk.period_s * 1e3:g} ms; the YAML runs at bus.sync_period_ms {yaml_ms:g}")
-    say("note: identified under the load on the platform now; run with that load, or widen the windows "
+        print(f"note: identified at {lk.period_s * 1e3:g} ms; the YAML runs at bus.sync_period_ms {yaml_ms:g}")
+    print("note: identified under the load on the platform now; run with that load, or widen the windows "
         "(docs/commissioning.md)")
     return 0
 

@@ -24,7 +24,7 @@ from drivers.master import Master
 from drivers.nmt import NmtCommand
 from drivers.protocol import node_span
 from tools.commission.connect import Link, commission_settings
-from tools.commission.table import format_table, hex32
+from tools.commission.table import hex32, show_table
 
 FAST_SCAN_TIMEOUT_MS = 25.0   # a Fastscan question nobody answers costs this; every unanswered bit one
 HEADER = ["vendor", "product", "revision", "serial", "node id", "result"]
@@ -112,7 +112,7 @@ def run_lss_scan(args: argparse.Namespace, lk: Link) -> int:
         bad += bool(problems)
         node = table.get(a.serial_number)
         rows.append(_row(a, "not in the table" if node is None else node, "; ".join(problems) or "ok"))
-    print(format_table(HEADER, rows))
+    show_table("unconfigured", HEADER, rows)
     print(f"{len(found)} unconfigured drive(s) on {lk.where}" + (f", {bad} not assignable by the YAML" if bad else ""))
     return 1 if bad else 0
 
@@ -195,7 +195,7 @@ def run_lss_assign(args: argparse.Namespace, lk: Link) -> int:
     left = scan(lk, fast_scan_timeout_s(args.timeout_ms))    # none may be left unconfigured
     wrong = confirm(lk, expected)
     rows = [_row(a, table[a.serial_number], wrong.get(table[a.serial_number], "ok")) for a in found]
-    print(format_table(HEADER, rows))
+    show_table("assigned", HEADER, rows)
     where = lk.cfg.path.name
     ok = [n for n in expected if n not in wrong]
     print(f"{len(ok)} of {len(found)} drive(s) answer at the node id drives.nodes of {where} gives their serial "

@@ -17,7 +17,7 @@ from drivers.cia402 import State
 from drivers.events import Event
 from drivers.nmt import state_name
 from tools.commission.connect import Link, bring_up
-from tools.commission.table import format_row, format_table
+from tools.commission.table import current_report, format_row, format_table
 
 HEADER = ["t (s)", "node", "NMT", "402 state", "position (mm)", "following error (mm)", "last EMCY",
           "heartbeat age (ms)"]
@@ -73,7 +73,11 @@ def run_monitor(args: argparse.Namespace, lk: Link, nodes: list[int], out: TextI
             if now + 1e-9 < next_print:
                 continue
             next_print += every
-            display.put(_frame(lk, node_rows(lk, now - t0, codes), events, widths, now - t0, tty))
+            rows = node_rows(lk, now - t0, codes)
+            report = current_report()
+            if report is not None:   # --json: every refresh's rows, its time in the first column
+                report.add_rows("monitor", HEADER, rows)
+            display.put(_frame(lk, rows, events, widths, now - t0, tty))
     except KeyboardInterrupt:
         pass
     finally:

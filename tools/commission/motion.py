@@ -13,7 +13,7 @@ from drivers.errors import StateError
 from drivers.master import Master, StateReport
 from drivers.protocol import node_span
 from tools.commission.connect import Link, bring_up, fault_codes
-from tools.commission.table import format_table
+from tools.commission.table import show_table
 
 DEFAULT_JOG_SPEED_MM_S = 10.0   # slow enough to watch the platform and stop it
 DEFAULT_JOG_HOLD_S = 0.5        # hold after the move before the drives are disabled again
@@ -92,7 +92,7 @@ def run_home(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         c = m.cycle.positions[i]
         cpm = lk.cfg.carriage(n).counts_per_mm
         rows.append([n, failed.get(n, "homed"), f"{c / cpm:.4f}", c])
-    print(format_table(["node", "result", "position (mm)", "counts"], rows))
+    show_table("homing", ["node", "result", "position (mm)", "counts"], rows)
     print(f"homing method {m.settings.homing_method}: {len(nodes) - len(failed)} of {len(nodes)} drive(s) homed"
           + (f", failed: nodes {node_span(sorted(failed))}" if failed else ""))
     return 1 if failed else 0

@@ -18,7 +18,7 @@ from drivers.master import Master
 from drivers.pdo import NodePlan, ObjectWrite
 from drivers.protocol import node_span
 from tools.commission.connect import Link
-from tools.commission.table import format_table
+from tools.commission.table import show_table
 
 #: names of the configured objects (CiA 301 / 402) for the diff table
 OBJECT_NAMES = {0x1005: "SYNC COB-ID", 0x1006: "cycle period (us)", 0x1016: "consumer heartbeat",
@@ -150,7 +150,7 @@ def print_diff(diffs: list[Diff], count: int, nodes: Sequence[int]) -> None:
         print(f"configuration matches the YAML: {count} objects on {len(nodes)} drive(s) "
               f"(nodes {node_span(nodes)})")
         return
-    print(format_table(["node", "object", "name", "drive value", "wanted (YAML)"], [d.row() for d in diffs]))
+    show_table("differences", ["node", "object", "name", "drive value", "wanted (YAML)"], [d.row() for d in diffs])
     print(f"{len(diffs)} of {count} objects differ on node(s) {node_span(sorted({d.node for d in diffs}))}; "
           "`cdpr commission write` sets them")
 

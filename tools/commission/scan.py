@@ -14,7 +14,7 @@ from drivers.identity import identity_problems
 from drivers.master import Master
 from drivers.protocol import node_span
 from tools.commission.connect import Link, commission_settings
-from tools.commission.table import format_table, hex32
+from tools.commission.table import hex32, show_table
 
 IDENTITY_OBJECTS = ((0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1018, 3), (0x1018, 4))
 LATE_BOOT_S = 0.2  # after the expected nodes booted, listen this long for unexpected ones
@@ -124,7 +124,7 @@ def run_scan(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
             bad += bool(problems)
         rows.append([n, "yes", hex32(ven), hex32(prod), hex32(rev), "-" if ser is None else ser, hex32(dev),
                      "; ".join(problems) or "ok"])
-    print(format_table(["node", "booted", "vendor", "product", "revision", "serial", "device type", "result"], rows))
+    show_table("drives", ["node", "booted", "vendor", "product", "revision", "serial", "device type", "result"], rows)
     ok = len(nodes) - bad
     tail = f"; {len(extra)} unexpected node(s) {node_span(extra)}" if extra else ""
     worse = f", {bad} missing or wrong" if bad else ""

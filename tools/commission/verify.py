@@ -15,7 +15,7 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from tools.commission.connect import Link
 from tools.commission.objects import probe
-from tools.commission.table import format_table
+from tools.commission.table import current_report, show_table
 
 
 def run_verify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
@@ -44,8 +44,8 @@ def run_verify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         flag = "<- largest" if k == worst and fk.residual_mm > alarm else ""
         rows.append([rope, f"{a},{b}", f"{s[ja]:.3f}, {s[jb]:.3f}", f"{l_enc[k]:.3f}", f"{l_fk[k]:.3f}",
                      f"{r[k]:+.4f}", flag])
-    print(format_table(["rope", "nodes", "carriages (mm)", "length from encoders (mm)", "length at FK pose (mm)",
-                        "residual (mm)", ""], rows))
+    show_table("ropes", ["rope", "nodes", "carriages (mm)", "length from encoders (mm)", "length at FK pose (mm)",
+                         "residual (mm)", ""], rows)
     x, y, z, al, be, ga = fk.pose
     print(f"pose: x {x:.3f} y {y:.3f} z {z:.3f} mm, alpha {al:.5f} beta {be:.5f} gamma {ga:.5f} rad "
           f"({fk.iterations} FK iterations)")
@@ -57,4 +57,10 @@ def run_verify(args: argparse.Namespace, lk: Link, nodes: list[int]) -> int:
         f"ALARM: above fk.residual_alarm_mm; largest on rope {worst + 1} ({r[worst]:+.3f} mm): "
         "a slipped rope or a bad home")
     print(f"FK residual (rms): {fk.residual_mm:.4f} mm (alarm {alarm:g} mm): {verdict}")
+    rep = current_report()
+    if rep is not None:   # --json: the figures as numbers beside the table's text
+        rep.values.update({"pose": [float(v) for v in fk.pose], "fk_residual_mm": float(fk.residual_mm),
+                           "residual_alarm_mm": alarm, "rope_residuals_mm": [float(v) for v in r],
+                           "carriages_mm": {str(n): float(s[j]) for j, n in enumerate(cfg.nodes)},
+                           "outside_travel": outside})
     return 0 if fk.residual_mm <= alarm and not outside else 1
