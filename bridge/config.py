@@ -15,7 +15,7 @@ import difflib
 import functools
 import hashlib
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -536,6 +536,23 @@ def _node_key(v: _V, key: Any, path: str) -> int:
     return v.integer(key, path, lo=NODE_ID_RANGE[0], hi=NODE_ID_RANGE[1])
 
 
+def _node_items(v: _V, m: Any, path: str, nodes: Collection[int], what: str) -> list[tuple[int, Any, str]]:
+    """The entries of a mapping node id → `what` at `path`, as (node, value, the entry's path): each key
+    a node id of `nodes`, given once (`1` and `"1"` are the same node)."""
+    if not isinstance(m, dict):
+        raise v.fail(path, f"expected a mapping node → {what}, got {_kind(m)}")
+    out: list[tuple[int, Any, str]] = []
+    for key, x in m.items():
+        kp = f"{path}.{key}"
+        node = _node_key(v, key, kp)
+        if node not in nodes:
+            raise v.fail(kp, f"node {node} is not in carriages.rope_of_node")
+        if any(node == n for n, _, _ in out):
+            raise v.fail(kp, f"duplicate node id {node}")
+        out.append((node, x, kp))
+    return out
+
+
 def _carriages(v: _V, c: Any) -> dict:
     p = "carriages"
     v.mapping(c, p, {"defaults": True, "overrides": False, "rope_of_node": True, "home_pose": False})
@@ -561,17 +578,8 @@ def _carriages(v: _V, c: Any) -> dict:
                          f"rope {rope} needs exactly 2 nodes (carriages), got {got}")
     rope_of_node = dict(sorted(rope_of_node.items()))
 
-    overrides_in = c.get("overrides") or {}
-    if not isinstance(overrides_in, dict):
-        raise v.fail(f"{p}.overrides", f"expected a mapping node → settings, got {_kind(overrides_in)}")
     overrides: dict[int, dict] = {}
-    for key, ov in overrides_in.items():
-        op = f"{p}.overrides.{key}"
-        node = _node_key(v, key, op)
-        if node not in rope_of_node:
-            raise v.fail(op, f"node {node} is not in carriages.rope_of_node")
-        if node in overrides:
-            raise v.fail(op, f"duplicate node id {node}")
+    for node, ov, op in _node_items(v, c.get("overrides") or {}, f"{p}.overrides", rope_of_node, "settings"):
         v.mapping(ov, op, {k: False for k in (*_CARRIAGE_KEYS, *_OPTIONAL_CARRIAGE)})
         overrides[node] = {k: _carriage_field(v, k, ov[k], f"{op}.{k}") for k in ov}
     home_pose = v.vector(c.get("home_pose", [0.0, 0.0, 1400.0, 0.0, 0.0, 0.0]), f"{p}.home_pose", 6)
@@ -741,15 +749,8 @@ def _identification(v: _V, s: Any, nodes: Mapping[int, int]) -> dict:
     out: dict[str, Any] = {"sync_period_ms": v.number(s["sync_period_ms"], f"{p}.sync_period_ms", lo=0.0,
                                                       lo_open=True, hi=1000.0)}
     for key, hi in (("serial_numbers", None), ("fit_rms_mm", 1.0), ("worst_at_speed_mm", 10.0)):
-        per = s.get(key) or {}
-        if not isinstance(per, dict):
-            raise v.fail(f"{p}.{key}", f"expected a mapping node → value, got {_kind(per)}")
         got: dict[int, Any] = {}
-        for k, x in per.items():
-            kp = f"{p}.{key}.{k}"
-            node = _node_key(v, k, kp)
-            if node not in nodes:
-                raise v.fail(kp, f"node {node} is not in carriages.rope_of_node")
+        for node, x, kp in _node_items(v, s.get(key) or {}, f"{p}.{key}", nodes, "value"):
             got[node] = (v.integer(x, kp, lo=0, hi=U32_MAX) if hi is None else v.number(x, kp, lo=0.0, hi=hi))
         out[key] = dict(sorted(got.items()))
     return out

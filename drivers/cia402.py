@@ -232,36 +232,30 @@ def apply_controlword(state: State, cw: int, prev_cw: int = 0, *,
     if state is S.NOT_READY_TO_SWITCH_ON or state is S.FAULT_REACTION_ACTIVE or state is S.UNKNOWN:
         return state, None
     cmd = _command(cw)
-    if state is S.SWITCH_ON_DISABLED:
-        if cmd == "shutdown":
-            return S.READY_TO_SWITCH_ON, 2
-    elif state is S.READY_TO_SWITCH_ON:
-        if cmd == "switch_on" or cmd == "enable_operation":
-            return S.SWITCHED_ON, 3
-        if cmd == "disable_voltage" or cmd == "quick_stop":
-            return S.SWITCH_ON_DISABLED, 7
-    elif state is S.SWITCHED_ON:
-        if cmd == "enable_operation":
-            return S.OPERATION_ENABLED, 4
-        if cmd == "shutdown":
-            return S.READY_TO_SWITCH_ON, 6
-        if cmd == "disable_voltage" or cmd == "quick_stop":
-            return S.SWITCH_ON_DISABLED, 10
-    elif state is S.OPERATION_ENABLED:
-        if cmd == "switch_on":
-            return S.SWITCHED_ON, 5
-        if cmd == "shutdown":
-            return S.READY_TO_SWITCH_ON, 8
-        if cmd == "disable_voltage":
-            return S.SWITCH_ON_DISABLED, 9
-        if cmd == "quick_stop":
-            return S.QUICK_STOP_ACTIVE, 11
-    elif state is S.QUICK_STOP_ACTIVE:
-        if cmd == "disable_voltage":
-            return S.SWITCH_ON_DISABLED, 12
-        if cmd == "enable_operation" and quick_stop_stays(quick_stop_option):
-            return S.OPERATION_ENABLED, 16
-    return state, None
+    if state is S.QUICK_STOP_ACTIVE and cmd == "enable_operation" and not quick_stop_stays(quick_stop_option):
+        return state, None   # 16 only where 0x605A keeps the drive in QUICK STOP ACTIVE (options 5-8)
+    return DRIVE_TRANSITIONS.get((state, cmd), (state, None))
+
+
+#: CiA 402's device control transitions, drive-side: (state, controlword command) -> (new state, number).
+#: 0, 1, 13, 14 (power-up, self-test, fault) and 15 (fault reset, an edge) are not commands of this table.
+DRIVE_TRANSITIONS: dict[tuple[State, str], tuple[State, int]] = {
+    (S.SWITCH_ON_DISABLED, "shutdown"): (S.READY_TO_SWITCH_ON, 2),
+    (S.READY_TO_SWITCH_ON, "switch_on"): (S.SWITCHED_ON, 3),
+    (S.READY_TO_SWITCH_ON, "enable_operation"): (S.SWITCHED_ON, 3),
+    (S.SWITCHED_ON, "enable_operation"): (S.OPERATION_ENABLED, 4),
+    (S.OPERATION_ENABLED, "switch_on"): (S.SWITCHED_ON, 5),
+    (S.SWITCHED_ON, "shutdown"): (S.READY_TO_SWITCH_ON, 6),
+    (S.READY_TO_SWITCH_ON, "disable_voltage"): (S.SWITCH_ON_DISABLED, 7),
+    (S.READY_TO_SWITCH_ON, "quick_stop"): (S.SWITCH_ON_DISABLED, 7),
+    (S.OPERATION_ENABLED, "shutdown"): (S.READY_TO_SWITCH_ON, 8),
+    (S.OPERATION_ENABLED, "disable_voltage"): (S.SWITCH_ON_DISABLED, 9),
+    (S.SWITCHED_ON, "disable_voltage"): (S.SWITCH_ON_DISABLED, 10),
+    (S.SWITCHED_ON, "quick_stop"): (S.SWITCH_ON_DISABLED, 10),
+    (S.OPERATION_ENABLED, "quick_stop"): (S.QUICK_STOP_ACTIVE, 11),
+    (S.QUICK_STOP_ACTIVE, "disable_voltage"): (S.SWITCH_ON_DISABLED, 12),
+    (S.QUICK_STOP_ACTIVE, "enable_operation"): (S.OPERATION_ENABLED, 16),
+}
 
 
 def on_power_up() -> tuple[State, int]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import struct
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -23,40 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drivers.master import Master
 from drivers.settings import MasterSettings
+from drivers.sim.echo import EchoResponder
 
 NODES = tuple(range(1, 17))
 LIMITS = {n: (0, 5_242_880) for n in NODES}
 _T1 = struct.Struct("<Hi")
-
-
-class EchoDrives:
-    """16 drives' PDO side in one thread: each SYNC -> 16 TPDO1 echoing the latched RPDO1 target."""
-
-    def __init__(self, ch: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=ch)
-        self.pos = {n: 1000 for n in NODES}
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self) -> None:
-        msgs = [can.Message(arbitration_id=0x180 + n, data=bytes(6), is_extended_id=False) for n in NODES]
-        while not self._stop.is_set():
-            m = self.bus.recv(0.05)
-            if m is None:
-                continue
-            aid = m.arbitration_id
-            if 0x200 < aid <= 0x210:
-                self.pos[aid - 0x200] = _T1.unpack(m.data)[1]
-            elif aid == 0x080:
-                for n, out in zip(NODES, msgs):
-                    _T1.pack_into(out.data, 0, 0x0237, self.pos[n])
-                    self.bus.send(out)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join(1.0)
-        self.bus.shutdown()
 
 
 def settings(period_ms: float, deadline_ms: float | None = None) -> MasterSettings:
@@ -88,7 +58,7 @@ def bare_cycle(bus: can.BusABC, targets: list[int]) -> int:
 
 def cpu_cost(cycles: int) -> tuple[float, float]:
     ch = f"bench-{uuid.uuid4().hex[:8]}"
-    drives = EchoDrives(ch)
+    drives = EchoResponder(ch, NODES, start=0, tpdo2_every=None)
     bus = can.Bus(interface="virtual", channel=ch)
     try:
         targets = [2_000_000 + n for n in NODES]
@@ -133,7 +103,7 @@ def sustained(period_ms: float, cycles: int, use_sim: bool) -> tuple[int, int, f
                 sim_bus.shutdown()
         drives = _Sim()
     else:
-        drives = EchoDrives(ch)  # type: ignore[assignment]  # the other stand-in with close()
+        drives = EchoResponder(ch, NODES, start=0, tpdo2_every=None)  # type: ignore[assignment]  # also has close()
     try:
         m = Master(bus, settings(period_ms))
         m.nmt(0x01)  # start: the drives send TPDO1 on every SYNC (default mapping), not enabled

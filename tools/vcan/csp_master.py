@@ -8,6 +8,7 @@ their own.  `start_sim` runs `cdpr sim` in another process and waits for every b
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import statistics
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bridge.assembly import master_settings as run_settings  # noqa: E402
 from bridge.config import load_config  # noqa: E402
 from drivers.cia402 import Mode, State  # noqa: E402
 from drivers.errors import StateError  # noqa: E402
@@ -93,15 +95,11 @@ def make_master(bus: can.BusABC, settings: MasterSettings) -> Master:
 
 def master_settings(period_ms: float, nodes: Sequence[int] = NODES, config: Path = CONFIG,
                     **bus_overrides: float) -> MasterSettings:
-    """MasterSettings from the robot YAML with the SYNC period (and any `bus` key) overridden; software
-    limits are each carriage's travel in counts."""
+    """The settings `cdpr run` gives the master (bridge/assembly.py) for `nodes`, with the SYNC period
+    and any `bus` key of the robot YAML overridden."""
     cfg = load_config(config)
-    limits = {}
-    for n in nodes:
-        car = cfg.carriage(n)
-        limits[n] = (math.ceil(car.travel_mm[0] * car.counts_per_mm), math.floor(car.travel_mm[1] * car.counts_per_mm))
-    bus = {**cfg.bus, "sync_period_ms": period_ms, **bus_overrides}
-    return MasterSettings.from_sections(bus, cfg.drives, nodes, limits)
+    cfg = dataclasses.replace(cfg, bus={**cfg.bus, **bus_overrides})
+    return dataclasses.replace(run_settings(cfg, period_ms / 1000.0), nodes=tuple(nodes))
 
 
 @dataclass
