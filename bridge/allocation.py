@@ -80,10 +80,9 @@ class Allocator:
     @classmethod
     def from_config(cls, cfg: Config) -> Allocator:
         """The allocator of a validated config (travel, scaling and node order per carriage)."""
-        cl = cfg.carriage_list
-        return cls(np.array(cfg.ropes["l0_mm"]), cfg.nodes, np.array([c.rope for c in cl]),
-                   np.array([c.travel_mm[0] for c in cl]), np.array([c.travel_mm[1] for c in cl]),
-                   np.array([c.counts_per_mm for c in cl]))
+        pc = cfg.per_carriage
+        return cls(np.array(cfg.ropes["l0_mm"]), cfg.nodes, pc.ropes, pc.travel_lo_mm, pc.travel_hi_mm,
+                   pc.counts_per_mm)
 
     def feasible_lengths_mm(self) -> np.ndarray:
         """(8, 2) rope-length range [min, max] the carriages' travel allows."""

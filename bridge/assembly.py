@@ -6,22 +6,18 @@ import dataclasses
 import math
 from typing import Any
 
-import numpy as np
-
 from bridge.config import Config
 from bridge.safety import SafetyLimits
 
 
 def safety_limits(cfg: Config) -> SafetyLimits:
     """The per-cycle thresholds from the YAML (carriages, ropes, drives, fk sections)."""
-    cl = cfg.carriage_list
-    cpm = np.array([c.counts_per_mm for c in cl])
+    pc = cfg.per_carriage
     return SafetyLimits(
         rope_max_speed_mm_s=float(cfg.ropes["max_speed_mm_s"]),
-        carriage_vmax_mm_s=np.array([c.max_speed_mm_s for c in cl]),
-        carriage_amax_mm_s2=np.array([c.max_accel_mm_s2 for c in cl]),
-        travel_lo_mm=np.array([c.travel_mm[0] for c in cl]), travel_hi_mm=np.array([c.travel_mm[1] for c in cl]),
-        following_window_mm=cfg.drives["following_error_window_counts"] / cpm,
+        carriage_vmax_mm_s=pc.max_speed_mm_s.copy(), carriage_amax_mm_s2=pc.max_accel_mm_s2.copy(),
+        travel_lo_mm=pc.travel_lo_mm.copy(), travel_hi_mm=pc.travel_hi_mm.copy(),
+        following_window_mm=cfg.drives["following_error_window_counts"] / pc.counts_per_mm,
         residual_alarm_mm=float(cfg.fk["residual_alarm_mm"]))
 
 

@@ -15,7 +15,7 @@ import difflib
 import functools
 import hashlib
 import math
-from collections.abc import Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -78,6 +78,35 @@ class Carriage:
 
 
 @dataclass(frozen=True)
+class CarriageArrays:
+    """The carriages' settings as arrays in node order, one column per drive (the structure matrix's
+    columns), for the vectorised code: read-only, built once per Config (`Config.per_carriage`)."""
+
+    nodes: tuple[int, ...]
+    ropes: np.ndarray            # 1..8
+    travel_lo_mm: np.ndarray
+    travel_hi_mm: np.ndarray
+    counts_per_mm: np.ndarray
+    max_speed_mm_s: np.ndarray
+    max_accel_mm_s2: np.ndarray
+    lag_s: np.ndarray
+    drives: tuple[DriveModel, ...]
+
+    @classmethod
+    def of(cls, carriages: Sequence[Carriage]) -> CarriageArrays:
+        """The arrays of `carriages` (in their order)."""
+        def col(get: Callable[[Carriage], float]) -> np.ndarray:
+            a = np.array([get(c) for c in carriages])
+            a.setflags(write=False)
+            return a
+        return cls(nodes=tuple(c.node for c in carriages), ropes=col(lambda c: c.rope),
+                   travel_lo_mm=col(lambda c: c.travel_mm[0]), travel_hi_mm=col(lambda c: c.travel_mm[1]),
+                   counts_per_mm=col(lambda c: c.counts_per_mm), max_speed_mm_s=col(lambda c: c.max_speed_mm_s),
+                   max_accel_mm_s2=col(lambda c: c.max_accel_mm_s2), lag_s=col(lambda c: c.lag_s),
+                   drives=tuple(c.drive for c in carriages))
+
+
+@dataclass(frozen=True)
 class Config:
     """A validated robot configuration: each section a plain dict, plus typed per-node views."""
 
@@ -104,6 +133,11 @@ class Config:
     def nodes(self) -> list[int]:
         """Sorted drive node ids (the column order of the structure matrix K)."""
         return [c.node for c in self.carriage_list]
+
+    @functools.cached_property
+    def per_carriage(self) -> CarriageArrays:
+        """Every carriage's settings as arrays in node order (see `CarriageArrays`)."""
+        return CarriageArrays.of(self.carriage_list)
 
     @property
     def quick_stop_per_cycle(self) -> bool:

@@ -306,10 +306,10 @@ class _Pass:
         self.ws_hi = np.array([ws["x_mm"][1], ws["y_mm"][1], ws["z_mm"][1]] + [ws["angle_rad"]] * 3)
         self.feas = alloc.feasible_lengths_mm()
         self.rope_limit = float(cfg.ropes["max_speed_mm_s"])
-        cl = cfg.carriage_list
-        self.v_lim = np.array([c.max_speed_mm_s for c in cl])
-        self.a_lim = np.array([c.max_accel_mm_s2 for c in cl])
-        count_mm = 1.0 / np.array([c.counts_per_mm for c in cl])   # the drives get whole counts
+        pc = cfg.per_carriage
+        self.v_lim = pc.max_speed_mm_s
+        self.a_lim = pc.max_accel_mm_s2
+        count_mm = 1.0 / pc.counts_per_mm   # the drives get whole counts
         self.v_tol = self.v_lim * REL_TOL + count_mm / period_s
         self.a_tol = self.a_lim * REL_TOL + 2 * count_mm / period_s ** 2
         self.limits = TensionLimits.from_dict(cfg.tension)

@@ -83,12 +83,12 @@ class QuickStop:
 def quick_stop_decels(cfg: Any, peak_mm_s: Mapping[int, float] | None = None) -> tuple[dict[int, float], float]:
     """({node: deceleration mm/s²}, stop time s): one stop time for every carriage from its peak speed
     (default: its speed limit), at least DECEL_FLOOR of its acceleration limit."""
-    cl = cfg.carriage_list
-    v = np.array([float(peak_mm_s[c.node]) if peak_mm_s is not None else c.max_speed_mm_s for c in cl])
-    a = np.array([c.max_accel_mm_s2 for c in cl])
-    stop = float(np.max(v / a)) if np.any(v > 0) else float(np.max(np.array([c.max_speed_mm_s for c in cl]) / a))
+    pc = cfg.per_carriage
+    v = pc.max_speed_mm_s if peak_mm_s is None else np.array([float(peak_mm_s[n]) for n in pc.nodes])
+    a = pc.max_accel_mm_s2
+    stop = float(np.max(v / a)) if np.any(v > 0) else float(np.max(pc.max_speed_mm_s / a))
     d = np.maximum(v / stop, DECEL_FLOOR * a) if stop > 0 else a
-    return {c.node: float(x) for c, x in zip(cl, d)}, stop
+    return {n: float(x) for n, x in zip(pc.nodes, d)}, stop
 
 
 def follow_decels(v: NDArray[np.float64], amax: NDArray[np.float64],

@@ -248,14 +248,13 @@ class Session:
         self.log(f"bus load: {self.load.describe()}")
         check_identified_period(cfg, T)
         check_holding_brake(cfg, self.real_bus)
-        cl = cfg.carriage_list
+        pc = cfg.per_carriage
         if self.feed_forward:
-            self.ff = FeedForward([c.drive for c in cl], T, [c.travel_mm[0] for c in cl],
-                                  [c.travel_mm[1] for c in cl], [c.max_speed_mm_s for c in cl],
-                                  [c.max_accel_mm_s2 for c in cl])
+            self.ff = FeedForward(list(pc.drives), T, pc.travel_lo_mm, pc.travel_hi_mm, pc.max_speed_mm_s,
+                                  pc.max_accel_mm_s2)
         pre = preflight(cfg, trajectory, T, geom=self.geom, sent=self._sent, sent_lead_s=self._mean_lead())
         pre.raise_if_failed()
-        self._check_windows([c.drive for c in cl], pre, trajectory)
+        self._check_windows(list(pc.drives), pre, trajectory)
         self.log(f"pre-flight passed: peak carriage speed {pre.peak_carriage_speed_mm_s:.0f} mm/s "
                  f"({100 * pre.peak_carriage_speed_fraction:.0f} % of the limit), min tension margin "
                  f"{pre.min_gate_margin_n:.0f} N, min rope clearance {pre.min_clearance_mm:.0f} mm")
@@ -274,17 +273,16 @@ class Session:
         CycleRunner with its compiled kernels loaded. Returns the master's settings."""
         from drivers.master import Master
 
-        cfg, T, cl = self.cfg, self.T, self.cfg.carriage_list
+        cfg, T, pc = self.cfg, self.T, self.cfg.per_carriage
         settings = master_settings(cfg, T, self.home_offsets, pre.quick_stop)
         self.quick_stop = pre.quick_stop
         self.master = m = Master(self.bus, settings, clock=self.clock)
-        lag = LagModel.for_drives([c.drive for c in cl], T, np.array([c.max_speed_mm_s for c in cl]),
-                                  np.array([c.max_accel_mm_s2 for c in cl]))
+        lag = LagModel.for_drives(list(pc.drives), T, pc.max_speed_mm_s, pc.max_accel_mm_s2)
         tension = TensionCheck(self.geom, gated_load_set(load_sets(self.geom, cfg.loads)),
                                TensionLimits.from_dict(cfg.tension))
         self.runner = CycleRunner(
             m, geom=self.geom, allocator=self.alloc, supervisor=self.sup,
-            safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T, ropes=[c.rope for c in cl]), lag=lag,
+            safety=SafetyMonitor(cfg.nodes, safety_limits(cfg), T, ropes=[int(r) for r in pc.ropes]), lag=lag,
             tension=tension, period_s=T, clock=self.clock, telemetry=self.telemetry, bus_load=self.load.fraction,
             hooks=list(self.hooks), progress=self.progress, stop_request=self._stop_request,
             sink_failure=self._record_watch(), feed_forward=self.ff, windows=self.windows)
@@ -365,7 +363,7 @@ class Session:
         dwell = (RAMP_DWELL_S[0], RAMP_DWELL_S[1] + (float(np.max(self.ff.leads_s)) if self.ff is not None else 0.0))
         ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
                         max_rate_rad_s=RAMP_RATE_RAD_S)
-        vmin = min(c.max_speed_mm_s for c in cfg.carriage_list)
+        vmin = float(np.min(cfg.per_carriage.max_speed_mm_s))
         split_s = 1.875 * float(np.max(np.abs(offset))) / (0.4 * vmin)
         if split_s > ramp.duration - sum(dwell):
             ramp = PosePath(np.stack([q_now, q_start]), dwell_s=list(dwell), max_speed_mm_s=RAMP_SPEED_MM_S,
@@ -377,7 +375,7 @@ class Session:
             self._shutdown(None)
             pre_ramp.raise_if_failed()
         try:   # the caps hold over the ramp too (its margin and ropes), before it moves
-            self._check_windows([c.drive for c in cfg.carriage_list], pre, trajectory, pre_ramp, ramp)
+            self._check_windows(list(cfg.per_carriage.drives), pre, trajectory, pre_ramp, ramp)
         except WindowError as exc:
             self.sup.trip(Fault(FaultCause.WINDOWS, str(exc), node=exc.node))
             self._shutdown(None)
@@ -545,7 +543,7 @@ class Session:
             self.log(f"disable failed: {exc}")
         try:
             m.stop()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - the bus may be dead: the drives' own watchdogs stop them
             self.log(f"pre-operational failed: {exc}")
         self._release_heartbeat_watch(stats)
         for node in faulty:
@@ -603,7 +601,7 @@ class Session:
         stats.record.trim()
         f = stats.record.figures()
         vmax, wmax = pose_speed_peaks(traj, self.T)
-        tau = max(c.lag_s for c in self.cfg.carriage_list)
+        tau = float(np.max(self.cfg.per_carriage.lag_s))
         # lag behind the target at constant speed: τ + (d + 1)·T at most (drivers/drive_model.py ramp_lag_s)
         lag = max(c.lag_s + (c.delay_periods + 1) * self.T for c in self.cfg.carriage_list)
         return {

@@ -105,8 +105,7 @@ def carriage_speed_fraction(cfg: Config, traj: Any, period_s: float) -> float:
     t = np.arange(0.0, traj.duration + 0.5 * period_s, period_s)
     s = alloc.allocate(inverse_kinematics(geom, traj.sample(t)))
     v = np.abs(np.diff(s, axis=0)).max(axis=0) / period_s
-    vmax = np.array([c.max_speed_mm_s for c in cfg.carriage_list])
-    return float(np.max(v / vmax))
+    return float(np.max(v / cfg.per_carriage.max_speed_mm_s))
 
 
 def demo_stride(cfg: Config, duration_s: float = 20.0, period_s: float = 0.01,

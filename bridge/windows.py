@@ -264,17 +264,17 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
     caps (`caps`; default: at the home pose) at carriage speeds `speed_mm_s` (default: each carriage's
     limit). WindowError names the node and the figure of a window over its cap. `drive_models` (one per
     carriage, in node order) only have to match the carriages; the held targets are `check_held_targets`."""
-    cl = cfg.carriage_list
-    nodes = tuple(c.node for c in cl)
+    pc = cfg.per_carriage
+    nodes = pc.nodes
     if drive_models is not None and len(drive_models) != len(nodes):
         raise ValueError(f"derive_windows: {len(drive_models)} drive models for {len(nodes)} carriages")
     caps = reference_caps(cfg) if caps is None else caps
     rms = _per_node(None if fit is None else fit.get("fit_rms_mm"), nodes)
     worst = _per_node(None if fit is None else fit.get("worst_at_speed_mm"), nodes)
-    count = np.array([1.0 / c.counts_per_mm for c in cl])
+    count = 1.0 / pc.counts_per_mm
     w = np.array([max(worst.get(n, PRIOR_WORST_MM if n not in rms else 0.0),
                       K_RMS * rms.get(n, PRIOR_FIT_RMS_MM)) for n in nodes]) + count
-    ropes = tuple(c.rope for c in cl)
+    ropes = tuple(int(r) for r in pc.ropes)
     per_rope = np.zeros(RESIDUAL_ROPES)
     for j, r in enumerate(ropes):
         per_rope[r - 1] += 2.0 * w[j]
@@ -286,7 +286,7 @@ def derive_windows(cfg: Config, drive_models: Sequence[DriveModel] | None = None
     win = Windows(nodes=nodes, ropes=ropes, worst_mm=w, jitter_s=sync_jitter_s(cfg, fit),
                   residual_fit_mm=float(np.linalg.norm(per_rope) / math.sqrt(RESIDUAL_ROPES)),
                   residual_floor_mm=float(cfg.fk["residual_alarm_mm"]), caps=caps, source=source)
-    v = np.array([c.max_speed_mm_s for c in cl]) if speed_mm_s is None else np.abs(np.asarray(speed_mm_s, dtype=float))
+    v = pc.max_speed_mm_s if speed_mm_s is None else np.abs(np.asarray(speed_mm_s, dtype=float))
     over = win.uncapped_following_mm(v)
     j = int(np.argmax(over / caps.following_mm)) if caps.following_mm > 0 else int(np.argmax(over))
     if not over[j] <= caps.following_mm:

@@ -43,16 +43,23 @@ def countable_buses(buses: Sequence[Sequence[int]], plans: Mapping[int, NodePlan
 def sync_plan(buses: Sequence[Sequence[int]], plans: Mapping[int, NodePlan],
               countable: Sequence[bool]) -> tuple[int, dict[int, tuple[int, int]]]:
     """(N, {node: (N, TPDO2 start value)}) for the drives of the countable buses; N = 0: none."""
-    types = [plans[n].layout.aux.trans_type for nodes, ok in zip(buses, countable) if ok  # type: ignore[union-attr]
-             for n in nodes]
+    types = [_tpdo2_type(plans[n]) for nodes, ok in zip(buses, countable) if ok for n in nodes]
     if not types:
         return 0, {}
     overflow = max(types)
     out: dict[int, tuple[int, int]] = {}
     for nodes, ok in zip(buses, countable):
         if ok:
-            tt = plans[nodes[0]].layout.aux.trans_type  # type: ignore[union-attr]  # countable ⇒ aux
-            same = all(plans[n].layout.aux.trans_type == tt for n in nodes)  # type: ignore[union-attr]
+            tt = _tpdo2_type(plans[nodes[0]])
+            same = all(_tpdo2_type(plans[n]) == tt for n in nodes)
             starts = sync_starts(nodes, tt) if same else {n: 1 for n in nodes}
             out.update({n: (overflow, starts[n]) for n in nodes})
     return overflow, out
+
+
+def _tpdo2_type(plan: NodePlan) -> int:
+    """TPDO2's transmission type of a drive on a countable bus (countable: its plan maps TPDO2)."""
+    aux = plan.layout.aux
+    if aux is None:
+        raise ValueError(f"node {plan.node}: no TPDO2 in its plan, so its bus cannot count SYNCs")
+    return int(aux.trans_type)

@@ -82,7 +82,7 @@ def read_log(path: str | Path, fmt: str | None = None) -> tuple[Iterator[CanReco
     if kind in ("blf", "mf4"):
         if kind == "mf4":
             try:
-                import asammdf  # noqa: F401
+                import asammdf  # noqa: F401 - only whether it is installed
             except ImportError:
                 raise UserError(f"{p}: reading .mf4 needs the asammdf package (python-can's 'mf4' "
                                 "extra), which is not installed") from None

@@ -50,12 +50,12 @@ def _iter_python_can(path: Path, stats: LogStats, kind: str) -> Iterator[CanReco
     finally:
         try:
             reader.stop()
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - python-can's readers raise their own types on a cut file; nothing to keep
             pass
 
 
 def _tell(reader: Any) -> int | None:
     try:
         return int(reader.file.tell())
-    except Exception:  # noqa: BLE001
+    except Exception:  # noqa: BLE001 - a reader without a seekable file: the offset is unknown
         return None

@@ -187,8 +187,7 @@ def fastest_time_s(cfg: Config, traj: Any) -> float:
 
     t = np.arange(0.0, traj.duration + 0.5 * T, T)
     s = Allocator.from_config(cfg).allocate(inverse_kinematics(Geometry.from_dict(cfg.geometry), traj.sample(t)))
-    vmax = np.array([c.max_speed_mm_s for c in cfg.carriage_list])
-    frac = (np.abs(np.diff(s, axis=0)) / T / vmax).max(axis=1)
+    frac = (np.abs(np.diff(s, axis=0)) / T / cfg.per_carriage.max_speed_mm_s).max(axis=1)
     return float(t[1 + int(np.argmax(frac))])
 
 

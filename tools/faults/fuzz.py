@@ -442,7 +442,7 @@ def fuzz_exchange(gen: FrameGen, n: int) -> Tally:
         before = (cx.counters.malformed, sum(cx.counters.duplicates), sum(cx.counters.late), dispatched[0])
         try:
             res = cx.exchange(cw, tg, now)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - the fuzzer counts whatever escapes
             tally.escape(exc, " ".join(str(m.arbitration_id) for m in msgs if m is not None)[:200])
             continue
         after = (cx.counters.malformed, sum(cx.counters.duplicates), sum(cx.counters.late), dispatched[0])
@@ -531,7 +531,7 @@ def fuzz_running_master(gen: FrameGen, n: int, rate_fps: float) -> Tally:
             next_t += 0.01
             try:
                 m.exchange(cw, tg)
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:  # noqa: BLE001 - the fuzzer counts whatever escapes
                 tally.escape(exc, "exchange")
             cycles += 1
             time.sleep(max(0.0, next_t - time.perf_counter()))
@@ -652,7 +652,7 @@ def fuzz_text_reader(gen: LineGen, kind: str, n: int, folder: Path, chunk: int =
             tally.outcomes["out of time order (kept)"] += stats.out_of_order
             if not stats.complete or stats.lines != text.count("\n") + (0 if text.endswith("\n") else 1):
                 tally.escape(RuntimeError(f"stopped at line {stats.lines} of {k}"), f"file {files}")
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - the fuzzer counts whatever escapes
             tally.escape(exc, f"file {files} ({k} lines)")
         tally.cases += k
         left -= k
@@ -698,7 +698,7 @@ def fuzz_blf(gen: FrameGen, n: int, folder: Path, per_file: int = 2_000) -> Tall
             tally.outcomes["files whole" if stats.complete else "files stopped at damage (reported)"] += 1
             if stats.corruption:
                 tally.outcomes["corruption: " + _NUM.sub("N", stats.corruption.split(": ", 1)[-1])[:50]] += 1
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - the fuzzer counts whatever escapes
             tally.escape(exc, f"damage {damage}")
         tally.cases += k
         left -= k
