@@ -31,6 +31,7 @@ from bridge.homing import home_offsets_counts
 from bridge.residual import LagModel
 from bridge.safety import SafetyMonitor
 from bridge.safety_ranges import describe_overrides
+from bridge.startup import StartUp, leave
 from bridge.supervisor import Fault, FaultCause, State, Supervisor
 from bridge.trajectories import ChainedPath, pose_speed_peaks
 from bridge.windows import (
@@ -296,16 +297,16 @@ class Session:
     def _bring_up(self, settings: Any, unsub: Callable[[], None]) -> None:
         """2b-3. Boot, identity, configure, operational, CSP, enable, home, a few hold cycles. A driver
         error trips `start_up`, shuts down and becomes one UserError (exit 1)."""
-        from drivers.cia402 import Mode
         from drivers.errors import DriverError
 
         m = self.master
         assert m is not None
+        su = StartUp(m)
         try:
-            m.reset_communication()
+            su.boot()
             self._check_signal("boot")
             self.sup.go(State.PREOP, "drives booted")
-            rep = m.configure()
+            rep = su.configure()
             self._check_serials(rep.identities)
             self.log(f"configured {len(rep.identities)} drives ({rep.writes} SDO writes, "
                      f"{rep.duration_s * 1e3:.0f} ms)")
@@ -314,15 +315,14 @@ class Session:
                 self.log(line)
             self._recheck_load(m)
             self._check_signal("configure")
-            m.start()
-            m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
+            su.operational()
             self.sup.go(State.READY, "operational, CSP")
-            m.enable_all()
+            su.enable()
             self.sup.go(State.ENABLED, "all drives enabled")
             self._note("INFO", "all drives operation enabled (CSP)")
             self._check_signal("enable")
             if not self.assume_homed:
-                hr = m.home_all()
+                hr = su.home()
                 self.log(f"homed {len(hr.ok)} drives (method {settings.homing_method}) in {hr.duration_s:.2f} s")
                 self._note("INFO", f"homed {len(hr.ok)} drives (method {settings.homing_method}) in "
                                    f"{hr.duration_s:.2f} s")
@@ -336,6 +336,8 @@ class Session:
             if isinstance(exc, UserError):   # a refusal of its own (the bus load with the drives' maps)
                 raise
             raise UserError(f"start-up failed: {exc}", 1) from None
+        finally:
+            su.close()
 
     def _ramp_to_start(self, trajectory: Any, pre: Any) -> tuple[Any, Any, np.ndarray, np.ndarray]:
         """4. The pose from the encoders (cold FK), the ramp from it to the trajectory's start (long enough
@@ -537,14 +539,7 @@ class Session:
         if self.runner is not None and self.runner.last_counts is not None:
             m.hold[:] = [int(x) for x in self.runner.last_counts]
         faulty = [] if stats is None else stats.pinned_nodes
-        try:
-            m.disable_all(check=False, timeout_s=0.5)
-        except Exception as exc:  # noqa: BLE001 - the bus may be dead: the drives' own watchdogs stop them
-            self.log(f"disable failed: {exc}")
-        try:
-            m.stop()
-        except Exception as exc:  # noqa: BLE001 - the bus may be dead: the drives' own watchdogs stop them
-            self.log(f"pre-operational failed: {exc}")
+        leave(m, self.log)
         self._release_heartbeat_watch(stats)
         for node in faulty:
             if node not in m.heartbeat.lost and m.heartbeat.last_seen.get(node) is not None:

@@ -20,8 +20,8 @@ import can
 from bridge.canbus import BusChoice, open_bus
 from bridge.config import Config
 from bridge.errors import UserError
+from bridge.startup import StartUp, leave as leave_drives
 from drivers.busproxy import ProxyBus
-from drivers.cia402 import Mode, State
 from drivers.errors import BootError, DriverError, StateError
 from drivers.master import ConfigureReport, Master
 from drivers.protocol import node_span
@@ -149,19 +149,19 @@ def no_answer(lk: Link, exc: BootError) -> UserError:
 
 
 def bring_up(lk: Link, *, refuse_faults: bool = True) -> ConfigureReport:
-    """Reset communication, configure (volatile), start SYNC, CSP; refuse drives in FAULT (recovery is
-    explicit: `cdpr commission fault-reset`) unless refuse_faults is False. Returns what `configure`
-    found (the identities 0x1018, serial numbers included)."""
-    m = lk.master
-    m.reset_communication(addressed=lk.selected)
-    rep = m.configure(store=False)
-    m.start()
-    if refuse_faults:
-        faulted = [n for n, s in zip(m.nodes, m.cycle.states) if s in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
-        if faulted:
-            raise UserError(f"node(s) {node_span(faulted)} in FAULT ({fault_codes(m, faulted)}): "
-                            "run `cdpr commission fault-reset` first", 1)
-    m.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
+    """Reset communication, configure (volatile), start SYNC, CSP (bridge/startup.py); refuse drives in
+    FAULT (recovery is explicit: `cdpr commission fault-reset`) unless refuse_faults is False. Returns
+    what `configure` found (the identities 0x1018, serial numbers included)."""
+    su = StartUp(lk.master)
+    try:
+        su.boot(addressed=lk.selected)
+        rep = su.configure(store=False)
+        faulted = su.operational()
+    finally:
+        su.close()
+    if refuse_faults and faulted:
+        raise UserError(f"node(s) {node_span(faulted)} in FAULT ({fault_codes(lk.master, faulted)}): "
+                        "run `cdpr commission fault-reset` first", 1)
     return rep
 
 
@@ -179,20 +179,19 @@ def fault_codes(m: Master, nodes: Sequence[int]) -> str:
 
 
 def leave(lk: Link) -> None:
-    """Leave the drives safe when this program ends: disable (switch on disabled), NMT pre-operational,
-    then clear their master-heartbeat watch (0x1016, `Master.release_heartbeat_watch`) so they do not
-    fault when our heartbeat stops. Only for commands that started the cycle; best effort (the bus may be gone)."""
+    """Leave the drives safe when this program ends (bridge/startup.py `leave`): disable, NMT
+    pre-operational, then clear their master-heartbeat watch (0x1016, `Master.release_heartbeat_watch`)
+    so they do not fault when our heartbeat stops. Only for commands that started the cycle; best
+    effort (the bus may be gone)."""
     m = lk.master
     if not m.cyclic:
         return
+    leave_drives(m, lambda s: print(f"cdpr commission: warning: leaving the drives safe: {s}", file=sys.stderr))
     try:
-        enabled = [n for n, s in zip(m.nodes, m.cycle.states) if s is not State.SWITCH_ON_DISABLED]
-        if enabled:
-            m.disable_all(enabled, check=False, timeout_s=0.5)
-        m.stop()
         failed = m.release_heartbeat_watch()
-        if failed:
-            print(f"cdpr commission: warning: heartbeat watch (0x1016) not cleared on node(s) {sorted(failed)}: "
-                  f"{next(iter(failed.values()))}", file=sys.stderr)
     except (DriverError, StateError, can.CanError) as exc:
         print(f"cdpr commission: warning: leaving the drives safe failed: {exc}", file=sys.stderr)
+        return
+    if failed:
+        print(f"cdpr commission: warning: heartbeat watch (0x1016) not cleared on node(s) {sorted(failed)}: "
+              f"{next(iter(failed.values()))}", file=sys.stderr)

@@ -28,9 +28,8 @@ if str(ROOT) not in sys.path:
 
 from bridge.assembly import master_settings as run_settings  # noqa: E402
 from bridge.config import load_config  # noqa: E402
-from drivers.cia402 import Mode, State  # noqa: E402
-from drivers.errors import StateError  # noqa: E402
-from drivers.events import Event  # noqa: E402
+from bridge.startup import StartUp  # noqa: E402
+from drivers.cia402 import State  # noqa: E402
 from drivers.master import ConfigureReport, Master, StateReport  # noqa: E402
 from drivers.settings import MasterSettings  # noqa: E402
 
@@ -114,38 +113,33 @@ class BringUp:
 
 
 def bring_up(master: Master, extra_writes: Sequence[tuple[int, int, bytes]] = ()) -> BringUp:
-    """Wait for every node, configure (read-back diffed by the master), write `extra_writes` (index, sub,
-    data) to every node, NMT start, CSP mode on all, enable all in parallel."""
+    """The start-up of `cdpr run` (bridge/startup.py) for drives that are booting now: wait for every
+    boot-up, configure (read back), write `extra_writes` (index, sub, data) to every node, NMT start and
+    CSP, enable all in parallel."""
     t0 = time.perf_counter()
-    faults: list[Event] = []
-    unsubscribe = master.events.subscribe(lambda e: faults.append(e) if e.is_fault else None)
+    su = StartUp(master)
     try:
-        return _bring_up(master, extra_writes, faults, t0)
+        su.boot(reset=False)
+        t1 = time.perf_counter()
+        rep = su.configure()
+        _write_all(master, extra_writes)
+        t2 = time.perf_counter()
+        su.operational()
+        hold = list(master.cycle.positions)
+        en = su.enable()
     finally:
-        unsubscribe()
-
-
-def _bring_up(master: Master, extra_writes: Sequence[tuple[int, int, bytes]], faults: list[Event],
-              t0: float) -> BringUp:
-    master.wait_boot()
-    t1 = time.perf_counter()
-    rep = master.configure()
-    if extra_writes:
-        trs = master.sdo_batch(downloads=[(n, i, s, d) for n in master.nodes for i, s, d in extra_writes])
-        bad = [f"node {t.node}: {t.error}" for t in trs if t.error is not None]
-        if bad:
-            raise RuntimeError("extra writes failed: " + "; ".join(bad))
-    t2 = time.perf_counter()
-    master.start()
-    master.set_mode_all(Mode.CYCLIC_SYNC_POSITION)
-    hold = list(master.cycle.positions)
-    try:
-        en = master.enable_all()
-    except StateError as exc:  # say why: the fault events seen since the bring-up began
-        seen = "; ".join(f"{e.time_s - master.clock.now():+.3f} s node {e.node} {e.kind.value}: {e.detail}"
-                         for e in faults[:4])
-        raise StateError(f"enable (faults seen: {seen or 'none'})", exc.failed) from None
+        su.close()
     return BringUp(rep, en, t1 - t0, time.perf_counter() - t2, hold)
+
+
+def _write_all(master: Master, writes: Sequence[tuple[int, int, bytes]]) -> None:
+    """SDO download of each (index, sub, data) to every node; RuntimeError naming each that failed."""
+    if not writes:
+        return
+    trs = master.sdo_batch(downloads=[(n, i, s, d) for n in master.nodes for i, s, d in writes])
+    bad = [f"node {t.node}: {t.error}" for t in trs if t.error is not None]
+    if bad:
+        raise RuntimeError("extra writes failed: " + "; ".join(bad))
 
 
 def _pct(xs: Sequence[float], q: float) -> float:
