@@ -26,6 +26,7 @@ from bridge.errors import UserError
 from bridge.outfiles import refuse_clashes
 from bridge.telemetry import CycleColumns, Event, SinkSpec, TelemetryWriter, statusword_state
 from drivers import sdo_codec as sc
+from drivers.attribution import DUPLICATE, LATE, owe_missing, take_held, tpdo1_in_window
 from drivers.errors import EdsError
 from drivers.od import DriveOd, load_od
 from drivers.pdo import CIA_SIGNED, default_maps, frame_bits
@@ -54,8 +55,6 @@ NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81
                 0x82: "reset communication"}
 _FMT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I", (32, True): "i",
         (64, False): "Q", (64, True): "q"}
-#: unanswered SYNCs remembered per drive, as drivers.cycle.OWED_MAX (older answers count as lost)
-OWED_MAX = 4
 #: tensions are computed on every 10th cycle, as the live cycle sends them (bridge.cycle)
 TENSION_EVERY = 10
 # frame kinds in the dispatch table
@@ -291,12 +290,12 @@ class _Cycles:
         """A PDO of drive column j: its fields taken (a TPDO1 by the master's rules: see the class doc)."""
         self.add_bits(47 + 8 * len(data))
         if label == "tpdo1":
-            if self.got_pos[j]:       # a second TPDO1 since the SYNC: dropped, as the master does
+            verdict = tpdo1_in_window(j, self.got_pos, self.owed)   # the master's rule (drivers/attribution.py)
+            if verdict == DUPLICATE:    # a second TPDO1 since the SYNC: dropped, as the master does
                 if self._inside(t):
                     self.pdo_counts[j]["tpdo1 duplicate"] += 1
                 return
-            if self.owed[j]:          # the late answer to an earlier SYNC: the next one is this cycle's
-                self.owed[j] -= 1
+            if verdict == LATE:         # the late answer to an earlier SYNC: the next one is this cycle's
                 self.held[j] = (codec, fields, data)
                 if self._inside(t):
                     self.pdo_counts[j]["tpdo1 late"] += 1
@@ -375,17 +374,15 @@ class _Cycles:
         """End of a SYNC window, as `drivers.cycle.CyclicExchange` does it: a drive that sent only late
         answers gets the last one as this cycle's position (the master flags it ambiguous); a drive
         that sent nothing owes one more answer (up to OWED_MAX)."""
-        for j, (codec, fields, data) in self.held.items():
-            if not self.got_pos[j]:
-                for f, v in zip(fields, codec.unpack(data)):
-                    if f == _F_POS:
-                        self.pos[j] = v
-                        self.got_pos[j] = self.have_pos[j] = True
-                self.owed[j] = 0
+        for j in take_held(self.got_pos, self.owed, self.held):
+            codec, fields, data = self.held[j]
+            self.got_pos[j] = False   # this SYNC's only where the held frame carries the position
+            for f, v in zip(fields, codec.unpack(data)):
+                if f == _F_POS:
+                    self.pos[j] = v
+                    self.got_pos[j] = self.have_pos[j] = True
         self.held.clear()
-        for j, ok in enumerate(self.got_pos):
-            if not ok and self.have_pos[j] and self.owed[j] < OWED_MAX:
-                self.owed[j] += 1
+        owe_missing(self.got_pos, self.owed, known=self.have_pos)
 
     def on_heartbeat(self, node: int, state: int, t: float) -> None:
         """A heartbeat: counted, and an NMT event when the node's state changes."""

@@ -32,6 +32,7 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.attribution import DUPLICATE, LATE, OWED_MAX, owe_missing, take_held, tpdo1_between, tpdo1_in_window
 from drivers.busgroup import group_of
 from drivers.cia402 import State, decode_statusword
 from drivers.errors import TargetError
@@ -45,7 +46,6 @@ _U32_INTO = struct.Struct("<I").pack_into
 
 def _packed(buf: bytearray, offset: int, x: int, y: int) -> None:
     """The pack step of RPDOs packed already (mixed layouts: `CyclicExchange._pack_each`)."""
-OWED_MAX = 4   # unanswered SYNCs remembered per node (older answers are taken as lost)
 
 
 @dataclass(slots=True)
@@ -339,8 +339,7 @@ class CyclicExchange:
             elif aid in tp1:
                 i = tp1[aid]
                 c.late[i] += 1
-                if owed[i]:
-                    owed[i] -= 1
+                tpdo1_between(i, owed)
             elif aid in tp2:
                 self._tpdo2(tp2[aid], msg.data)
             else:
@@ -415,16 +414,16 @@ class CyclicExchange:
                     break
                 if len(msg.data) < sizes1[i]:
                     c.malformed += 1
-                elif got[i]:
+                    continue
+                verdict = tpdo1_in_window(i, got, owed)
+                if verdict == DUPLICATE:
                     c.duplicates[i] += 1
-                elif owed[i]:
-                    owed[i] -= 1
+                elif verdict == LATE:
                     c.late[i] += 1
                     if held is None:
                         held = {}
                     held[i] = self._decode1(i, msg.data)
                 else:
-                    got[i] = True
                     remaining -= 1
                     if unpack1 is None:
                         sw[i], pos[i] = self._decode1(i, msg.data)
@@ -443,20 +442,17 @@ class CyclicExchange:
         """A late TPDO1 and nothing after it: used as this cycle's (the caller may reclassify it as
         stale); returns which nodes' values are such (the ambiguous mask)."""
         amb = np.zeros(self.n, dtype=bool)
-        c, owed = self.counters, self._owed
-        for i, (w, x) in held.items():
-            if not got[i]:
-                got[i] = True
-                amb[i] = True
-                owed[i] = 0
-                self._amb_run[i] = c.in_a_row[i]
-                self.statuswords[i], self.positions[i] = w, x
+        for i in take_held(got, self._owed, held):
+            amb[i] = True
+            self._amb_run[i] = self.counters.in_a_row[i]
+            self.statuswords[i], self.positions[i] = held[i]
         return amb
 
     def _bookkeeping(self, got: list[bool], now: float) -> np.ndarray:
         """Missing TPDO1s (an owed answer more, counts, the event at the limit) and CiA 402 state
         changes; returns the missing mask."""
-        c, owed, sw, limit = self.counters, self._owed, self.statuswords, self.missing_limit
+        c, sw, limit = self.counters, self.statuswords, self.missing_limit
+        owe_missing(got, self._owed)
         missing = np.zeros(self.n, dtype=bool)
         for i in range(self.n):
             if got[i]:
@@ -466,8 +462,6 @@ class CyclicExchange:
                     self._state_changed(i, s, now)
             else:
                 missing[i] = True
-                if owed[i] < OWED_MAX:
-                    owed[i] += 1
                 c.missing[i] += 1
                 c.in_a_row[i] += 1
                 if c.in_a_row[i] == limit:
