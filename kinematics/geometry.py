@@ -33,6 +33,16 @@ def _vector(value: Any, key: str, n: int = 3) -> NDArray[np.float64]:
     return out
 
 
+
+def _section(m: Any, keys: tuple[str, ...], where: str) -> Mapping[str, Any]:
+    """`m` as a mapping that has every one of `keys`; ValueError naming `where` and the missing key."""
+    if not isinstance(m, Mapping):
+        raise ValueError(f"{where}: expected a mapping, got {type(m).__name__}")
+    for key in keys:
+        if key not in m:
+            raise ValueError(f"{where}.{key}: missing")
+    return m
+
 def _points(value: Any, key: str) -> NDArray[np.float64]:
     """An (8,3) array of finite numbers, or ValueError naming `key` and the bad row."""
     if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
@@ -76,19 +86,10 @@ class Geometry:
     @classmethod
     def from_dict(cls, geometry: Mapping[str, Any], where: str = "geometry") -> Geometry:
         """Build and validate from the YAML `geometry:` section; ValueError names the key path."""
-        if not isinstance(geometry, Mapping):
-            raise ValueError(f"{where}: expected a mapping, got {type(geometry).__name__}")
-        for key in ("frame_anchors", "platform_points", "platform"):
-            if key not in geometry:
-                raise ValueError(f"{where}.{key}: missing")
+        _section(geometry, ("frame_anchors", "platform_points", "platform"), where)
         anchors = _points(geometry["frame_anchors"], f"{where}.frame_anchors")
         points = _points(geometry["platform_points"], f"{where}.platform_points")
-        plat = geometry["platform"]
-        if not isinstance(plat, Mapping):
-            raise ValueError(f"{where}.platform: expected a mapping, got {type(plat).__name__}")
-        for key in ("size_mm", "mass_kg", "com_mm"):
-            if key not in plat:
-                raise ValueError(f"{where}.platform.{key}: missing")
+        plat = _section(geometry["platform"], ("size_mm", "mass_kg", "com_mm"), f"{where}.platform")
         size = _vector(plat["size_mm"], f"{where}.platform.size_mm")
         if np.any(size <= 0):
             raise ValueError(f"{where}.platform.size_mm: expected positive sizes, got {list(size)}")
