@@ -47,7 +47,7 @@ def _run(cfg, cycles: int, *, vendor: str = "cdpr", settings=None, answered=None
         rig.start()
         m = Master(rig.bus, settings or master_settings(cfg, 0.01, rig.home_offsets), clock=rig.clock)
         if answered is not None:
-            m._answered = answered(m._answered)   # type: ignore[method-assign]
+            m._answered = answered(m._answered)   # type: ignore[method-assign]  # the probe wrapped: a drive that does not answer
         try:
             m.configure()
             m.start()
