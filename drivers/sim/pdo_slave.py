@@ -198,13 +198,16 @@ class PdoSlave(Cia402Slave):
             attrs.append(e.attr or "")
         return p.PdoCodec(entries), tuple(attrs)
 
-    def _rebuild_rpdo(self, n: int) -> None:
-        slot = self.rpdos[n - 1]
-        comm = p.rpdo_comm_index(n)
+    def _read_comm(self, slot: _Rpdo | _Tpdo, comm: int) -> None:
+        """A PDO's communication parameter (`comm`:1 COB-ID and its valid bit, :2 transmission type)."""
         cob = int(self.od[(comm, 1)])
         slot.cob_id = cob & p.COB_ID_MASK
         slot.valid = not cob & p.COB_ID_INVALID
         slot.ttype = int(self.od[(comm, 2)])
+
+    def _rebuild_rpdo(self, n: int) -> None:
+        slot = self.rpdos[n - 1]
+        self._read_comm(slot, p.rpdo_comm_index(n))
         slot.codec, slot.attrs = self._codec_for(self._mapping(p.rpdo_map_index(n)))
         slot.cw_at = slot.attrs.index("controlword") if "controlword" in slot.attrs else -1
         slot.plain = tuple((i, a) for i, a in enumerate(slot.attrs) if a not in ("controlword", "mode"))
@@ -214,10 +217,7 @@ class PdoSlave(Cia402Slave):
     def _rebuild_tpdo(self, n: int) -> None:
         slot = self.tpdos[n - 1]
         comm = p.tpdo_comm_index(n)
-        cob = int(self.od[(comm, 1)])
-        slot.cob_id = cob & p.COB_ID_MASK
-        slot.valid = not cob & p.COB_ID_INVALID
-        slot.ttype = int(self.od[(comm, 2)])
+        self._read_comm(slot, comm)
         slot.event_ms = int(self.od[(comm, 5)])
         slot.start = int(self.od.get((comm, 6), 0))
         slot.armed = True
