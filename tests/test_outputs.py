@@ -290,8 +290,9 @@ def test_a_viewer_that_is_gone_does_not_cost_the_file(tmp_path: Path, geometry) 
 
 def test_a_file_that_stops_growing_is_found_at_close_without_waiting_out_the_bound(tmp_path: Path) -> None:
     """60 s batching holds the cycles back until close; a "full disk" then shows only there. The file
-    sink's watched flush says so within the parent's wait (not Rerun's 60 s bound)."""
-    from bridge.telemetry.process import CLOSE_TIMEOUT_S
+    sink's watched flush says so (the child's answer, not the parent's "did not finish" after its wait),
+    and close() returns within its bound (CLOSE_BOUND_S: the wait and the child's exit), not Rerun's 60 s."""
+    from bridge.telemetry.process import CLOSE_BOUND_S
 
     out = tmp_path / "held.rrd"
     script = CHILD_SCRIPT.format(root=str(ROOT), out=str(out)) + textwrap.dedent("""
@@ -309,7 +310,7 @@ def test_a_file_that_stops_growing_is_found_at_close_without_waiting_out_the_bou
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["why"] and "stopped growing" in res["why"], res
-    assert res["took"] < CLOSE_TIMEOUT_S, res
+    assert res["took"] < CLOSE_BOUND_S, res
 
 
 # --------------------------------------------------------------------------- a hung telemetry child
