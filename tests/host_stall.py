@@ -37,11 +37,17 @@ def guest_stop(code: int, text: str) -> str | None:
     this host's own stalls reach it too), or None:
     - `stopped: sync_stall` with exit 3: the master's own stop worked;
     - a start-up refused with exit 1 because the drives' watch ran out while the master stalled;
-    - `commission identify` with exit 1 saying `run it again`: too few SYNCs brought their TPDOs in time."""
+    - `commission identify` with exit 1 saying `run it again`: too few SYNCs brought their TPDOs in time;
+    - a start-up with exit 1 where simulated drives starved of the guest's CPU did not answer in time: an
+      SDO that timed out, or an enable the drives did not finish (seen with two `cdpr sim` processes
+      beside the master on one guest CPU, on the session's start commit as well)."""
     lines = text.splitlines()
     if code == 3:
         return next((x for x in lines if x.startswith("stopped: sync_stall")), None)
     if code != 1:
         return None
     return next((x for x in lines if ("start-up refused:" in x and "the master stalled" in x)
-                 or (x.startswith("identify: ") and x.rstrip().endswith("run it again"))), None)
+                 or (x.startswith("identify: ") and x.rstrip().endswith("run it again"))
+                 or (x.startswith("cdpr ") and " error: " in x
+                     and (("SDO 0x" in x and " timed out (" in x) or "enable failed on" in x
+                          or "start-up failed: enable" in x))), None)

@@ -83,3 +83,7 @@ def test_guest_stop_names_the_three_stops_a_starved_guest_makes() -> None:
                          "undisturbed (13 late SYNC(s), 0 disturbed moment(s)): too little to fit, run it again")
     assert guest_stop(1, "identify: node 4 did not move: 0.0000 mm peak to peak reported") is None
     assert guest_stop(2, "identify: … run it again") is None and guest_stop(0, "stopped: sync_stall") is None
+    assert guest_stop(1, "cdpr commission: error: node 1: SDO 0x6064:0 timed out (3 attempts of 300 ms)")
+    assert guest_stop(1, "cdpr commission: error: enable failed on 2 drive(s): node 8: switched on")
+    assert guest_stop(1, "cdpr run: error: start-up failed: enable (faults seen: none) failed on 16 drive(s)")
+    assert guest_stop(1, "cdpr commission: error: node 1: SDO 0x6064:0 aborted: object does not exist") is None
