@@ -18,10 +18,10 @@ _NMT_OPERATIONAL = p.NmtState.OPERATIONAL
 _TT_SYNC_MAX = p.TT_SYNC_MAX
 
 
-class _Rpdo:
-    """One RPDO as the drive uses it, rebuilt from 0x1400+n-1 and 0x1600+n-1 (`_rebuild_rpdo`)."""
+class _Pdo:
+    """What every PDO of the drive has: its number, communication parameter and codec."""
 
-    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "attrs", "pending", "cw_at", "plain", "has_mode")
+    __slots__ = ("n", "cob_id", "valid", "ttype", "codec")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -29,6 +29,15 @@ class _Rpdo:
         self.valid = False
         self.ttype = 1
         self.codec: p.PdoCodec | None = None
+
+
+class _Rpdo(_Pdo):
+    """One RPDO as the drive uses it, rebuilt from 0x1400+n-1 and 0x1600+n-1 (`_rebuild_rpdo`)."""
+
+    __slots__ = ("attrs", "pending", "cw_at", "plain", "has_mode")
+
+    def __init__(self, n: int) -> None:
+        super().__init__(n)
         self.attrs: tuple[str, ...] = ()
         self.pending: bytes | None = None
         # fast-path view of attrs (set with them in _rebuild_rpdo)
@@ -37,18 +46,13 @@ class _Rpdo:
         self.has_mode = False
 
 
-class _Tpdo:
+class _Tpdo(_Pdo):
     """One TPDO as the drive uses it, rebuilt from 0x1800+n-1 and 0x1A00+n-1 (`_rebuild_tpdo`)."""
 
-    __slots__ = ("n", "cob_id", "valid", "ttype", "codec", "getter", "count", "last", "event_ms", "last_sent",
-                 "start", "armed")
+    __slots__ = ("getter", "count", "last", "event_ms", "last_sent", "start", "armed")
 
     def __init__(self, n: int) -> None:
-        self.n = n
-        self.cob_id = 0
-        self.valid = False
-        self.ttype = 1
-        self.codec: p.PdoCodec | None = None
+        super().__init__(n)
         self.getter: Callable[[object], tuple[Any, ...]] | None = None
         self.count = 0
         self.last: bytes | None = None
@@ -198,7 +202,7 @@ class PdoSlave(Cia402Slave):
             attrs.append(e.attr or "")
         return p.PdoCodec(entries), tuple(attrs)
 
-    def _read_comm(self, slot: _Rpdo | _Tpdo, comm: int) -> None:
+    def _read_comm(self, slot: _Pdo, comm: int) -> None:
         """A PDO's communication parameter (`comm`:1 COB-ID and its valid bit, :2 transmission type)."""
         cob = int(self.od[(comm, 1)])
         slot.cob_id = cob & p.COB_ID_MASK
