@@ -45,12 +45,14 @@ class RunSummary:
         return "\n".join(f"  {a:<{w}}  {b}" for a, b in rows)
 
     def as_json(self, title: str) -> dict[str, Any]:
-        """The summary as a JSON-able dict: title, result (`ok` / `stopped`), the fault, rows and figures."""
+        """The summary as a JSON-able dict: title, result (`ok` / `stopped`), the fault, rows and figures
+        (none of either for a run that stopped before it moved)."""
         r = self.reason
         fault = None if r is None else {"cause": str(r.cause), "node": r.node, "cycle": r.cycle,
                                         "time_s": r.time_s, "detail": r.detail}
-        return {"title": title, "result": "ok" if r is None else "stopped", "fault": fault,
-                "rows": dict(self.rows()), "figures": {k: _json_value(v) for k, v in self.figures.items()}}
+        rows = dict(self.rows()) if self.figures else {}
+        return {"title": title, "result": "ok" if r is None else "stopped", "fault": fault, "rows": rows,
+                "figures": {k: _json_value(v) for k, v in self.figures.items()}}
 
 
 def format_summary(s: dict[str, Any], reason: Fault | None) -> str:

@@ -41,6 +41,8 @@ def test_the_json_rows_are_the_text_rows_and_non_finite_figures_are_null() -> No
     assert doc["figures"]["residual_max_mm"] is None and doc["figures"]["cycles"] == 2000
     assert doc["rows"]["drives' own quick stop"] == "0x6085 every SYNC"
     assert RunSummary(figures()).as_json("t")["result"] == "ok" and RunSummary(figures()).result == "ok"
+    unmoved = RunSummary({}, stop).as_json("t")   # stopped before it moved: a document, no rows
+    assert unmoved["rows"] == {} and unmoved["figures"] == {} and unmoved["fault"]["cause"] == "fk_residual"
 
 
 def test_run_json_is_one_document_on_stdout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

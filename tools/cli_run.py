@@ -354,8 +354,8 @@ def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text
         _err(f"stopped: {result.reason}")
     code = int(result.exit_code) or (1 if lost else 0)
     if as_json and summary is not None:
-        doc = summary.as_json(title) if moved else {**summary.as_json(title), "rows": {}}
-        print(json.dumps({**doc, "moved": moved, "exit_code": code, "notes": lines}, indent=2, allow_nan=False))
+        doc = {**summary.as_json(title), "moved": moved, "exit_code": code, "notes": lines}
+        print(json.dumps(doc, indent=2, allow_nan=False))
     return code
 
 
