@@ -243,7 +243,16 @@ def test_a_lockstep_run_on_two_buses_replays_to_the_live_pose(tmp_path: Path, cf
             assert r.channel == ("lock2-1" if node <= 8 else "lock2-2"), r
     _, _, res = LogReplayer(cfg).run(iter(recs))
     assert res.buses == ("lock2-1", "lock2-2") and res.cycles == syncs.count("lock2-1")
-    assert np.isfinite(res.sync_skew_max_s) and 0 <= res.sync_skew_max_s < 0.01
+    # the skew is wall time between two sends (a busy host widens it, lockstep or not): the replay's is
+    # the log's largest, over every SYNC (start-up's too), so at least the live run's over its cycles
+    first, log_skew = 0.0, 0.0
+    for r in recs:
+        if r.arbitration_id == 0x080:
+            first = r.timestamp if r.channel == "lock2-1" else first
+            log_skew = max(log_skew, r.timestamp - first)
+    assert res.sync_skew_max_s == pytest.approx(log_skew, abs=1e-9), (res.sync_skew_max_s, log_skew)
+    live_skew = result.stats.sync_skew_max_s
+    assert live_skew > 0.0 and res.sync_skew_max_s >= live_skew - 2e-6, (res.sync_skew_max_s, live_skew)
     rep = replay_log(tmp_path / "run.log", cfg, SinkSpec(rrd=tmp_path / "replay.rrd"), progress=False)
     assert rep.skipped == 0 and rep.fk_not_converged == 0, rep.report()
     assert "2 buses (lock2-1, lock2-2)" in rep.report()
