@@ -511,12 +511,16 @@ class Session:
         return box["value"]
 
     def _warm_up(self) -> None:
-        """Compile and touch the per-cycle kernels (FK, tension LP) before any drive is started."""
-        from kinematics.forward import forward_kinematics
+        """Compile and touch the kernels of the cycle (FK, tension LP) and of the start-up's held work (the
+        cold FK of the homed pose) before any drive is started. A kernel's first call compiles it (seconds
+        on a fresh install, whose numba cache is empty) holding the interpreter lock, so a first call on
+        the held start-up's helper thread would stall its SYNC past the drives' watchdogs."""
+        from kinematics.forward import forward_kinematics, forward_kinematics_cold
 
         q = np.array([0.0, 0.0, 1500.0, 0.0, 0.0, 0.0])
         l = inverse_kinematics(self.geom, q)
         forward_kinematics(self.geom, l, q + 1.0)
+        forward_kinematics_cold(self.geom, l, workspace=self.cfg.workspace)
         sets = load_sets(self.geom, self.cfg.loads)
         tc = TensionCheck(self.geom, gated_load_set(sets), TensionLimits.from_dict(self.cfg.tension))
         tc.margin(q)
