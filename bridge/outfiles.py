@@ -9,8 +9,11 @@ symlinks and hard links) is refused; so is one whose folder cannot take a new fi
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -76,6 +79,48 @@ def remove_stale(part: Path) -> None:
         part.unlink()
     except FileNotFoundError:
         pass
+
+
+def claim_part(part: Path, what: str) -> int:
+    """Open `part` empty for writing, under an exclusive lock held until the returned fd is closed.
+
+    A `.part` an earlier run left is taken over (its lock died with that run); one that is a symlink,
+    a FIFO or anything but a file is removed, not followed. One that a live process holds locked is
+    refused (UserError, exit 2): two runs writing one output would each truncate or remove the
+    other's, and both would be lost. Only the lock's holder truncates, so the refused run leaves the
+    other's file as it was.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+    try:
+        fd = _open_regular(part, flags)
+    except OSError as exc:
+        raise UserError(f"{part}: cannot write {what}: {exc.strerror or exc}", 2) from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise UserError(f"{part}: another process is writing {what} there (a second run into the same "
+                        f"output?): not started, that file left as it is", 2) from None
+    os.ftruncate(fd, 0)
+    os.set_blocking(fd, True)
+    return fd
+
+
+def _open_regular(part: Path, flags: int) -> int:
+    """`os.open` of `part` as a regular file; anything else at that name (a symlink: ELOOP under
+    O_NOFOLLOW; a FIFO, a socket) is removed and a new file made in its place."""
+    try:
+        fd = os.open(part, flags, 0o644)
+    except OSError as exc:
+        if exc.errno not in (errno.ELOOP, errno.ENXIO):   # ENXIO: a FIFO nobody reads
+            raise
+        part.unlink()
+        return os.open(part, flags | os.O_EXCL, 0o644)
+    if stat.S_ISREG(os.fstat(fd).st_mode):
+        return fd
+    os.close(fd)
+    part.unlink()
+    return os.open(part, flags | os.O_EXCL, 0o644)
 
 
 def settle_unused(path: Path, part: Path, holds_data: bool) -> str | None:

@@ -229,6 +229,51 @@ def test_can_log_not_finalised_leaves_file_and_keeps_part(tmp_path: Path) -> Non
     assert w.part_path.read_text().strip() == "(0000000001.000000) vcan0 181#0102"
 
 
+def test_a_second_can_log_on_the_same_file_is_refused_and_the_first_keeps_every_frame(tmp_path: Path) -> None:
+    """Two runs into one output: the second is refused in one line (exit 2) before it truncates or
+    removes anything, and the first run's log is whole when it ends; after it, the name is free."""
+    path = tmp_path / "run.log"
+    first = CanLogWriter(path, channel="vcan0")
+    first.log(1.0, 0x181, b"\x01")
+    assert first.flush()
+    with pytest.raises(UserError) as exc:
+        CanLogWriter(path, channel="vcan0")
+    assert exc.value.exit_code == 2 and "another process is writing the CAN log" in str(exc.value)
+    assert str(first.part_path) in str(exc.value) and "\n" not in str(exc.value)
+    first.log(2.0, 0x182, b"\x02")
+    assert first.close() == path
+    assert path.read_text().splitlines() == ["(0000000001.000000) vcan0 181#01", "(0000000002.000000) vcan0 182#02"]
+    again = CanLogWriter(path, channel="vcan0")   # the claim ended with the rename
+    assert again.close(finalise=False) is None
+
+
+def test_a_stale_part_is_taken_over_and_a_fifo_part_does_not_block(tmp_path: Path) -> None:
+    """A `.part` a killed run left (nobody holds it) is emptied and reused; a FIFO in its place is
+    replaced by a file instead of blocking the open."""
+    path = tmp_path / "run.log"
+    (tmp_path / "run.log.part").write_text("(0000000009.000000) vcan0 7FF#FF\n" * 100)
+    w = CanLogWriter(path, channel="vcan0")
+    w.log(1.0, 0x181, b"")
+    assert w.close() == path and path.read_text() == "(0000000001.000000) vcan0 181#\n"
+    os.mkfifo(tmp_path / "b.log.part")
+    w = CanLogWriter(tmp_path / "b.log", channel="vcan0")
+    assert w.part_path.is_file() and w.close() == tmp_path / "b.log"
+
+
+def test_a_second_recording_on_the_same_file_is_refused(tmp_path: Path) -> None:
+    """The same for the `.rrd`: Rerun opens FILE.part by name, the claim on it stays with the writer."""
+    from bridge.telemetry.sinks import OpenRecording
+
+    spec = SinkSpec(rrd=tmp_path / "run.rrd")
+    first = OpenRecording(spec, application_id="t", recording_id="a", blueprint=None)
+    with pytest.raises(UserError) as exc:
+        OpenRecording(spec, application_id="t", recording_id="b", blueprint=None)
+    assert exc.value.exit_code == 2 and "another process is writing the recording" in str(exc.value)
+    first.stream.log("x", rr.Scalars(1.0))
+    assert first.close() == tmp_path / "run.rrd" and (tmp_path / "run.rrd").stat().st_size > 0
+    OpenRecording(spec, application_id="t", recording_id="c", blueprint=None).close(finalise=False)
+
+
 # --------------------------------------------------------------------------- an incomplete recording is an error
 
 def test_replay_on_a_full_disk_exits_1_and_keeps_the_part(tmp_path: Path, log_file: Path) -> None:

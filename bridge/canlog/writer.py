@@ -25,7 +25,7 @@ from bridge.canlog.records import (
     format_timestamp,
 )
 from bridge.errors import UserError
-from bridge.outfiles import remove_stale
+from bridge.outfiles import claim_part
 
 _STOP = object()
 _open_writers: weakref.WeakSet[CanLogWriter] = weakref.WeakSet()
@@ -70,11 +70,9 @@ class CanLogWriter(can.Listener):
         self._closed = False
         self._renamed = False
         self._close_lock = threading.Lock()
-        try:
-            remove_stale(self.part_path)
-            self._file: IO[str] = open(self.part_path, "w", encoding="ascii", newline="\n")
-        except OSError as exc:
-            raise UserError(f"{self.part_path}: cannot write CAN log: {exc.strerror or exc}") from None
+        fd = claim_part(self.part_path, "the CAN log")
+        self._lock_fd = os.dup(fd)   # the claim's lock, held until FILE.part is renamed or left
+        self._file: IO[str] = os.fdopen(fd, "w", encoding="ascii", newline="\n")
         self._thread = threading.Thread(target=self._run, name=f"canlog:{self.path.name}", daemon=True)
         self._thread.start()
         _open_writers.add(self)
@@ -136,13 +134,16 @@ class CanLogWriter(can.Listener):
             self._queue.put(_STOP)
             self._thread.join()
             _open_writers.discard(self)
-        if self.error is not None:
-            raise UserError(f"{self.part_path}: writing the CAN log failed: {self.error}")
-        if not finalise:
-            return None
-        os.replace(self.part_path, self.path)
-        self._renamed = True
-        return self.path
+        try:
+            if self.error is not None:
+                raise UserError(f"{self.part_path}: writing the CAN log failed: {self.error}")
+            if not finalise:
+                return None
+            os.replace(self.part_path, self.path)
+            self._renamed = True
+            return self.path
+        finally:
+            os.close(self._lock_fd)
 
     def stop(self) -> None:
         """python-can Listener API: the same as close()."""

@@ -17,7 +17,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from bridge.errors import UserError
-from bridge.outfiles import check_creatable, remove_stale
+from bridge.outfiles import check_creatable, claim_part
 
 from .rrdfile import incomplete_reason
 
@@ -103,6 +103,7 @@ class OpenRecording:
         self.error: str | None = None          # why FILE was not written (FILE.part kept)
         self._settle_failed = False            # a `settle` did not finish: it is not tried again
         self._stalled_at: int | None = None     # FILE.part's size when a wait last saw it stall
+        self._lock_fd: int | None = None        # the claim on FILE.part (outfiles.claim_part), until close
         if not spec.enabled:
             return
         sinks: list[rr.FileSink | rr.GrpcSink] = []
@@ -116,6 +117,7 @@ class OpenRecording:
         try:
             self.stream.set_sinks(*sinks, default_blueprint=blueprint)
         except RuntimeError as exc:   # Rerun opens the file here: e.g. a read-only disk
+            self._release()
             raise UserError(f"--rrd {spec.rrd}: cannot write the recording: {exc}") from None
 
     def _flush(self, timeout_s: float) -> str | None:
@@ -167,16 +169,27 @@ class OpenRecording:
         part = self.spec.part_path
         assert part is not None and self.spec.rrd is not None
         self.spec.check_rrd_dir()
-        try:
-            remove_stale(part)
-        except OSError as exc:   # e.g. FILE.part is a folder
-            raise UserError(f"--rrd {self.spec.rrd}: cannot replace {part}: {exc.strerror or exc}", 2) from None
+        self._lock_fd = claim_part(part, "the recording")   # Rerun opens it by name; the lock stays ours
         return rr.FileSink(part)
 
     def close(self, finalise: bool = True) -> Path | None:
         """Flush, finalise the file (footer), rename FILE.part → FILE if it is whole; returns FILE, or
         None with `error` saying why (FILE.part kept). `finalise=False` (the run that fed it did not
-        end normally) flushes but leaves FILE.part: it is not a whole run."""
+        end normally) flushes but leaves FILE.part: it is not a whole run. The claim on FILE.part is
+        given up last, so no other run can take the name before it is renamed."""
+        try:
+            return self._close(finalise)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        """Give up the claim on FILE.part (idempotent)."""
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def _close(self, finalise: bool) -> Path | None:
+        """close() without the claim: flush, footer, the whole-file check and the rename."""
         if self._closed:
             return self.spec.rrd if finalise and self.error is None else None
         self._closed = True
