@@ -278,7 +278,9 @@ class LagModel:
         self.demand = np.stack([c[0] for c in cands])[choice, cols]
         self.velocity = np.stack([c[1] for c in cands])[choice, cols]
         self.actual = np.stack([c[2] for c in cands])[choice, cols]
-        self.latched = np.stack(lats)[choice, :, cols].T
+        # C order: a row of the transposed gather is a strided view, a new kernel signature (compiled
+        # in the cycle on a fresh install: hundreds of ms)
+        self.latched = np.ascontiguousarray(np.stack(lats)[choice, :, cols].T)
         self.extra_periods = choice
         return self.actual
 

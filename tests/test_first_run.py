@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 _SCRIPT = r"""
 import json, sys
 from numba.core.registry import CPUDispatcher
-from bridge.config import load_config
+from bridge.config import parse_config
 from bridge.demo import run_on_rig
 from bridge.cycle import CycleRunner
 from bridge.trajectories import demo_stride
@@ -44,16 +44,27 @@ def snapshot_after_warm_up(self):
     seen.update(kernels())
 
 CycleRunner.warm_up = snapshot_after_warm_up   # the session's last warm-up, just before boot
-cfg = load_config(sys.argv[1])
-result, _, lines = run_on_rig(cfg, demo_stride(cfg, 3.0, 0.01), mode="lockstep", handle_signals=False)
+def late_syncs(rig, runner, k):   # two late SYNCs, as a busy host makes them: the gap paths
+    if k in (150, 250):
+        rig.clock.advance(0.025)
+    for d in rig.net.fleet:   # ... the second with every TPDO1 lost
+        d.tpdo_silent = k == 250
+
+text = open(sys.argv[1]).read()   # the demo's drives, as identified: one period of delay
+assert "delay_periods: 0 " in text
+cfg = parse_config(text.replace("delay_periods: 0 ", "delay_periods: 1 ", 1), "skatebot, delay 1")
+result, _, lines = run_on_rig(cfg, demo_stride(cfg, 4.0, 0.01), mode="lockstep", rig_hooks=[late_syncs],
+                              handle_signals=False)
 after = kernels()
 print(json.dumps({"exit_code": result.exit_code, "lines": lines, "warm": seen, "after": after}))
 """
 
 
 def test_no_kernel_gains_a_signature_after_the_warm_up_before_boot() -> None:
-    """A lockstep run of a stride (start-up, homing, the cold FK, ramp, stride, stop) in a new process:
-    every kernel it calls was called by the warm-ups with the same types."""
+    """A lockstep run of a stride (start-up, homing, the cold FK, ramp, stride with two late SYNCs, stop;
+    the drives with the demo's one period of delay)
+    in a new process: every kernel it calls was called by the warm-ups with the same types (and array
+    layouts: a strided view is a new signature too)."""
     p = subprocess.run([sys.executable, "-c", _SCRIPT, str(ROOT / "config" / "skatebot.yaml")], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
