@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 _SCRIPT = r"""
@@ -50,26 +52,36 @@ def late_syncs(rig, runner, k):   # two late SYNCs, as a busy host makes them: t
     for d in rig.net.fleet:   # ... the second with every TPDO1 lost
         d.tpdo_silent = k == 250
 
+def drive_fault(rig, runner, k):   # a drive faults mid-stride: the stop on the synchronised ramp
+    if k == 300:
+        rig.net.inject("node=7,kind=emcy,code=0x5530")
+
 text = open(sys.argv[1]).read()   # the demo's drives, as identified: one period of delay
 assert "delay_periods: 0 " in text
 cfg = parse_config(text.replace("delay_periods: 0 ", "delay_periods: 1 ", 1), "skatebot, delay 1")
-result, _, lines = run_on_rig(cfg, demo_stride(cfg, 4.0, 0.01), mode="lockstep", rig_hooks=[late_syncs],
+hook = {"late-syncs": late_syncs, "drive-fault": drive_fault}[sys.argv[2]]
+result, _, lines = run_on_rig(cfg, demo_stride(cfg, 4.0, 0.01), mode="lockstep", rig_hooks=[hook],
                               handle_signals=False)
 after = kernels()
-print(json.dumps({"exit_code": result.exit_code, "lines": lines, "warm": seen, "after": after}))
+print(json.dumps({"exit_code": result.exit_code, "reason": str(result.reason), "lines": lines, "warm": seen,
+                  "after": after}))
 """
 
 
-def test_no_kernel_gains_a_signature_after_the_warm_up_before_boot() -> None:
-    """A lockstep run of a stride (start-up, homing, the cold FK, ramp, stride with two late SYNCs, stop;
-    the drives with the demo's one period of delay)
-    in a new process: every kernel it calls was called by the warm-ups with the same types (and array
-    layouts: a strided view is a new signature too)."""
-    p = subprocess.run([sys.executable, "-c", _SCRIPT, str(ROOT / "config" / "skatebot.yaml")], cwd=ROOT,
-                       capture_output=True, text=True, timeout=600)
+@pytest.mark.parametrize("scenario", ["late-syncs", "drive-fault"])
+def test_no_kernel_gains_a_signature_after_the_warm_up_before_boot(scenario: str) -> None:
+    """A lockstep run of a stride in a new process (start-up, homing, the cold FK, ramp, stride, stop; the
+    drives with the demo's one period of delay), with two late SYNCs or with a drive fault and the stop
+    it makes: every kernel it calls was called by the warm-ups with the same types (and array layouts:
+    a strided view is a new signature too)."""
+    p = subprocess.run([sys.executable, "-c", _SCRIPT, str(ROOT / "config" / "skatebot.yaml"), scenario],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     doc = json.loads(p.stdout.strip().splitlines()[-1])
-    assert doc["exit_code"] == 0, doc["lines"]
+    if scenario == "late-syncs":
+        assert doc["exit_code"] == 0, doc["lines"]
+    else:   # the fault stopped it
+        assert doc["exit_code"] != 0 and doc["reason"].startswith("emcy on node 7"), (doc["reason"], doc["lines"][-5:])
     warm, after = doc["warm"], doc["after"]
     # the snapshot saw the kernels: those of the cycle and the homed pose's cold FK (a kernel called only
     # from another kernel, or only on logs, has no signature of its own)
