@@ -5,6 +5,7 @@ import os
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import settings
 
 # ---------------------------------------------------------------------------------------------
 # bus section: python-can's environment variables never reach a test (nor its subprocesses)
@@ -13,6 +14,14 @@ import pytest
 
 for _key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
     os.environ.pop(_key, None)
+
+# ---------------------------------------------------------------------------------------------
+# hypothesis section: no example has a deadline. A deadline is a timing assertion, and the
+# `lockstep` tests run beside others (tools/run_tests.py), where an example may wait for a CPU.
+# ---------------------------------------------------------------------------------------------
+
+settings.register_profile("cdpr", deadline=None)
+settings.load_profile("cdpr")
 
 # ---------------------------------------------------------------------------------------------
 # vcan section (tools/vcan owner): real SocketCAN on vcan0, natively or inside User-Mode Linux.

@@ -14,6 +14,8 @@ from hypothesis import given, settings, strategies as st
 from bridge.allocation import AllocationError, Allocator, ScalingError, allocate, lengths_from_carriages
 from bridge.config import load_config
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 REPO = Path(__file__).resolve().parent.parent
 SKATEBOT = REPO / "config" / "skatebot.yaml"
 

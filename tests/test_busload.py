@@ -10,6 +10,8 @@ from bridge.busload import MAX_LOAD_REAL_BUS, bus_load, check_bus_load
 from bridge.config import default_config_path, load_config
 from bridge.errors import UserError
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 def _config_with(tmp_path: Path, **bus: object):
     """The default config with some `bus:` keys changed, written to a temp file and loaded."""

@@ -24,6 +24,8 @@ from drivers.events import EventKind, SteppedClock
 from drivers.master import Master
 from tests.master_rig import Responder, channel, settings
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 def err(cls: int, ctrl: int = 0, tec: int = 0, rec: int = 0) -> can.Message:
     """A SocketCAN error frame: class in the id, controller detail in data[1], counters in data[6:8]."""

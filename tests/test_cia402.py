@@ -7,6 +7,8 @@ from hypothesis import given, strategies as st
 from drivers import cia402 as c
 from drivers.cia402 import State as S
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 REAL_STATES = [s for s in S if s is not S.UNKNOWN]
 
 

@@ -16,6 +16,8 @@ import yaml
 from bridge.config import Carriage, Config, default_config_path, load_config, parse_config, resolve_config_path
 from bridge.errors import ConfigError
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 REPO = Path(__file__).resolve().parent.parent
 SKATEBOT = REPO / "config" / "skatebot.yaml"
 PAPER = REPO / "config" / "paper.yaml"

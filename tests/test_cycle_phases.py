@@ -30,6 +30,8 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.trajectory import smoothstep5
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 CFG = load_config(None)
 T = 0.01
 N = 16

@@ -10,6 +10,8 @@ from tools.faults.campaign import Env
 from tools.faults.matrix import MOMENTS, TRIGGERS, all_rows, select_rows
 from tools.faults.report import HEADER, cells, markdown, run_campaign, write_json
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 ROWS = "heartbeat/bottom/ramp-down,sigint/-/ramp-in,master-killed/-/ramp-in"   # in table order
 
 

@@ -21,6 +21,8 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.trajectory import PosePath
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 
 

@@ -13,6 +13,8 @@ from bridge.session import EXIT_FAULT
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 INJECT_S = 1.3          # path time after the start-up ramp: mid-stride, carriages near full speed
 

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import can
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from tools.faults import fuzz
+
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
 
 FRAMES = st.builds(fuzz.Frame, aid=st.integers(0, 0x7FF), data=st.binary(max_size=8))
 ANY_FRAMES = st.builds(fuzz.Frame, aid=st.integers(0, 0x1FFFFFFF), data=st.binary(max_size=64), ext=st.booleans(),

@@ -41,6 +41,8 @@ from bridge.trajectories import demo_stride
 from bridge.windows import WindowError
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 VISIBLE = 0.1               # share of a jump left at the next SYNC above which it must be caught
 FRACTION = 0.88             # the demo stride's peak carriage speed against the limit
 FIX = "run cdpr commission identify"

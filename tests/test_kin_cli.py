@@ -13,6 +13,8 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from tools.cli import main
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 ROOT = Path(__file__).resolve().parent.parent
 GEOM = Geometry.from_dict(yaml.safe_load((ROOT / "config" / "skatebot.yaml").read_text())["geometry"])
 POSE = [100.0, -120.0, 1450.0, 0.1, -0.05, 0.12]

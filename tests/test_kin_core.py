@@ -13,6 +13,8 @@ from kinematics.inverse import inverse_kinematics, rope_vectors, unit_rope_vecto
 from kinematics.jacobian import length_jacobian, structure_matrix
 from kinematics.rotation import euler_rate_matrix, rot_x, rot_y, rot_z, rotation_derivatives, rotation_matrix
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 angles = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3)
 

@@ -22,6 +22,8 @@ from kinematics.forward_numpy import forward_kinematics_numpy
 from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 ROOT = Path(__file__).resolve().parent.parent
 LO = np.array([-300, -400, 1200, -0.25, -0.25, -0.25])
 HI = np.array([300, 400, 1800, 0.25, 0.25, 0.25])

@@ -26,6 +26,8 @@ from kinematics.workspace import (
     segment_distances,
 )
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

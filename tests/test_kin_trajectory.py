@@ -7,6 +7,8 @@ from hypothesis import given, settings, strategies as st
 
 from kinematics.trajectory import PosePath, SkatingStride, smoothstep5
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 TABLE1 = np.array([[142, 231, 1275, 0.120, 0.160, 0.210], [279, -361, 1342, 0.181, 0.239, 0.171],
                    [-299, 182, 1538, 0.117, 0.144, 0.253], [152, 203, 1603, 0.214, 0.233, 0.190],
                    [141, -179, 1751, 0.142, 0.214, 0.167]])

@@ -14,6 +14,8 @@ from drivers.master import Master
 from drivers.pdo import config_plan
 from tests.master_rig import LIMITS, NODES, channel, settings
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 EDS = Path(__file__).resolve().parents[1] / "drivers" / "eds" / "cdpr_drive.eds"
 
 

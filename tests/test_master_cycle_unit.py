@@ -13,6 +13,8 @@ from drivers.master import Master
 from drivers.nmt import NmtCommand
 from tests.master_rig import LIMITS, NODES, Responder, channel, settings
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 @pytest.fixture()
 def rig():

@@ -10,6 +10,8 @@ from drivers.pdo import config_plan, frame_bits
 from drivers.settings import MasterSettings
 from tests.master_rig import LIMITS, NODES, yaml_sections
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 def _make(bus=None, drives=None, nodes=NODES, limits=LIMITS):
     b, d = yaml_sections()

@@ -16,6 +16,8 @@ from drivers.sim.network import SimNetwork
 from drivers.sim.testing import default_params
 from tests.master_rig import NODES, channel, settings
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 PERIOD = 0.01
 PARAMS = default_params(NODES)
 TAU = PARAMS[1].lag_s

@@ -19,6 +19,8 @@ from kinematics.tension import TensionLimits, gated_load_set, load_sets, wrench_
 from kinematics.trajectory import PosePath, SkatingStride
 from kinematics.workspace import rope_clearances
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 CENTRE = (0.0, 0.0, 1500.0, 0.0, 0.0, 0.0)
 

@@ -23,6 +23,8 @@ from kinematics.tension import TensionCheck, TensionLimits, load_sets
 from kinematics.trajectory import PosePath, SkatingStride
 from kinematics.workspace import rope_clearances
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 ONE_BLOCK = 10 ** 9
 SIZES = (7, 64)      # blocks far smaller than the paths: many block boundaries, lookahead across them

@@ -8,6 +8,8 @@ from hypothesis import given, strategies as st
 
 from drivers import protocol as p, sdo_codec as sc
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 def test_cob_id_helpers_follow_predefined_connection_set() -> None:
     assert p.emcy_cob_id(5) == 0x085

@@ -26,6 +26,8 @@ from tools.faults.campaign import Env
 from tools.faults.matrix import select_rows
 from tools.faults.report import run_campaign
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 SHIPPED = load_config(None)
 AMAX = np.array([5000.0, 5000.0, 2500.0, 5000.0])
 

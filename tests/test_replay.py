@@ -16,6 +16,8 @@ from drivers import sdo_codec as sc
 from tools import cli
 from tools.bench.bench_telemetry import synthetic_run
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 N_CYCLES = 200
 
 

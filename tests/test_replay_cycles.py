@@ -14,6 +14,8 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.tension import TensionCheck, TensionLimits, gated_load_set, load_sets
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 
 

@@ -17,6 +17,8 @@ from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 EXACT = ("track_max_mm", "track_max_mrad", "residual_max_mm", "residual_comp_max_mm", "residual_excluded_cycles",
          "following_max_mm", "tension_min_n", "tension_max_n", "margin_min_n", "work_max_ms")

@@ -19,6 +19,8 @@ from drivers.master import Master
 from drivers.protocol import EMCY_HEARTBEAT
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 
 

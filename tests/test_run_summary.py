@@ -14,6 +14,8 @@ from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 T = 0.01
 INJECT_S = 1.3   # path time after the start-up ramp: mid-stride
 

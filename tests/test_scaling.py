@@ -12,6 +12,8 @@ from drivers.errors import EdsError
 from drivers.master import Master
 from drivers.scaling import Expected, describe, missing_scaling, scaling_problems
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 WANT = Expected(counts_per_rev=131072, polarity=0)
 GOOD = {(0x607E, 0): 0, (0x608F, 1): 131072, (0x608F, 2): 1, (0x6091, 1): 1, (0x6091, 2): 1,
         (0x6092, 1): 131072, (0x6092, 2): 1}

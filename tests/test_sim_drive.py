@@ -11,6 +11,8 @@ from drivers import cia402 as c, protocol as p, sdo_codec as sc
 from drivers.cia402 import State
 from drivers.sim.testing import Rig, default_params
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 VMAX = 250.0 * 13107.2
 TAU = 0.02
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import canopen
+import pytest
 import yaml
 
 from drivers import protocol as p
 from drivers.sim import objects as ob
+
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 EDS = ROOT / "drivers" / "eds" / "cdpr_drive.eds"

@@ -22,6 +22,8 @@ from drivers.sim.network import SimNetwork
 from drivers.sim.slave import SimDrive
 from drivers.sim.testing import default_params
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 ATTRS = ("statusword", "controlword", "prev_controlword", "position_actual", "position_demand", "velocity_actual",
          "torque_actual", "following_error", "target_position", "digital_inputs", "limit_active", "fe_since",
          "motion_time", "error_code", "error_register", "mode_display", "pp_active", "homing_phase")

@@ -8,6 +8,8 @@ from drivers.cia402 import State
 from drivers.sim import FaultSpec
 from drivers.sim.testing import Rig, default_params
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 @pytest.fixture
 def rig():

@@ -12,6 +12,8 @@ from bridge.session import Session
 from bridge.trajectories import demo_stride
 from drivers.sim import FaultSpec
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 CFG = load_config(None)
 
 

@@ -9,6 +9,8 @@ from hypothesis import given, strategies as st
 from bridge.pathclock import PathClock, stop_time_s
 from bridge.supervisor import Fault, State, Supervisor, TransitionError
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 
 def _walk_to_moving(sup: Supervisor) -> None:
     for s in (State.PREOP, State.READY, State.ENABLED, State.MOVING):

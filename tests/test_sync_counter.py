@@ -17,6 +17,8 @@ from bridge.quickstop import follow_decels, stale_decels
 from drivers.master import Master
 from drivers.pdo import phases, sync_starts
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 TPDO2_IDS = range(0x281, 0x291)
 RPDO2_IDS = range(0x301, 0x311)
 

@@ -46,6 +46,8 @@ from kinematics.geometry import Geometry
 from kinematics.inverse import inverse_kinematics
 from kinematics.jacobian import length_jacobian
 
+pytestmark = pytest.mark.lockstep   # no wall-clock timing: runs beside other tests (tools/run_tests.py)
+
 SHIPPED = load_config(None)
 GEOM = Geometry.from_dict(SHIPPED.geometry)
 JUMP_COUNTS = 13107          # 1 mm of carriage: 2 mm of rope
