@@ -72,7 +72,7 @@ class CanLogWriter(can.Listener):
         self._close_lock = threading.Lock()
         fd = claim_part(self.part_path, "the CAN log")
         self._lock_fd = os.dup(fd)   # the claim's lock, held until FILE.part is renamed or left
-        self._file: IO[str] = os.fdopen(fd, "w", encoding="ascii", newline="\n")
+        self._file: IO[str] = open(fd, "w", encoding="ascii", newline="\n")
         self._thread = threading.Thread(target=self._run, name=f"canlog:{self.path.name}", daemon=True)
         self._thread.start()
         _open_writers.add(self)

@@ -77,25 +77,20 @@ def _rec(index: int, name: str, kind: str, subs: list[tuple[Any, ...]], sub0_acc
     return Obj(index, name, kind, tuple(entries))
 
 
-def _rpdo_comm(n: int, cob: int, valid: bool, ttype: int) -> Obj:
+def _pdo_comm(kind: str, n: int, cob: int, valid: bool, ttype: int) -> Obj:
+    """The communication parameter record of RPDO n or TPDO n (`kind`); a TPDO's has the SYNC start
+    value (sub-index 6) as well."""
     base = cob if valid else cob | p.COB_ID_INVALID
-    return _rec(p.rpdo_comm_index(n), f"RPDO{n} communication parameter", "RECORD", [
-        (1, "COB-ID used by RPDO", UNSIGNED32, "rw", base, None, False, True),
+    index = p.rpdo_comm_index(n) if kind == "RPDO" else p.tpdo_comm_index(n)
+    subs: list[tuple[Any, ...]] = [
+        (1, f"COB-ID used by {kind}", UNSIGNED32, "rw", base, None, False, True),
         (2, "Transmission type", UNSIGNED8, "rw", ttype),
         (3, "Inhibit time", UNSIGNED16, "rw", 0),
         (5, "Event timer", UNSIGNED16, "rw", 0),
-    ])
-
-
-def _tpdo_comm(n: int, cob: int, valid: bool, ttype: int) -> Obj:
-    base = cob if valid else cob | p.COB_ID_INVALID
-    return _rec(p.tpdo_comm_index(n), f"TPDO{n} communication parameter", "RECORD", [
-        (1, "COB-ID used by TPDO", UNSIGNED32, "rw", base, None, False, True),
-        (2, "Transmission type", UNSIGNED8, "rw", ttype),
-        (3, "Inhibit time", UNSIGNED16, "rw", 0),
-        (5, "Event timer", UNSIGNED16, "rw", 0),
-        (6, "SYNC start value", UNSIGNED8, "rw", 0),
-    ])
+    ]
+    if kind == "TPDO":
+        subs.append((6, "SYNC start value", UNSIGNED8, "rw", 0))
+    return _rec(index, f"{kind}{n} communication parameter", "RECORD", subs)
 
 
 def _pdo_map(index: int, name: str, entries: list[int]) -> Obj:
@@ -147,18 +142,18 @@ OBJECTS: tuple[Obj, ...] = (
         (1, "COB-ID client to server", U32, "ro", p.SDO_RX_BASE, None, False, True),
         (2, "COB-ID server to client", U32, "ro", p.SDO_TX_BASE, None, False, True),
     ]),
-    _rpdo_comm(1, p.RPDO_BASES[0], True, 1),
-    _rpdo_comm(2, p.RPDO_BASES[1], False, 1),
-    _rpdo_comm(3, p.RPDO_BASES[2], False, 1),
-    _rpdo_comm(4, p.RPDO_BASES[3], False, 1),
+    _pdo_comm("RPDO", 1, p.RPDO_BASES[0], True, 1),
+    _pdo_comm("RPDO", 2, p.RPDO_BASES[1], False, 1),
+    _pdo_comm("RPDO", 3, p.RPDO_BASES[2], False, 1),
+    _pdo_comm("RPDO", 4, p.RPDO_BASES[3], False, 1),
     _pdo_map(0x1600, "RPDO1 mapping parameter", [0x60400010, 0x607A0020]),
     _pdo_map(0x1601, "RPDO2 mapping parameter", []),
     _pdo_map(0x1602, "RPDO3 mapping parameter", []),
     _pdo_map(0x1603, "RPDO4 mapping parameter", []),
-    _tpdo_comm(1, p.TPDO_BASES[0], True, 1),
-    _tpdo_comm(2, p.TPDO_BASES[1], True, 10),
-    _tpdo_comm(3, p.TPDO_BASES[2], False, 255),
-    _tpdo_comm(4, p.TPDO_BASES[3], False, 255),
+    _pdo_comm("TPDO", 1, p.TPDO_BASES[0], True, 1),
+    _pdo_comm("TPDO", 2, p.TPDO_BASES[1], True, 10),
+    _pdo_comm("TPDO", 3, p.TPDO_BASES[2], False, 255),
+    _pdo_comm("TPDO", 4, p.TPDO_BASES[3], False, 255),
     _pdo_map(0x1A00, "TPDO1 mapping parameter", [0x60410010, 0x60640020]),
     _pdo_map(0x1A01, "TPDO2 mapping parameter", [0x60F40020, 0x60770010]),
     _pdo_map(0x1A02, "TPDO3 mapping parameter", []),
