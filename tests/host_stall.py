@@ -6,6 +6,8 @@ master's checks working as they should:
 - `sync_stall`: the master's SYNC thread was held up past the bound;
 - `tpdo_missing` while the simulator says it answered SYNCs after the TPDO deadline (drivers/sim/network.py
   `AnswerTimes`; the demo's `simulated drives` summary row): its thread was starved, no drive was lost.
+A third is the demo's drive identification refusing, with exit 1, because the host made SYNCs late: too
+few SYNCs in motion brought their TPDO1 in time (`… (N late SYNC(s), …): too little to fit, run it again`).
 A test that meets one says so in its output and runs once more; that run must then pass on its own."""
 from __future__ import annotations
 
@@ -13,12 +15,17 @@ import re
 
 #: the demo summary's row: `simulated drives  answered N SYNCs, worst X ms after the SYNC, L after the …`
 _SIM_ROW = re.compile(r"simulated drives\s+answered \d+ SYNCs, worst [\d.]+ ms after the SYNC, (\d+) after the")
+#: the identification's refusal for too few usable SYNCs, with the late SYNCs that took them
+_IDENTIFY_LATE = re.compile(r"^cdpr \w+: error: identify: .*\(([1-9]\d*) late SYNC\(s\).*run it again$")
 
 
 def host_stop(code: int, text: str, sim_late: int | None = None) -> str | None:
     """The host's stop named, or None. `code` the exit code (3: a fault stopped the run), `text` what the
     command printed; `sim_late` the simulator's count of late answers where the test holds the simulator
     itself (else the demo's summary row in `text` says)."""
+    if code == 1:
+        late = next((m for m in map(_IDENTIFY_LATE.match, text.splitlines()) if m), None)
+        return None if late is None else f"identify refused: {late.group(1)} late SYNCs on this host"
     if code != 3:
         return None
     low = text.lower()

@@ -64,11 +64,14 @@ def test_demo_end_to_end_writes_both_files(tmp_path) -> None:
     own in-process virtual bus, creates the folder and says which bus it used."""
     out_dir = tmp_path / "new" / "out"
     env = {**os.environ, "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": "can0", "CAN_BITRATE": "500000"}
-    p = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--out", str(out_dir), "--duration", "3",
-                        "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
-    stall = host_stop(p.returncode, p.stdout + p.stderr)   # the host's stop: a controlled one, files whole
-    if stall:
-        print(f"test_run_cli: the demo stopped on a host stall ({stall}); its files are checked as they are")
+    for attempt in (1, 2):   # a host stall (tests/host_stall.py): once more; a second one's files as they are
+        p = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--out", str(out_dir), "--duration", "3",
+                            "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+        stall = host_stop(p.returncode, p.stdout + p.stderr)
+        if not stall:
+            break
+        print(f"test_run_cli: the demo stopped on a host stall ({stall}): "
+              + ("once more" if attempt == 1 else "its files are checked as they are"))
     assert p.returncode == 0 or stall, p.stderr
     assert "bus" in p.stdout and "virtual:cdpr in-process" in p.stdout, p.stdout
     tmp_path = out_dir

@@ -73,6 +73,12 @@ def test_host_stop_takes_missing_tpdos_as_the_hosts_only_with_late_answers() -> 
     assert host_stop(3, "result  STOPPED: sync_stall: no SYNC for 46 ms") == "sync_stall"
     assert host_stop(3, "stopped: following_error on node 3") is None
     assert host_stop(3, stop, sim_late=1) is not None and host_stop(3, stop, sim_late=0) is None
+    refusal = ("cdpr demo: error: identify: node 1: only 57 of the 200 SYNCs in motion brought its TPDO1 in time "
+               "and undisturbed ({} late SYNC(s), 0 disturbed moment(s)): too little to fit, run it again")
+    assert host_stop(1, "x\n" + refusal.format(11) + "\n") == "identify refused: 11 late SYNCs on this host"
+    assert host_stop(1, refusal.format(0)) is None                  # no late SYNC: not the host's
+    assert host_stop(2, refusal.format(11)) is None and host_stop(1, "cdpr demo: error: identify: node 4 did "
+                                                                      "not move") is None
 
 
 def test_guest_stop_names_the_three_stops_a_starved_guest_makes() -> None:
