@@ -108,17 +108,15 @@ def claim_part(part: Path, what: str) -> int:
 
 def _open_regular(part: Path, flags: int) -> int:
     """`os.open` of `part` as a regular file; anything else at that name (a symlink: ELOOP under
-    O_NOFOLLOW; a FIFO, a socket) is removed and a new file made in its place."""
+    O_NOFOLLOW; a FIFO nobody reads: ENXIO; a FIFO, a socket) is removed and a new file made in its place."""
     try:
         fd = os.open(part, flags, 0o644)
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            return fd
+        os.close(fd)
     except OSError as exc:
-        if exc.errno not in (errno.ELOOP, errno.ENXIO):   # ENXIO: a FIFO nobody reads
+        if exc.errno not in (errno.ELOOP, errno.ENXIO):
             raise
-        part.unlink()
-        return os.open(part, flags | os.O_EXCL, 0o644)
-    if stat.S_ISREG(os.fstat(fd).st_mode):
-        return fd
-    os.close(fd)
     part.unlink()
     return os.open(part, flags | os.O_EXCL, 0o644)
 
