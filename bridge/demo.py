@@ -23,6 +23,7 @@ from bridge.config import Config
 from bridge.homing import home_offsets_counts, home_positions_mm
 from drivers.busgroup import BusGroup
 from drivers.busproxy import ProxyBus
+from drivers.closing import Closing
 from drivers.drive_model import DriveModel
 from drivers.events import MonotonicClock, SteppedClock
 from drivers.sim import SimNetwork, drive_params_from_mm
@@ -108,7 +109,7 @@ def split_over_buses(cfg: Config, n: int, channel: str) -> Config:
     return dataclasses.replace(cfg, buses=buses)
 
 
-class SimRig:
+class SimRig(Closing):
     """16 simulated drives + the master's bus object on one fresh virtual channel (see module doc).
 
     `bus` is what the Master gets (logged into `can_log` if given); `clock` is the clock to give
@@ -210,12 +211,6 @@ class SimRig:
         self.net.stop()
         self.sim_bus.shutdown()
         self.master_bus.shutdown()
-
-    def __enter__(self) -> SimRig:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def run_on_rig(cfg: Config, trajectory: Any, *, mode: str = "lockstep", period_s: float = 0.01,

@@ -77,25 +77,23 @@ class ChainedPath:
         tt = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
         return tt, tt < self.split_s
 
-    def sample(self, t: Any) -> np.ndarray:
-        """Poses (N, 6)."""
+    def _piecewise(self, t: Any, what: str) -> np.ndarray:
+        """`first.<what>` before the split, `second.<what>` (its own time from 0) after it, (N, 6)."""
         tt, a = self._parts(t)
         out = np.empty((len(tt), 6))
         if a.any():
-            out[a] = self.first.sample(tt[a])
+            out[a] = getattr(self.first, what)(tt[a])
         if (~a).any():
-            out[~a] = self.second.sample(tt[~a] - self.split_s)
+            out[~a] = getattr(self.second, what)(tt[~a] - self.split_s)
         return out
+
+    def sample(self, t: Any) -> np.ndarray:
+        """Poses (N, 6)."""
+        return self._piecewise(t, "sample")
 
     def sample_velocity(self, t: Any) -> np.ndarray:
         """Pose rates (N, 6)."""
-        tt, a = self._parts(t)
-        out = np.empty((len(tt), 6))
-        if a.any():
-            out[a] = self.first.sample_velocity(tt[a])
-        if (~a).any():
-            out[~a] = self.second.sample_velocity(tt[~a] - self.split_s)
-        return out
+        return self._piecewise(t, "sample_velocity")
 
 
 def carriage_speed_fraction(cfg: Config, traj: Any, period_s: float) -> float:

@@ -15,8 +15,10 @@ import re
 
 #: the demo summary's row: `simulated drives  answered N SYNCs, worst X ms after the SYNC, L after the …`
 _SIM_ROW = re.compile(r"simulated drives\s+answered \d+ SYNCs, worst [\d.]+ ms after the SYNC, (\d+) after the")
-#: the identification's refusal for too few usable SYNCs, with the late SYNCs that took them
-_IDENTIFY_LATE = re.compile(r"^cdpr \w+: error: identify: .*\(([1-9]\d*) late SYNC\(s\).*run it again$")
+#: the identification's refusal for too few usable SYNCs, with the late SYNCs that took them: the whole
+#: recording's (`cdpr demo: error: identify: …`) or one drive's (`cdpr commission identify: node 4: only …`)
+_IDENTIFY_LATE = re.compile(r"^cdpr [\w ]+: (?:error: identify: |node \d+: )"
+                            r".*\(([1-9]\d*) late SYNC\(s\).*run it again$")
 
 
 def host_stop(code: int, text: str, sim_late: int | None = None) -> str | None:
@@ -54,7 +56,7 @@ def guest_stop(code: int, text: str) -> str | None:
     if code != 1:
         return None
     return next((x for x in lines if ("start-up refused:" in x and "the master stalled" in x)
-                 or (x.startswith("identify: ") and x.rstrip().endswith("run it again"))
+                 or _IDENTIFY_LATE.match(x)
                  or (x.startswith("cdpr ") and " error: " in x
                      and (("SDO 0x" in x and " timed out (" in x) or "enable failed on" in x
                           or "start-up failed: enable" in x))), None)

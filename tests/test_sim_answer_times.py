@@ -85,10 +85,14 @@ def test_guest_stop_names_the_three_stops_a_starved_guest_makes() -> None:
     assert guest_stop(3, "x\nstopped: sync_stall at cycle 9: no SYNC for 120 ms\n").startswith("stopped: sync_stall")
     assert guest_stop(3, "stopped: fk_residual on node 7") is None
     assert guest_stop(1, "cdpr run: start-up refused: node 3 left operation enabled: the master stalled 0.31 s")
-    assert guest_stop(1, "identify: node 4: only 49 of 100 SYNCs in motion brought its TPDO1 in time and "
-                         "undisturbed (13 late SYNC(s), 0 disturbed moment(s)): too little to fit, run it again")
-    assert guest_stop(1, "identify: node 4 did not move: 0.0000 mm peak to peak reported") is None
-    assert guest_stop(2, "identify: … run it again") is None and guest_stop(0, "stopped: sync_stall") is None
+    one = ("cdpr commission identify: node 4: only 43 of the 100 SYNCs in motion brought its TPDO1 in time and "
+           "undisturbed ({} late SYNC(s), 0 disturbed moment(s)): too little to fit, run it again")
+    assert guest_stop(1, "identify: nodes 1-16, SYNC 20 ms\n" + one.format(24)) == one.format(24)   # as CI printed it
+    assert guest_stop(1, one.format(0)) is None                      # no late SYNC: not the guest's
+    assert guest_stop(1, "cdpr commission: error: identify: too few samples (3 late SYNC(s), 40 SYNC(s) without "
+                         "a TPDO): run it again")
+    assert guest_stop(1, "cdpr commission identify: node 4 did not move: 0.0000 mm peak to peak reported") is None
+    assert guest_stop(2, one.format(24)) is None and guest_stop(0, "stopped: sync_stall") is None
     assert guest_stop(1, "cdpr commission: error: node 1: SDO 0x6064:0 timed out (3 attempts of 300 ms)")
     assert guest_stop(1, "cdpr commission: error: enable failed on 2 drive(s): node 8: switched on")
     assert guest_stop(1, "cdpr run: error: start-up failed: enable (faults seen: none) failed on 16 drive(s)")

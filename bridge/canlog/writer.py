@@ -26,6 +26,7 @@ from bridge.canlog.records import (
 )
 from bridge.errors import UserError
 from bridge.outfiles import claim_part
+from drivers.closing import Closing
 
 _STOP = object()
 _open_writers: weakref.WeakSet[CanLogWriter] = weakref.WeakSet()
@@ -42,7 +43,7 @@ def _close_open_writers() -> None:
             pass
 
 
-class CanLogWriter(can.Listener):
+class CanLogWriter(can.Listener, Closing):
     """candump `-l` log writer that never blocks the caller: `log()`/`on_message_received()` only
     enqueue; a background thread formats and writes in batches into `FILE.part`, renamed on close.
 
@@ -147,12 +148,6 @@ class CanLogWriter(can.Listener):
 
     def stop(self) -> None:
         """python-can Listener API: the same as close()."""
-        self.close()
-
-    def __enter__(self) -> CanLogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # -- the writer thread

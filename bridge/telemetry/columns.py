@@ -143,6 +143,21 @@ class ColumnSender:
         elif mask.any():
             self._scalars(path, _index(cols.cycle[mask], cols.time_s[mask]), values[mask])
 
+    def _finite(self, path: str, cols: CycleColumns, values: np.ndarray | None) -> None:
+        """A quantity measured on some cycles only (NaN on the others; None: not recorded): its finite rows."""
+        if values is not None:
+            self._masked(path, cols, values, np.isfinite(values))
+
+    def _per_column(self, cols: CycleColumns, idx: list[rr.TimeColumn], bases: list[str],
+                    every_row: dict[str, np.ndarray], measured: tuple[str, np.ndarray | None]) -> None:
+        """One entity group per column j (a rope, a drive) under `bases[j]`: each of `every_row` on every
+        row, and `measured` (name, values or None) on the rows where it is finite."""
+        name, some = measured
+        for j, base in enumerate(bases):
+            for leaf, values in every_row.items():
+                self._scalars(f"{base}/{leaf}", idx, values[:, j])
+            self._finite(f"{base}/{name}", cols, None if some is None else some[:, j])
+
     def send(self, cols: CycleColumns, settle: Callable[[], None] | None = None) -> None:
         """Send every entity for these rows; the 3D scene only on rows `decimate` keeps. `settle` is called
         after each entity's columns (the writer waits there until they are written, so that a large
@@ -163,28 +178,16 @@ class ColumnSender:
         idx = _index(cols.cycle, cols.time_s)
         self._scalars("platform/pose", idx, cols.pose)
         self._scalars("platform/pose_target", idx, cols.pose_target)
-        if cols.fk_residual_mm is not None:
-            self._masked("platform/fk_residual", cols, cols.fk_residual_mm, np.isfinite(cols.fk_residual_mm))
-        for i in range(cols.n_ropes):
-            base = f"cables/{i + 1}"
-            self._scalars(f"{base}/length", idx, cols.lengths[:, i])
-            self._scalars(f"{base}/target", idx, cols.lengths_target[:, i])
-            if cols.tensions is not None:
-                t = cols.tensions[:, i]
-                self._masked(f"{base}/tension", cols, t, np.isfinite(t))
-        for j, node in enumerate(self.node_ids):
-            base = f"drives/{node}"
-            self._scalars(f"{base}/position", idx, cols.positions_mm[:, j])
-            self._scalars(f"{base}/target", idx, cols.targets_mm[:, j])
-            if cols.following_error_mm is not None:
-                fe = cols.following_error_mm[:, j]
-                self._masked(f"{base}/following_error", cols, fe, np.isfinite(fe))
+        self._finite("platform/fk_residual", cols, cols.fk_residual_mm)
+        self._per_column(cols, idx, [f"cables/{i + 1}" for i in range(cols.n_ropes)],
+                         {"length": cols.lengths, "target": cols.lengths_target}, ("tension", cols.tensions))
+        self._per_column(cols, idx, [f"drives/{node}" for node in self.node_ids],
+                         {"position": cols.positions_mm, "target": cols.targets_mm},
+                         ("following_error", cols.following_error_mm))
         if cols.drive_states is not None:
             self._send_states(cols)
-        if cols.bus_load is not None:
-            self._masked("bus/load", cols, cols.bus_load, np.isfinite(cols.bus_load))
-        if cols.cycle_time_s is not None:
-            self._masked("bus/cycle_time", cols, cols.cycle_time_s, np.isfinite(cols.cycle_time_s))
+        self._finite("bus/load", cols, cols.bus_load)
+        self._finite("bus/cycle_time", cols, cols.cycle_time_s)
         self._send_scene(cols)
         self._remember_cycles(cols)
         self.rows_sent += len(cols)

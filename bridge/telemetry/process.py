@@ -30,6 +30,8 @@ from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from typing import Any
 
+from drivers.closing import Closing
+
 from .records import SceneGeometry
 from .sinks import SinkSpec
 from .writer import LiveQueue, TelemetryStats, TelemetryWriter
@@ -103,7 +105,7 @@ def _end_leftovers() -> None:
             proc._proc.join(KILL_WAIT_S)
 
 
-class TelemetryProcess(LiveQueue):
+class TelemetryProcess(LiveQueue, Closing):
     """`log_cycle` / `log_event` / `set_meta` / `close` of TelemetryWriter, the writing done by a child process."""
 
     def __init__(self, geometry: SceneGeometry, sinks: SinkSpec | None = None, *,
@@ -268,9 +270,3 @@ class TelemetryProcess(LiveQueue):
             scenes_sent=child.scenes_sent if child else 0, events_sent=child.events_sent if child else 0,
             first_error=self._first_error, rrd=child.rrd if child else None,
             write_error=write_error if self.sinks.rrd is not None else None)
-
-    def __enter__(self) -> TelemetryProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

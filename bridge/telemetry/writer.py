@@ -27,6 +27,8 @@ from typing import Any
 
 import rerun as rr
 
+from drivers.closing import Closing
+
 from .blueprint import build_blueprint
 from .columns import ColumnSender
 from .records import CycleColumns, CycleSample, Event, SceneGeometry
@@ -186,7 +188,7 @@ class HeldColumns:
         return CycleColumns.concat(parts) if parts else None
 
 
-class TelemetryWriter(LiveQueue):
+class TelemetryWriter(LiveQueue, Closing):
     """Writes CycleSamples and Events as Rerun entities (docs/telemetry.md) to the sinks of a SinkSpec.
 
     Use as a context manager or call `close()`; geometry is given once (plain arrays). Live cycles are
@@ -347,9 +349,3 @@ class TelemetryWriter(LiveQueue):
                         self._first_error = f"telemetry: closing: {type(exc).__name__}: {exc}"
             self._rrd = self._rec.close(finalise)
         return self.stats()
-
-    def __enter__(self) -> TelemetryWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

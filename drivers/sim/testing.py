@@ -9,6 +9,7 @@ from typing import Any
 import can
 
 from drivers import protocol as p
+from drivers.closing import Closing
 from drivers.events import SteppedClock
 from drivers.sim.dynamics import DynamicsSpec
 from drivers.sim.network import SimNetwork
@@ -36,7 +37,7 @@ def default_params(nodes: Iterable[int] = range(1, 17), *, dynamics: str | None 
     return params
 
 
-class Rig:
+class Rig(Closing):
     """Drives + master bus on a fresh virtual channel. `sync()` sends SYNC and returns the frames
     the drives answered; `send`/`frames` for anything else; `step(dt)` moves the clock. `params` as
     SimNetwork takes them: node → params, or (node id, params) pairs (drives sharing an id: LSS)."""
@@ -101,9 +102,3 @@ class Rig:
         self.net.stop()
         self.sim_bus.shutdown()
         self.master.shutdown()
-
-    def __enter__(self) -> Rig:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

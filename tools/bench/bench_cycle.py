@@ -47,7 +47,8 @@ from bridge.demo import LockstepBus, SimRig, run_on_rig, split_over_buses
 from bridge.telemetry import SceneGeometry, SinkSpec, TelemetryWriter
 from bridge.telemetry.process import TelemetryProcess
 from bridge.trajectories import demo_stride
-from drivers.pdo import RPDO1, TPDO1
+from drivers.pdo import RPDO1
+from tools.bench.baseline import recv_tpdo1s
 
 _U32 = struct.Struct("<I")
 
@@ -92,15 +93,7 @@ def _bare_io(rig: SimRig, cycles: int, meter: _DriveMeter, decel_nodes: list[int
             _U32.pack_into(m.data, 0, 6_553_600 + k)
             bus.send(m)
         bus.send(sync)
-        got = 0
-        while got < 16:
-            rx = bus.recv(0.0)
-            if rx is None:
-                break
-            i = rx.arbitration_id - 0x181
-            if 0 <= i < 16:
-                pos[i] = TPDO1.unpack_from(rx.data)[1]
-                got += 1
+        recv_tpdo1s(bus, pos)
         rig.clock.advance(0.01)
     return ((time.thread_time() - t0) - (meter.cpu_s - d0)) / cycles
 

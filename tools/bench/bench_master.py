@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from drivers.master import Master
 from drivers.settings import MasterSettings
 from drivers.sim.echo import EchoResponder
+from tools.bench.baseline import recv_tpdo1s
 
 NODES = tuple(range(1, 17))
 LIMITS = {n: (0, 5_242_880) for n in NODES}
@@ -42,18 +43,7 @@ def bare_cycle(bus: can.BusABC, targets: list[int]) -> int:
     for n, t in zip(NODES, targets):
         bus.send(can.Message(arbitration_id=0x200 + n, data=_T1.pack(0x0F, t), is_extended_id=False))
     bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
-    got = 0
-    end = time.perf_counter() + 0.05
-    pos = [0] * 16
-    while got < 16:
-        m = bus.recv(max(end - time.perf_counter(), 0))
-        if m is None:
-            break
-        i = m.arbitration_id - 0x181
-        if 0 <= i < 16:
-            pos[i] = _T1.unpack(m.data)[1]
-            got += 1
-    return got
+    return recv_tpdo1s(bus, [0] * 16, time.perf_counter() + 0.05)
 
 
 def cpu_cost(cycles: int) -> tuple[float, float]:
