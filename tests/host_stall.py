@@ -41,10 +41,25 @@ def host_stop(code: int, text: str, sim_late: int | None = None) -> str | None:
     return None
 
 
+#: the run summary's rows of its cycles and of the SYNCs sent late
+_CYCLES_ROW = re.compile(r"^\s+cycles\s+(\d+)\s*$", re.M)
+_LATE_ROW = re.compile(r"^\s+missed cycles\s+\d+ \(late (\d+),", re.M)
+GUEST_LATE_SHARE = 0.5   # a run whose SYNCs were late more often than this did not run in real time
+
+
+def _late_share(text: str) -> tuple[int, int] | None:
+    """(late SYNCs, cycles) from a run summary in `text`, or None without one."""
+    cycles, late = _CYCLES_ROW.search(text), _LATE_ROW.search(text)
+    return None if cycles is None or late is None else (int(late.group(1)), int(cycles.group(1)))
+
+
 def guest_stop(code: int, text: str) -> str | None:
     """The line of a vcan command the User-Mode Linux guest stalled (one guest CPU for every process, and
     this host's own stalls reach it too), or None:
     - `stopped: sync_stall` with exit 3: the master's own stop worked;
+    - any other stop with exit 3 of a run whose summary says more than GUEST_LATE_SHARE of its SYNCs went
+      out late: the guest did not run the master in real time (every cycle overran, seen at 20 ms with two
+      `cdpr sim` beside it), and a model check then judges drives the master left alone period after period;
     - a start-up refused with exit 1 because the drives' watch ran out while the master stalled;
     - `commission identify` with exit 1 saying `run it again`: too few SYNCs brought their TPDOs in time;
     - a start-up with exit 1 where simulated drives starved of the guest's CPU did not answer in time: an
@@ -52,7 +67,12 @@ def guest_stop(code: int, text: str) -> str | None:
       beside the master on one guest CPU, on the session's start commit as well)."""
     lines = text.splitlines()
     if code == 3:
-        return next((x for x in lines if x.startswith("stopped: sync_stall")), None)
+        late = _late_share(text)
+        stall = next((x for x in lines if x.startswith("stopped: sync_stall")), None)
+        if stall is None and late is not None and late[0] > GUEST_LATE_SHARE * late[1]:
+            stop = next((x for x in lines if x.startswith("stopped: ")), "stopped")
+            return f"{stop} after {late[0]} of {late[1]} SYNCs late (the guest did not keep the period)"
+        return stall
     if code != 1:
         return None
     return next((x for x in lines if ("start-up refused:" in x and "the master stalled" in x)

@@ -97,3 +97,10 @@ def test_guest_stop_names_the_three_stops_a_starved_guest_makes() -> None:
     assert guest_stop(1, "cdpr commission: error: enable failed on 2 drive(s): node 8: switched on")
     assert guest_stop(1, "cdpr run: error: start-up failed: enable (faults seen: none) failed on 16 drive(s)")
     assert guest_stop(1, "cdpr commission: error: node 1: SDO 0x6064:0 aborted: object does not exist") is None
+    summary = ("  cycles                           372\n"
+               "  missed cycles                    358 (late {}, overrun 358, missing TPDOs 2)\n"
+               "stopped: following_error on node 1 at cycle 330 (t=20.975 s): rope 1: actual 209.725 mm is 0.014 mm\n")
+    assert guest_stop(3, summary.format(312)).startswith("stopped: following_error on node 1 at cycle 330")
+    assert "312 of 372 SYNCs late" in guest_stop(3, summary.format(312))
+    assert guest_stop(3, summary.format(150)) is None               # most SYNCs on time: the drive's own
+    assert guest_stop(0, summary.format(312)) is None               # not stopped
