@@ -60,6 +60,7 @@ _HOLD_FAULTS = frozenset({EventKind.EMCY, EventKind.DRIVE_FAULT, EventKind.HEART
 
 EXIT_FAULT = 3            # a safety fault stopped the run
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+LOCKSTEP_HOLD_CYCLES = 10  # hold cycles on a stepped clock before waiting for the start-up work (`_while_holding`)
 RAMP_SPEED_MM_S = 150.0   # pose speed of the start-up ramp
 RAMP_RATE_RAD_S = 0.3
 RAMP_DWELL_S = (0.2, 0.1)  # at the measured pose and at the start (the latter + the largest feed-forward lead)
@@ -490,7 +491,10 @@ class Session:
 
     def _while_holding(self, fn: Callable[[], Any]) -> Any:
         """Run fn on a helper thread while this thread keeps SYNC and heartbeats going (hold cycles):
-        the drives' SYNC-loss and heartbeat watchdogs must not fire during start-up work."""
+        the drives' SYNC-loss and heartbeat watchdogs must not fire during start-up work. On a stepped
+        clock (lockstep) no time passes unless a cycle steps it, so after LOCKSTEP_HOLD_CYCLES (what a
+        drive reports in the hold is still seen) this thread waits: more cycles would only take the
+        interpreter from the helper, and how many ran would depend on the host's speed."""
         import threading
 
         box: dict[str, Any] = {}
@@ -503,9 +507,11 @@ class Session:
 
         th = threading.Thread(target=work, name="session-work", daemon=True)
         th.start()
+        stepped, held = getattr(self.clock, "stepped", False), 0
         while th.is_alive():
             self._hold_once()
-            th.join(0.0)
+            held += 1
+            th.join(None if stepped and held >= LOCKSTEP_HOLD_CYCLES else 0.0)
         if "error" in box:
             raise box["error"]
         return box["value"]

@@ -45,6 +45,8 @@ class MonotonicClock:
 class SteppedClock:
     """Test clock: time moves only by `advance`/`sleep`/`idle`, so timeout logic is deterministic."""
 
+    stepped = True   # no time passes unless someone steps it (no watchdog runs out while nobody does)
+
     def __init__(self, start: float = 0.0) -> None:
         self._t = float(start)
         self._lock = threading.Lock()
