@@ -38,7 +38,8 @@ def pytest(marks: str, *extra: str) -> int:
 def main() -> int:
     """The lockstep tests in parallel, the timed ones alone, then the vcan harness if it exists."""
     n = workers()
-    rc = pytest("lockstep and not vcan", *(["-n", str(n)] if n > 1 else []))
+    # worksteal: an idle worker takes tests queued for a busy one (the long end-to-end cases clump)
+    rc = pytest("lockstep and not vcan", *(["-n", str(n), "--dist", "worksteal"] if n > 1 else []))
     rc = pytest("not lockstep and not vcan") or rc
     if rc:
         return rc
