@@ -73,14 +73,18 @@ def _stride(config: Path, log: Path, rrd: Path | None = None) -> list[str]:
             *(["--rrd", str(rrd)] if rrd is not None else [])]
 
 
-def _once_more_on_a_guest_stall(cmd: list[str], which: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
-    """Run `cmd`; once more if the guest stalled it (tests/host_stall.py `guest_stop`), which is said."""
+Run = subprocess.CompletedProcess[str]
+
+
+def _once_more_on_a_guest_stall(cmd: list[str], which: str, timeout_s: float) -> tuple[Run, Run | None]:
+    """Run `cmd`; once more if the guest stalled it (tests/host_stall.py `guest_stop`), which is said.
+    Returns (the last run, the first where there were two)."""
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
     stop = guest_stall(p)
-    if stop is not None:
-        print(f"vcan: the two-bus {which} stopped on a guest stall ({stop[:120]}): once more")
-        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
-    return p
+    if stop is None:
+        return p, None
+    print(f"vcan: the two-bus {which} stopped on a guest stall ({stop[:120]}): once more")
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s), p
 
 
 def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channel: str, tmp_path: Path,
@@ -90,21 +94,23 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         ident, log = tmp_path / "identified.yaml", tmp_path / "two.log"
         sims = _start_sims(vcan_channel, vcan_second_channel, config)
         try:
-            q = _once_more_on_a_guest_stall(
+            q, _ = _once_more_on_a_guest_stall(
                 [*cdpr_command(), "commission", "identify", "--config", str(config), "--sync-ms", f"{PERIOD_MS:g}",
                  "--yes", "--write-config", str(ident)], "identify", IDENTIFY_TIMEOUT_S)
             (tmp_path / "identify.stdout").write_text(q.stdout + q.stderr)
             assert q.returncode == 0, f"identify exit {q.returncode}:\n{q.stdout[-2500:]}\n{q.stderr[-2500:]}"
             assert "16 of 16 drive(s) identified at a 20 ms SYNC" in q.stdout + q.stderr, q.stdout[-2500:]
             assert f"2 buses: socketcan:{vcan_channel}" in q.stdout + q.stderr, q.stdout[:800]
-            p = _once_more_on_a_guest_stall(_stride(ident, log, tmp_path / "live.rrd"), "run", RUN_TIMEOUT_S)
+            p, first = _once_more_on_a_guest_stall(_stride(ident, log, tmp_path / "live.rrd"), "run", RUN_TIMEOUT_S)
             (tmp_path / "two.stdout").write_text(p.stdout)
             (tmp_path / "two.stderr").write_text(p.stderr)
         finally:
             codes = [stop_process(s) for s in sims]
+        stalled = guest_stall(p)
+        if stalled is not None and first is not None and "cdpr run summary:" not in p.stdout:
+            p = first   # the once-more run stopped before it moved: the log and recording are the first run's
         missing = re.search(r"missing TPDOs (\d+)", p.stdout)
         assert missing is not None, p.stdout[-2500:]
-        stalled = guest_stall(p)
         if stalled is None:
             assert p.returncode == 0, f"cdpr run exit {p.returncode}:\n{p.stdout[-2500:]}\n{p.stderr[-2500:]}"
             assert re.search(r"^\s+result\s+ok", p.stdout, re.M), p.stdout[-2500:]
