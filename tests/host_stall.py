@@ -41,16 +41,21 @@ def host_stop(code: int, text: str, sim_late: int | None = None) -> str | None:
     return None
 
 
-#: the run summary's rows of its cycles and of the SYNCs sent late
-_CYCLES_ROW = re.compile(r"^\s+cycles\s+(\d+)\s*$", re.M)
+#: the run summary's `missed cycles` row: the SYNCs sent late
 _LATE_ROW = re.compile(r"^\s+missed cycles\s+\d+ \(late (\d+),", re.M)
 GUEST_LATE_SHARE = 0.5   # a run whose SYNCs were late more often than this did not run in real time
 
 
+def summary_row(text: str, row: str) -> int | None:
+    """The first integer of row `row` (e.g. `missed cycles`) of a run summary in `text`, or None."""
+    m = re.search(rf"^\s+{re.escape(row)}\s+(\d+)", text, re.MULTILINE)
+    return None if m is None else int(m.group(1))
+
+
 def _late_share(text: str) -> tuple[int, int] | None:
     """(late SYNCs, cycles) from a run summary in `text`, or None without one."""
-    cycles, late = _CYCLES_ROW.search(text), _LATE_ROW.search(text)
-    return None if cycles is None or late is None else (int(late.group(1)), int(cycles.group(1)))
+    cycles, late = summary_row(text, "cycles"), _LATE_ROW.search(text)
+    return None if cycles is None or late is None else (int(late.group(1)), cycles)
 
 
 def guest_stop(code: int, text: str) -> str | None:

@@ -216,6 +216,11 @@ def _missed(summary: str) -> int:
     return int(re.search(r"missed cycles\s+(\d+)", summary).group(1))
 
 
+def _cycles(summary: str) -> int:
+    """The `cycles` count of a demo's summary."""
+    return int(re.search(r"cycles\s+(\d+)", summary).group(1))
+
+
 def _noise_bound(base: int, cycles: int) -> int:
     """The missed cycles a demo with stderr full may have beside `base` with stderr read, in the same run:
     this host's noise (8-40 missed with stderr read) scaled, or a tenth of the cycles."""
@@ -239,7 +244,7 @@ def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
     assert code == 0, text
     assert re.search(r"result\s+ok", text), text
     missed = _missed(text)
-    cycles = int(re.search(r"cycles\s+(\d+)", text).group(1))
+    cycles = _cycles(text)
     assert cycles > 400, text
     if missed > 10:   # a slow or busy host misses cycles of its own: the same demo with stderr read, as the baseline
         base = _missed(_demo_stdout(tmp_path / "baseline", stderr=subprocess.DEVNULL)[1])
@@ -247,7 +252,7 @@ def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
         if missed > _noise_bound(base, cycles):   # the host's noise may change between the two: one pair more
             code, text = _demo_with_a_full_stderr(tmp_path / "pair2")
             assert code == 0 and re.search(r"result\s+ok", text), text
-            missed, cycles = _missed(text), int(re.search(r"cycles\s+(\d+)", text).group(1))
+            missed, cycles = _missed(text), _cycles(text)
             base = _missed(_demo_stdout(tmp_path / "baseline2", stderr=subprocess.DEVNULL)[1])
             print(f"test_display: once more: {missed} missed cycles with stderr full, {base} with stderr read")
             tmp_path = tmp_path / "pair2"

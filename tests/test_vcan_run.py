@@ -32,7 +32,7 @@ from bridge.canlog import load_log
 from bridge.config import load_config
 from bridge.telemetry.readback import read_rrd
 from bridge.trajectories import TABLE1_POSES, TimedPath, carriage_speed_fraction
-from tests.host_stall import guest_stop
+from tests.host_stall import guest_stop, summary_row
 from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 PERIOD_MS = 20.0
@@ -112,9 +112,9 @@ class CliRun:
 
 def summary_int(stdout: str, row: str) -> int:
     """The first integer of summary row `row` (e.g. `missed cycles`) in `cdpr run`'s summary table."""
-    m = re.search(rf"^\s+{re.escape(row)}\s+(\d+)", stdout, re.MULTILINE)
-    assert m is not None, f"summary row {row!r} not found in:\n{stdout}"
-    return int(m.group(1))
+    n = summary_row(stdout, row)
+    assert n is not None, f"summary row {row!r} not found in:\n{stdout}"
+    return n
 
 
 def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[int, ...] = NODES,
