@@ -1,11 +1,16 @@
 """Drives on two real SocketCAN buses, vcan0 and vcan1, each program in its own process: `cdpr sim --bus 1`
 (nodes 1-8 on vcan0) and `cdpr sim --bus 2` (nodes 9-16 on vcan1), then `cdpr commission identify` over
-both buses, then `cdpr run` of a stride at a 20 ms SYNC on the identified copy, which names no interface
+both buses, then `cdpr run` of a stride at a 40 ms SYNC on the identified copy, which names no interface
 or channel on its command line: the YAML's `buses:` does. The CAN log holds both buses, each line with
 its channel, and `cdpr replay` reads it back with one cycle per SYNC, to the live poses.
 
 The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master consumer time, SDO
 timeout) are test_vcan_run.py's, for the same reasons (one guest CPU for every process).
+
+The SYNC is 40 ms here, not test_vcan_run.py's 20 ms: three processes share the guest's one CPU, and at
+20 ms the master's cycle work in the guest was 27-30 ms mean a cycle (every clock read and frame a system
+call there), so most SYNCs went out late and the runs stopped on the guest (`sync_stall`, or a model check
+judging drives the master had left alone period after period). Identify and the run use the same period.
 
 Guest time: about 1.5 min (identify 15-20 s, the run 30-40 s, the replay 15 s, the pose comparison 10 s).
 """
@@ -22,7 +27,6 @@ from tests.test_demo_replay import check, compare
 from tests.test_vcan_identify import IDENTIFY_TIMEOUT_S, STRIDE_S
 from tests.test_vcan_run import (
     MISSING_TPDO_LIMIT,
-    PERIOD_MS,
     REPLAY_TIMEOUT_S,
     RUN_TIMEOUT_S,
     SIM_HEARTBEAT_MS,
@@ -36,6 +40,7 @@ from tests.test_vcan_run import (
 from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 BUS1, BUS2 = tuple(range(1, 9)), tuple(range(9, 17))
+PERIOD_MS = 40.0      # the two-bus SYNC (module docstring)
 FAULT_AT_S = 3.0      # after each node's first move in operation enabled: its ramp-in (1.6 s), then the stride
 pytestmark = [pytest.mark.vcan,
               pytest.mark.timeout(int(2 * IDENTIFY_TIMEOUT_S + 2 * RUN_TIMEOUT_S + REPLAY_TIMEOUT_S + 120))]
@@ -43,7 +48,7 @@ pytestmark = [pytest.mark.vcan,
 
 def two_bus_config(out: Path, first: str, second: str) -> Path:
     """test_vcan_run's vcan config with the drives split over `first` (nodes 1-8) and `second` (9-16)."""
-    path = vcan_config(out)
+    path = vcan_config(out, PERIOD_MS)
     text = path.read_text() + (f"\nbuses:\n  - {{interface: socketcan, channel: {first}, nodes: \"1-8\"}}\n"
                                f"  - {{interface: socketcan, channel: {second}, nodes: \"9-16\"}}\n")
     two = out / "skatebot-two-buses.yaml"
@@ -99,7 +104,7 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
                  "--yes", "--write-config", str(ident)], "identify", IDENTIFY_TIMEOUT_S)
             (tmp_path / "identify.stdout").write_text(q.stdout + q.stderr)
             assert q.returncode == 0, f"identify exit {q.returncode}:\n{q.stdout[-2500:]}\n{q.stderr[-2500:]}"
-            assert "16 of 16 drive(s) identified at a 20 ms SYNC" in q.stdout + q.stderr, q.stdout[-2500:]
+            assert f"16 of 16 drive(s) identified at a {PERIOD_MS:g} ms SYNC" in q.stdout + q.stderr, q.stdout[-2500:]
             assert f"2 buses: socketcan:{vcan_channel}" in q.stdout + q.stderr, q.stdout[:800]
             p, first = _once_more_on_a_guest_stall(_stride(ident, log, tmp_path / "live.rrd"), "run", RUN_TIMEOUT_S)
             (tmp_path / "two.stdout").write_text(p.stdout)
@@ -138,7 +143,7 @@ def test_identify_then_stride_on_two_buses(vcan_channel: str, vcan_second_channe
         # the log replays to the live poses, cycle by cycle (a cycle the live side estimated, and those
         # settling after it, are left out as in the single-bus replay tests)
         c = compare(tmp_path / "live.rrd", tmp_path / "replay.rrd", load_config(ident))
-        check(c, max_estimated=0.05)
+        check(c, max_estimated=0.05, min_cycles=int(STRIDE_S * 1000 / PERIOD_MS))
         record_property("two_buses_cycles", str(cycles))
         record_property("two_buses_replayed_poses", f"{c.compared} cycles equal, max {c.max_pos_mm:.2g} mm, "
                                                     f"{c.max_ang_rad:.2g} rad")

@@ -79,7 +79,7 @@ SYNC_LOSS_PERIODS = 25
 MASTER_CONSUMER_MS = 500
 MISSING_TPDO_LIMIT = 5
 SIM_HEARTBEAT_MS = 100
-TPDO_DEADLINE_MS = 0.9 * PERIOD_MS
+TPDO_DEADLINE_SHARE = 0.9
 CONFIG = ROOT / "config" / "skatebot.yaml"
 KEEP_DIR = ROOT / ".vcan" / "failed"   # gitignored; written from inside the guest too
 # above the sum of the run's, the replay's and the failure summary's own limits, so those fire first
@@ -140,10 +140,10 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
         bus.shutdown()
 
 
-def vcan_config(out: Path) -> Path:
-    """config/skatebot.yaml with `bus.tpdo_deadline_ms` and `drives.master_consumer_ms` added and
-    `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line, comment
-    and key stays as it is)."""
+def vcan_config(out: Path, period_ms: float = PERIOD_MS) -> Path:
+    """config/skatebot.yaml with `bus.tpdo_deadline_ms` (0.9 of `period_ms`) and `drives.master_consumer_ms`
+    added and `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line,
+    comment and key stays as it is)."""
     text = CONFIG.read_text()
     assert text.count("\nbus:\n") == 1, f"{CONFIG}: no single top-level `bus:` section"
     limit = re.compile(r"^  missing_tpdo_limit: *\d+", re.MULTILINE)
@@ -151,7 +151,7 @@ def vcan_config(out: Path) -> Path:
     text = limit.sub(f"  missing_tpdo_limit: {MISSING_TPDO_LIMIT}", text)
     assert text.count("\ndrives:\n") == 1 and "master_consumer_ms" not in text, \
         f"{CONFIG}: no single top-level `drives:` section, or it sets master_consumer_ms already"
-    text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_MS:g}\n")
+    text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_SHARE * period_ms:g}\n")
     text = text.replace("\ndrives:\n", f"\ndrives:\n  master_consumer_ms: {MASTER_CONSUMER_MS}\n")
     sdo = re.compile(r"^    sdo: *\d+", re.MULTILINE)
     assert len(sdo.findall(text)) == 1, f"{CONFIG}: no single `drives.timeouts_ms.sdo` line"
