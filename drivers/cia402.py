@@ -37,11 +37,6 @@ class Mode(enum.IntEnum):
     CYCLIC_SYNC_TORQUE = 10
 
 
-MODE_PP = Mode.PROFILE_POSITION
-MODE_HOMING = Mode.HOMING
-MODE_CSP = Mode.CYCLIC_SYNC_POSITION
-
-
 def supported_modes_bits(modes: list[int] | tuple[int, ...]) -> int:
     """0x6502 value for a list of modes (bit n-1 for mode n: PP bit 0, homing bit 5, CSP bit 7)."""
     bits = 0

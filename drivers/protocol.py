@@ -90,16 +90,6 @@ class NmtState(enum.IntEnum):
     PREOPERATIONAL = 0x7F
 
 
-NMT_START = NmtCommand.START
-NMT_STOP = NmtCommand.STOP
-NMT_PREOP = NmtCommand.ENTER_PREOPERATIONAL
-NMT_RESET_NODE = NmtCommand.RESET_NODE
-NMT_RESET_COMM = NmtCommand.RESET_COMMUNICATION
-HB_BOOTUP = NmtState.BOOTUP
-HB_STOPPED = NmtState.STOPPED
-HB_OPERATIONAL = NmtState.OPERATIONAL
-HB_PREOP = NmtState.PREOPERATIONAL
-
 _NMT = struct.Struct("<BB")
 _NMT_COMMANDS = frozenset(int(c) for c in NmtCommand)
 _NMT_STATES = {int(s): s for s in NmtState}

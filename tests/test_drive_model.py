@@ -87,7 +87,7 @@ def _run_sim(rig: Rig, targets: np.ndarray) -> np.ndarray:
     nodes = sorted(rig.drives)
     for d in rig.drives.values():
         assert d.write_value(ob.ENTRIES[(0x6060, 0)], 8) == 0          # modes of operation: CSP
-    rig.nmt(p.NMT_START)
+    rig.nmt(p.NmtCommand.START)
     pos = {n: rig.drives[n].position_actual for n in nodes}
     rig.sync({n: (c.CW_SHUTDOWN, pos[n]) for n in nodes})
     rig.sync({n: (c.CW_ENABLE_OPERATION, pos[n]) for n in nodes})

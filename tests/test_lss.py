@@ -19,7 +19,7 @@ from bridge.config import load_config
 from bridge.homing import home_positions_mm
 from drivers import lss
 from drivers.lss import LssAddress, LssMaster
-from drivers.protocol import LSS_MASTER_COB_ID, LSS_SLAVE_COB_ID, NMT_RESET_COMM, NMT_RESET_NODE
+from drivers.protocol import LSS_MASTER_COB_ID, LSS_SLAVE_COB_ID, NmtCommand
 from drivers.sim import SimNetwork, at_one_node_id, drive_params_from_mm
 from drivers.sim.testing import Rig, default_params
 from tools.cli import main
@@ -186,9 +186,9 @@ def test_store_keeps_the_node_id_across_a_reset(lss_rig: LssRig) -> None:
             m.store_configuration()
         m.switch_state_global(lss.WAITING_STATE)
     assert sorted(rig.net.drives) == [3, 4]
-    rig.nmt(NMT_RESET_COMM)                         # reset communication keeps both (the pending ids)
+    rig.nmt(NmtCommand.RESET_COMMUNICATION)         # reset communication keeps both (the pending ids)
     assert sorted(rig.net.drives) == [3, 4]
-    rig.nmt(NMT_RESET_NODE)                         # reset node loads the stored id: 4 was not stored
+    rig.nmt(NmtCommand.RESET_NODE)                  # reset node loads the stored id: 4 was not stored
     assert sorted(rig.net.drives) == [3]
     by_serial = {d.params.serial: d for d in rig.net.fleet}
     assert by_serial[stored.serial_number].node == 3 and by_serial[volatile.serial_number].node == 0xFF
@@ -200,7 +200,7 @@ def test_drives_sharing_a_valid_id_all_answer_there_and_not_to_fast_scan() -> No
     r = LssRig(node_id=1)
     try:
         assert [c for c, _ in r.rig.frames()] == [0x701] * 16       # power-up: 16 boot-ups at node 1
-        r.rig.nmt(NMT_RESET_COMM)
+        r.rig.nmt(NmtCommand.RESET_COMMUNICATION)
         assert [c for c, _ in r.rig.frames()] == [0x701] * 16       # and after a reset communication
         assert r.master.fast_scan_all() == []       # configured drives: Fastscan is for unconfigured ones
     finally:

@@ -38,13 +38,13 @@ def test_classify_fixed_ids_and_unknowns() -> None:
 
 
 def test_nmt_codec() -> None:
-    assert p.encode_nmt(p.NMT_START, 0) == b"\x01\x00"
-    assert p.encode_nmt(p.NMT_RESET_COMM, 7) == b"\x82\x07"
+    assert p.encode_nmt(p.NmtCommand.START, 0) == b"\x01\x00"
+    assert p.encode_nmt(p.NmtCommand.RESET_COMMUNICATION, 7) == b"\x82\x07"
     assert p.decode_nmt(b"\x80\x10") == (0x80, 16)
     with pytest.raises(ValueError, match="0x03"):
         p.encode_nmt(0x03, 1)
     with pytest.raises(ValueError, match="128"):
-        p.encode_nmt(p.NMT_STOP, 128)
+        p.encode_nmt(p.NmtCommand.STOP, 128)
     with pytest.raises(ValueError, match="2 bytes"):
         p.decode_nmt(b"\x01")
 

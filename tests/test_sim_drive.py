@@ -38,7 +38,7 @@ def enable_csp(rig: Rig, nodes: list[int]) -> dict[int, int]:
     """Mode 8, operational, walk to OPERATION ENABLED by RPDO1; returns node -> position."""
     for n in nodes:
         assert sdo_write(rig, n, 0x6060, 0, "<b", 8)[0] == 0x60
-    rig.nmt(p.NMT_START)
+    rig.nmt(p.NmtCommand.START)
     pos = {n: rig.drives[n].position_actual for n in nodes}
     rig.sync({n: (c.CW_SHUTDOWN, pos[n]) for n in nodes})
     replies = rig.tpdo1(rig.sync({n: (c.CW_ENABLE_OPERATION, pos[n]) for n in nodes}))
@@ -60,7 +60,7 @@ def test_boot_up_frames_and_preop(rig: Rig) -> None:
     for d in rig.drives.values():
         assert d.nmt is p.NmtState.PREOPERATIONAL and d.state is State.SWITCH_ON_DISABLED
     assert rig.sync() == []  # no PDOs in pre-operational
-    rig.nmt(p.NMT_RESET_NODE, 5)
+    rig.nmt(p.NmtCommand.RESET_NODE, 5)
     assert rig.frames() == [(0x705, b"\x00")]
 
 
@@ -72,10 +72,10 @@ def test_heartbeat_producer_period_and_nmt_states(rig: Rig) -> None:
         rig.step(0.01)
         beats += [d for cob, d in rig.frames() if cob == 0x702]
     assert len(beats) == 5 and set(beats) == {b"\x7f"}
-    rig.nmt(p.NMT_START, 2)
+    rig.nmt(p.NmtCommand.START, 2)
     rig.step(0.1)
     assert [d for cob, d in rig.frames() if cob == 0x702] == [b"\x05"]
-    rig.nmt(p.NMT_STOP, 0)
+    rig.nmt(p.NmtCommand.STOP, 0)
     rig.step(0.1)
     assert [d for cob, d in rig.frames() if cob == 0x702] == [b"\x04"]
     rig.send(p.sdo_rx_cob_id(2), sc.upload_request(0x1000, 0))
@@ -90,7 +90,7 @@ def test_tpdos_per_transmission_type(rig: Rig) -> None:
             if cob in counts:
                 counts[cob] += 1
     assert counts == {0x181: 30, 0x281: 3}
-    rig.nmt(p.NMT_PREOP, 2)
+    rig.nmt(p.NmtCommand.ENTER_PREOPERATIONAL, 2)
     cobs = [cob for cob, _ in rig.sync()]
     assert 0x181 in cobs and 0x182 not in cobs  # node 2 no longer operational
 
@@ -108,7 +108,7 @@ def test_rpdo_is_latched_until_sync(rig: Rig) -> None:
 def test_enable_takes_actual_position_no_jump(rig: Rig) -> None:
     for n in (1,):
         sdo_write(rig, n, 0x6060, 0, "<b", 8)
-    rig.nmt(p.NMT_START)
+    rig.nmt(p.NmtCommand.START)
     d = rig.drives[1]
     start = d.position_actual
     rig.sync({1: (0x06, 0)})
@@ -345,7 +345,7 @@ def test_software_limits_clamp_target_and_flag_it(rig: Rig) -> None:
 
 def test_nmt_stop_while_enabled_quick_stops(rig: Rig) -> None:
     enable_csp(rig, [11])
-    rig.nmt(p.NMT_PREOP, 11)
+    rig.nmt(p.NmtCommand.ENTER_PREOPERATIONAL, 11)
     assert rig.drives[11].state is State.QUICK_STOP_ACTIVE or rig.drives[11].state is State.SWITCH_ON_DISABLED
 
 
@@ -359,6 +359,6 @@ def test_wrong_length_rpdo_gives_emcy_8210(rig: Rig) -> None:
 def test_reset_communication_keeps_402_state_and_bootup(rig: Rig) -> None:
     enable_csp(rig, [13])
     rig.frames()
-    rig.nmt(p.NMT_RESET_COMM, 13)
+    rig.nmt(p.NmtCommand.RESET_COMMUNICATION, 13)
     assert rig.frames()[-1] == (0x70D, b"\x00")
     assert rig.drives[13].nmt is p.NmtState.PREOPERATIONAL

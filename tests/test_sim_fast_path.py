@@ -65,7 +65,7 @@ def _trace(seed: int, cycles: int, fast: bool, monkeypatch: pytest.MonkeyPatch,
     net.io = cap
     h = hashlib.sha256()
     for d in net.drives.values():
-        d.on_nmt(p.NMT_START)
+        d.on_nmt(p.NmtCommand.START)
         d.mode = d.mode_display = 8
         d.write_controlword(0x06)
         d.write_controlword(0x0F)

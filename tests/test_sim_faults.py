@@ -18,7 +18,7 @@ def rig():
     for n in r.drives:
         r.drives[n].heartbeat_ms = 100
         r.drives[n].mode = r.drives[n].mode_display = 8
-    r.nmt(p.NMT_START)
+    r.nmt(p.NmtCommand.START)
     pos = {n: d.position_actual for n, d in r.drives.items()}
     r.sync({n: (0x06, pos[n]) for n in pos})
     r.sync({n: (0x0F, pos[n]) for n in pos})

@@ -158,11 +158,11 @@ def test_store_survives_reset_node_and_restore_clears() -> None:
         sdo[0x6065].raw = 4242
         sdo[0x1010][1].raw = p.STORE_SIGNATURE
         sdo[0x6066].raw = 77  # not stored
-        m.network.nmt.send_command(p.NMT_RESET_NODE)
+        m.network.nmt.send_command(p.NmtCommand.RESET_NODE)
         time.sleep(0.05)
         assert sdo[0x6065].raw == 4242 and sdo[0x6066].raw == 10
         sdo[0x1011][1].raw = p.RESTORE_SIGNATURE
-        m.network.nmt.send_command(p.NMT_RESET_NODE)
+        m.network.nmt.send_command(p.NmtCommand.RESET_NODE)
         time.sleep(0.05)
         assert sdo[0x6065].raw == 131072
     finally:

@@ -11,6 +11,11 @@ from drivers.sim import objects as ob
 from drivers.sim.cia402_slave import ENABLED_LIKE
 from drivers.sim.pdo_slave import PdoSlave, _Rpdo, _Tpdo
 
+#: the NMT state each state-changing command leads to (the resets reboot instead)
+_STATE_AFTER: dict[int, p.NmtState] = {p.NmtCommand.START: p.NmtState.OPERATIONAL,
+                                       p.NmtCommand.STOP: p.NmtState.STOPPED,
+                                       p.NmtCommand.ENTER_PREOPERATIONAL: p.NmtState.PREOPERATIONAL}
+
 
 class NmtSlave(PdoSlave):
     """The drive's NMT slave: `boot` (power-up, reset node, reset communication), `on_nmt` for the
@@ -125,17 +130,15 @@ class NmtSlave(PdoSlave):
     # --- NMT ------------------------------------------------------------------------------------
     def on_nmt(self, command: int) -> None:
         """Apply an NMT command addressed to this node (or to all)."""
-        if command == p.NMT_RESET_NODE:
+        if command == p.NmtCommand.RESET_NODE:
             self.boot()
             return
-        if command == p.NMT_RESET_COMM:
+        if command == p.NmtCommand.RESET_COMMUNICATION:
             self.boot(comm_only=True)
             return
         if not self.configured:
             return
-        states: dict[int, p.NmtState] = {p.NMT_START: p.NmtState.OPERATIONAL, p.NMT_STOP: p.NmtState.STOPPED,
-                                         p.NMT_PREOP: p.NmtState.PREOPERATIONAL}
-        new = states.get(command)
+        new = _STATE_AFTER.get(command)
         if new is None or new == self.nmt:
             return
         old = self.nmt
@@ -187,7 +190,7 @@ class NmtSlave(PdoSlave):
                 self._take(State.QUICK_STOP_ACTIVE, 11)
             self._update_outputs()
         if self.nmt == p.NmtState.OPERATIONAL and int(self.error_behaviour) in (0, 2):
-            self.on_nmt(p.NMT_PREOP if int(self.error_behaviour) == 0 else p.NMT_STOP)
+            self.on_nmt(p.NmtCommand.ENTER_PREOPERATIONAL if int(self.error_behaviour) == 0 else p.NmtCommand.STOP)
 
     # --- timers ----------------------------------------------------------------------------------
     def tick(self, now: float) -> None:

@@ -31,7 +31,7 @@ def _setup(bus: can.BusABC) -> SimNetwork:
     net = SimNetwork(bus, default_params(range(1, 17)), clock=SteppedClock())
     for d in net.drives.values():
         d.mode = d.mode_display = 8
-        d.on_nmt(p.NMT_START)
+        d.on_nmt(p.NmtCommand.START)
         d.write_controlword(0x06)
         d.write_controlword(0x0F)
     return net
