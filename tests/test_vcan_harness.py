@@ -274,6 +274,33 @@ def test_summary_line_and_ci_rules(capsys: pytest.CaptureFixture[str]) -> None:
     assert run.summarise(failed, expected[:2], 1, "native", None, ci=False) == 1
 
 
+def test_failed_tests_run_once_more_and_only_a_second_failure_fails(monkeypatch: pytest.MonkeyPatch,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """`_once_more` runs just the failed ids (with the options) in a fresh session; a test passing there
+    passes, one failing twice fails the phase, and both outcomes are printed."""
+    x, y, z = (f"tests/test_a.py::test_{c}" for c in "xyz")
+    calls: list[list[str]] = []
+
+    def session(args, native, count, mem_mb, timeout_s, ci):
+        calls.append(list(args))
+        return run.Tally(passed=[y], failed=[z], properties=[("test_y", "rate", "3")]), 1, None
+
+    monkeypatch.setattr(run, "_session", session)
+    first = run.Tally(passed=[x], failed=[y, z])
+    tally, rc = run._once_more(first, ["-x", "tests/test_a.py"], True, 512, 60.0, ci=True)
+    assert calls == [["-x", y, z]]
+    assert (tally.passed, tally.failed, rc) == ([x, y], [z], 1)
+    assert ("test_y", "once more: rate", "3") in tally.properties
+    out = capsys.readouterr().out
+    assert f"passed once more: {y} (failed in the first session)" in out
+    assert f"once more in a fresh session: {y}, {z}" in out
+    assert run.summarise(tally, [x, y, z], rc, "native", None, ci=True) == 1
+    monkeypatch.setattr(run, "_session", lambda *a: (run.Tally(passed=[y, z]), 0, None))
+    tally, rc = run._once_more(first, [], True, 512, 60.0, ci=True)
+    assert run.summarise(tally, [x, y, z], rc, "native", None, ci=True) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "3 vcan tests passed on vcan0 (native)"
+
+
 def test_conftest_turns_skipped_vcan_test_into_failure_in_ci(tmp_path: Path) -> None:
     """With CI=true a vcan test whose channel is absent fails; without CI it skips."""
     shutil.copy(ROOT / "tests" / "conftest.py", tmp_path / "conftest.py")

@@ -1,7 +1,9 @@
 """Run the tests marked `vcan` on a real SocketCAN vcan0: natively if the host has vcan, else in UML.
 
 What `make test` runs after the fast suite (tools/run_tests.py).  One pytest session for all vcan
-tests (UML boots once).  Ends with a line like `7 vcan tests passed on vcan0 (user-mode linux)`.
+tests (UML boots once); the tests that failed there run once more in a fresh session, and only a test
+failing twice fails (`_once_more`, both outcomes printed).  Ends with a line like
+`7 vcan tests passed on vcan0 (user-mode linux)`.
 In CI (CI=true) a vcan test that did not run (skipped, missing, harness failure) is a failure;
 outside CI a missing UML prints a clear skip message and exits 0.
 """
@@ -24,6 +26,7 @@ if str(ROOT) not in sys.path:
 from tools.vcan import harness  # noqa: E402
 
 CHANNEL = "vcan0"
+RERUNS = 1                 # a failed test runs once more in a fresh guest (`_once_more`)
 SECOND_CHANNEL = "vcan1"   # the second bus of the two-bus tests (the guest brings up both)
 
 
@@ -118,24 +121,36 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
         print(f"vcan: no tests marked vcan{' (CI: failure)' if ci else ''}")
         return 1 if ci else 0
     native = not force_uml and harness.native_vcan(CHANNEL) and harness.native_vcan(SECOND_CHANNEL)
-    where = "native" if native else "user-mode linux"
     if not native and harness.find_uml() is None:
         msg = (f"vcan: {len(expected)} vcan tests not run: host kernel has no vcan and linux.uml is missing "
                f"(install Debian's user-mode-linux)")
         print(msg + (" -- CI: failure" if ci else " -- skipped"))
         print(f"0 vcan tests passed, {len(expected)} did not run on {CHANNEL} (no user-mode linux)")
         return 1 if ci else 0
+    session = _session(session_args(pytest_args, expected), native, len(expected), mem_mb, timeout_s, ci)
+    if isinstance(session, int):
+        return session
+    tally, rc, boot = session
+    if tally.failed and RERUNS:
+        tally, rc = _once_more(tally, pytest_args, native, mem_mb, timeout_s, ci)
+    return summarise(tally, expected, rc, "native" if native else "user-mode linux", boot, ci)
+
+
+def _session(args: Sequence[str], native: bool, count: int, mem_mb: int, timeout_s: float,
+             ci: bool) -> tuple[Tally, int, float | None] | int:
+    """One pytest session of `args` (natively or in a fresh UML boot): (tally, pytest exit, boot s), or the
+    exit code where the harness failed or pytest wrote no report (said)."""
+    where = "native" if native else "user-mode linux"
     scratch = ROOT / ".vcan"  # inside the workspace: writable in the guest too (gitignored)
     scratch.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="junit-", dir=scratch) as tmp:
         junit = Path(tmp) / "vcan.xml"
-        cmd = pytest_command(junit, session_args(pytest_args, expected))
+        cmd = pytest_command(junit, args)
         boot = None
         if native:
-            env = dict(os.environ, **guest_env())
-            rc = subprocess.call(cmd, cwd=ROOT, env=env)
+            rc = subprocess.call(cmd, cwd=ROOT, env=dict(os.environ, **guest_env()))
         else:
-            print(f"vcan: booting user-mode linux for {len(expected)} vcan tests", flush=True)
+            print(f"vcan: booting user-mode linux for {count} vcan tests", flush=True)
             try:
                 result = harness.run_in_uml(cmd, cwd=ROOT, env=guest_env(), rw_dirs=[ROOT],
                                             mem_mb=mem_mb, timeout_s=timeout_s)
@@ -148,8 +163,30 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
             print(f"vcan: pytest wrote no report (exit {rc})")
             print(f"0 vcan tests passed on {CHANNEL} ({where})")
             return rc or 1
-        tally = read_junit(junit)
-    return summarise(tally, expected, rc, where, boot, ci)
+        return read_junit(junit), rc, boot
+
+
+def _once_more(first: Tally, pytest_args: Sequence[str], native: bool, mem_mb: int, timeout_s: float,
+               ci: bool) -> tuple[Tally, int]:
+    """The failed tests once more in a fresh session (a fresh guest): a test passes there or fails.
+
+    Why: the guest is one emulated CPU whose speed follows the host's load, and a run that misses its
+    period is not the code's verdict. Each test already runs once more on the stops it can name as the
+    guest's; this catches the others (a heartbeat late during an SDO burst, a period not kept). Both
+    outcomes are printed, and a test failing twice fails the phase.
+    """
+    print(f"vcan: {len(first.failed)} test(s) failed; once more in a fresh "
+          f"{'session' if native else 'guest'}: {', '.join(first.failed)}", flush=True)
+    options = [a for a in pytest_args if a.startswith("-")]
+    again = _session([*options, *first.failed], native, len(first.failed), mem_mb, timeout_s, ci)
+    if isinstance(again, int):
+        return first, again
+    tally, rc, _ = again
+    merged = Tally(passed=first.passed + tally.passed, failed=tally.failed, skipped=first.skipped + tally.skipped,
+                   properties=first.properties + [(t, f"once more: {n}", v) for t, n, v in tally.properties])
+    for n in tally.passed:
+        print(f"vcan: passed once more: {n} (failed in the first session)")
+    return merged, rc
 
 
 def summarise(tally: Tally, expected: Sequence[str], rc: int, where: str, boot: float | None, ci: bool) -> int:
