@@ -223,7 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tools/vcan/run.py", description=__doc__.splitlines()[0])
     parser.add_argument("--uml", action="store_true", help="use user-mode linux even if the host has vcan")
     parser.add_argument("--mem", type=int, default=1024, help="guest RAM, MiB (default 1024)")
-    parser.add_argument("--timeout", type=float, default=900.0, help="guest wall-time limit, s (default 900)")
+    parser.add_argument("--timeout", type=float, default=1500.0,
+                        help="wall-time limit of each guest session, s (default 1500: a loaded host took 900 s "
+                             "for 7 tests)")
     args, pytest_args = parser.parse_known_args(argv)
     try:
         return run(pytest_args, args.uml, args.mem, args.timeout)
