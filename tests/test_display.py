@@ -21,7 +21,7 @@ from bridge.config import load_config
 from bridge.session import Progress, Session
 from bridge.summary import format_summary
 from bridge.trajectories import demo_stride
-from tests.host_stall import host_stop
+from tests.host_stall import host_stop, summary_row
 
 ROOT = Path(__file__).resolve().parents[1]
 T = 0.01
@@ -213,12 +213,18 @@ def _demo_stdout(out_dir: Path, *, stderr: Any) -> tuple[int, str]:
 
 def _missed(summary: str) -> int:
     """The `missed cycles` count of a demo's summary."""
-    return int(re.search(r"missed cycles\s+(\d+)", summary).group(1))
+    return _row(summary, "missed cycles")
 
 
 def _cycles(summary: str) -> int:
     """The `cycles` count of a demo's summary."""
-    return int(re.search(r"cycles\s+(\d+)", summary).group(1))
+    return _row(summary, "cycles")
+
+
+def _row(summary: str, row: str) -> int:
+    n = summary_row(summary, row)
+    assert n is not None, f"no `{row}` row in:\n{summary[-2000:]}"
+    return n
 
 
 def _noise_bound(base: int, cycles: int) -> int:

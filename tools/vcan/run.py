@@ -26,7 +26,6 @@ if str(ROOT) not in sys.path:
 from tools.vcan import harness  # noqa: E402
 
 CHANNEL = "vcan0"
-RERUNS = 1                 # a failed test runs once more in a fresh guest (`_once_more`)
 SECOND_CHANNEL = "vcan1"   # the second bus of the two-bus tests (the guest brings up both)
 
 
@@ -131,7 +130,7 @@ def run(pytest_args: Sequence[str], force_uml: bool, mem_mb: int, timeout_s: flo
     if isinstance(session, int):
         return session
     tally, rc, boot = session
-    if tally.failed and RERUNS:
+    if tally.failed:   # once more in a fresh guest (`_once_more`)
         tally, rc = _once_more(tally, pytest_args, native, mem_mb, timeout_s, ci)
     return summarise(tally, expected, rc, "native" if native else "user-mode linux", boot, ci)
 
