@@ -7,10 +7,9 @@ its channel, and `cdpr replay` reads it back with one cycle per SYNC, to the liv
 The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master consumer time, SDO
 timeout) are test_vcan_run.py's, for the same reasons (one guest CPU for every process).
 
-The SYNC is 40 ms here, not test_vcan_run.py's 20 ms: three processes share the guest's one CPU, and at
-20 ms the master's cycle work in the guest was 27-30 ms mean a cycle (every clock read and frame a system
-call there), so most SYNCs went out late and the runs stopped on the guest (`sync_stall`, or a model check
-judging drives the master had left alone period after period). Identify and the run use the same period.
+The SYNC is test_vcan_run.py's (40 ms): three processes share the guest's one CPU, and at 20 ms the
+master's cycle work in the guest was 27-30 ms mean a cycle (every clock read and frame a system call
+there), so most SYNCs went out late and the runs stopped on the guest. Identify and the run use it alike.
 
 Guest time: about 1.5 min (identify 15-20 s, the run 30-40 s, the replay 15 s, the pose comparison 10 s).
 """
@@ -27,6 +26,7 @@ from tests.test_demo_replay import check, compare
 from tests.test_vcan_identify import IDENTIFY_TIMEOUT_S, STRIDE_S
 from tests.test_vcan_run import (
     MISSING_TPDO_LIMIT,
+    PERIOD_MS,
     REPLAY_TIMEOUT_S,
     RUN_TIMEOUT_S,
     SIM_HEARTBEAT_MS,
@@ -40,7 +40,6 @@ from tests.test_vcan_run import (
 from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
 BUS1, BUS2 = tuple(range(1, 9)), tuple(range(9, 17))
-PERIOD_MS = 40.0      # the two-bus SYNC (module docstring)
 FAULT_AT_S = 3.0      # after each node's first move in operation enabled: its ramp-in (1.6 s), then the stride
 pytestmark = [pytest.mark.vcan,
               pytest.mark.timeout(int(2 * IDENTIFY_TIMEOUT_S + 2 * RUN_TIMEOUT_S + REPLAY_TIMEOUT_S + 120))]
@@ -48,7 +47,7 @@ pytestmark = [pytest.mark.vcan,
 
 def two_bus_config(out: Path, first: str, second: str) -> Path:
     """test_vcan_run's vcan config with the drives split over `first` (nodes 1-8) and `second` (9-16)."""
-    path = vcan_config(out, PERIOD_MS)
+    path = vcan_config(out)
     text = path.read_text() + (f"\nbuses:\n  - {{interface: socketcan, channel: {first}, nodes: \"1-8\"}}\n"
                                f"  - {{interface: socketcan, channel: {second}, nodes: \"9-16\"}}\n")
     two = out / "skatebot-two-buses.yaml"

@@ -1,9 +1,15 @@
 """Drives the project did not write, on a real SocketCAN vcan0, each program in its own process:
 `cdpr sim --dynamics MIXED` (a response that differs per axis and from the YAML's guess), then
-`cdpr commission identify --sync-ms 20 --write-config`, then `cdpr run` on the identified copy at a
-20 ms SYNC: a clean stride (0 missing TPDOs). Then a second run on a fresh `cdpr sim` that jumps
-node 7's encoder by 1 mm on its own, 4 s after node 7 first moves (2.4 s into the stride, wherever
+`cdpr commission identify --write-config` and `cdpr run` on the identified copy, both at the vcan SYNC
+(test_vcan_run.PERIOD_MS): a clean stride (0 missing TPDOs). Then a second run on a fresh `cdpr sim` that
+jumps node 7's encoder by 3 mm on its own, 4 s after node 7 first moves (2.4 s into the stride, wherever
 the guest's timing puts the start): it stops with `fk_residual` or `following_error` on node 7, naming its rope.
+
+The jump's size is set by what a master sampling every T can see of it: node 7's position loop (τ 14.8 ms)
+takes the glitch out within a period, and at T = 40 ms e^(−40/14.8) = 6.7 % of it is left at the next
+SYNC. 3 mm leaves 0.2 mm there, near what 1 mm leaves at 20 ms (0.26 mm); 1 mm would leave 0.07 mm,
+which the FK spreads over 16 ropes to about the 0.03 mm alarm. 3 mm stays inside the drive's own 0x6065
+window (1 mm + the 5 mm lag allowance), so the drive does not fault first and the master's check is judged.
 
 The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master consumer time, SDO
 timeout) are test_vcan_run.py's, for the same reasons (one guest CPU for all processes).
@@ -35,8 +41,8 @@ from tools.vcan.csp_master import OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, star
 # τ 8–25 ms over the nodes, linear interpolation with velocity feed-forward, one period of delay;
 # nodes 9–12 a pure delay without interpolation, 13–16 a pure delay with it
 MIXED = "tau_ms=8..25,delay=1,interp=linear,vff=on;9-12:tau_ms=0,interp=none,vff=off;13-16:tau_ms=0,vff=off"
-JUMP_NODE = 7                  # τ 14.8 ms: e^(−20/14.8) = 26 % of a jump is left at the next SYNC
-JUMP_COUNTS = 13107            # 1 mm of carriage
+JUMP_NODE = 7                  # τ 14.8 ms: e^(−40/14.8) = 6.7 % of a jump is left at the next SYNC
+JUMP_COUNTS = 3 * 13107        # 3 mm of carriage (module docstring)
 JUMP_AT_S = 4.0                # after node 7 first moves in operation enabled (`from=motion`): its ramp-in
                                # (1.6 s) and 2.4 s of the stride come before
 JUMP_STRIDE_S = 6.0
@@ -56,7 +62,7 @@ def _identify(channel: str, config: Path, out: Path, record_property) -> Path:
     (out / "identify.stdout").write_text(p.stdout)
     (out / "identify.stderr").write_text(p.stderr)
     assert p.returncode == 0, f"identify exit {p.returncode}:\n{p.stdout[-2500:]}\n{p.stderr[-2500:]}"
-    assert re.search(r"16 of 16 drive\(s\) identified at a 20 ms SYNC", p.stdout + p.stderr), p.stdout[-2500:]
+    assert f"16 of 16 drive(s) identified at a {PERIOD_MS:g} ms SYNC" in p.stdout + p.stderr, p.stdout[-2500:]
     return ident
 
 
@@ -127,5 +133,5 @@ def test_identify_then_run_on_drives_unlike_the_yaml_and_catch_a_jump(vcan_chann
         assert f"rope {(JUMP_NODE + 1) // 2}" in stop, stop
         record_property("identify_jump_stop", stop.split(" — ")[0][:160])
         assert sim_rc == 0, f"cdpr sim exit {sim_rc} on SIGINT"
-        print(f"identified 16 drives at 20 ms; clean stride: {summary_int(p.stdout, 'cycles')} cycles, "
+        print(f"identified 16 drives at {PERIOD_MS:g} ms; clean stride: {summary_int(p.stdout, 'cycles')} cycles, "
               f"{missing.group(1)} missing TPDOs; jump: {stop}")

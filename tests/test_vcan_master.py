@@ -1,7 +1,7 @@
 """The project's master (drivers/master.py) against `cdpr sim` in another process on a real SocketCAN vcan0.
 
-On vcan: 16 drives boot, are configured (remap verified by read-back) and enabled
-in parallel; CSP for 500 cycles at a 20 ms SYNC with no TPDO missing; a drive's heartbeat loss is
+On vcan: 16 drives boot, are configured (remap verified by read-back) and enabled in parallel; CSP for
+500 cycles at the vcan SYNC (test_vcan_run.PERIOD_MS) with no TPDO missing; a drive's heartbeat loss is
 reported within its consumer time + 2 SYNC periods; and with the master process killed (kill -9
 mid-CSP) every drive stops on its own through its 0x1016 consumer heartbeat.
 """
@@ -27,6 +27,7 @@ from drivers.cia402 import State, decode_statusword
 from drivers.events import Event, EventKind
 from drivers.master import Master
 from drivers.protocol import EMCY_HEARTBEAT, decode_emcy
+from tests.test_vcan_run import PERIOD_MS, TPDO_DEADLINE_SHARE
 from tools.vcan.csp_master import (
     NODES,
     OD_SYNC_LOSS_PERIODS,
@@ -40,15 +41,14 @@ from tools.vcan.csp_master import (
     stop_process,
 )
 
-PERIOD_MS = 20.0
 CSP_CYCLES = 500
 HB_NODE = 5
 # vcan inside User-Mode Linux: the guest's one CPU runs the 16 drives and the master, and the whole guest
 # stalls for tens of ms when the 2 host cores are busy (measured here: SYNC intervals up to 55 ms under
-# load).  The TPDO deadline is 0.9 of the period (the optional `bus.tpdo_deadline_ms`; default 0.8), and
-# the simulated drives' SYNC-loss watch (sim object 0x2000, default 3 periods = 60 ms) is widened to 10
-# periods so that one guest stall does not fault all 16 drives.  0x1016 (250 ms) is left as configured.
-TPDO_DEADLINE_MS = 0.9 * PERIOD_MS
+# load).  The TPDO deadline is test_vcan_run's share of the period (the optional `bus.tpdo_deadline_ms`;
+# default 0.8), and the simulated drives' SYNC-loss watch (sim object 0x2000, default 3 periods) is widened
+# to 10 periods so that one guest stall does not fault all 16 drives.  0x1016 (250 ms) is left as configured.
+TPDO_DEADLINE_MS = TPDO_DEADLINE_SHARE * PERIOD_MS
 SYNC_LOSS_PERIODS = 10
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(240)]
 
@@ -112,8 +112,9 @@ class TestOneMasterSixteenDrives:
               f"start + enable in {up.start_s:.2f} s ({up.enable.cycles} SYNCs)")
 
 
-    def test_csp_500_cycles_at_20_ms_without_missing_tpdo(self, rig: Rig, record_property) -> None:
-        """A gentle sinusoid on every axis for 500 SYNCs of 20 ms: every TPDO1 in, no drive leaves OPERATION ENABLED."""
+    def test_csp_500_cycles_without_missing_tpdo(self, rig: Rig, record_property) -> None:
+        """A gentle sinusoid on every axis for 500 SYNCs of PERIOD_MS: every TPDO1 in, no drive leaves
+        OPERATION ENABLED."""
         m = rig.master
         assert all(st is State.OPERATION_ENABLED for st in m.cycle.states)
         amp = 26214  # 2 mm (scaled up to 4 mm on node 16): peak 6.6 mm/s << 250 mm/s

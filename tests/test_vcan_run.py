@@ -1,4 +1,4 @@
-"""`cdpr run` against `cdpr sim` in another process on a real SocketCAN vcan0, at a 20 ms SYNC.
+"""`cdpr run` against `cdpr sim` in another process on a real SocketCAN vcan0, at a 40 ms SYNC.
 
 On vcan: a skating stride and the paper's five Table 1 poses executed end to end
 (boot, configure, home with method 35, enable, ramp, run, stop) by the `cdpr` CLI; once settled, the
@@ -15,6 +15,7 @@ Guest time: about 2 min for the pair (each `cdpr run` 30-35 s, each replay 17 s 
 """
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import subprocess
@@ -35,7 +36,11 @@ from bridge.trajectories import TABLE1_POSES, TimedPath, carriage_speed_fraction
 from tests.host_stall import guest_stop, summary_row
 from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_command, start_sim, stop_process
 
-PERIOD_MS = 20.0
+#: the SYNC period of every vcan test. The guest has one CPU for the master and every `cdpr sim`, and each
+#: system call there is trapped by ptrace (measured in the guest: 37 µs a clock read, about 290 µs a python-can
+#: send or recv, 1.4 ms a thread hand-off). At 20 ms the master's cycle work there was 27-35 ms mean a cycle on
+#: a loaded host, so most SYNCs went out late and runs stopped on the guest, not on the code under test.
+PERIOD_MS = 40.0
 #: the SDO timeout of the vcan runs (shipped: 100 ms): 16 simulated drives in one Python process in the
 #: emulated kernel have missed 3 × 100 ms at start-up on a loaded host, which a real drive's SDO server does not
 SDO_TIMEOUT_MS = 300
@@ -45,9 +50,10 @@ ANG_TOL_RAD = 1e-4
 DWELL_S = 0.5           # dwell at each Table 1 pose in the test's CSV path (drive lag tau = 20 ms: 25 tau)
 DWELL_MIN_S = 0.3       # a dwell: pose_target constant for at least this long
 # each CSV leg sized so that its peak carriage speed is this fraction of the limit. The pre-flight's held-target
-# check bounds it: at 0.7 a master loss mid-leg would leave the fed-forward targets 0.33 mm of rope from one pose
-# (the cap at these poses is 0.163 mm); at 0.4, 0.12 mm.
-LEG_SPEED_FRACTION = 0.4
+# check bounds it: a master loss mid-leg leaves the fed-forward targets one lead (τ + T: 60 ms at 40 ms) of the
+# path ahead, against a cap of 0.163 mm of rope at these poses. At 40 ms, 0.4 left 0.167 mm (refused: "slow the
+# path to at most 97 %"); 0.3 leaves about 0.125 mm. (At 20 ms, 0.7 left 0.33 mm and 0.4 0.12 mm.)
+LEG_SPEED_FRACTION = 0.3
 LEG_PROBE_S = 2.0       # leg length at which that fraction is measured (peak speed scales as 1/length)
 HOLD_MIN_S = 0.1        # the stride ends at rest; the cycle then holds for settle_s (0.15 s) before stopping
 # pose_target is rebuilt by the replay from the RPDO target counts (FK of quantised rope lengths): equal
@@ -66,22 +72,25 @@ LOG2ASC = Path("/usr/bin/log2asc")
 #   0.8), as in test_vcan_master.py: TPDO1s arrive 1-4 ms late when the guest's CPU is busy.
 # - no `--rrd` on the timed run (see the module docstring); the sim runs its normal 100 ms heartbeat
 #   (`Master.reset_communication` drains the backlog before the reset, so the boot-ups are seen).
-# - `bus.missing_tpdo_limit` = 5 (default 3): a fault only after 100 ms without a node's TPDO1. The guest
-#   stalls both processes for 60-80 ms now and then (cycle work max 78 ms): with 3 (60 ms) 2 of 3 runs
-#   stopped on `tpdo_missing` (3 in a row) mid-path, with no drive fault behind it (measured).
-# - the SYNC-loss watch is 25 periods (500 ms) for these two tests: with 10 (200 ms), 3 of 3 runs of this
+# - `bus.missing_tpdo_limit` = 5 (default 3): a fault only after 5 periods (200 ms) without a node's TPDO1.
+#   The guest stalls both processes for 60-80 ms now and then (cycle work max 78 ms): at 20 ms, with 3
+#   (60 ms) 2 of 3 runs stopped on `tpdo_missing` (3 in a row) mid-path, with no drive fault behind it.
+# - the SYNC-loss watch is 500 ms (SYNC_LOSS_MS, in whole periods): with 200 ms, 3 of 3 runs of this
 #   file at host load 0.6-1.1 stopped at the start of the run (cycle 0-1, cycle work max 56-156 ms) on
 #   EMCY 0x8130 from the drives; widening the drives' 0x1016 consumer to 500 ms instead did not help.
 # - `drives.master_consumer_ms` = 500 (default 2.5 x the master's 100 ms heartbeat = 250 ms), the same
 #   500 ms as the SYNC-loss watch: 2 of 4 runs at host load 1.2 stopped at cycle 0 on EMCY 0x8130 after
 #   the guest stalled the master for 260-330 ms (no SYNC, no heartbeat) right at the start of the run.
-SYNC_LOSS_PERIODS = 25
+SYNC_LOSS_MS = 500
+SYNC_LOSS_PERIODS = math.ceil(SYNC_LOSS_MS / PERIOD_MS)
 MASTER_CONSUMER_MS = 500
 MISSING_TPDO_LIMIT = 5
 SIM_HEARTBEAT_MS = 100
 TPDO_DEADLINE_SHARE = 0.9
 CONFIG = ROOT / "config" / "skatebot.yaml"
 KEEP_DIR = ROOT / ".vcan" / "failed"   # gitignored; written from inside the guest too
+#: what a failed test keeps: the EDS/DCF files too, since a kept YAML names them beside itself
+KEPT_SUFFIXES = (".log", ".stdout", ".stderr", ".yaml", ".csv", ".eds", ".dcf")
 # above the sum of the run's, the replay's and the failure summary's own limits, so those fire first
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(int(RUN_TIMEOUT_S + 2 * REPLAY_TIMEOUT_S + 60))]
 
@@ -140,10 +149,10 @@ def sdo_write_u8(channel: str, index: int, sub: int, value: int, nodes: tuple[in
         bus.shutdown()
 
 
-def vcan_config(out: Path, period_ms: float = PERIOD_MS) -> Path:
-    """config/skatebot.yaml with `bus.tpdo_deadline_ms` (0.9 of `period_ms`) and `drives.master_consumer_ms`
-    added and `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced (line edits, so every other line,
-    comment and key stays as it is)."""
+def vcan_config(out: Path) -> Path:
+    """config/skatebot.yaml with `bus.tpdo_deadline_ms` (TPDO_DEADLINE_SHARE of PERIOD_MS) and
+    `drives.master_consumer_ms` added and `bus.missing_tpdo_limit` and `drives.timeouts_ms.sdo` replaced
+    (line edits, so every other line, comment and key stays as it is)."""
     text = CONFIG.read_text()
     assert text.count("\nbus:\n") == 1, f"{CONFIG}: no single top-level `bus:` section"
     limit = re.compile(r"^  missing_tpdo_limit: *\d+", re.MULTILINE)
@@ -151,7 +160,7 @@ def vcan_config(out: Path, period_ms: float = PERIOD_MS) -> Path:
     text = limit.sub(f"  missing_tpdo_limit: {MISSING_TPDO_LIMIT}", text)
     assert text.count("\ndrives:\n") == 1 and "master_consumer_ms" not in text, \
         f"{CONFIG}: no single top-level `drives:` section, or it sets master_consumer_ms already"
-    text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_SHARE * period_ms:g}\n")
+    text = text.replace("\nbus:\n", f"\nbus:\n  tpdo_deadline_ms: {TPDO_DEADLINE_SHARE * PERIOD_MS:g}\n")
     text = text.replace("\ndrives:\n", f"\ndrives:\n  master_consumer_ms: {MASTER_CONSUMER_MS}\n")
     sdo = re.compile(r"^    sdo: *\d+", re.MULTILINE)
     assert len(sdo.findall(text)) == 1, f"{CONFIG}: no single `drives.timeouts_ms.sdo` line"
@@ -163,7 +172,7 @@ def vcan_config(out: Path, period_ms: float = PERIOD_MS) -> Path:
 
 def table1_csv(out: Path, config: Path) -> Path:
     """The five Table 1 poses as a `t,x,y,z,alpha,beta,gamma` CSV for `cdpr run --trajectory`: a DWELL_S
-    dwell at each, every leg as short as LEG_SPEED_FRACTION of the carriage speed limit allows (≈ 11 s of
+    dwell at each, every leg as short as LEG_SPEED_FRACTION of the carriage speed limit allows (≈ 14 s of
     path instead of `--trajectory poses`' 26.5 s, which has a fixed 1 s dwell and 200 mm/s legs)."""
     cfg = load_config(config)
     legs = []
@@ -254,17 +263,17 @@ def replay_summary(config: Path, log: Path) -> str:
 
 @contextmanager
 def kept_on_failure(test: str, out: Path) -> Iterator[None]:
-    """On any failure inside the block: copy the files of `out` (CAN log, stdout, stderr, config, CSV; not
-    the .rrd) to KEEP_DIR/<test>-<time>/; an AssertionError or a subprocess timeout is re-raised with that
-    folder and the log's replay summary appended, anything else as it was, so a failure in the guest can
-    be explained afterwards."""
+    """On any failure inside the block: copy the files of `out` (CAN log, stdout, stderr, config, its EDS
+    files, CSV; not the .rrd) to KEEP_DIR/<test>-<time>/; an AssertionError or a subprocess timeout is
+    re-raised with that folder and the log's replay summary appended, anything else as it was, so a failure
+    in the guest can be explained afterwards."""
     try:
         yield
     except BaseException as exc:  # pytest-timeout's Failed too; re-raised below
         dest = KEEP_DIR / f"{test}-{time.strftime('%Y%m%d-%H%M%S')}"
         dest.mkdir(parents=True, exist_ok=True)
         for f in out.iterdir():
-            if f.is_file() and f.suffix in (".log", ".stdout", ".stderr", ".yaml", ".csv"):
+            if f.is_file() and f.suffix in KEPT_SUFFIXES:
                 shutil.copy2(f, dest / f.name)
         if not isinstance(exc, (AssertionError, subprocess.TimeoutExpired)):
             raise   # a test timeout or an interrupt: the files are kept, no time for a summary
@@ -316,7 +325,7 @@ def record_common(run: CliRun, record_property, prefix: str) -> tuple[int, int]:
 
 
 def test_stride_on_vcan_settles_on_the_commanded_pose(vcan_channel: str, tmp_path: Path, record_property) -> None:
-    """A 6 s stride at a 20 ms SYNC: exit 0, summary and CAN log written, the replayed .rrd reads back; at
+    """A 6 s stride at the vcan SYNC (PERIOD_MS): exit 0, summary and CAN log written, the replayed .rrd reads back; at
     the end of the final hold (at rest) within 0.1 mm / 0.1 mrad of the commanded pose; log2asc reads
     every frame of the log."""
     with kept_on_failure("stride", tmp_path):
@@ -352,7 +361,7 @@ def test_stride_on_vcan_settles_on_the_commanded_pose(vcan_channel: str, tmp_pat
 
 def test_table1_poses_on_vcan_reached_at_the_end_of_each_dwell(vcan_channel: str, tmp_path: Path,
                                                                 record_property) -> None:
-    """The paper's five Table 1 poses (a CSV path, 0.5 s dwell) at a 20 ms SYNC: each is held for ≥ 0.3 s,
+    """The paper's five Table 1 poses (a CSV path, 0.5 s dwell) at the vcan SYNC: each is held for ≥ 0.3 s,
     in order, and at the end of each dwell the pose from TPDOs + FK is within 0.1 mm / 0.1 mrad of it."""
     with kept_on_failure("table1", tmp_path):
         run = run_cli(vcan_channel, str(table1_csv(tmp_path, CONFIG)), tmp_path)

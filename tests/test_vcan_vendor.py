@@ -2,8 +2,8 @@
 of a second vendor (its own identity and EDS, fixed PDO maps in another field order, remap refused).
 
 The YAML names the vendor's identity and its EDS (tests/data/other_vendor.eds); the master reads the
-fixed maps back and runs the cycle on them. A 6 s stride at a 20 ms SYNC: exit 0, the CAN log
-replayed by `cdpr replay` (from the YAML and the EDS), and at the end of the final hold the pose
+fixed maps back and runs the cycle on them. A 6 s stride at the vcan SYNC (test_vcan_run.PERIOD_MS):
+exit 0, the CAN log replayed by `cdpr replay` (from the YAML and the EDS), and at the end of the final hold the pose
 from TPDOs + FK within 0.1 mm / 0.1 mrad of the commanded pose, as tests/test_vcan_run.py checks the
 default drive. The vcan settings (wider SYNC-loss watch, TPDO deadline, missing-TPDO limit, master
 consumer time) are test_vcan_run.py's, for the same reasons (one guest CPU for both processes).
