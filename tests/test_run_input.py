@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.host_stall import host_stop
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,7 +192,16 @@ def _demo_signalled_twice(sig: int, out: Path) -> tuple[int, str, str]:
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_a_second_signal_keeps_the_controlled_stop_and_the_summary(tmp_path: Path, sig: int, code: int) -> None:
+    """Ctrl-C (or SIGTERM) twice mid-run: the controlled stop and the summary stay, exit 128 + signal. A demo
+    the host stopped before the signals (tests/host_stall.py: `sync_stall` once in CI, 4.6 periods) is
+    said and runs once more, which must then pass."""
     rc, out, err = _demo_signalled_twice(sig, tmp_path)
+    stall = host_stop(rc, out + err)
+    if stall:
+        print(f"test_run_input: the demo stopped on a host stall ({stall}) before the signals: once more")
+        tmp_path = tmp_path / "again"
+        tmp_path.mkdir()
+        rc, out, err = _demo_signalled_twice(sig, tmp_path)
     name = signal.Signals(sig).name
     assert rc == code, (rc, out[-1500:], err[-1500:])
     assert "cdpr demo summary:" in out and "safety overrides" in out, out
