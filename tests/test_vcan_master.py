@@ -27,7 +27,7 @@ from drivers.cia402 import State, decode_statusword
 from drivers.events import Event, EventKind
 from drivers.master import Master
 from drivers.protocol import EMCY_HEARTBEAT, decode_emcy
-from tests.test_vcan_run import PERIOD_MS, TPDO_DEADLINE_SHARE
+from tests.test_vcan_run import PERIOD_MS, SDO_TIMEOUT_MS, TPDO_DEADLINE_SHARE
 from tools.vcan.csp_master import (
     NODES,
     OD_SYNC_LOSS_PERIODS,
@@ -69,7 +69,8 @@ def rig(vcan_channel: str) -> Iterator[Rig]:
     """Start the sim, then bring all 16 drives up with the master (boot, configure, CSP, enable)."""
     sim = start_sim(vcan_channel)
     bus = can.Bus(interface="socketcan", channel=vcan_channel)
-    master = make_master(bus, master_settings(PERIOD_MS, tpdo_deadline_ms=TPDO_DEADLINE_MS))
+    settings = master_settings(PERIOD_MS, sdo_timeout_ms=SDO_TIMEOUT_MS, tpdo_deadline_ms=TPDO_DEADLINE_MS)
+    master = make_master(bus, settings)
     events: list[tuple[Event, float]] = []
     master.events.subscribe(lambda e: events.append((e, time.monotonic())))
     try:
@@ -246,7 +247,8 @@ def test_master_killed_every_drive_stops_on_its_own(vcan_channel: str, record_pr
     master = None
     try:
         cmd = [sys.executable, "-m", "tools.vcan.csp_master", "--channel", vcan_channel,
-               "--period-ms", str(PERIOD_MS), "--no-sync-watch", "--report-every", "10"]
+               "--period-ms", str(PERIOD_MS), "--sdo-timeout-ms", str(SDO_TIMEOUT_MS), "--no-sync-watch",
+               "--report-every", "10"]
         master = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         q: queue.Queue[dict] = queue.Queue()
         threading.Thread(target=_reader, args=(master, q), daemon=True).start()

@@ -41,9 +41,11 @@ from tools.vcan.csp_master import NODES, OD_SYNC_LOSS_PERIODS, ROOT, cdpr_comman
 #: send or recv, 1.4 ms a thread hand-off). At 20 ms the master's cycle work there was 27-35 ms mean a cycle on
 #: a loaded host, so most SYNCs went out late and runs stopped on the guest, not on the code under test.
 PERIOD_MS = 40.0
-#: the SDO timeout of the vcan runs (shipped: 100 ms): 16 simulated drives in one Python process in the
-#: emulated kernel have missed 3 × 100 ms at start-up on a loaded host, which a real drive's SDO server does not
-SDO_TIMEOUT_MS = 300
+#: the SDO timeout of the vcan runs and masters (shipped: 100 ms). Simulated drives in a Python process in the
+#: emulated kernel have missed 3 × 100 ms at start-up on a loaded host, and on a slower one 3 × 300 ms on all
+#: 16 nodes at once (python-can round trips down to 622/s there, a sim's 16 boot-ups 8.8 s after its start),
+#: which a real drive's SDO server does not. A timeout only waits longer for an answer that is late.
+SDO_TIMEOUT_MS = 1000
 STRIDE_S = 6.0
 POS_TOL_MM = 0.1
 ANG_TOL_RAD = 1e-4
@@ -89,8 +91,9 @@ SIM_HEARTBEAT_MS = 100
 TPDO_DEADLINE_SHARE = 0.9
 CONFIG = ROOT / "config" / "skatebot.yaml"
 KEEP_DIR = ROOT / ".vcan" / "failed"   # gitignored; written from inside the guest too
-#: what a failed test keeps: the EDS/DCF files too, since a kept YAML names them beside itself
-KEPT_SUFFIXES = (".log", ".stdout", ".stderr", ".yaml", ".csv", ".eds", ".dcf")
+#: what a failed test keeps: the EDS/DCF files too, since a kept YAML names them beside itself, and the
+#: FILE.part of a CAN log a run left unfinished (a start-up that failed)
+KEPT_SUFFIXES = (".log", ".part", ".stdout", ".stderr", ".yaml", ".csv", ".eds", ".dcf")
 # above the sum of the run's, the replay's and the failure summary's own limits, so those fire first
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(int(RUN_TIMEOUT_S + 2 * REPLAY_TIMEOUT_S + 60))]
 

@@ -93,12 +93,15 @@ def make_master(bus: can.BusABC, settings: MasterSettings) -> Master:
 
 
 def master_settings(period_ms: float, nodes: Sequence[int] = NODES, config: Path = CONFIG,
-                    **bus_overrides: float) -> MasterSettings:
-    """The settings `cdpr run` gives the master (bridge/assembly.py) for `nodes`, with the SYNC period
-    and any `bus` key of the robot YAML overridden."""
+                    sdo_timeout_ms: float | None = None, **bus_overrides: float) -> MasterSettings:
+    """The settings `cdpr run` gives the master (bridge/assembly.py) for `nodes`, with the SYNC period,
+    any `bus` key of the robot YAML and (if given) the SDO timeout overridden."""
     cfg = load_config(config)
     cfg = dataclasses.replace(cfg, bus={**cfg.bus, **bus_overrides})
-    return dataclasses.replace(run_settings(cfg, period_ms / 1000.0), nodes=tuple(nodes))
+    settings = dataclasses.replace(run_settings(cfg, period_ms / 1000.0), nodes=tuple(nodes))
+    if sdo_timeout_ms is not None:
+        settings = dataclasses.replace(settings, sdo_timeout_s=sdo_timeout_ms / 1000.0)
+    return settings
 
 
 @dataclass
@@ -251,10 +254,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--period-ms", type=float, default=20.0)
     ap.add_argument("--cycles", type=int, default=0, help="CSP cycles (0: run until killed)")
     ap.add_argument("--report-every", type=int, default=25)
+    ap.add_argument("--sdo-timeout-ms", type=float, default=None, help="SDO timeout (default: the YAML's)")
     ap.add_argument("--no-sync-watch", action="store_true",
                     help="switch the simulated drives' SYNC-loss watch off (0x2000 = 0): only 0x1016 can stop them")
     args = ap.parse_args(argv)
-    settings = master_settings(args.period_ms, config=args.config)
+    settings = master_settings(args.period_ms, config=args.config, sdo_timeout_ms=args.sdo_timeout_ms)
     bus = can.Bus(interface="socketcan", channel=args.channel)
     master = make_master(bus, settings)
     try:
