@@ -196,6 +196,9 @@ def _demo_with_a_full_stderr(out_dir: Path) -> tuple[int, str]:
 
 
 DEMO_TIMEOUT_S = 150.0
+#: runs after a first demo that stopped on a host stall: on a slowed CI host two in a row stopped on
+#: `sync_stall` (5.7 periods, cycle work 14 ms mean at 10 ms); a stderr that blocked the cycle stops all three
+HOST_STALL_RUNS = 2
 #: `cdpr demo` as `tools.cli.main`, with Python's faulthandler writing every thread's stack to a file (not to
 #: stderr, which may be the full pipe) DEMO_TIMEOUT_S - 5 s in, so that a demo that does not end says where
 _DEMO_LAUNCHER = ("import faulthandler, sys\n"
@@ -254,14 +257,40 @@ def _noise_bound(base: int, cycles: int) -> int:
     return max(3 * base + 20, cycles // 10)
 
 
+def _refused_unseen(code: int, text: str) -> str | None:
+    """Exit 1 and no summary on stdout: the demo's drive identification refused before the stride (on a
+    slowed host: too few SYNCs in time), and its one line went to the full stderr, so it cannot be read."""
+    return "identify refused (its line went to the full stderr)" if code == 1 and "summary" not in text else None
+
+
+def test_a_user_error_with_a_full_stderr_ends_with_its_exit_code() -> None:
+    """A user's mistake with stderr a full pipe nobody reads: the one line waits at most ERR_WAIT_S and is
+    dropped, and `cdpr` ends with exit 2 (it used to wait on that pipe for ever)."""
+    r, w = _full_pipe()
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--sync-ms", "0"], stdout=subprocess.PIPE,
+                             stderr=w, cwd=ROOT)
+        os.close(w)
+        try:
+            p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            pytest.fail("cdpr demo --sync-ms 0 did not end with a stderr nobody reads")
+        assert p.returncode == 2
+    finally:
+        os.close(r)
+
+
 def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
     """`cdpr demo` with stderr a full pipe that is never read: it ends, `result ok`, drives disabled. A host
     stall that stops it (tests/host_stall.py: the stop working, the threaded demo runs in real time) is said
-    and the demo runs once more, which must then pass. Its missed cycles are judged against the same demo
-    with stderr read; where they are over the bound, one more pair runs and is judged (the host's noise
-    can change between the two runs of a pair: 74 against 14 once, cycle work 6.8 ms mean, in CI). A first
-    demo that does not end at all (seen once in CI, its output folder still empty: before it opened its
-    logs, so before any SYNC) is said with where its threads were, and the demo runs once more."""
+    and the demo runs once more, twice at most (HOST_STALL_RUNS): the last must pass. Its missed cycles are
+    judged against the same demo with stderr read; where they are over the bound, one more pair runs and is
+    judged (the host's noise can change between the two runs of a pair: 74 against 14 once, cycle work
+    6.8 ms mean, in CI). A first demo that does not end at all (seen once in CI, its output folder still
+    empty: before it opened its logs, so before any SYNC) is said with where its threads were, and the demo
+    runs once more."""
     from bridge.canlog import load_log
 
     try:
@@ -270,10 +299,12 @@ def test_demo_with_a_full_stderr_pipe_nobody_reads(tmp_path) -> None:
         print(f"test_display: {exc}\ntest_display: once more")
         tmp_path = tmp_path / "after-hang"
         code, text = _demo_with_a_full_stderr(tmp_path)
-    stall = host_stop(code, text)
-    if stall:
+    for again in range(HOST_STALL_RUNS):   # a full stderr that stalled the cycle would stop every one of them
+        stall = host_stop(code, text) or _refused_unseen(code, text)
+        if not stall:
+            break
         print(f"test_display: the demo stopped on a host stall ({stall}): once more")
-        tmp_path = tmp_path / "again"
+        tmp_path = tmp_path / f"again{again}"
         code, text = _demo_with_a_full_stderr(tmp_path)
     assert code == 0, text
     assert re.search(r"result\s+ok", text), text

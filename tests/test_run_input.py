@@ -176,6 +176,10 @@ def _demo_signalled_twice(sig: int, out: Path) -> tuple[int, str, str]:
         deadline = time.monotonic() + 90
         while not any(line.startswith("cycle ") for line in err) and time.monotonic() < deadline and p.poll() is None:
             time.sleep(0.05)
+        if p.poll() is not None and not any(line.startswith("cycle ") for line in err):
+            out_text = p.stdout.read()   # ended before it moved (the host refused its identification, say)
+            reader.join(5)
+            return p.returncode, out_text, "".join(err)
         assert any(line.startswith("cycle ") for line in err), "".join(err)
         time.sleep(0.5)                        # on the start-up ramp: moving
         p.send_signal(sig)
@@ -194,7 +198,8 @@ def _demo_signalled_twice(sig: int, out: Path) -> tuple[int, str, str]:
 def test_a_second_signal_keeps_the_controlled_stop_and_the_summary(tmp_path: Path, sig: int, code: int) -> None:
     """Ctrl-C (or SIGTERM) twice mid-run: the controlled stop and the summary stay, exit 128 + signal. A demo
     the host stopped before the signals (tests/host_stall.py: `sync_stall` once in CI, 4.6 periods) is
-    said and runs once more, which must then pass."""
+    said and runs once more, which must then pass; so is a demo that ended before it moved because the host
+    made its drive identification refuse (`… late SYNC(s) …: run it again`, once in CI)."""
     rc, out, err = _demo_signalled_twice(sig, tmp_path)
     stall = host_stop(rc, out + err)
     if stall:
