@@ -63,6 +63,18 @@ def write_within(stream: TextIO, text: str, timeout_s: float) -> bool:
         return False
 
 
+ERR_WAIT_S = 1.0                      # how long a command's own line may wait for a blocked stderr
+_err_wait = {"s": ERR_WAIT_S}         # 0 once one line timed out: a stderr nobody reads stays so
+
+
+def err_line(text: str) -> None:
+    """A command's line on stderr, off the SYNC thread (an error, `stopped: …`, the end of a run): it waits
+    at most ERR_WAIT_S for room, and after one timeout never again, so that a stderr nobody reads cannot
+    keep the command from ending with its exit code (the line is dropped)."""
+    if not write_within(sys.stderr, text + "\n", _err_wait["s"]):
+        _err_wait["s"] = 0.0
+
+
 class Display:
     """A stream written by its own thread: `put(text)` from any thread never blocks (see module doc)."""
 

@@ -264,8 +264,9 @@ def _refused_unseen(code: int, text: str) -> str | None:
 
 
 def test_a_user_error_with_a_full_stderr_ends_with_its_exit_code() -> None:
-    """A user's mistake with stderr a full pipe nobody reads: the one line waits at most ERR_WAIT_S and is
-    dropped, and `cdpr` ends with exit 2 (it used to wait on that pipe for ever)."""
+    """A user's mistake with stderr a full pipe nobody reads: the one line waits at most ERR_WAIT_S
+    (bridge/display.py `err_line`) and is dropped, and `cdpr` ends with exit 2 (it used to wait on that
+    pipe for ever)."""
     r, w = _full_pipe()
     try:
         p = subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--sync-ms", "0"], stdout=subprocess.PIPE,

@@ -41,19 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-ERR_WAIT_S = 1.0   # how long the last line may wait for a stderr nobody reads before it is dropped
-
-
-def _say(line: str) -> None:
-    """The command's last line on stderr, waiting at most ERR_WAIT_S: a stderr nobody reads (a full pipe,
-    a stopped terminal) must not keep the command from ending with its exit code."""
-    from bridge.display import write_within
-
-    write_within(sys.stderr, line + "\n", ERR_WAIT_S)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one sub-command; user mistakes print one line on stderr and return non-zero."""
+    from bridge.display import err_line
     from bridge.errors import UserError
 
     parser = build_parser()
@@ -64,10 +54,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UserError as exc:
-        _say(f"cdpr {args.command}: error: {exc}")
+        err_line(f"cdpr {args.command}: error: {exc}")
         return exc.exit_code
     except KeyboardInterrupt as exc:   # 143 for a SIGTERM that `cdpr run`/`demo` turned into one
-        _say(f"cdpr {args.command}: interrupted")
+        err_line(f"cdpr {args.command}: interrupted")
         return int(getattr(exc, "exit_code", 130))
     except BrokenPipeError:
         return 1

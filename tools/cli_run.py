@@ -232,20 +232,6 @@ def _overrides_line(cfg: Any, command: str) -> str | None:
     return f"cdpr {command}: safety overrides in {cfg.path}: {describe_overrides(cfg.overrides_safety_notes)}"
 
 
-ERR_WAIT_S = 1.0   # how long a line on stderr may wait for a blocked stream (a pipe nobody reads)
-_err_wait = {"s": ERR_WAIT_S}
-
-
-def _err(text: str) -> None:
-    """A line on stderr that waits at most ERR_WAIT_S, and after one timeout never again: the end of a
-    run must not hang on a stderr nobody reads (the line is dropped). Not for the cycle thread: a
-    `Display` takes its lines (see `_demo`)."""
-    from bridge.display import write_within
-
-    if not write_within(sys.stderr, text + "\n", _err_wait["s"]):
-        _err_wait["s"] = 0.0
-
-
 def _open_logs(cfg: Any, rrd: Path | None, can_log: Path | None, channel: str) -> tuple[Any, Any]:
     """The CAN log writer and the telemetry process, each writing FILE.part; if the second cannot be
     started, the first is closed again and its empty FILE.part removed."""
@@ -338,6 +324,7 @@ def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text
     simulator kept its time, as its `simulated drives` row) and what was written; the exit code. A
     recording or log that should have been written and was not makes a completed run exit 1. With
     `as_json` the summary is one JSON document on stdout and its table goes to stderr."""
+    from bridge.display import err_line
     from bridge.summary import RunSummary
 
     moved = result is not None and result.stats is not None
@@ -347,11 +334,11 @@ def _finish(result: Any, tel: Any, log: Any, title: str, bus_text: str, sim_text
     if moved and summary is not None:
         print(f"{title}:\n{summary.text()}", file=sys.stderr if as_json else sys.stdout)
     for line in lines:
-        _err(line)
+        err_line(line)
     if result is None:
         return 1
     if result.reason is not None:
-        _err(f"stopped: {result.reason}")
+        err_line(f"stopped: {result.reason}")
     code = int(result.exit_code) or (1 if lost else 0)
     if as_json and summary is not None:
         doc = {**summary.as_json(title), "moved": moved, "exit_code": code, "notes": lines}
